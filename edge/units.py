@@ -57,3 +57,18 @@ def format_duration(seconds: float) -> str:
     if seconds % 60 == 0:
         return f"{seconds / 60:g} min"
     return f"{seconds:g} s"
+
+
+def _duration_validator(value: object) -> float:
+    return parse_duration(value)
+
+
+try:  # pydantic is a hard dependency; the guard keeps parse_duration importable alone
+    from typing import Annotated
+
+    from pydantic import BeforeValidator, PlainSerializer
+
+    Duration = Annotated[float, BeforeValidator(_duration_validator), PlainSerializer(format_duration)]
+    """A config field holding a duration with an explicit unit, stored as seconds."""
+except ImportError:  # pragma: no cover
+    pass

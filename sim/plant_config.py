@@ -1,0 +1,118 @@
+"""The YAML description of a simulated plant, shared by the simulator driver and the
+plant servers (Modbus, OPC UA, CAN), so every protocol serves the same model.
+
+Either a named preset (``model: wood-berry``) or a general FOPDT matrix
+(``channels``), then optional per-channel overrides (``overrides: {y1.u1: {gain: 14}}``)
+and global scale factors for mismatch studies, and optional seeded measurement noise.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field, model_validator
+
+from drivers.base import StrictModel
+from edge.units import Duration
+from sim.plant import PRESETS, FOPDT, FOPDTMatrix, apply_overrides
+
+PRESET_NAMES = {"wood-berry": (("y1", "y2"), ("u1", "u2"), ("d",))}
+
+
+class ChannelSpec(StrictModel):
+    """One FOPDT channel: ``{gain: 12.8, tau: 16.7 min, delay: 1 min}``."""
+
+    gain: float
+    tau: Duration
+    delay: Duration = 0.0
+
+    @model_validator(mode="after")
+    def _positive(self) -> ChannelSpec:
+        if self.tau < 0 or self.delay < 0:
+            raise ValueError("tau and delay must be >= 0")
+        return self
+
+
+class ChannelOverride(StrictModel):
+    """Replace some fields of one channel: ``{gain: 14.0}`` or ``{delay: 1.3 min}``."""
+
+    gain: float | None = None
+    tau: Duration | None = None
+    delay: Duration | None = None
+
+
+class PlantOptions(StrictModel):
+    """A simulated plant: preset or general FOPDT matrix, overrides, scales, noise."""
+
+    model: Literal["wood-berry"] | None = "wood-berry"
+    outputs: list[str] | None = None
+    manipulated: list[str] | None = None
+    disturbances: list[str] | None = None
+    channels: list[list[ChannelSpec | None]] | None = Field(
+        default=None, description="rows: outputs; columns: manipulated inputs then disturbances"
+    )
+    overrides: dict[str, ChannelOverride] = Field(default_factory=dict, description="'OUTPUT.INPUT' -> fields")
+    gain_scale: float = Field(default=1.0, gt=0)
+    tau_scale: float = Field(default=1.0, gt=0)
+    delay_scale: float = Field(default=1.0, gt=0)
+    noise_std: float | list[float] = 0.0
+    seed: int | None = 0
+
+    @model_validator(mode="after")
+    def _consistent(self) -> PlantOptions:
+        if self.channels is None and self.model is None:
+            raise ValueError("give either 'model' (a preset) or 'channels' (an FOPDT matrix)")
+        outs, mvs, dists = self.signal_names()
+        if self.channels is not None:
+            if len(self.channels) != len(outs):
+                raise ValueError(f"channels has {len(self.channels)} rows but {len(outs)} outputs are named")
+            for row in self.channels:
+                if len(row) != len(mvs) + len(dists):
+                    raise ValueError(
+                        f"each channels row needs {len(mvs) + len(dists)} entries (manipulated then disturbances)"
+                    )
+        inputs = [*mvs, *dists]
+        for key in self.overrides:
+            out, _, inp = key.partition(".")
+            if out not in outs or inp not in inputs:
+                raise ValueError(f"override key {key!r} must be OUTPUT.INPUT with OUTPUT in {outs}, INPUT in {inputs}")
+        if len(set(outs + inputs)) != len(outs) + len(inputs):
+            raise ValueError("output and input names must be unique")
+        noise = self.noise_std if isinstance(self.noise_std, list) else [self.noise_std]
+        if any(n < 0 for n in noise) or (isinstance(self.noise_std, list) and len(noise) != len(outs)):
+            raise ValueError("noise_std must be >= 0, one number or one per output")
+        return self
+
+    def signal_names(self) -> tuple[list[str], list[str], list[str]]:
+        """(outputs, manipulated inputs, disturbance inputs)."""
+        if self.channels is None and self.model is not None:
+            p_out, p_mv, p_d = PRESET_NAMES[self.model]
+        else:
+            n_out = len(self.channels or [])
+            n_in = len(self.channels[0]) if self.channels else 0
+            n_d = len(self.disturbances or [])
+            p_out = tuple(f"y{i + 1}" for i in range(n_out))
+            p_mv = tuple(f"u{j + 1}" for j in range(n_in - n_d))
+            p_d = ()
+        return (list(self.outputs or p_out), list(self.manipulated or p_mv), list(self.disturbances or p_d))
+
+    def build(self, dt: float) -> FOPDTMatrix:
+        """The plant, discretised exactly at sample period ``dt`` seconds."""
+        outs, mvs, dists = self.signal_names()
+        inputs = [*mvs, *dists]
+        if self.channels is not None:
+            channels: list[list[FOPDT | None]] = [
+                [None if c is None else FOPDT(c.gain, c.tau, c.delay) for c in row] for row in self.channels
+            ]
+        else:
+            channels = PRESETS[self.model]()  # type: ignore[index]
+        overrides = {}
+        for key, ov in self.overrides.items():
+            out, _, inp = key.partition(".")
+            overrides[(outs.index(out), inputs.index(inp))] = ov.model_dump(exclude_none=True)
+        channels = apply_overrides(
+            channels, overrides, gain_scale=self.gain_scale, tau_scale=self.tau_scale, delay_scale=self.delay_scale
+        )
+        return FOPDTMatrix(
+            channels, dt, output_names=outs, input_names=inputs, noise_std=self.noise_std, seed=self.seed
+        )
