@@ -81,6 +81,9 @@ class Driver(ABC):
         self.options = options
         self.tags = {t.name: t for t in tags}
         self.clock = clock
+        #: the controller's sample period in seconds, set by the runtime before connect()
+        #: (a simulator steps its plant with it; a poller may size its timeouts by it)
+        self.sample_period: float | None = None
 
     @classmethod
     def validate_address(cls, raw: Any) -> Any:

@@ -72,3 +72,26 @@ try:  # pydantic is a hard dependency; the guard keeps parse_duration importable
     """A config field holding a duration with an explicit unit, stored as seconds."""
 except ImportError:  # pragma: no cover
     pass
+
+
+def parse_rate(text: object) -> float:
+    """Parse a rate such as '0.05 /min' or '0.5 per s' into units per second."""
+    if not isinstance(text, str) or ("/" not in text and " per " not in text):
+        raise ValueError("a rate needs a time unit, e.g. '0.05 /min' or '0.001 /s'")
+    amount, _, unit = text.replace(" per ", "/").partition("/")
+    try:
+        value = float(amount)
+    except ValueError:
+        raise ValueError(f"cannot read rate {text!r}; write e.g. '0.05 /min'") from None
+    per = parse_duration("1 " + unit.strip())
+    rate = value / per
+    if not (math.isfinite(rate) and rate > 0):
+        raise ValueError(f"rate {text!r} must be finite and > 0")
+    return rate
+
+
+try:
+    Rate = Annotated[float, BeforeValidator(parse_rate)]
+    """A config field holding a rate per unit time, stored as units per second."""
+except NameError:  # pragma: no cover
+    pass

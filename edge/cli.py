@@ -1,0 +1,138 @@
+"""The ``edge`` command: run, validate (and train, sim serve when available).
+
+Exit codes: 0 success, 1 runtime failure (a driver that cannot connect), 2 bad input
+(configuration, scenario, arguments), 130 interrupted before the run started.
+Every user error is one clear message on stderr, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from collections.abc import Sequence
+
+from edge import __version__
+from edge.errors import ConfigError, EdgeError, ScenarioError
+from edge.units import parse_duration
+
+EXIT_OK, EXIT_RUNTIME, EXIT_USAGE = 0, 1, 2
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # argparse's default already exits 2; keep one line
+        self.print_usage(sys.stderr)
+        self.exit(EXIT_USAGE, f"edge: error: {message}\n")
+
+
+def _duration_arg(text: str) -> float:
+    try:
+        return parse_duration(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _speed_arg(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"speed must be a number, got {text!r}") from None
+    if not value >= 0:
+        raise argparse.ArgumentTypeError("speed must be >= 0 (0: as fast as possible)")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="edge", description="Industrial edge controller: multi-loop PI + online neural control.")
+    parser.add_argument("--version", action="version", version=f"edge {__version__}")
+    parser.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    run = sub.add_parser("run", help="run the controller")
+    run.add_argument("config", help="YAML configuration file")
+    run.add_argument("--duration", type=_duration_arg, help="how long, e.g. '900 min' (default: from config)")
+    run.add_argument("--scenario", help="simulator scenario: servo[:LOOP[:SIZE]], regulatory, training[:SEED], "
+                                        "servo-test:SEED, regulatory-test:SEED, csv:PATH, none")
+    run.add_argument("--speed", type=_speed_arg, help="simulated clock speed-up (0: as fast as possible)")
+    run.add_argument("--out", help="output folder for trend.csv, trend.png, summary.json")
+    run.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+    val = sub.add_parser("validate", help="check a configuration file and report every problem with its line")
+    val.add_argument("config")
+    for hook in _extra_command_hooks():
+        hook(sub)
+    return parser
+
+
+def _extra_command_hooks():  # type: ignore[no-untyped-def]
+    """Subcommands contributed by optional modules (plant servers, training)."""
+    hooks = []
+    try:
+        from edge.cli_sim import add_sim_commands
+
+        hooks.append(add_sim_commands)
+    except ImportError:
+        pass
+    try:
+        from edge.cli_train import add_train_commands
+
+        hooks.append(add_train_commands)
+    except ImportError:
+        pass
+    return hooks
+
+
+def cmd_validate(args: argparse.Namespace) -> int:
+    from edge.config import load_config
+
+    cfg = load_config(args.config)
+    print(f"{args.config}: OK ({len(cfg.loops)} loops, {len(cfg.tags)} tags, {len(cfg.drivers)} driver(s), "
+          f"sample period {cfg.sample_period:g} s)")
+    return EXIT_OK
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from edge.config import load_config
+    from edge.runtime import run_app
+
+    cfg = load_config(args.config)
+    out_dir = args.out or cfg.run.out_dir
+    progress = cfg.run.progress and not args.no_progress and sys.stderr.isatty()
+    result = run_app(cfg, duration=args.duration, scenario=args.scenario, speed=args.speed, out_dir=out_dir,
+                     progress=progress, handle_signals=True)
+    print(f"{result.samples} samples at {cfg.sample_period / 60:g} min; overruns {result.stats.overruns}; "
+          f"max lateness {result.stats.max_lateness * 1000:.1f} ms")
+    for name, value in result.ise.items():
+        print(f"ISE {name}: {value:.4f}  ({cfg.tags[name].unit or 'EU'}^2 min)")
+    fs = {k: v for k, v in result.failsafe_samples.items() if v}
+    if fs:
+        print("fail-safe samples: " + ", ".join(f"{k}={v}" for k, v in fs.items()))
+    print(f"trend: {out_dir}/trend.csv, {out_dir}/trend.png, {out_dir}/summary.json")
+    return EXIT_OK
+
+
+COMMANDS = {"run": cmd_run, "validate": cmd_validate}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=getattr(logging, args.log_level), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    handler = COMMANDS.get(args.command) or getattr(args, "handler", None)
+    if handler is None:
+        parser.error(f"unknown command {args.command!r}")
+    try:
+        return int(handler(args))
+    except (ConfigError, ScenarioError) as exc:
+        print(f"edge: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except EdgeError as exc:
+        print(f"edge: {exc}", file=sys.stderr)
+        return EXIT_RUNTIME
+    except KeyboardInterrupt:
+        print("edge: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

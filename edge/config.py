@@ -1,0 +1,352 @@
+"""The configuration schema and its loader.
+
+One YAML file describes a deployment: the sample period, the drivers (by registry name,
+with their own validated options), the tags (signal name -> driver address, scaling,
+limits, staleness), the loops (PV / SP / OUT tags, ISA tunings, limits, fail-safe) and
+the disturbances the neural controller sees. Every duration carries its unit.
+
+Errors are collected and reported as ``FILE:LINE: key.path: message``, one line each,
+raised as a single ConfigError; the CLI prints it and exits with code 2.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import Field, PrivateAttr, ValidationError, field_validator, model_validator
+
+from drivers import available_drivers, load_driver_class
+from drivers.base import StrictModel, TagBinding
+from edge.errors import ConfigError
+from edge.units import Duration, Rate
+from edge.yaml_lines import KeyPath, format_path, line_of, load_yaml_with_lines
+
+Limits = tuple[float, float]
+
+
+def _check_limits(value: Limits | None) -> Limits | None:
+    if value is None:
+        return value
+    lo, hi = value
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        raise ValueError("limits must be finite numbers [lo, hi]")
+    if not lo < hi:
+        raise ValueError(f"limits [lo, hi] need lo < hi, got [{lo:g}, {hi:g}]")
+    return value
+
+
+class ScaleConfig(StrictModel):
+    """Raw -> engineering units: ``eu = raw * gain + offset``, or a raw range mapped to an EU range."""
+
+    gain: float | None = None
+    offset: float | None = None
+    raw: Limits | None = None
+    eu: Limits | None = None
+
+    @model_validator(mode="after")
+    def _one_form(self) -> ScaleConfig:
+        linear = self.gain is not None or self.offset is not None
+        ranged = self.raw is not None or self.eu is not None
+        if linear and ranged:
+            raise ValueError("use either gain/offset or raw/eu ranges, not both")
+        if ranged and (self.raw is None or self.eu is None):
+            raise ValueError("a range scale needs both 'raw' and 'eu'")
+        if self.raw is not None and self.raw[0] == self.raw[1]:
+            raise ValueError("raw range must not be empty")
+        if self.gain is not None and (self.gain == 0 or not math.isfinite(self.gain)):
+            raise ValueError("gain must be finite and non-zero")
+        return self
+
+    def coefficients(self) -> tuple[float, float]:
+        """(gain, offset) of ``eu = raw * gain + offset``."""
+        if self.raw is not None and self.eu is not None:
+            gain = (self.eu[1] - self.eu[0]) / (self.raw[1] - self.raw[0])
+            return gain, self.eu[0] - self.raw[0] * gain
+        return (1.0 if self.gain is None else self.gain), (0.0 if self.offset is None else self.offset)
+
+
+class TagConfig(StrictModel):
+    """One named signal: where it lives, how to scale it, what values are valid."""
+
+    driver: str
+    address: Any
+    writable: bool = False
+    limits: Limits | None = Field(default=None, description="inputs: valid range (outside: bad); outputs: write limits")
+    scale: ScaleConfig | None = None
+    unit: str | None = None
+    max_age: Duration | None = Field(default=None, description="a good value older than this is stale")
+    description: str | None = None
+
+    _limits = field_validator("limits")(_check_limits)
+
+
+class DriverConfig(StrictModel):
+    type: str
+    options: dict[str, Any] = Field(default_factory=dict)
+
+
+class FailSafeConfig(StrictModel):
+    """What a loop writes while its PV or SP is bad or stale, and at shutdown."""
+
+    action: Literal["hold", "value"] = "hold"
+    value: float | None = None
+
+    @model_validator(mode="after")
+    def _value_given(self) -> FailSafeConfig:
+        if self.action == "value" and (self.value is None or not math.isfinite(self.value)):
+            raise ValueError("action 'value' needs a finite 'value'")
+        return self
+
+
+class LoopConfig(StrictModel):
+    """One PID loop: PV tag -> OUT tag, setpoint from a tag or a constant."""
+
+    name: str
+    pv: str
+    sp: str | float
+    sp_next: str | None = Field(default=None, description="tag with the next setpoint, when the DCS knows it")
+    out: str
+    kc: float
+    ti: Duration
+    td: Duration = 0.0
+    setpoint_weight: float = Field(default=1.0, ge=0.0, le=1.0)
+    derivative_filter: float = Field(default=10.0, gt=0.0, description="N: derivative filter time = td / N")
+    tracking_time: Duration | None = Field(default=None, description="anti-windup Tt; default ti")
+    anti_windup: bool = True
+    out_limits: Limits | None = Field(default=None, description="default: the OUT tag's limits")
+    rate_limit: Rate | None = Field(default=None, description="max output change, e.g. '0.05 /min'")
+    mode: Literal["AUTO", "MAN"] = "AUTO"
+    mode_tag: str | None = Field(default=None, description="tag: >= 0.5 AUTO, < 0.5 MAN (operator on the DCS)")
+    manual_tag: str | None = Field(default=None, description="tag with the operator's MAN output")
+    initial_output: float = 0.0
+    failsafe: FailSafeConfig = Field(default_factory=FailSafeConfig)
+
+    _limits = field_validator("out_limits")(_check_limits)
+
+    @field_validator("kc")
+    @classmethod
+    def _kc_nonzero(cls, kc: float) -> float:
+        if kc == 0 or not math.isfinite(kc):
+            raise ValueError("kc must be finite and non-zero (its sign sets the action)")
+        return kc
+
+    @field_validator("ti")
+    @classmethod
+    def _ti_positive(cls, ti: float) -> float:
+        if ti <= 0:
+            raise ValueError("ti must be > 0")
+        return ti
+
+
+class RunConfig(StrictModel):
+    """How ``edge run`` behaves unless the command line says otherwise."""
+
+    duration: Duration | None = Field(default=None, description="default: the scenario's length, else until stopped")
+    clock: Literal["auto", "wall", "simulated"] = Field(
+        default="auto", description="auto: simulated when every driver is in-process, else wall"
+    )
+    speed: float | None = Field(default=None, ge=0, description="simulated clock: 0/None as fast as possible")
+    out_dir: str = "runs/latest"
+    progress: bool = True
+
+
+class AppConfig(StrictModel):
+    sample_period: Duration = 60.0
+    drivers: dict[str, DriverConfig]
+    tags: dict[str, TagConfig]
+    loops: list[LoopConfig] = Field(min_length=1)
+    disturbances: list[str] = Field(default_factory=list)
+    run: RunConfig = Field(default_factory=RunConfig)
+    neural: dict[str, Any] | None = None
+
+    @field_validator("sample_period")
+    @classmethod
+    def _period_positive(cls, period: float) -> float:
+        if period <= 0:
+            raise ValueError("sample_period must be > 0")
+        return period
+
+    # filled by parse_config: where the file came from and the validated driver options
+    _source: str = PrivateAttr(default="<memory>")
+    _driver_options: dict[str, Any] = PrivateAttr(default_factory=dict)
+
+    @property
+    def source(self) -> str:
+        return self._source
+
+    def loop_out_limits(self, loop: LoopConfig) -> Limits:
+        if loop.out_limits is not None:
+            return loop.out_limits
+        tag_limits = self.tags[loop.out].limits
+        assert tag_limits is not None  # enforced by cross-checks
+        return tag_limits
+
+
+class _Problems:
+    """Collects located errors so one run of validate reports all of them."""
+
+    def __init__(self, source: str, lines: dict[KeyPath, int]) -> None:
+        self.source, self.lines, self.items = source, lines, []  # type: ignore[var-annotated]
+
+    def add(self, path: KeyPath, message: str) -> None:
+        line = line_of(path, self.lines)
+        where = f"{self.source}:{line}" if line is not None else self.source
+        self.items.append(f"{where}: {format_path(path)}: {message}")
+
+    def add_validation(self, prefix: KeyPath, exc: ValidationError) -> None:
+        for err in exc.errors():
+            loc = tuple(p for p in err["loc"] if not (isinstance(p, str) and p.startswith(("function-", "tagged-"))))
+            msg = err["msg"].removeprefix("Value error, ")
+            if err["type"] == "missing":
+                msg = "required key is missing"
+            elif err["type"] == "extra_forbidden":
+                msg = "unknown key (check the spelling; see docs/CONFIG.md)"
+            self.add(prefix + loc, msg)
+
+    def raise_if_any(self) -> None:
+        if self.items:
+            head = f"{len(self.items)} configuration error(s):" if len(self.items) > 1 else "configuration error:"
+            raise ConfigError("\n".join([head, *self.items]))
+
+
+def _cross_check(cfg: AppConfig, p: _Problems) -> dict[str, Any]:
+    """Checks that span sections; returns validated driver options by driver name."""
+    tags = cfg.tags
+    driver_options: dict[str, Any] = {}
+    for name, drv in cfg.drivers.items():
+        if drv.type not in available_drivers():
+            p.add(("drivers", name, "type"), f"unknown driver type {drv.type!r}; available: {', '.join(available_drivers())}")
+            continue
+        try:
+            cls = load_driver_class(drv.type)
+        except ConfigError as exc:
+            p.add(("drivers", name, "type"), str(exc))
+            continue
+        try:
+            driver_options[name] = cls.options_model.model_validate(drv.options)
+        except ValidationError as exc:
+            p.add_validation(("drivers", name, "options"), exc)
+    bindings: dict[str, list[TagBinding]] = {}
+    for tname, tag in tags.items():
+        if tag.driver not in cfg.drivers:
+            p.add(("tags", tname, "driver"), f"driver {tag.driver!r} is not defined under 'drivers'")
+            continue
+        if tag.driver not in driver_options:
+            continue
+        cls = load_driver_class(cfg.drivers[tag.driver].type)
+        try:
+            address = cls.validate_address(tag.address)
+        except ValidationError as exc:
+            p.add_validation(("tags", tname, "address"), exc)
+            continue
+        except ValueError as exc:
+            p.add(("tags", tname, "address"), str(exc))
+            continue
+        bindings.setdefault(tag.driver, []).append(TagBinding(tname, address, tag.writable))
+    for dname, binds in bindings.items():
+        cls = load_driver_class(cfg.drivers[dname].type)
+        try:
+            cls.check_bindings(driver_options[dname], binds)
+        except ValueError as exc:
+            p.add(("drivers", dname), str(exc))
+
+    def need_tag(path: KeyPath, name: str | None, *, writable: bool = False) -> None:
+        if name is None:
+            return
+        if name not in tags:
+            p.add(path, f"tag {name!r} is used but not defined under 'tags'")
+        elif writable and not tags[name].writable:
+            p.add(path, f"tag {name!r} is written by the controller but not declared 'writable: true'")
+
+    seen_outputs: dict[str, int] = {}
+    seen_names: set[str] = set()
+    for i, loop in enumerate(cfg.loops):
+        base: KeyPath = ("loops", i)
+        if loop.name in seen_names:
+            p.add(base + ("name",), f"loop name {loop.name!r} is used twice")
+        seen_names.add(loop.name)
+        need_tag(base + ("pv",), loop.pv)
+        if isinstance(loop.sp, str):
+            need_tag(base + ("sp",), loop.sp)
+        need_tag(base + ("sp_next",), loop.sp_next)
+        need_tag(base + ("out",), loop.out, writable=True)
+        need_tag(base + ("mode_tag",), loop.mode_tag)
+        need_tag(base + ("manual_tag",), loop.manual_tag)
+        if loop.out in seen_outputs:
+            p.add(base + ("out",), f"output tag {loop.out!r} is already driven by loops[{seen_outputs[loop.out]}]")
+        seen_outputs[loop.out] = i
+        out_tag = tags.get(loop.out)
+        tag_limits = out_tag.limits if out_tag is not None else None
+        limits = loop.out_limits or tag_limits
+        if limits is None and out_tag is not None:
+            p.add(base + ("out_limits",), f"no output limits: set out_limits here or limits on tag {loop.out!r}")
+        elif limits is not None:
+            if tag_limits is not None and loop.out_limits is not None and not (
+                tag_limits[0] <= limits[0] and limits[1] <= tag_limits[1]
+            ):
+                p.add(base + ("out_limits",), f"out_limits {list(limits)} exceed tag {loop.out!r} limits {list(tag_limits)}")
+            if not limits[0] <= loop.initial_output <= limits[1]:
+                p.add(base + ("initial_output",), f"initial_output {loop.initial_output:g} is outside {list(limits)}")
+            fs = loop.failsafe
+            if fs.action == "value" and fs.value is not None and not limits[0] <= fs.value <= limits[1]:
+                p.add(base + ("failsafe", "value"), f"fail-safe value {fs.value:g} is outside the output limits {list(limits)}")
+    for j, dname in enumerate(cfg.disturbances):
+        need_tag(("disturbances", j), dname)
+    return driver_options
+
+
+def parse_config(data: Any, lines: dict[KeyPath, int] | None = None, source: str = "<memory>") -> AppConfig:
+    """Validate already-loaded YAML data; raise ConfigError listing every problem with its line."""
+    p = _Problems(source, lines or {})
+    if not isinstance(data, dict):
+        p.add((), "the file must be a mapping with sample_period, drivers, tags and loops")
+        p.raise_if_any()
+    try:
+        cfg = AppConfig.model_validate(data)
+    except ValidationError as exc:
+        p.add_validation((), exc)
+        p.raise_if_any()
+        raise AssertionError("unreachable") from exc
+    options = _cross_check(cfg, p)
+    if cfg.neural is not None:
+        _check_neural(cfg, p)
+    p.raise_if_any()
+    cfg._driver_options = options
+    cfg._source = source
+    return cfg
+
+
+def _check_neural(cfg: AppConfig, p: _Problems) -> None:
+    """Validate the ``neural`` section with the neural package's own schema."""
+    try:
+        from edge.neural.config import NeuralConfig
+    except ImportError:
+        p.add(("neural",), "the neural controller is not available in this build")
+        return
+    try:
+        NeuralConfig.model_validate(cfg.neural)
+    except ValidationError as exc:
+        p.add_validation(("neural",), exc)
+
+
+def load_config(path: str | Path) -> AppConfig:
+    """Load and validate a YAML configuration file."""
+    data, lines = load_yaml_with_lines(path)
+    return parse_config(data, lines, str(path))
+
+
+def driver_options(cfg: AppConfig) -> dict[str, Any]:
+    """Validated options object of every driver (set by parse_config)."""
+    return cfg._driver_options
+
+
+def tag_bindings(cfg: AppConfig, driver: str) -> list[TagBinding]:
+    """The tags bound to one driver, with validated addresses."""
+    cls = load_driver_class(cfg.drivers[driver].type)
+    return [
+        TagBinding(name, cls.validate_address(tag.address), tag.writable)
+        for name, tag in cfg.tags.items()
+        if tag.driver == driver
+    ]

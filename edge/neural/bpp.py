@@ -1,0 +1,116 @@
+"""Lee & Park's buffer and pre-processor (BPP): stores past samples and scales them.
+
+At sample k the network sees, for every lag n = 0 .. lags-1 (the paper: n = 0, 1, 2):
+
+    Y(k-n)        the measured controlled variables
+    U(k-1-n)      the applied manipulated variables
+    R(k-n)        the setpoints
+    R(k-n+1)      the next setpoints (as known at k-n: the scenario / DCS value, else R(k-n))
+    D(k-n)        the measured disturbances
+
+Which U is "known" at k: Un(k) is an input of U(k) = Uc(k) + Un(k), so U(k) itself
+cannot be an input to the network that computes it. The most recent manipulated value
+the controller knows is U(k-1), the value it applied (after clamping and rate limits),
+so "U(k-n)" is read as the applied U shifted back one sample. For Wood-Berry
+(2 loops, 1 disturbance, 3 lags) this is 3*(2+2+2+2+1) = 27 inputs, as in the paper.
+
+Scaling: each signal is mapped to (value - center) / span before it reaches the
+network, with center and span per signal (engineering range of the tag). Spans of 1
+and centers of 0 give the paper's literal raw inputs. Before the first sample the
+buffer holds nothing: the first sample fills every lag (the plant is taken as at rest).
+
+Pure logic, preallocated: ``push`` shifts the history and writes the scaled input vector
+into one reused array.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+GROUPS = ("y", "u", "r", "r_next", "d")
+
+
+class BPP:
+    """History of the last ``lags`` samples of the selected signal groups, scaled."""
+
+    def __init__(
+        self,
+        n_loops: int,
+        n_disturbances: int,
+        *,
+        lags: int = 3,
+        groups: Sequence[str] = GROUPS,
+        center: dict[str, np.ndarray] | None = None,
+        span: dict[str, np.ndarray] | None = None,
+    ) -> None:
+        if lags < 1:
+            raise ValueError("lags must be >= 1")
+        unknown = [g for g in groups if g not in GROUPS]
+        if unknown:
+            raise ValueError(f"unknown BPP signal group(s) {unknown}; known: {GROUPS}")
+        if not groups:
+            raise ValueError("the BPP needs at least one signal group")
+        self.n_loops, self.n_disturbances, self.lags = n_loops, n_disturbances, lags
+        self.groups = tuple(g for g in GROUPS if g in groups)  # canonical order
+        widths = {"y": n_loops, "u": n_loops, "r": n_loops, "r_next": n_loops, "d": n_disturbances}
+        self.widths = {g: widths[g] for g in self.groups}
+        self.row_width = sum(self.widths.values())
+        if self.row_width == 0:
+            raise ValueError("the selected BPP signal groups are empty")
+        c_row, s_row = [], []
+        for g in self.groups:
+            key = "r" if g == "r_next" else g  # the next setpoint is scaled like the setpoint
+            c = np.broadcast_to(np.asarray((center or {}).get(key, 0.0), dtype=float), (widths[g],))
+            s = np.broadcast_to(np.asarray((span or {}).get(key, 1.0), dtype=float), (widths[g],))
+            if not (np.all(np.isfinite(c)) and np.all(np.isfinite(s)) and np.all(s > 0)):
+                raise ValueError(f"BPP center/span of {key!r} must be finite, spans > 0")
+            c_row.append(c)
+            s_row.append(s)
+        self._center_row = np.concatenate(c_row)
+        self._inv_span_row = 1.0 / np.concatenate(s_row)
+        self.hist = np.zeros((lags, self.row_width))  # scaled rows, row n = sample k-n
+        self.x = self.hist.reshape(-1)  # a view: the network input, no copy
+        self._row = np.zeros(self.row_width)
+        self.filled = False
+
+    @property
+    def n_inputs(self) -> int:
+        return self.lags * self.row_width
+
+    def push(self, y: np.ndarray, u_prev: np.ndarray, r: np.ndarray, r_next: np.ndarray,
+             d: np.ndarray) -> np.ndarray:
+        """Store sample k and return the scaled input vector (a view, reused)."""
+        row = self._row
+        pos = 0
+        for g in self.groups:
+            w = self.widths[g]
+            if w:
+                src = y if g == "y" else u_prev if g == "u" else r if g == "r" else r_next if g == "r_next" else d
+                row[pos:pos + w] = src
+                pos += w
+        row -= self._center_row
+        row *= self._inv_span_row
+        if self.filled:
+            self.hist[1:] = self.hist[:-1]
+            self.hist[0] = row
+        else:
+            self.hist[:] = row
+            self.filled = True
+        return self.x
+
+    def reset(self) -> None:
+        """Forget the history (after a fault or a long OFF period: old samples are stale)."""
+        self.hist[:] = 0.0
+        self.filled = False
+
+    def state(self) -> dict[str, np.ndarray]:
+        return {"hist": self.hist.copy(), "filled": np.array(self.filled)}
+
+    def load_state(self, state: dict[str, np.ndarray]) -> None:
+        hist = np.asarray(state["hist"], dtype=float)
+        if hist.shape != self.hist.shape:
+            raise ValueError(f"BPP history shape {hist.shape} does not match {self.hist.shape}")
+        self.hist[...] = hist
+        self.filled = bool(state["filled"])

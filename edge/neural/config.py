@@ -1,0 +1,145 @@
+"""Configuration of the Lee & Park neural augmentation (YAML ``neural:`` block).
+
+``preset: lee-park-2000`` gives the paper's network (10 hidden tanh neurons, alpha 0.2,
+beta 10, eta 0.4 at the paper's 3-minute sample period, small seeded random initial
+weights); any field given next to the preset overrides it. ``scheme`` picks how the
+weights learn:
+
+* ``literal``: the paper as written - raw inputs, plain back-propagation of the target
+  signal error, eta per sample, no bound on anything. Kept so the difference can be
+  measured; it is not meant for a plant.
+* ``safe`` (default): the same network and target signal, plus input scaling by
+  engineering spans, the output error expressed in units of alpha, a learning rate
+  tied to the sample period, clipped gradient steps, weight decay toward zero, a hard
+  bound on every weight, and a performance supervisor (see ``supervisor.py``).
+
+Every duration carries its unit ("3 min"); sizes, lags and signal groups are free so
+the same code serves any unit with n loops and m measured disturbances.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from typing import Any, Literal
+
+from pydantic import Field, model_validator
+
+from drivers.base import StrictModel
+from edge.units import Duration
+
+SignalGroup = Literal["y", "u", "r", "r_next", "d"]
+Scheme = Literal["literal", "safe"]
+StateName = Literal["learning", "frozen", "off"]
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "lee-park-2000": {
+        "hidden": 10,
+        "lags": 3,
+        "signals": ["y", "u", "r", "r_next", "d"],
+        "alpha": 0.2,
+        "beta": 10.0,
+        "eta": 0.4,
+        "eta_period": 180.0,
+        "init_scale": 0.01,
+        "seed": 0,
+    },
+}
+
+
+class SupervisorConfig(StrictModel):
+    """Performance supervisor: rolling ISE against a PI-only reference (see supervisor.py).
+
+    ``baseline`` is the PI-only ISE per unit step squared, one row per loop, one column
+    per setpoint then per disturbance (output units^2 * min per input unit^2), measured
+    at commissioning with the network off (bump tests) or computed on the simulator by
+    ``edge.neural.training.pi_baseline``. Without a baseline the supervisor only
+    watches for divergence (saturated output, runaway weights), not for performance.
+    """
+
+    enabled: bool = True
+    window: Duration = Field(default=900 * 60.0, description="rolling window of the ISE comparison")
+    check_every: Duration = Field(default=60 * 60.0, description="how often the window is judged")
+    baseline: list[list[float]] | None = None
+    noise_floor: float | list[float] = Field(default=0.0, ge=0, description="PI-only ISE per minute with no excitation")
+    min_reference: float = Field(default=0.05, gt=0, description="judge a window only when the PI reference ISE exceeds this")
+    degrade_ratio: float = Field(default=1.0, gt=0, description="ISE / PI reference above this on any loop: roll back")
+    good_ratio: float = Field(default=0.9, gt=0, description="ISE / PI reference below this on every loop: keep as last good")
+    max_rollbacks: int = Field(default=3, ge=1, description="rollbacks within ``strike_memory`` windows before freezing")
+    strike_memory: int = Field(default=10, ge=1)
+    saturation_limit: float = Field(default=0.98, gt=0, le=1, description="|Un|/alpha above this counts as saturated")
+    saturation_fraction: float = Field(default=0.5, gt=0, le=1, description="saturated share of a window that means divergence")
+
+
+class NeuralConfig(StrictModel):
+    """The ``neural:`` block. Defaults are the paper's numbers with the safe scheme."""
+
+    preset: Literal["lee-park-2000"] | None = None
+    scheme: Scheme = "safe"
+    initial_state: StateName = "learning"
+    hidden: int = Field(default=10, ge=1, le=1000)
+    lags: int = Field(default=3, ge=1, le=100)
+    signals: list[SignalGroup] = Field(default_factory=lambda: ["y", "u", "r", "r_next", "d"], min_length=1)
+    alpha: float | list[float] = Field(default=0.2, description="output bound per loop (actuator constraint)")
+    beta: float = Field(default=10.0, gt=0, description="activation slope: F(x) = alpha*tanh(beta*x)")
+    eta: float = Field(default=0.4, ge=0, description="learning coefficient per eta_period")
+    eta_period: Duration = Field(default=180.0, description="sample period eta refers to (the paper: 3 min)")
+    init_scale: float = Field(default=0.01, ge=0, description="initial weights uniform in +/- this")
+    seed: int = 0
+    center: dict[Literal["y", "u", "r", "d"], float | list[float]] = Field(default_factory=dict)
+    span: dict[Literal["y", "u", "r", "d"], float | list[float]] = Field(default_factory=dict)
+    # safe scheme
+    weight_max: float = Field(default=3.0, gt=0, description="bound on |w| (safe scheme)")
+    weight_decay: float = Field(default=1e-4, ge=0, description="fraction of each weight removed per eta_period")
+    grad_clip: float = Field(default=1.0, gt=0, description="bound on the norm of one learning step's gradient")
+    error_clip: float = Field(default=1.0, gt=0, description="bound on |T-O|/alpha per output (safe scheme)")
+    supervisor: SupervisorConfig = Field(default_factory=SupervisorConfig)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _apply_preset(cls, data: Any) -> Any:
+        if isinstance(data, dict) and data.get("preset") is not None:
+            preset = PRESETS.get(data["preset"])
+            if preset is None:
+                return data  # the Literal check reports the unknown name
+            return {**preset, **data}
+        return data
+
+    @model_validator(mode="after")
+    def _check(self) -> NeuralConfig:
+        alphas = self.alpha if isinstance(self.alpha, list) else [self.alpha]
+        if not alphas or any(not a > 0 for a in alphas):
+            raise ValueError("alpha must be > 0 (one number or one per loop)")
+        if self.eta_period <= 0:
+            raise ValueError("eta_period must be > 0")
+        if len(set(self.signals)) != len(self.signals):
+            raise ValueError("signals must not repeat")
+        for name, table in (("center", self.center), ("span", self.span)):
+            for key, value in table.items():
+                values = value if isinstance(value, list) else [value]
+                if name == "span" and any(not v > 0 for v in values):
+                    raise ValueError(f"span.{key} must be > 0")
+        if self.supervisor.good_ratio > self.supervisor.degrade_ratio:
+            raise ValueError("supervisor.good_ratio must not exceed supervisor.degrade_ratio")
+        return self
+
+    @classmethod
+    def preset_config(cls, name: str = "lee-park-2000", **overrides: Any) -> NeuralConfig:
+        """The named preset with overrides, e.g. ``NeuralConfig.preset_config(scheme="literal")``."""
+        return cls.model_validate({"preset": name, **overrides})
+
+    def fingerprint(self, n_loops: int, n_disturbances: int, dt: float) -> str:
+        """Hash of everything that gives the weights their meaning.
+
+        A checkpoint is only loaded when this matches: the network structure, the
+        scaling of its inputs and outputs, and the sample period (lags are in samples).
+        Learning-rate and supervisor settings do not change the meaning of weights and
+        are left out, so they can be retuned without losing a trained network.
+        """
+        meaning = {
+            "hidden": self.hidden, "lags": self.lags, "signals": sorted(self.signals),
+            "alpha": self.alpha, "beta": self.beta, "center": self.center, "span": self.span,
+            "scheme_inputs": self.scheme, "n_loops": n_loops, "n_disturbances": n_disturbances, "dt": dt,
+        }
+        text = json.dumps(meaning, sort_keys=True, default=str)
+        return hashlib.sha256(text.encode()).hexdigest()[:16]

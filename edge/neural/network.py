@@ -1,0 +1,130 @@
+"""Three-layer feed-forward network with Lee & Park's activation and plain back-propagation.
+
+    h   = a_h * tanh(beta * (W1 @ [x, 1]))        hidden layer
+    Un  = alpha * tanh(beta * (W2 @ [h, 1]))      output layer, |Un| <= alpha
+
+Lee & Park write every non-input neuron's activation as alpha*(e^{beta x} - e^{-beta x}) /
+(e^{beta x} + e^{-beta x}) = alpha*tanh(beta x) (the transcription lost the Greek
+letters but kept the gaps where they stood). alpha bounds the output to the actuator
+constraint; beta is the slope. ``hidden_scale`` (a_h) is 1 by default: scaling the
+hidden layer by alpha too would only rescale W2.
+
+``learn(target)`` is one step of steepest descent on L = 0.5*sum(w_j*(T_j - O_j)^2)
+for the *last* forward pass (the paper's eqs. 1-3: delta_out = (T-O) F'(net_out),
+delta_hidden = (W2^T delta_out) F'(net_hidden), dW = eta * delta (x) input), so the
+caller does forward at k-1, then learn with T(k) at k. ``gradient`` returns dL/dW
+without changing anything, for the gradient check and for clipping.
+
+Pure numpy on tiny arrays: all work buffers are preallocated, and the hot path uses
+``out=`` arguments so one controller step allocates next to nothing.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+class Network:
+    """n_in -> n_hidden (tanh) -> n_out (alpha * tanh), biases folded into the weights."""
+
+    def __init__(
+        self,
+        n_in: int,
+        n_hidden: int,
+        n_out: int,
+        *,
+        alpha: np.ndarray | float,
+        beta: float,
+        hidden_scale: float = 1.0,
+        init_scale: float = 0.01,
+        seed: int = 0,
+    ) -> None:
+        if min(n_in, n_hidden, n_out) < 1:
+            raise ValueError("every layer needs at least one neuron")
+        self.n_in, self.n_hidden, self.n_out = n_in, n_hidden, n_out
+        self.alpha = np.broadcast_to(np.asarray(alpha, dtype=float), (n_out,)).copy()
+        self.beta = float(beta)
+        self.hidden_scale = float(hidden_scale)
+        rng = np.random.default_rng(seed)
+        self.w1 = rng.uniform(-init_scale, init_scale, size=(n_hidden, n_in + 1))
+        self.w2 = rng.uniform(-init_scale, init_scale, size=(n_out, n_hidden + 1))
+        # preallocated work buffers
+        self.xb = np.ones(n_in + 1)  # [x, 1] of the last forward pass
+        self.th = np.zeros(n_hidden)  # tanh(beta*net_hidden)
+        self.hb = np.ones(n_hidden + 1)  # [h, 1]
+        self.to = np.zeros(n_out)  # tanh(beta*net_out)
+        self.out = np.zeros(n_out)  # alpha * to
+        self._dh = np.zeros(n_hidden)
+        self._do = np.zeros(n_out)
+        self._g1 = np.zeros_like(self.w1)
+        self._g2 = np.zeros_like(self.w2)
+        self._tmp_o = np.zeros(n_out)
+
+    # -- inference ---------------------------------------------------------------------
+    def forward(self, x: np.ndarray) -> np.ndarray:
+        """Output for input x (length n_in); the returned array is reused by the next call."""
+        self.xb[:-1] = x
+        np.dot(self.w1, self.xb, out=self.th)
+        self.th *= self.beta
+        np.tanh(self.th, out=self.th)
+        np.multiply(self.th, self.hidden_scale, out=self.hb[:-1])
+        np.dot(self.w2, self.hb, out=self.to)
+        self.to *= self.beta
+        np.tanh(self.to, out=self.to)
+        np.multiply(self.to, self.alpha, out=self.out)
+        return self.out
+
+    # -- learning ----------------------------------------------------------------------
+    def deltas(self, error: np.ndarray, weight: np.ndarray | float = 1.0) -> None:
+        """Back-propagate the output error (T - O) of the last forward pass into _do, _dh.
+
+        F'(net) = alpha*beta*(1 - tanh^2) at the output, a_h*beta*(1 - tanh^2) hidden.
+        """
+        do = self._do
+        np.multiply(self.to, self.to, out=do)
+        np.subtract(1.0, do, out=do)
+        do *= self.alpha
+        do *= self.beta
+        do *= error
+        if not np.isscalar(weight) or weight != 1.0:
+            do *= weight
+        dh = self._dh
+        np.dot(do, self.w2[:, :-1], out=dh)
+        dh *= (1.0 - self.th * self.th)
+        dh *= self.hidden_scale * self.beta
+
+    def gradient(self, error: np.ndarray, weight: np.ndarray | float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+        """dL/dW1, dL/dW2 of L = 0.5*sum(weight*(T-O)^2) at the last forward pass (copies)."""
+        self.deltas(np.asarray(error, dtype=float), weight)
+        return -np.outer(self._dh, self.xb), -np.outer(self._do, self.hb)
+
+    def descend(self, eta: float, error: np.ndarray, weight: np.ndarray | float = 1.0,
+                clip: float | None = None) -> float:
+        """W <- W - eta*dL/dW (the paper's update), optionally with the gradient norm
+        clipped to ``clip``. Returns the gradient norm before clipping."""
+        self.deltas(error, weight)
+        g1, g2 = self._g1, self._g2
+        np.multiply(self._dh[:, None], self.xb[None, :], out=g1)
+        np.multiply(self._do[:, None], self.hb[None, :], out=g2)
+        norm = float(np.sqrt(np.vdot(g1, g1) + np.vdot(g2, g2)))
+        step = eta
+        if clip is not None and norm > clip:
+            step = eta * clip / norm
+        g1 *= step
+        g2 *= step
+        self.w1 += g1
+        self.w2 += g2
+        return norm
+
+    # -- state -------------------------------------------------------------------------
+    def weights_finite(self) -> bool:
+        return bool(np.isfinite(self.w1).all() and np.isfinite(self.w2).all())
+
+    def get_weights(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.w1.copy(), self.w2.copy()
+
+    def set_weights(self, w1: np.ndarray, w2: np.ndarray) -> None:
+        if w1.shape != self.w1.shape or w2.shape != self.w2.shape:
+            raise ValueError(f"weight shapes {w1.shape}, {w2.shape} do not match {self.w1.shape}, {self.w2.shape}")
+        self.w1[...] = w1
+        self.w2[...] = w2

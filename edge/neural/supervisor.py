@@ -1,0 +1,178 @@
+"""Performance supervisor: is the network making control better or worse than PI alone?
+
+A deployed controller cannot re-run the plant with PI alone to compare, and the ISE of a
+window depends mostly on how hard the plant was excited in it (setpoint moves and
+disturbances), not on the controller. What it *can* observe every sample is the error
+e = R - Y and the changes in setpoints and measured disturbances. For a linear loop
+under PI alone, the ISE caused by an isolated step of size s in input j on loop i is
+c_ij * s^2, so the PI-only reference ISE of a window is
+
+    ref_i = sum_j c_ij * sum_(steps in window) s_j^2  +  noise_floor_i * window_minutes
+
+with c (``baseline``) measured at commissioning with the network off (one bump test per
+setpoint and disturbance, or on the simulator with ``training.pi_baseline``). The
+verdict is the ratio ISE_i / ref_i over a rolling window, judged every ``check_every``
+and only when the window held enough excitation (ref >= min_reference) to mean
+something. The reference is approximate (overlapping steps interact; a step near the
+window edge is counted whole), so the thresholds are deliberately loose: it exists to
+catch a network that makes things clearly worse, not to grade a good one.
+
+Independently of any baseline it watches for divergence: an output pinned at +/-alpha
+for most of a window means the network saturated (tanh dead zone, learning stalls).
+
+Decisions (``Verdict``) are returned to the augment, which acts on them and logs them:
+GOOD (snapshot these weights as last good), DEGRADED (roll back to the last good
+weights), FREEZE (too many rollbacks: stop learning), or NONE. Pure logic, no clock.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import Enum
+
+import numpy as np
+
+from edge.neural.config import SupervisorConfig
+
+
+class Verdict(str, Enum):
+    NONE = "none"
+    GOOD = "good"
+    DEGRADED = "degraded"
+    FREEZE = "freeze"
+
+
+@dataclass(frozen=True)
+class Judgement:
+    verdict: Verdict
+    reason: str
+    ratio: np.ndarray | None = None
+
+
+class Supervisor:
+    """Rolling-window ISE ratio to a PI-only reference, plus a saturation watch."""
+
+    def __init__(self, cfg: SupervisorConfig, n_loops: int, n_disturbances: int, dt: float) -> None:
+        self.cfg = cfg
+        self.n_loops, self.n_disturbances = n_loops, n_disturbances
+        self.dt_min = dt / 60.0
+        self.block = max(1, int(round(cfg.check_every / dt)))
+        self.n_blocks = max(1, int(round(cfg.window / cfg.check_every)))
+        n_exc = n_loops + n_disturbances
+        self.baseline: np.ndarray | None = None
+        if cfg.baseline is not None:
+            c = np.asarray(cfg.baseline, dtype=float)
+            if c.shape != (n_loops, n_exc) or not np.all(np.isfinite(c)) or np.any(c < 0):
+                raise ValueError(
+                    f"supervisor.baseline must be {n_loops} rows x {n_exc} columns of finite values >= 0 "
+                    f"(one row per loop; columns: setpoints then disturbances), got shape {c.shape}"
+                )
+            self.baseline = c
+        self.noise_floor = np.broadcast_to(np.asarray(cfg.noise_floor, dtype=float), (n_loops,)).copy()
+        self.ise_blocks = np.zeros((self.n_blocks, n_loops))
+        self.exc_blocks = np.zeros((self.n_blocks, n_exc))
+        self.sat_blocks = np.zeros(self.n_blocks)
+        self.blocks_seen = 0  # blocks in the current window (reset after a rollback)
+        self.total_blocks = 0  # blocks since start, for the strike memory
+        self.samples_in_block = 0
+        self.strikes: list[int] = []  # total_blocks at which a rollback happened
+        self._last: np.ndarray | None = None  # last [r, d] seen, for step sizes
+        self._sig = np.zeros(n_exc)
+
+    def observe(self, r: np.ndarray, y: np.ndarray, d: np.ndarray, un: np.ndarray | None,
+                alpha: np.ndarray) -> Judgement:
+        """Account one sample; at the end of each block, judge the window."""
+        if not self.cfg.enabled:
+            return Judgement(Verdict.NONE, "")
+        sig = self._sig
+        sig[: self.n_loops] = r
+        sig[self.n_loops:] = d
+        slot = self.blocks_seen % self.n_blocks
+        if self.samples_in_block == 0:
+            self.ise_blocks[slot] = 0.0
+            self.exc_blocks[slot] = 0.0
+            self.sat_blocks[slot] = 0.0
+        e = r - y
+        self.ise_blocks[slot] += e * e * self.dt_min
+        if self._last is not None:
+            step = sig - self._last
+            self.exc_blocks[slot] += step * step
+            self._last[:] = sig
+        else:
+            self._last = sig.copy()
+        if un is not None and np.any(np.abs(un) >= self.cfg.saturation_limit * alpha):
+            self.sat_blocks[slot] += 1
+        self.samples_in_block += 1
+        if self.samples_in_block < self.block:
+            return Judgement(Verdict.NONE, "")
+        self.samples_in_block = 0
+        self.blocks_seen += 1
+        self.total_blocks += 1
+        return self._judge()
+
+    def _judge(self) -> Judgement:
+        n = min(self.blocks_seen, self.n_blocks)
+        samples = n * self.block
+        if self.blocks_seen < self.n_blocks:
+            return Judgement(Verdict.NONE, "")  # wait for one full window
+        sat = self.sat_blocks.sum() / samples
+        if sat >= self.cfg.saturation_fraction:
+            return self._strike(f"network output saturated in {100 * sat:.0f}% of the window", None)
+        if self.baseline is None:
+            return Judgement(Verdict.NONE, "")
+        ise = self.ise_blocks.sum(axis=0)
+        exc = self.exc_blocks.sum(axis=0)
+        ref = self.baseline @ exc + self.noise_floor * samples * self.dt_min
+        if np.any(ref < self.cfg.min_reference):
+            return Judgement(Verdict.NONE, "window not excited enough to judge")
+        ratio = ise / ref
+        text = ", ".join(f"loop {i + 1}: ISE {ise[i]:.4g} / PI ref {ref[i]:.4g} = {ratio[i]:.2f}"
+                         for i in range(self.n_loops))
+        if np.any(ratio > self.cfg.degrade_ratio):
+            return self._strike(f"performance worse than PI reference ({text})", ratio)
+        if np.all(ratio <= self.cfg.good_ratio):
+            return Judgement(Verdict.GOOD, f"performance good ({text})", ratio)
+        return Judgement(Verdict.NONE, f"performance acceptable ({text})", ratio)
+
+    def _strike(self, reason: str, ratio: np.ndarray | None) -> Judgement:
+        now = self.total_blocks
+        self.strikes = [b for b in self.strikes if now - b < self.cfg.strike_memory * self.n_blocks] + [now]
+        # after a rollback, judge a fresh window: the old one was made by the old weights
+        self.blocks_seen = 0
+        self._clear()
+        if len(self.strikes) >= self.cfg.max_rollbacks:
+            self.strikes = []
+            return Judgement(Verdict.FREEZE, f"{reason}; {self.cfg.max_rollbacks} rollbacks, freezing", ratio)
+        return Judgement(Verdict.DEGRADED, reason, ratio)
+
+    def _clear(self) -> None:
+        self.ise_blocks[:] = 0.0
+        self.exc_blocks[:] = 0.0
+        self.sat_blocks[:] = 0.0
+        self.samples_in_block = 0
+
+    def restart(self) -> None:
+        """Start a fresh window (after the network was off, frozen or reloaded)."""
+        self.blocks_seen = 0
+        self._clear()
+        self._last = None
+
+    # -- persistence -------------------------------------------------------------------
+    def state(self) -> dict[str, np.ndarray]:
+        return {
+            "ise_blocks": self.ise_blocks.copy(), "exc_blocks": self.exc_blocks.copy(),
+            "sat_blocks": self.sat_blocks.copy(),
+            "counters": np.array([self.blocks_seen, self.samples_in_block, self.total_blocks], dtype=np.int64),
+            "strikes": np.array(self.strikes, dtype=np.int64),
+        }
+
+    def load_state(self, state: dict[str, np.ndarray]) -> None:
+        for key in ("ise_blocks", "exc_blocks", "sat_blocks"):
+            if np.asarray(state[key]).shape != getattr(self, key).shape:
+                raise ValueError(f"supervisor {key} shape does not match")
+        self.ise_blocks[...] = state["ise_blocks"]
+        self.exc_blocks[...] = state["exc_blocks"]
+        self.sat_blocks[...] = state["sat_blocks"]
+        self.blocks_seen, self.samples_in_block, self.total_blocks = (int(v) for v in state["counters"])
+        self.strikes = [int(v) for v in state["strikes"]]
+        self._last = None

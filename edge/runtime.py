@@ -1,0 +1,294 @@
+"""Builds a running controller from a validated configuration and runs it.
+
+One sample (see docs/ARCHITECTURE.md): the scheduler wakes at the deadline, TagIO
+reads every input tag from every driver (scaled, with quality), the runtime builds a
+Frame (Y, R, next R, D and the operator's mode requests), the MultiLoopController
+updates every loop (PID + optional network, fail-safe on bad inputs), TagIO writes
+the outputs, and the trend gets a row. At the end (duration reached, or SIGINT /
+SIGTERM) the configured safe outputs are written and the drivers closed.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import math
+import signal
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from drivers import load_driver_class
+from drivers.base import Driver, Reading
+from drivers.simulator import SimulatorDriver
+from edge.clock import Clock, SimClock, WallClock
+from edge.config import AppConfig, driver_options, tag_bindings
+from edge.controller import FailSafe, FailSafeAction, Frame, LoopState, MultiLoopController, NeuralAugment
+from edge.errors import DriverError
+from edge.io import TagIO
+from edge.pid import PID, Mode, Tunings
+from edge.scheduler import Scheduler, SchedulerStats
+from edge.trend import TrendRecorder
+
+log = logging.getLogger("edge.runtime")
+
+IN_PROCESS_DRIVERS = ("simulator",)
+
+
+@dataclass
+class RunResult:
+    trend: dict[str, np.ndarray]
+    ise: dict[str, float]
+    stats: SchedulerStats
+    samples: int
+    out_dir: Path | None
+    io_errors: dict[str, Any] = field(default_factory=dict)
+    failsafe_samples: dict[str, int] = field(default_factory=dict)
+
+
+def build_pids(cfg: AppConfig) -> list[PID]:
+    pids = []
+    for loop in cfg.loops:
+        lo, hi = cfg.loop_out_limits(loop)
+        pids.append(PID(
+            Tunings(loop.kc, loop.ti, loop.td), cfg.sample_period, out_min=lo, out_max=hi,
+            rate_limit=loop.rate_limit, setpoint_weight=loop.setpoint_weight,
+            derivative_filter=loop.derivative_filter, tracking_time=loop.tracking_time,
+            anti_windup=loop.anti_windup, initial_output=loop.initial_output,
+            mode=Mode.MAN if loop.mode == "MAN" else Mode.AUTO,
+        ))
+    return pids
+
+
+def build_failsafes(cfg: AppConfig) -> list[FailSafe]:
+    return [
+        FailSafe(FailSafeAction(loop.failsafe.action), loop.failsafe.value or 0.0) for loop in cfg.loops
+    ]
+
+
+def build_drivers(cfg: AppConfig, clock: Clock, scenario: str | None = None) -> dict[str, Driver]:
+    """Instantiate every driver; ``scenario`` overrides the simulator drivers' scenario."""
+    options = driver_options(cfg)
+    drivers: dict[str, Driver] = {}
+    for name, dcfg in cfg.drivers.items():
+        cls = load_driver_class(dcfg.type)
+        opts = options[name]
+        if scenario is not None and "scenario" in type(opts).model_fields:
+            opts = opts.model_copy(update={"scenario": scenario})
+        driver = cls(name, opts, tag_bindings(cfg, name), clock)
+        driver.sample_period = cfg.sample_period
+        drivers[name] = driver
+    return drivers
+
+
+def choose_clock(cfg: AppConfig, speed: float | None) -> Clock:
+    mode = cfg.run.clock
+    if mode == "auto":
+        in_process = all(d.type in IN_PROCESS_DRIVERS for d in cfg.drivers.values())
+        mode = "simulated" if in_process else "wall"
+    if mode == "simulated":
+        return SimClock(speed=speed if speed is not None else cfg.run.speed)
+    return WallClock()
+
+
+class ControlApp:
+    """The wiring of one run: drivers, tag I/O, controller, trend, and one sample's logic."""
+
+    def __init__(self, cfg: AppConfig, clock: Clock, drivers: dict[str, Driver],
+                 neural: NeuralAugment | None = None) -> None:
+        self.cfg = cfg
+        self.clock = clock
+        self.io = TagIO(cfg, drivers, clock)
+        self.controller = MultiLoopController(build_pids(cfg), build_failsafes(cfg), neural)
+        self.loops = cfg.loops
+        n = len(self.loops)
+        self.pv_names = [loop.pv for loop in self.loops]
+        self.trend = TrendRecorder([lp.name for lp in self.loops], self.pv_names, [lp.out for lp in self.loops],
+                                   cfg.disturbances)
+        self._manual = np.array([loop.mode == "MAN" for loop in self.loops])
+        self._manual_out = np.full(n, math.nan)
+        self._r_last = np.array([loop.sp if isinstance(loop.sp, float) else 0.0 for loop in self.loops])
+        self._states: list[LoopState] = list(self.controller.states)
+        self._sq = np.zeros(n)
+        self._failsafe_samples = np.zeros(n, dtype=int)
+        self._t0: float | None = None
+        self.on_sample: Callable[[int], None] | None = None
+
+    def _frame(self, readings: dict[str, Reading]) -> Frame:
+        n = len(self.loops)
+        y = np.zeros(n)
+        y_good = np.zeros(n, dtype=bool)
+        r = np.zeros(n)
+        r_good = np.zeros(n, dtype=bool)
+        r_next = np.zeros(n)
+        for i, loop in enumerate(self.loops):
+            pv = readings[loop.pv]
+            y[i], y_good[i] = (pv.value, True) if pv.usable else (0.0, False)
+            if isinstance(loop.sp, str):
+                sp = readings[loop.sp]
+                if sp.usable:
+                    r[i], r_good[i] = sp.value, True
+                    self._r_last[i] = sp.value
+                else:
+                    r[i] = self._r_last[i]
+            else:
+                r[i], r_good[i] = loop.sp, True
+            r_next[i] = r[i]
+            if loop.sp_next is not None and readings[loop.sp_next].usable:
+                r_next[i] = readings[loop.sp_next].value
+            if loop.mode_tag is not None:
+                mode = readings[loop.mode_tag]
+                if mode.usable:
+                    self._manual[i] = mode.value < 0.5
+            if loop.manual_tag is not None:
+                man = readings[loop.manual_tag]
+                self._manual_out[i] = man.value if man.usable else math.nan
+        d_read = [readings[name] for name in self.cfg.disturbances]
+        d = np.array([x.value if x.usable else 0.0 for x in d_read])
+        d_good = all(x.usable for x in d_read)
+        return Frame(y=y, r=r, r_next=r_next, d=d, y_good=y_good, r_good=r_good, d_good=d_good,
+                     manual=self._manual.copy(), manual_output=self._manual_out.copy())
+
+    async def sample(self, k: int, deadline: float) -> None:
+        if self._t0 is None:
+            self._t0 = deadline
+        readings = await self.io.read_inputs()
+        frame = self._frame(readings)
+        out = self.controller.update(frame)
+        await self.io.write_outputs({loop.out: float(out.u[i]) for i, loop in enumerate(self.loops)})
+        t_min = (deadline - self._t0) / 60.0
+        for i, loop in enumerate(self.loops):
+            if out.states[i] is not self._states[i]:
+                level = logging.WARNING if out.states[i] is LoopState.FAILSAFE else logging.INFO
+                log.log(level, "t=%.1f min loop %s: %s -> %s (pv %s %s)", t_min, loop.name, self._states[i].value,
+                        out.states[i].value, loop.pv, readings[loop.pv].quality.value)
+        self._states = list(out.states)
+        good = frame.y_good & frame.r_good
+        self._sq += np.where(good, (frame.r - frame.y) ** 2, 0.0)
+        self._failsafe_samples += np.array([s is LoopState.FAILSAFE for s in out.states])
+        row: list[object] = [t_min]
+        for i, loop in enumerate(self.loops):
+            pv = readings[loop.pv]
+            row += [float(frame.r[i]), float(pv.value), float(out.u[i]), float(out.up[i]), float(out.ui[i]),
+                    float(out.ud[i]), float(out.un[i]), out.states[i].value, pv.quality.value]
+        for name in self.cfg.disturbances:
+            row += [float(readings[name].value), readings[name].quality.value]
+        row.append(int(out.network_on))
+        self.trend.add(row)
+        if self.on_sample is not None:
+            self.on_sample(k)
+
+    async def write_safe_outputs(self) -> None:
+        """Shutdown: each loop writes its fail-safe output (hold: the last output)."""
+        values = {}
+        for pid, fs, loop in zip(self.controller.pids, self.controller.failsafes, self.loops):
+            values[loop.out] = fs.output(pid.output)
+        if not await self.io.write_outputs(values):
+            log.error("could not write the safe outputs at shutdown")
+        else:
+            log.info("safe outputs written: %s", ", ".join(f"{k}={v:.4g}" for k, v in values.items()))
+
+    def ise(self) -> dict[str, float]:
+        """ISE per controlled variable over good samples: sum e^2 * period, time in minutes."""
+        dt_min = self.cfg.sample_period / 60.0
+        return {pv: float(s * dt_min) for pv, s in zip(self.pv_names, self._sq)}
+
+
+def resolve_duration(cfg: AppConfig, drivers: dict[str, Driver], duration: float | None) -> float | None:
+    """CLI duration, else the config's, else the simulator scenario's length, else None (until stopped)."""
+    if duration is not None:
+        return duration
+    if cfg.run.duration is not None:
+        return cfg.run.duration
+    for driver in drivers.values():
+        if isinstance(driver, SimulatorDriver) and driver.scenario is not None and driver.scenario.name != "none":
+            return driver.scenario.duration
+    return None
+
+
+async def run_async(
+    cfg: AppConfig, *, duration: float | None = None, scenario: str | None = None, speed: float | None = None,
+    out_dir: str | Path | None = None, clock: Clock | None = None, progress: bool = False,
+    neural: NeuralAugment | None = None, stop: asyncio.Event | None = None, handle_signals: bool = False,
+) -> RunResult:
+    clock = clock or choose_clock(cfg, speed)
+    drivers = build_drivers(cfg, clock, scenario)
+    app = ControlApp(cfg, clock, drivers, neural)
+    stop = stop or asyncio.Event()
+    loop = asyncio.get_running_loop()
+    if handle_signals:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, stop.set)
+    try:
+        try:
+            await app.io.connect()
+        except DriverError:
+            await app.io.close()
+            raise
+        total = resolve_duration(cfg, drivers, duration)
+        max_samples = None if total is None else max(1, int(math.ceil(total / cfg.sample_period - 1e-9)))
+        scheduler = Scheduler(clock, cfg.sample_period, app.sample, max_samples=max_samples, stop=stop)
+        bar = _progress(max_samples) if progress else None
+        if bar is not None:
+            task = bar.add_task("control", total=max_samples)
+            app.on_sample = lambda k: bar.update(task, advance=1, description=_describe(app))
+            bar.start()
+        try:
+            stats = await scheduler.run()
+        finally:
+            if bar is not None:
+                bar.stop()
+            await app.write_safe_outputs()
+            await app.io.close()
+    finally:
+        if handle_signals:
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                loop.remove_signal_handler(sig)
+    result = RunResult(
+        trend=app.trend.as_arrays(), ise=app.ise(), stats=stats, samples=stats.samples,
+        out_dir=Path(out_dir) if out_dir is not None else None,
+        io_errors={"read_errors": app.io.stats.read_errors, "write_errors": app.io.stats.write_errors,
+                   "refused_writes": app.io.stats.refused_writes, "bad_reads": dict(app.io.stats.bad_reads)},
+        failsafe_samples={lp.name: int(n) for lp, n in zip(cfg.loops, app._failsafe_samples)},
+    )
+    if out_dir is not None:
+        _write_outputs(app, result, Path(out_dir))
+    return result
+
+
+def _describe(app: ControlApp) -> str:
+    ise = app.ise()
+    return "ISE " + " ".join(f"{k}={v:.3g}" for k, v in ise.items())
+
+
+def _progress(total: int | None):  # type: ignore[no-untyped-def]
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                    transient=True)
+
+
+def _write_outputs(app: ControlApp, result: RunResult, out_dir: Path) -> None:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    app.trend.write_csv(out_dir / "trend.csv")
+    summary = {
+        "source": app.cfg.source, "samples": result.samples, "sample_period_s": app.cfg.sample_period,
+        "ise": result.ise, "ise_units": "EU^2 min",
+        "overruns": result.stats.overruns, "skipped_samples": result.stats.skipped,
+        "max_lateness_s": result.stats.max_lateness, "median_lateness_s": result.stats.median_lateness,
+        "failsafe_samples": result.failsafe_samples, "io": result.io_errors,
+    }
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+    try:
+        app.trend.plot(out_dir / "trend.png", title=f"{app.cfg.source}")
+    except Exception as exc:  # a plot is a convenience; never lose the run over it
+        log.warning("could not draw trend.png: %s", exc)
+
+
+def run_app(cfg: AppConfig, **kwargs: Any) -> RunResult:
+    """Synchronous wrapper of run_async for tests and the CLI."""
+    return asyncio.run(run_async(cfg, **kwargs))
