@@ -40,6 +40,12 @@ def parse_duration(text: object) -> float:
         raise ValueError("a duration must be a string such as '1 min' or '60 s'")
     match = _PATTERN.match(text)
     if not match:
+        try:
+            float(text)
+        except ValueError:
+            pass
+        else:
+            raise ValueError(f"a duration needs a unit, e.g. '{text.strip()} min' or '{text.strip()} s'")
         raise ValueError(f"cannot read duration {text!r}; write e.g. '1 min' or '60 s'")
     number, unit = match.groups()
     factor = _UNITS.get(unit.lower())

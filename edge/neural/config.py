@@ -40,7 +40,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "alpha": 0.2,
         "beta": 10.0,
         "eta": 0.4,
-        "eta_period": 180.0,
+        "eta_period": "3 min",
         "init_scale": 0.01,
         "seed": 0,
     },

@@ -1,0 +1,260 @@
+"""The Lee & Park neural augmentation, as the ``NeuralAugment`` the controller calls.
+
+Each sample k, ``step`` (1) learns from the last sample with the target signal
+T(k) = Un(k-1) + Up(k-1) + Ud(k-1), compared with the network's output O(k-1) for the
+inputs of k-1 (so the output error is Up(k-1) + Ud(k-1) whenever Un was applied as
+computed), then (2) pushes sample k into the BPP and (3) returns Un(k). The controller
+adds Un to the PI output, U = Uc + Un, and hands Un over to the PI integrators without a
+bump whenever ``step`` starts or stops returning None.
+
+States, visible with a reason string (``status``):
+
+* LEARNING  the network acts and learns (learning is held, not left, while a loop is not
+  in AUTO: the target signal means nothing then);
+* FROZEN    the network acts with fixed weights;
+* OFF       Un is not applied (``step`` returns None); the BPP keeps its history fresh.
+
+Operator methods ``enable``/``disable``/``freeze``/``unfreeze`` are what YAML, the CLI
+and a DCS tag map to. Automatic switch-off: bad inputs (OFF until they have been good
+for ``lags`` samples, then back to the previous state), non-finite weights or output
+(OFF latched, weights rolled back to the last good set; ``enable`` resumes), and the
+supervisor (rollback to last good weights; FROZEN after repeated rollbacks). Every
+decision is logged on the ``edge.neural`` logger.
+
+Pure logic: no clock, no I/O; the sample period is given at construction.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from enum import Enum
+
+import numpy as np
+
+from edge.controller import NeuralInputs
+from edge.neural.bpp import BPP
+from edge.neural.config import NeuralConfig
+from edge.neural.network import Network
+from edge.neural.supervisor import Supervisor, Verdict
+
+log = logging.getLogger("edge.neural")
+
+
+class NeuralState(str, Enum):
+    LEARNING = "LEARNING"
+    FROZEN = "FROZEN"
+    OFF = "OFF"
+
+
+@dataclass(frozen=True)
+class NeuralStatus:
+    """What a faceplate shows: state, why, and whether a weight update happens now."""
+
+    state: NeuralState
+    reason: str
+    learning_now: bool
+    updates: int
+    rollbacks: int
+    last_ratio: tuple[float, ...] | None
+
+
+def _vector(value: float | list[float], n: int, name: str) -> np.ndarray:
+    arr = np.asarray(value, dtype=float)
+    if arr.ndim == 0:
+        return np.full(n, float(arr))
+    if arr.shape != (n,):
+        raise ValueError(f"{name} needs one value or {n} values (one per loop), got {arr.size}")
+    return arr.copy()
+
+
+class NeuralController:
+    """Network + BPP + supervisor + states for ``n_loops`` loops and ``n_disturbances`` measured disturbances."""
+
+    def __init__(self, cfg: NeuralConfig, n_loops: int, n_disturbances: int, dt: float) -> None:
+        if n_loops < 1 or n_disturbances < 0:
+            raise ValueError("need at least one loop and a non-negative number of disturbances")
+        if not dt > 0:
+            raise ValueError("sample period must be > 0")
+        self.cfg = cfg
+        self.n_loops, self.n_disturbances, self.dt = n_loops, n_disturbances, float(dt)
+        self.safe = cfg.scheme == "safe"
+        self.alpha = _vector(cfg.alpha, n_loops, "alpha")
+        center = {k: _vector(v, n_disturbances if k == "d" else n_loops, f"center.{k}") for k, v in cfg.center.items()}
+        span = {k: _vector(v, n_disturbances if k == "d" else n_loops, f"span.{k}") for k, v in cfg.span.items()}
+        if not self.safe:
+            center, span = {}, {}  # the paper feeds raw (deviation) values
+        self.bpp = BPP(n_loops, n_disturbances, lags=cfg.lags, groups=cfg.signals, center=center, span=span)
+        self.net = Network(self.bpp.n_inputs, cfg.hidden, n_loops, alpha=self.alpha, beta=cfg.beta,
+                           init_scale=cfg.init_scale, seed=cfg.seed)
+        ratio = self.dt / cfg.eta_period
+        # the learning rate is per eta_period: same learning per unit of time at any sample period
+        self.eta_sample = cfg.eta * ratio
+        self.decay_keep = (1.0 - cfg.weight_decay) ** ratio if self.safe else 1.0
+        self._err_clip = cfg.error_clip * self.alpha  # |T - O| <= error_clip * alpha per output
+        self.supervisor = Supervisor(cfg.supervisor, n_loops, n_disturbances, dt) if self.safe else None
+        self.fingerprint = cfg.fingerprint(n_loops, n_disturbances, self.dt)
+        self.good_w1, self.good_w2 = self.net.get_weights()
+        self.state = NeuralState(cfg.initial_state.upper())
+        self.reason = "initial state from configuration"
+        self.updates = 0
+        self.rollbacks = 0
+        self.last_ratio: np.ndarray | None = None
+        self._have_prev = False  # the network's last forward pass was applied at k-1
+        self._input_fault = False
+        self._resume_state = self.state
+        self._good_run = 0
+        self._held = False  # learning held because not all loops are in AUTO
+        self._err = np.zeros(n_loops)
+        log.info("neural controller %s: %d-%d-%d, scheme %s, state %s", self.fingerprint, self.bpp.n_inputs,
+                 cfg.hidden, n_loops, cfg.scheme, self.state.value)
+
+    # -- the NeuralAugment interface -----------------------------------------------------
+    def step(self, inputs: NeuralInputs) -> np.ndarray | None:
+        """Learn from sample k-1, then return Un(k), or None when the network is off."""
+        if not inputs.inputs_good:
+            if not self._input_fault:
+                self._input_fault = True
+                self._resume_state = self.state
+                if self.state is not NeuralState.OFF:
+                    self._set(NeuralState.OFF, "inputs not good: network off until they are good again",
+                              logging.WARNING)
+            self._good_run = 0
+            self._have_prev = False
+            self.bpp.reset()
+            return None
+        if self._input_fault:
+            self.bpp.push(inputs.y, inputs.u_prev, inputs.r, inputs.r_next, inputs.d)
+            self._good_run += 1
+            if self._good_run < self.cfg.lags:
+                return None
+            self._input_fault = False
+            if self._resume_state is not NeuralState.OFF:
+                self._set(self._resume_state, f"inputs good for {self._good_run} samples: resumed")
+            return self._act(pushed=True, inputs=inputs) if self.state is not NeuralState.OFF else None
+        if self.state is NeuralState.OFF:
+            self.bpp.push(inputs.y, inputs.u_prev, inputs.r, inputs.r_next, inputs.d)
+            self._have_prev = False
+            return None
+        if self.state is NeuralState.LEARNING and self._have_prev:
+            if inputs.all_auto:
+                if self._held:
+                    self._held = False
+                    log.info("learning resumed: all loops in AUTO")
+                self._learn(inputs)
+            elif not self._held:
+                self._held = True
+                log.info("learning held: not every loop is in AUTO")
+        return self._act(pushed=False, inputs=inputs)
+
+    def _learn(self, inputs: NeuralInputs) -> None:
+        err = self._err
+        # T(k) - O(k-1) = Un(k-1) + Up(k-1) + Ud(k-1) - O(k-1); = Up + Ud when Un was applied as computed
+        np.add(inputs.un_prev, inputs.up_prev, out=err)
+        err += inputs.ud_prev
+        err -= self.net.out
+        if self.safe:
+            np.clip(err, -self._err_clip, self._err_clip, out=err)
+            self.net.descend(self.eta_sample, err, clip=self.cfg.grad_clip)
+            if self.decay_keep != 1.0:
+                self.net.w1 *= self.decay_keep
+                self.net.w2 *= self.decay_keep
+            wmax = self.cfg.weight_max
+            np.clip(self.net.w1, -wmax, wmax, out=self.net.w1)
+            np.clip(self.net.w2, -wmax, wmax, out=self.net.w2)
+        else:
+            self.net.descend(self.eta_sample, err)
+        self.updates += 1
+
+    def _act(self, *, pushed: bool, inputs: NeuralInputs) -> np.ndarray | None:
+        x = self.bpp.x if pushed else self.bpp.push(inputs.y, inputs.u_prev, inputs.r, inputs.r_next, inputs.d)
+        un = self.net.forward(x)
+        if not (np.isfinite(un).all() and self.net.weights_finite()):
+            self._restore_good()
+            self._have_prev = False
+            self._set(NeuralState.OFF, "non-finite network weights or output: rolled back to last good weights, "
+                      "network off until enabled", logging.ERROR)
+            return None
+        if self.supervisor is not None and self.state is NeuralState.LEARNING and inputs.all_auto:
+            self._supervise(inputs, un)
+        self._have_prev = True
+        return un.copy()
+
+    def _supervise(self, inputs: NeuralInputs, un: np.ndarray) -> None:
+        assert self.supervisor is not None
+        j = self.supervisor.observe(inputs.r, inputs.y, inputs.d, un, self.alpha)
+        if j.ratio is not None:
+            self.last_ratio = j.ratio
+        if j.verdict is Verdict.GOOD:
+            self.good_w1[...] = self.net.w1
+            self.good_w2[...] = self.net.w2
+            log.info("supervisor: %s; weights kept as last good", j.reason)
+        elif j.verdict is Verdict.DEGRADED:
+            self._restore_good()
+            self.rollbacks += 1
+            log.warning("supervisor: %s; rolled back to last good weights", j.reason)
+        elif j.verdict is Verdict.FREEZE:
+            self._restore_good()
+            self.rollbacks += 1
+            self._set(NeuralState.FROZEN, f"supervisor: {j.reason}", logging.WARNING)
+        elif j.reason:
+            log.debug("supervisor: %s", j.reason)
+
+    def _restore_good(self) -> None:
+        self.net.set_weights(self.good_w1, self.good_w2)
+
+    def _set(self, state: NeuralState, reason: str, level: int = logging.INFO) -> None:
+        old = self.state
+        self.state, self.reason = state, reason
+        if state is NeuralState.LEARNING and old is not NeuralState.LEARNING and self.supervisor is not None:
+            self.supervisor.restart()
+        log.log(level, "neural %s -> %s: %s", old.value, state.value, reason)
+
+    # -- operator ----------------------------------------------------------------------
+    def enable(self, learning: bool = True, reason: str = "operator") -> None:
+        """Network on (LEARNING, or FROZEN with learning=False). After a fault, resumes
+        from the last good weights."""
+        if not self.net.weights_finite():
+            self._restore_good()
+        self._input_fault = False
+        self._have_prev = False
+        self._set(NeuralState.LEARNING if learning else NeuralState.FROZEN, f"enabled by {reason}")
+
+    def disable(self, reason: str = "operator") -> None:
+        """Network off: Un is handed to the PI integrators by the controller, no bump."""
+        self._input_fault = False
+        self._have_prev = False
+        self._set(NeuralState.OFF, f"disabled by {reason}")
+
+    def freeze(self, reason: str = "operator") -> bool:
+        """Stop learning, keep acting. Ignored (False) unless LEARNING."""
+        if self.state is not NeuralState.LEARNING:
+            log.info("freeze by %s ignored: state is %s", reason, self.state.value)
+            return False
+        self._set(NeuralState.FROZEN, f"frozen by {reason}")
+        return True
+
+    def unfreeze(self, reason: str = "operator") -> bool:
+        """Resume learning. Ignored (False) unless FROZEN."""
+        if self.state is not NeuralState.FROZEN:
+            log.info("unfreeze by %s ignored: state is %s", reason, self.state.value)
+            return False
+        self._have_prev = False  # do not learn from a sample taken before the switch
+        self._set(NeuralState.LEARNING, f"unfrozen by {reason}")
+        return True
+
+    def reset_weights(self, reason: str = "operator") -> None:
+        """Start again from fresh small random weights (the PI-like untrained network)."""
+        fresh = Network(self.bpp.n_inputs, self.cfg.hidden, self.n_loops, alpha=self.alpha, beta=self.cfg.beta,
+                        init_scale=self.cfg.init_scale, seed=self.cfg.seed)
+        self.net.set_weights(fresh.w1, fresh.w2)
+        self.good_w1[...] = fresh.w1
+        self.good_w2[...] = fresh.w2
+        self._have_prev = False
+        log.info("weights reset to initial values by %s", reason)
+
+    @property
+    def status(self) -> NeuralStatus:
+        learning_now = self.state is NeuralState.LEARNING and not self._held and not self._input_fault
+        ratio = None if self.last_ratio is None else tuple(float(v) for v in self.last_ratio)
+        return NeuralStatus(self.state, self.reason, learning_now, self.updates, self.rollbacks, ratio)

@@ -1,0 +1,193 @@
+"""Training on the simulator: the paper's 900-minute pattern, repeated back to back.
+
+``train`` runs the learning controller (PI + network) on one plant and, beside it, PI
+alone on an identical plant with the same pattern, so every cycle reports the network's
+ISE and the PI-only ISE *of the same cycle*. The plant is never reset between cycles:
+each cycle starts where the last one ended, as in continuous operation.
+
+``pi_baseline`` measures the supervisor's PI-only reference (ISE per unit step squared
+of every setpoint and disturbance, with the network off) on the simulator, which is
+what a commissioning engineer's bump tests would give on a real unit.
+
+The PI-only shadow is deterministic and the pattern repeats, so once two consecutive
+shadow cycles give the same ISE (to 1e-12 relative, noise-free plant only) the shadow
+stops running and its last ISE is reused: this halves training time without changing
+any reported number beyond that tolerance.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from edge.controller import FailSafe, MultiLoopController
+from edge.neural.augment import NeuralController
+from edge.neural.config import NeuralConfig
+from edge.pid import PID, Tunings
+from sim.closed_loop import simulate
+from sim.plant import FOPDTMatrix
+from sim.plant_config import PlantOptions
+from sim.scenarios import MIN, Scenario, disturbance_step, servo_step, training_pattern
+
+
+@dataclass(frozen=True)
+class LoopSpec:
+    """One PI loop as the trainer builds it: tunings (seconds) and output limits."""
+
+    tunings: Tunings
+    out_min: float = -math.inf
+    out_max: float = math.inf
+
+
+def wood_berry_loops(out_limit: float = 2.0) -> list[LoopSpec]:
+    """Wood & Berry's PI tunings (Kc 0.2 / -0.04, tauI 4.44 / 2.67 min), outputs +/- out_limit."""
+    return [
+        LoopSpec(Tunings(0.2, 4.44 * MIN), -out_limit, out_limit),
+        LoopSpec(Tunings(-0.04, 2.67 * MIN), -out_limit, out_limit),
+    ]
+
+
+def build_controller(loops: Sequence[LoopSpec], dt: float, neural: NeuralController | None = None) -> MultiLoopController:
+    """PI loops (+ optional network) as the runtime would build them."""
+    pids = [PID(s.tunings, dt, out_min=s.out_min, out_max=s.out_max) for s in loops]
+    return MultiLoopController(pids, [FailSafe() for _ in loops], neural)
+
+
+def build_neural(cfg: NeuralConfig, n_loops: int, n_disturbances: int, dt: float) -> NeuralController:
+    """The augment for a unit with ``n_loops`` loops and ``n_disturbances`` measured disturbances."""
+    return NeuralController(cfg, n_loops, n_disturbances, dt)
+
+
+def _plant(plant: PlantOptions | FOPDTMatrix, dt: float | None) -> FOPDTMatrix:
+    if isinstance(plant, FOPDTMatrix):
+        return copy.deepcopy(plant)
+    if dt is None:
+        raise ValueError("give the sample period dt to build a plant from PlantOptions")
+    return plant.build(dt)
+
+
+def _names(plant: FOPDTMatrix, n_loops: int) -> tuple[list[str], list[str]]:
+    sp = [f"r_{name}" for name in plant.output_names[:n_loops]]
+    d = plant.input_names[n_loops:]
+    return sp, list(d)
+
+
+def pi_baseline(plant: PlantOptions | FOPDTMatrix, loops: Sequence[LoopSpec], *, dt: float | None = None,
+                duration: float = 300 * MIN) -> list[list[float]]:
+    """PI-only ISE per unit step^2: rows loops, columns setpoints then disturbances."""
+    proto = _plant(plant, dt)
+    n = len(loops)
+    sp, d = _names(proto, n)
+    steps = int(round(duration / proto.dt))
+    cols: list[np.ndarray] = []
+    scenarios = [servo_step(sp, d, loop=i, size=1.0) for i in range(n)]
+    scenarios += [disturbance_step(sp, d, index=j, size=1.0) for j in range(len(d))]
+    for sc in scenarios:
+        p = copy.deepcopy(proto)
+        p.reset()
+        traj = simulate(p, build_controller(loops, p.dt), sc, steps)
+        cols.append(traj.ise)
+    return np.column_stack(cols).tolist()
+
+
+@dataclass
+class CycleResult:
+    cycle: int
+    ise: np.ndarray  # per output, PI + network
+    ise_pi: np.ndarray  # per output, PI alone, same cycle
+    state: str
+    rollbacks: int
+    u_max: float  # largest |U| of the cycle
+    y_max: float  # largest |Y| of the cycle
+    seconds: float
+
+    @property
+    def ratio(self) -> np.ndarray:
+        return self.ise / self.ise_pi
+
+
+@dataclass
+class TrainResult:
+    cycles: list[CycleResult] = field(default_factory=list)
+    augment: NeuralController | None = None
+    controller: MultiLoopController | None = None
+    plant: FOPDTMatrix | None = None
+    wall_seconds: float = 0.0
+
+    @property
+    def ise(self) -> np.ndarray:
+        return np.array([c.ise for c in self.cycles])
+
+    @property
+    def ise_pi(self) -> np.ndarray:
+        return np.array([c.ise_pi for c in self.cycles])
+
+
+ProgressCallback = Callable[[CycleResult, int], None]
+
+
+def train(
+    plant: PlantOptions | FOPDTMatrix,
+    loops: Sequence[LoopSpec],
+    cfg: NeuralConfig,
+    cycles: int,
+    *,
+    seed: int = 0,
+    dt: float | None = None,
+    augment: NeuralController | None = None,
+    pattern: Scenario | None = None,
+    progress: ProgressCallback | None = None,
+    shadow: bool = True,
+) -> TrainResult:
+    """Repeat the 900-minute training pattern ``cycles`` times, learning online.
+
+    ``augment`` continues training an existing network (e.g. loaded from a checkpoint);
+    else a fresh one is built from ``cfg``. ``progress(cycle_result, cycles)`` is called
+    after every cycle (the CLI's progress bar). ``shadow=False`` skips the PI-only run
+    (ise_pi is then NaN).
+    """
+    if cycles < 0:
+        raise ValueError("cycles must be >= 0")
+    start = time.perf_counter()
+    p = _plant(plant, dt)
+    n = len(loops)
+    if p.n_inputs - n < 0 or p.n_outputs < n:
+        raise ValueError(f"the plant has {p.n_outputs} outputs and {p.n_inputs} inputs; {n} loops do not fit")
+    sp, d = _names(p, n)
+    scenario = pattern or training_pattern(sp, d, seed=seed, dt=p.dt)
+    steps = int(round(scenario.duration / p.dt))
+    net = augment or build_neural(cfg, n, len(d), p.dt)
+    ctl = build_controller(loops, p.dt, net)
+    ref_plant = copy.deepcopy(p)
+    ref_ctl = build_controller(loops, p.dt)
+    periodic = not np.any(p._noise > 0)
+    last_pi: np.ndarray | None = None
+    settled = False
+    result = TrainResult(augment=net, controller=ctl, plant=p)
+    for c in range(cycles):
+        t_cycle = time.perf_counter()
+        traj = simulate(p, ctl, scenario, steps)
+        if not shadow:
+            ise_pi = np.full(n, np.nan)
+        elif settled and last_pi is not None:
+            ise_pi = last_pi
+        else:
+            ise_pi = simulate(ref_plant, ref_ctl, scenario, steps).ise[:n]
+            if periodic and last_pi is not None and np.allclose(ise_pi, last_pi, rtol=1e-12, atol=0):
+                settled = True
+            last_pi = ise_pi
+        cr = CycleResult(
+            cycle=c + 1, ise=traj.ise[:n], ise_pi=ise_pi, state=net.state.value, rollbacks=net.rollbacks,
+            u_max=float(np.abs(traj.u).max()), y_max=float(np.abs(traj.y).max()),
+            seconds=time.perf_counter() - t_cycle,
+        )
+        result.cycles.append(cr)
+        if progress is not None:
+            progress(cr, cycles)
+    result.wall_seconds = time.perf_counter() - start
+    return result
