@@ -86,7 +86,7 @@ class NeuralController:
             center, span = {}, {}  # the paper feeds raw (deviation) values
         self.bpp = BPP(n_loops, n_disturbances, lags=cfg.lags, groups=cfg.signals, center=center, span=span)
         self.net = Network(self.bpp.n_inputs, cfg.hidden, n_loops, alpha=self.alpha, beta=cfg.beta,
-                           init_scale=cfg.init_scale, seed=cfg.seed)
+                           init_scale=cfg.init_scale, init_hidden_scale=cfg.init_hidden_scale, seed=cfg.seed)
         ratio = self.dt / cfg.eta_period
         # the learning rate is per eta_period: same learning per unit of time at any sample period
         self.eta_sample = cfg.eta * ratio

@@ -84,7 +84,8 @@ class NeuralConfig(StrictModel):
     beta: float = Field(default=10.0, gt=0, description="activation slope: F(x) = alpha*tanh(beta*x)")
     eta: float = Field(default=0.4, ge=0, description="learning coefficient per eta_period")
     eta_period: Duration = Field(default=180.0, description="sample period eta refers to (the paper: 3 min)")
-    init_scale: float = Field(default=0.01, ge=0, description="initial weights uniform in +/- this")
+    init_scale: float = Field(default=0.01, ge=0, description="initial output-layer weights uniform in +/- this")
+    init_hidden_scale: float | None = Field(default=None, ge=0, description="initial hidden-layer weights (default: init_scale)")
     seed: int = 0
     center: dict[Literal["y", "u", "r", "d"], float | list[float]] = Field(default_factory=dict)
     span: dict[Literal["y", "u", "r", "d"], float | list[float]] = Field(default_factory=dict)

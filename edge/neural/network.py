@@ -37,6 +37,7 @@ class Network:
         beta: float,
         hidden_scale: float = 1.0,
         init_scale: float = 0.01,
+        init_hidden_scale: float | None = None,
         seed: int = 0,
     ) -> None:
         if min(n_in, n_hidden, n_out) < 1:
@@ -46,7 +47,8 @@ class Network:
         self.beta = float(beta)
         self.hidden_scale = float(hidden_scale)
         rng = np.random.default_rng(seed)
-        self.w1 = rng.uniform(-init_scale, init_scale, size=(n_hidden, n_in + 1))
+        s1 = init_scale if init_hidden_scale is None else init_hidden_scale
+        self.w1 = rng.uniform(-s1, s1, size=(n_hidden, n_in + 1))
         self.w2 = rng.uniform(-init_scale, init_scale, size=(n_out, n_hidden + 1))
         # preallocated work buffers
         self.xb = np.ones(n_in + 1)  # [x, 1] of the last forward pass

@@ -1,0 +1,177 @@
+"""The runtime end to end on the simulator driver: same result as the fast loop,
+fail-safe on bad / stale / NaN inputs with bumpless recovery, clean stop on SIGINT."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from conftest import ROOT
+from drivers.base import Quality
+from edge.clock import SimClock
+from edge.config import load_config, parse_config
+from edge.io import TagIO
+from edge.runtime import build_drivers, run_app
+from edge.scheduler import Scheduler
+
+CFG = ROOT / "config" / "woodberry-sim.yaml"
+KI1 = 0.2 * 1 / 4.44  # Kc*T/tauI of loop 1 at 1 min
+
+
+def _with_faults(faults: list[dict], failsafe: dict | None = None, extra_tag: dict | None = None):  # type: ignore[no-untyped-def]
+    import yaml
+
+    data = yaml.safe_load(CFG.read_text())
+    data["drivers"]["plant"]["options"]["faults"] = faults
+    if failsafe is not None:
+        data["loops"][0]["failsafe"] = failsafe
+    if extra_tag:
+        for name, fields in extra_tag.items():
+            data["tags"][name].update(fields)
+    return parse_config(data, source="test")
+
+
+def test_runtime_equals_fast_loop_reference() -> None:
+    result = run_app(load_config(CFG), scenario="servo", duration=200 * 60)
+    assert result.samples == 200
+    assert result.ise["y1"] == pytest.approx(4.47381242, abs=1e-6)
+    assert result.ise["y2"] == pytest.approx(5.30560706, abs=1e-6)
+    assert result.stats.overruns == 0
+
+
+def test_three_minute_period_runs_from_config() -> None:
+    cfg = load_config(CFG)
+    cfg = cfg.model_copy(update={"sample_period": 180.0})
+    result = run_app(cfg, scenario="servo", duration=400 * 60)
+    assert result.samples == 134
+    assert abs(result.trend["y1"][-1] - 1.0) < 2e-3
+
+
+@pytest.mark.parametrize("kind", ["bad", "nan"])
+def test_bad_input_holds_output_and_recovers_bumplessly(kind: str) -> None:
+    cfg = _with_faults([{"tag": "y1", "start": "300 min", "end": "330 min", "kind": kind}])
+    result = run_app(cfg, scenario="training:1", duration=400 * 60)
+    tr = result.trend
+    t, u1, y1, r1 = tr["t_min"], tr["u1"], tr["y1"], tr["r_y1"]
+    window = (t >= 300) & (t < 330)
+    assert set(tr["state_y1"][window]) == {"FAILSAFE"} and set(tr["state_y1"][~window]) == {"AUTO"}
+    assert np.all(u1[window] == u1[np.argmax(window) - 1])  # held at the last good output
+    k = int(np.argmax(t >= 330))  # first good sample again
+    e = r1[k] - y1[k]
+    assert abs(u1[k] - u1[k - 1]) <= abs(KI1 * e) + 1e-12  # one sample of integral action, no P kick
+    assert np.all(np.isfinite(u1)) and np.all(np.abs(u1) <= 1.9)
+    assert result.failsafe_samples == {"top": 30, "bottom": 0}
+    # the other loop keeps controlling
+    assert len(np.unique(tr["u2"][window])) > 1
+
+
+def test_failsafe_value_action() -> None:
+    cfg = _with_faults([{"tag": "y1", "start": "100 min", "end": "110 min"}], failsafe={"action": "value", "value": -0.5})
+    tr = run_app(cfg, scenario="servo", duration=150 * 60).trend
+    window = (tr["t_min"] >= 100) & (tr["t_min"] < 110)
+    assert np.all(tr["u1"][window] == -0.5)
+
+
+def test_stale_value_detected_by_age() -> None:
+    cfg = _with_faults([{"tag": "y1", "start": "100 min", "end": "120 min", "kind": "freeze"}],
+                       extra_tag={"y1": {"max_age": "2.5 min"}})
+    tr = run_app(cfg, scenario="servo", duration=150 * 60).trend
+    q = tr["q_y1"]
+    t = tr["t_min"]
+    # the last update was at t=99: still good at 100 and 101 (age 1, 2 min), stale from 102
+    assert list(q[(t >= 100) & (t < 102)]) == ["good"] * 2
+    assert set(q[(t >= 102) & (t < 120)]) == {"stale"}
+    assert set(tr["state_y1"][(t >= 102) & (t < 120)]) == {"FAILSAFE"}
+    assert set(tr["state_y1"][t >= 120]) == {"AUTO"}
+
+
+def test_tag_io_refuses_non_finite_and_out_of_limit_writes() -> None:
+    cfg = load_config(CFG)
+    clock = SimClock()
+
+    async def go() -> tuple[bool, float]:
+        io = TagIO(cfg, build_drivers(cfg, clock), clock)
+        await io.connect()
+        await io.write_outputs({"u1": 0.5})
+        await io.write_outputs({"u1": math.nan})
+        await io.write_outputs({"u1": 7.0})
+        readback = (await io.read_inputs())
+        assert "u1" not in readback  # outputs are not read as inputs
+        await io.close()
+        return io.stats.refused_writes, io.drivers["plant"]._u[0]  # type: ignore[attr-defined]
+
+    refused, applied = asyncio.run(go())
+    assert refused == 2 and applied == 0.5
+
+
+def test_input_outside_limits_is_bad() -> None:
+    cfg = _with_faults([], extra_tag={"y1": {"limits": [-0.5, 0.5]}})
+    tr = run_app(cfg, scenario="servo", duration=60 * 60).trend
+    assert "bad" in set(tr["q_y1"])  # y1 rises past 0.5 toward the unit setpoint
+    assert np.all(tr["y1"][tr["q_y1"] == "good"] <= 0.5)
+
+
+class _SlowClock(SimClock):
+    """Simulated time where every step costs ``cost`` seconds (a slow driver)."""
+
+    def __init__(self, cost_at: dict[int, float]) -> None:
+        super().__init__()
+        self.cost_at = cost_at
+
+
+def test_scheduler_absolute_deadlines_and_overruns() -> None:
+    clock = _SlowClock({3: 2.5, 7: 0.4})
+    starts: list[float] = []
+
+    async def step(k: int, deadline: float) -> None:
+        starts.append(clock.now())
+        clock._now += clock.cost_at.get(len(starts) - 1, 0.1)
+
+    stats = asyncio.run(Scheduler(clock, 1.0, step, max_samples=8).run())
+    # sample 3 took 2.5 s: deadlines 4 and 5 are skipped, the next runs at 6; no drift after
+    assert starts == [0.0, 1.0, 2.0, 3.0, 6.0, 7.0, 8.0, 9.0]
+    assert stats.overruns == 1 and stats.skipped == 2
+
+
+def test_cli_run_prints_ise_and_writes_trend(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    out = tmp_path / "run"
+    proc = subprocess.run([sys.executable, "-m", "edge.cli", "run", str(CFG), "--out", str(out)], cwd=ROOT,
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert "ISE y1:" in proc.stdout and "ISE y2:" in proc.stdout and "900 samples" in proc.stdout
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["samples"] == 900 and set(summary["ise"]) == {"y1", "y2"}
+    header = (out / "trend.csv").read_text().splitlines()[0].split(",")
+    for col in ("t_min", "r_y1", "y1", "u1", "u1_p", "u1_i", "u1_d", "u1_n", "state_y1", "q_y1", "d", "q_d"):
+        assert col in header
+    assert (out / "trend.png").stat().st_size > 10_000
+
+
+def test_sigint_stops_cleanly_writing_safe_outputs(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    out = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "edge.cli", "--log-level", "INFO", "run", str(CFG), "--speed",
+                             "300", "--out", str(out)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    try:
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.2)
+            if time.monotonic() > deadline - 28:  # let it run ~2 s first
+                break
+        proc.send_signal(signal.SIGINT)
+        stdout, stderr = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, stderr
+    assert "safe outputs written" in stderr and "Traceback" not in stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert 0 < summary["samples"] < 900
