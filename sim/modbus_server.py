@@ -32,6 +32,7 @@ import asyncio
 import ipaddress
 import logging
 import math
+import time
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -223,6 +224,7 @@ class PlantModbusServer(_LoopbackServer):
         self.rejected_writes = 0
         self.advanced = asyncio.Event()  # set on every advance (for waiting clients in tests / CLI)
         self._ticker: asyncio.Task[None] | None = None
+        self.last_request = time.monotonic()  # of the last client request (idle detection)
         self._publish()
 
     # -------------------------------------------------------------- plant side
@@ -289,6 +291,7 @@ class PlantModbusServer(_LoopbackServer):
                       values: list[int] | list[bool] | None) -> ExcCodes | None:
         """pymodbus calls this on every access, before it answers: serve our registers and
         take the client's writes."""
+        self.last_request = time.monotonic()
         if fc == FC_READ_INPUT and values is None:
             registers[0:len(self._inputs)] = self._inputs
         elif fc == FC_READ_HOLDING and values is None:

@@ -1,0 +1,172 @@
+"""``edge sim serve``: serve the simulated plant over a field protocol (Modbus TCP).
+
+The plant comes from a configuration that uses the in-process ``simulator`` driver
+(e.g. config/woodberry-sim.yaml): its sample period, plant model and scenario, so the
+plant behind Modbus is exactly the one the simulator driver runs. The server binds a
+loopback address only; anything else is refused before a socket is opened.
+
+It runs until SIGINT / SIGTERM, until the configured duration has been simulated (then
+it lingers until the client has been quiet for ``--linger`` seconds, so the client's
+last write and its shutdown write are still answered), or until no request arrived for
+``--idle-exit`` seconds: never unbounded.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import math
+import signal
+import sys
+import time
+from typing import Any
+
+from edge.errors import ConfigError
+
+PROTOCOLS = ("modbus",)
+
+
+def _port(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"port must be an integer, got {text!r}") from None
+    if not 0 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"port must be 0..65535 (0: any free port), got {value}")
+    return value
+
+
+def _positive(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}")
+    return value
+
+
+def _device_id(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"device id must be an integer, got {text!r}") from None
+    if not 0 <= value <= 255:
+        raise argparse.ArgumentTypeError(f"device id must be 0..255, got {value}")
+    return value
+
+
+def _duration(text: str) -> float:
+    from edge.units import parse_duration
+
+    try:
+        return parse_duration(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def add_sim_commands(subparsers: Any) -> None:
+    """Add ``sim serve`` to the ``edge`` command's subparsers."""
+    sim = subparsers.add_parser("sim", help="serve the simulated plant over a field protocol")
+    sim_sub = sim.add_subparsers(dest="sim_command", required=True)
+    serve = sim_sub.add_parser("serve", help="serve a simulator config's plant (e.g. over Modbus TCP on 127.0.0.1)")
+    serve.add_argument("--protocol", required=True, choices=PROTOCOLS)
+    serve.add_argument("--config", required=True, help="a config with a `simulator` driver (plant + scenario)")
+    serve.add_argument("--port", type=_port, default=5020, help="TCP port (default 5020; 0: any free port)")
+    serve.add_argument("--host", default="127.0.0.1", help="loopback address to bind (only loopback is accepted)")
+    serve.add_argument("--lockstep", action="store_true",
+                       help="advance one sample each time the client has written all outputs (deterministic)")
+    serve.add_argument("--speed", type=_positive, default=1.0,
+                       help="real-time mode: simulated seconds per wall second (default 1)")
+    serve.add_argument("--device-id", type=_device_id, default=1, help="Modbus unit id served (default 1)")
+    serve.add_argument("--dtype", choices=("float32", "float64"), default="float32", help="register data type")
+    serve.add_argument("--driver", help="which simulator driver of the config to serve (if it has several)")
+    serve.add_argument("--duration", type=_duration, help="simulated time to serve (default: the config's)")
+    serve.add_argument("--linger", type=_positive, default=2.0,
+                       help="after the duration: exit once the client has been quiet this many seconds")
+    serve.add_argument("--idle-exit", type=_positive, default=600.0,
+                       help="exit when no request arrived for this many seconds (default 600)")
+    serve.set_defaults(handler=cmd_sim_serve)
+
+
+def build_server(args: argparse.Namespace):  # type: ignore[no-untyped-def]
+    """The PlantModbusServer described by the arguments and the config (not started)."""
+    from drivers.simulator import SimulatorOptions
+    from edge.config import driver_options, load_config
+    from sim.modbus_server import PlantModbusServer, check_loopback
+
+    check_loopback(args.host)  # refuse early, before reading anything else
+    cfg = load_config(args.config)
+    sims = [name for name, d in cfg.drivers.items() if d.type == "simulator"]
+    if args.driver is not None:
+        if args.driver not in sims:
+            raise ConfigError(f"{args.config}: no simulator driver named {args.driver!r} (have: {', '.join(sims) or 'none'})")
+        sims = [args.driver]
+    if not sims:
+        raise ConfigError(f"{args.config}: no driver of type 'simulator' to serve; use e.g. config/woodberry-sim.yaml")
+    if len(sims) > 1:
+        raise ConfigError(f"{args.config}: several simulator drivers ({', '.join(sims)}); choose one with --driver")
+    opts = driver_options(cfg)[sims[0]]
+    assert isinstance(opts, SimulatorOptions)
+    if opts.faults:
+        print("note: the simulator's `faults` are not served over Modbus (stop the server to test outages)",
+              file=sys.stderr)
+    duration = args.duration if args.duration is not None else cfg.run.duration
+    max_samples = None if duration is None else max(1, int(math.ceil(duration / cfg.sample_period - 1e-9)))
+    return PlantModbusServer(
+        opts.plant, opts.scenario, cfg.sample_period, setpoints=opts.setpoints, step=opts.step,
+        host=args.host, port=args.port, device_id=args.device_id, lockstep=args.lockstep, speed=args.speed,
+        dtype=args.dtype, max_samples=max_samples,
+    )
+
+
+async def _serve(server, args: argparse.Namespace) -> int:  # type: ignore[no-untyped-def]
+    loop = asyncio.get_running_loop()
+    stop = asyncio.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, stop.set)
+    try:
+        port = await server.start()
+        mode = "lockstep" if server.lockstep else f"real time x{server.speed:g}"
+        print(f"serving plant over Modbus TCP on {server.host}:{port} (device {server.device_id}, {mode}, "
+              f"{server.period / 60:g} min sample, {server.max_samples or 'unlimited'} samples)")
+        print(server.map.describe(), flush=True)
+        reason = "stopped"
+        while True:  # bounded: every pass waits at most 0.2 s, and idle/linger limits end it
+            try:
+                await asyncio.wait_for(stop.wait(), timeout=0.2)
+                reason = "signal"
+                break
+            except asyncio.TimeoutError:
+                pass
+            quiet = time.monotonic() - server.last_request
+            if server.finished and quiet >= args.linger:
+                reason = "duration served"
+                break
+            if quiet >= args.idle_exit:
+                reason = f"no request for {args.idle_exit:g} s"
+                break
+    finally:
+        await server.close()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.remove_signal_handler(sig)
+    print(f"server exit ({reason}): {server.k} samples served, plant time {server.time / 60:g} min, "
+          f"{len(server.writes)} output writes, {server.rejected_writes} refused", flush=True)
+    return 0
+
+
+def cmd_sim_serve(args: argparse.Namespace) -> int:
+    """Handler of ``edge sim serve``; returns the exit code (errors raise EdgeError)."""
+    server = build_server(args)
+    return asyncio.run(_serve(server, args))
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m edge.cli_sim serve ...`` for use before the ``edge`` command wires it in."""
+    from edge.cli import main as edge_main
+
+    return edge_main(["sim", *(sys.argv[1:] if argv is None else argv)])
+
+
+if __name__ == "__main__":
+    sys.exit(main())
