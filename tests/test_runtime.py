@@ -175,3 +175,23 @@ def test_sigint_stops_cleanly_writing_safe_outputs(tmp_path) -> None:  # type: i
     assert "safe outputs written" in stderr and "Traceback" not in stderr
     summary = json.loads((out / "summary.json").read_text())
     assert 0 < summary["samples"] < 900
+
+
+def test_engineering_unit_scaling_both_ways() -> None:
+    """u1 in EU = raw * 2 + 0.1 and y1 from a raw range: the plant sees raw values."""
+    cfg = _with_faults([], extra_tag={"u1": {"scale": {"gain": 2.0, "offset": 0.1}},
+                                      "y1": {"scale": {"raw": [0, 10], "eu": [0, 20]}}})
+    result = run_app(cfg, scenario="servo", duration=50 * 60)
+    tr = result.trend
+    # y1 (EU) = 2 * plant y1: the loop regulates the scaled value to the unit setpoint
+    assert abs(tr["y1"][-1] - 1.0) < 0.05
+    clock = SimClock()
+
+    async def applied() -> float:
+        drivers = build_drivers(cfg, clock)
+        io = TagIO(cfg, drivers, clock)
+        await io.connect()
+        await io.write_outputs({"u1": 0.5})
+        return drivers["plant"]._u[0]  # type: ignore[attr-defined]
+
+    assert asyncio.run(applied()) == pytest.approx((0.5 - 0.1) / 2.0)
