@@ -150,6 +150,8 @@ class RunConfig(StrictModel):
     speed: float | None = Field(default=None, ge=0, description="simulated clock: 0/None as fast as possible")
     out_dir: str = "runs/latest"
     progress: bool = True
+    metrics_port: int | None = Field(default=None, ge=0, le=65535, description="Prometheus endpoint; off by default")
+    metrics_host: str = Field(default="127.0.0.1", description="address the metrics endpoint binds to")
 
 
 class AppConfig(StrictModel):

@@ -30,6 +30,7 @@ from edge.config import AppConfig, driver_options, tag_bindings
 from edge.controller import FailSafe, FailSafeAction, Frame, LoopState, MultiLoopController, NeuralAugment
 from edge.errors import DriverError
 from edge.io import TagIO
+from edge.metrics import Metrics
 from edge.pid import PID, Mode, Tunings
 from edge.scheduler import Scheduler, SchedulerStats
 from edge.trend import TrendRecorder
@@ -117,6 +118,8 @@ class ControlApp:
         self._failsafe_samples = np.zeros(n, dtype=int)
         self._t0: float | None = None
         self.on_sample: Callable[[int], None] | None = None
+        self.metrics: Metrics | None = None
+        self.overruns = lambda: 0
 
     def _frame(self, readings: dict[str, Reading]) -> Frame:
         n = len(self.loops)
@@ -179,6 +182,13 @@ class ControlApp:
             row += [float(readings[name].value), readings[name].quality.value]
         row.append(int(out.network_on))
         self.trend.add(row)
+        if self.metrics is not None:
+            self.metrics.record(
+                readings,
+                [(float(frame.r[i]), float(readings[lp.pv].value), float(out.u[i]), float(out.un[i]),
+                  out.states[i].value) for i, lp in enumerate(self.loops)],
+                out.network_on, self.clock.now() - deadline, self.overruns(), self.io.stats.write_errors,
+            )
         if self.on_sample is not None:
             self.on_sample(k)
 
@@ -232,6 +242,10 @@ async def run_async(
         total = resolve_duration(cfg, drivers, duration)
         max_samples = None if total is None else max(1, int(math.ceil(total / cfg.sample_period - 1e-9)))
         scheduler = Scheduler(clock, cfg.sample_period, app.sample, max_samples=max_samples, stop=stop)
+        app.overruns = lambda: scheduler.stats.overruns
+        if cfg.run.metrics_port is not None:
+            app.metrics = Metrics([lp.name for lp in cfg.loops])
+            app.metrics_port = app.metrics.serve(cfg.run.metrics_host, cfg.run.metrics_port)
         bar = _progress(max_samples) if progress else None
         if bar is not None:
             task = bar.add_task("control", total=max_samples)
@@ -244,6 +258,8 @@ async def run_async(
                 bar.stop()
             await app.write_safe_outputs()
             await app.io.close()
+            if app.metrics is not None:
+                app.metrics.stop()
     finally:
         if handle_signals:
             for sig in (signal.SIGINT, signal.SIGTERM):

@@ -91,6 +91,7 @@ class NeuralController:
         # the learning rate is per eta_period: same learning per unit of time at any sample period
         self.eta_sample = cfg.eta * ratio
         self.decay_keep = (1.0 - cfg.weight_decay) ** ratio if self.safe else 1.0
+        self._sens_floor = 1e-3
         self._err_clip = cfg.error_clip * self.alpha  # |T - O| <= error_clip * alpha per output
         self.supervisor = Supervisor(cfg.supervisor, n_loops, n_disturbances, dt) if self.safe else None
         self.fingerprint = cfg.fingerprint(n_loops, n_disturbances, self.dt)
@@ -155,7 +156,11 @@ class NeuralController:
         err -= self.net.out
         if self.safe:
             np.clip(err, -self._err_clip, self._err_clip, out=err)
-            self.net.descend(self.eta_sample, err, clip=self.cfg.grad_clip)
+            if self.cfg.rate_rule == "normalised":
+                weight = 1.0 / (self._sens_floor + self.net.sensitivity())
+            else:
+                weight = 1.0
+            self.net.descend(self.eta_sample, err, weight, clip=self.cfg.grad_clip)
             if self.decay_keep != 1.0:
                 self.net.w1 *= self.decay_keep
                 self.net.w2 *= self.decay_keep

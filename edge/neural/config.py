@@ -90,6 +90,8 @@ class NeuralConfig(StrictModel):
     center: dict[Literal["y", "u", "r", "d"], float | list[float]] = Field(default_factory=dict)
     span: dict[Literal["y", "u", "r", "d"], float | list[float]] = Field(default_factory=dict)
     # safe scheme
+    rate_rule: Literal["fixed", "normalised"] = Field(
+        default="normalised", description="safe scheme: eta per sample, or eta / ||dO/dW||^2 (NLMS)")
     weight_max: float = Field(default=3.0, gt=0, description="bound on |w| (safe scheme)")
     weight_decay: float = Field(default=1e-4, ge=0, description="fraction of each weight removed per eta_period")
     grad_clip: float = Field(default=1.0, gt=0, description="bound on the norm of one learning step's gradient")

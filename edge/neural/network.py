@@ -95,6 +95,18 @@ class Network:
         dh *= (1.0 - self.th * self.th)
         dh *= self.hidden_scale * self.beta
 
+    def sensitivity(self) -> np.ndarray:
+        """||dO_j/dW||^2 per output j at the last forward pass (W1 and W2 together).
+
+        Used by the normalised learning rule (NLMS generalised to the network): a step
+        eta * e_j / ||dO_j/dW||^2 moves output j by about eta * e_j, whatever the scale
+        of the inputs and of the error, so eta < 1 can never overshoot the target.
+        """
+        fo = self.alpha * self.beta * (1.0 - self.to * self.to)
+        fh = self.hidden_scale * self.beta * (1.0 - self.th * self.th)
+        back = self.w2[:, :-1] * fh  # dO_j/dh_net before F'_o
+        return fo * fo * (np.dot(self.hb, self.hb) + (back * back).sum(axis=1) * np.dot(self.xb, self.xb))
+
     def gradient(self, error: np.ndarray, weight: np.ndarray | float = 1.0) -> tuple[np.ndarray, np.ndarray]:
         """dL/dW1, dL/dW2 of L = 0.5*sum(weight*(T-O)^2) at the last forward pass (copies)."""
         self.deltas(np.asarray(error, dtype=float), weight)
