@@ -347,7 +347,8 @@ class RegisterBank(_LoopbackServer):
 
     ``set_registers`` / ``set_bits`` fill the read-only tables from the server side;
     ``delay`` (seconds) postpones every answer, to exercise client timeouts. Addresses
-    at or past ``size`` answer with Modbus exception 2 (illegal address).
+    at or past ``size``, and register addresses listed in ``holes`` (an unmapped gap in a
+    device's register list), answer with Modbus exception 2 (illegal address).
     """
 
     def __init__(self, size: int = 1024, *, host: str = "127.0.0.1", port: int = 0, device_id: int = 1) -> None:
@@ -357,6 +358,7 @@ class RegisterBank(_LoopbackServer):
         self.size = size
         self.delay = 0.0
         self.requests = 0
+        self.holes: set[int] = set()
         self.tables: dict[str, list[int]] = {
             "holding": [0] * size, "input": [0] * size,
             "coil": [0] * ((size + 15) // 16), "discrete": [0] * ((size + 15) // 16),
@@ -403,6 +405,8 @@ class RegisterBank(_LoopbackServer):
         table = self._fc_table.get(fc)
         if table is None:
             return ExcCodes.ILLEGAL_FUNCTION
+        if table in ("holding", "input") and self.holes.intersection(range(address, address + count)):
+            return ExcCodes.ILLEGAL_ADDRESS
         store = self.tables[table]
         if values is None:  # a read (or the read-back after a write): serve our copy
             registers[0:len(store)] = store

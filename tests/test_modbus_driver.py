@@ -1,0 +1,308 @@
+"""The Modbus driver against a real pymodbus server on 127.0.0.1 (ephemeral ports).
+
+Bit layouts are checked against an independent oracle (``struct`` + explicit word and
+byte swaps), not against the driver's own codec.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import itertools
+import math
+import struct
+import time
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+import pytest
+
+from drivers.base import Quality, TagBinding
+from drivers.modbus import MAX_TIMEOUTS, ModbusDriver, ModbusOptions
+from drivers.modbus_map import ModbusAddress
+from edge.clock import SimClock
+from edge.errors import DriverError
+from sim.modbus_server import RegisterBank
+
+FMT = {"int16": ">h", "uint16": ">H", "int32": ">i", "uint32": ">I", "float32": ">f", "float64": ">d"}
+
+
+def _f32(x: float) -> float:
+    return struct.unpack(">f", struct.pack(">f", x))[0]
+
+
+VALUES: dict[str, list[float]] = {
+    "int16": [-32768, 32767, 0, -1, 0x1234],
+    "uint16": [0, 65535, 0x1234, 0x8001],
+    "int32": [-(2**31), 2**31 - 1, -1, 0x12345678],
+    "uint32": [0, 2**32 - 1, 0x89ABCDEF, 1],
+    "float32": [_f32(math.pi), -0.0, _f32(1e-45), _f32(3.4028234663852886e38), _f32(-1 / 3), _f32(1.9)],
+    "float64": [math.pi, -0.0, 5e-324, 1.7976931348623157e308, -1 / 3, 2.0**-1022],
+}
+
+
+def oracle(value: float, kind: str, word_order: str, byte_order: str) -> list[int]:
+    """Registers of a value as a device with that layout holds them."""
+    raw = struct.pack(FMT[kind], int(value) if kind in ("int16", "uint16", "int32", "uint32") else value)
+    words = [raw[i:i + 2] for i in range(0, len(raw), 2)]
+    if word_order == "little":
+        words.reverse()
+    if byte_order == "little":
+        words = [w[::-1] for w in words]
+    return [int.from_bytes(w, "big") for w in words]
+
+
+def bits_of(x: float) -> bytes:
+    return struct.pack(">d", x)
+
+
+@asynccontextmanager
+async def bank_and_driver(
+    tags: list[TagBinding], *, size: int = 4096, clock: SimClock | None = None, **options: object
+) -> AsyncIterator[tuple[RegisterBank, ModbusDriver]]:
+    bank = RegisterBank(size)
+    port = await bank.start()
+    opts = ModbusOptions.model_validate({"host": "127.0.0.1", "port": port, "timeout": "2 s", "seed": 1, **options})
+    ModbusDriver.check_bindings(opts, tags)
+    driver = ModbusDriver("dev", opts, tags, clock or SimClock())
+    try:
+        await driver.connect()
+        yield bank, driver
+    finally:
+        await driver.close()
+        await bank.stop()
+
+
+def _layout(table: str, writable: bool) -> list[tuple[TagBinding, float, str, str, str]]:
+    """Every type x word order x byte order x value, packed one after another."""
+    out = []
+    address = 0
+    for kind, word, byte in itertools.product(VALUES, ("big", "little"), ("big", "little")):
+        for i, value in enumerate(VALUES[kind]):
+            addr = ModbusAddress(table=table, address=address, type=kind, word_order=word, byte_order=byte)
+            out.append((TagBinding(f"{kind}_{word}_{byte}_{i}", addr, writable), value, kind, word, byte))
+            address += addr.width
+    return out
+
+
+@pytest.mark.asyncio
+async def test_every_type_and_order_round_trips_through_holding_registers_to_the_bit() -> None:
+    layout = _layout("holding", writable=True)
+    tags = [t for t, *_ in layout]
+    async with bank_and_driver(tags) as (bank, driver):
+        await driver.write({t.name: v for t, v, *_ in layout})
+        for tag, value, kind, word, byte in layout:  # what the device holds is the documented layout
+            assert bank.registers("holding", tag.address.address, tag.address.width) == oracle(value, kind, word, byte), tag.name
+        readings = await driver.read([t.name for t in tags])
+    for tag, value, *_ in layout:
+        r = readings[tag.name]
+        assert r.quality is Quality.GOOD, tag.name
+        assert bits_of(r.value) == bits_of(float(value)), (tag.name, r.value, value)
+    assert driver.status.failed_requests == 0
+
+
+@pytest.mark.asyncio
+async def test_every_type_and_order_decodes_input_registers_to_the_bit() -> None:
+    layout = _layout("input", writable=False)
+    tags = [t for t, *_ in layout]
+    async with bank_and_driver(tags) as (bank, driver):
+        for tag, value, kind, word, byte in layout:
+            bank.set_registers("input", tag.address.address, oracle(value, kind, word, byte))
+        readings = await driver.read([t.name for t in tags])
+        requests = driver.status.requests
+    for tag, value, *_ in layout:
+        assert readings[tag.name].quality is Quality.GOOD
+        assert bits_of(readings[tag.name].value) == bits_of(float(value)), tag.name
+    used = sum(t.address.width for t in tags)
+    assert requests == math.ceil(used / 125) or requests == math.ceil(used / 125) + 1  # packed, few requests
+
+
+@pytest.mark.asyncio
+async def test_coils_and_discrete_inputs() -> None:
+    coils = [TagBinding(f"c{i}", ModbusAddress(table="coil", address=i * 3), True) for i in range(20)]
+    disc = [TagBinding(f"d{i}", ModbusAddress(table="discrete", address=100 + i), False) for i in range(20)]
+    async with bank_and_driver(coils + disc) as (bank, driver):
+        pattern = {f"c{i}": float(i % 3 == 0) for i in range(20)}
+        await driver.write(pattern)
+        assert bank.bits("coil", 0, 60)[::3] == [i % 3 == 0 for i in range(20)]
+        bank.set_bits("discrete", 100, [i % 2 == 1 for i in range(20)])
+        before = driver.status.requests
+        r = await driver.read([t.name for t in coils + disc])
+        assert driver.status.requests - before == 2  # one request per table
+        with pytest.raises(DriverError, match="0 or 1"):
+            await driver.write({"c0": 2.0})
+    assert {n: r[n].value for n in pattern} == pattern
+    assert [r[f"d{i}"].value for i in range(20)] == [float(i % 2 == 1) for i in range(20)]
+
+
+@pytest.mark.asyncio
+async def test_one_read_and_one_write_request_for_contiguous_tags() -> None:
+    ins = [TagBinding(f"y{i}", ModbusAddress(table="input", address=2 * i, type="float32"), False) for i in range(10)]
+    outs = [TagBinding(f"u{i}", ModbusAddress(table="holding", address=2 * i, type="float32"), True) for i in range(10)]
+    async with bank_and_driver(ins + outs) as (bank, driver):
+        before = bank.requests
+        await driver.read([t.name for t in ins])
+        await driver.write({t.name: 0.5 for t in outs})
+        assert bank.requests - before == 2
+
+
+@pytest.mark.asyncio
+async def test_modbus_exception_marks_only_that_request_bad() -> None:
+    tags = [TagBinding("ok", ModbusAddress(table="input", address=0, type="float32"), False),
+            TagBinding("missing", ModbusAddress(table="input", address=5000, type="float32"), False)]
+    async with bank_and_driver(tags, size=1000) as (bank, driver):
+        bank.set_registers("input", 0, oracle(1.25, "float32", "big", "big"))
+        r = await driver.read(["ok", "missing"])
+        assert r["ok"].quality is Quality.GOOD and r["ok"].value == 1.25
+        assert r["missing"].quality is Quality.BAD and math.isnan(r["missing"].value)
+        assert driver.status.exceptions == 1 and driver.status.connected
+        assert "exception code 2" in (driver.status.last_error or "")
+        out = TagBinding("w", ModbusAddress(table="holding", address=999, type="float32"), True)  # 999..1000: past end
+    async with bank_and_driver([out], size=1000) as (bank, driver):
+        with pytest.raises(DriverError, match="not written: w"):
+            await driver.write({"w": 1.0})
+
+
+@pytest.mark.asyncio
+async def test_merged_read_over_an_unmapped_gap_falls_back_to_gap_free_reads() -> None:
+    tags = [TagBinding("a", ModbusAddress(table="holding", address=10, type="float32"), False),
+            TagBinding("b", ModbusAddress(table="holding", address=14, type="float32"), False)]
+    async with bank_and_driver(tags, max_gap=4) as (bank, driver):
+        bank.holes = {12, 13}
+        bank.set_registers("holding", 10, oracle(1.5, "float32", "big", "big"))
+        bank.set_registers("holding", 14, oracle(-2.5, "float32", "big", "big"))
+        r = await driver.read(["a", "b"])
+        assert (r["a"].value, r["b"].value) == (1.5, -2.5)
+        assert r["a"].quality is Quality.GOOD and r["b"].quality is Quality.GOOD
+        before = driver.status.requests
+        await driver.read(["a", "b"])
+        assert driver.status.requests - before == 2  # the split is remembered
+
+
+@pytest.mark.asyncio
+async def test_non_finite_decoded_float_is_bad_and_keeps_the_last_value() -> None:
+    tags = [TagBinding("x", ModbusAddress(table="input", address=0, type="float32"), False)]
+    async with bank_and_driver(tags) as (bank, driver):
+        bank.set_registers("input", 0, oracle(0.75, "float32", "big", "big"))
+        assert (await driver.read(["x"]))["x"].value == 0.75
+        for bad in (math.nan, math.inf, -math.inf):
+            bank.set_registers("input", 0, oracle(bad, "float32", "big", "big"))
+            r = (await driver.read(["x"]))["x"]
+            assert r.quality is Quality.BAD and r.value == 0.75
+
+
+@pytest.mark.asyncio
+async def test_writes_are_refused_before_anything_is_sent() -> None:
+    tags = [TagBinding("u", ModbusAddress(table="holding", address=0, type="int16"), True),
+            TagBinding("v", ModbusAddress(table="holding", address=1, type="float32"), True),
+            TagBinding("y", ModbusAddress(table="input", address=0, type="float32"), False)]
+    async with bank_and_driver(tags) as (bank, driver):
+        before = bank.requests
+        for values, message in (({"u": 1, "v": math.nan}, "non-finite"), ({"u": 70000, "v": 1.0}, "does not fit int16"),
+                                ({"y": 1.0}, "not a writable tag"), ({"zz": 1.0}, "not a writable tag")):
+            with pytest.raises(DriverError, match=message):
+                await driver.write(values)
+        assert bank.requests == before
+        assert bank.registers("holding", 0, 3) == [0, 0, 0]
+        with pytest.raises(DriverError, match="not bound"):
+            await driver.read(["nope"])
+
+
+@pytest.mark.asyncio
+async def test_slow_answers_time_out_within_the_budget_then_recover() -> None:
+    tags = [TagBinding("x", ModbusAddress(table="input", address=0, type="float32"), False),
+            TagBinding("u", ModbusAddress(table="holding", address=0, type="float32"), True)]
+    async with bank_and_driver(tags, timeout="0.3 s") as (bank, driver):
+        bank.set_registers("input", 0, oracle(2.0, "float32", "big", "big"))
+        assert (await driver.read(["x"]))["x"].quality is Quality.GOOD
+        bank.delay = 1.0
+        t0 = time.monotonic()
+        r = (await driver.read(["x"]))["x"]
+        elapsed = time.monotonic() - t0
+        assert r.quality is Quality.BAD and r.value == 2.0
+        assert 0.25 <= elapsed < 0.3 + 0.5  # the cycle budget, not the server's delay
+        assert driver.status.timeouts == 1
+        with pytest.raises(DriverError, match="not written: u"):
+            await driver.write({"u": 1.0})
+        bank.delay = 0.0
+        await asyncio.sleep(1.2)  # let the late answers arrive: they must be discarded, not mistaken
+        bank.set_registers("input", 0, oracle(3.0, "float32", "big", "big"))
+        r = (await driver.read(["x"]))["x"]
+        assert r.quality is Quality.GOOD and r.value == 3.0
+
+
+@pytest.mark.asyncio
+async def test_a_hung_peer_is_dropped_after_consecutive_timeouts_and_reconnected() -> None:
+    tags = [TagBinding("x", ModbusAddress(table="input", address=0, type="float32"), False)]
+    clock = SimClock()
+    async with bank_and_driver(tags, timeout="0.2 s", clock=clock) as (bank, driver):
+        bank.delay = 5.0
+        for _ in range(MAX_TIMEOUTS):
+            assert (await driver.read(["x"]))["x"].quality is Quality.BAD
+        assert not driver.status.connected and driver.status.connects == 1
+        bank.delay = 0.0
+        clock._now += 60.0
+        assert (await driver.read(["x"]))["x"].quality is Quality.GOOD
+        assert driver.status.connects == 2
+
+
+@pytest.mark.asyncio
+async def test_unreachable_device_backs_off_exponentially_with_jitter() -> None:
+    bank = RegisterBank(16)
+    port = await bank.start()
+    await bank.stop()  # a loopback port with nobody listening: connection refused at once
+    clock = SimClock()
+    opts = ModbusOptions.model_validate({"host": "127.0.0.1", "port": port, "timeout": "1 s", "reconnect_min": "1 s",
+                                         "reconnect_max": "8 s", "reconnect_jitter": 0.5, "seed": 3})
+    tags = [TagBinding("x", ModbusAddress(table="input", address=0, type="float32"), False)]
+    driver = ModbusDriver("dev", opts, tags, clock)
+    await driver.connect()  # not fatal
+    delays, attempts = [], 0
+    t0 = time.monotonic()
+    for _ in range(200):  # 20 s of simulated time in 0.1 s steps
+        before = driver.status.failed_connects
+        assert (await driver.read(["x"]))["x"].quality is Quality.BAD
+        if driver.status.failed_connects > before:
+            attempts += 1
+            delays.append(driver.status.next_attempt - clock.now())
+        clock._now += 0.1
+    assert time.monotonic() - t0 < 10  # BAD at once between attempts: the loop is never held up
+    for i, d in enumerate(delays[:5]):
+        nominal = min(8.0, 1.0 * 2 ** (i + 1))
+        assert 0.5 * nominal <= d <= nominal, (i, d)
+    assert len(set(round(d, 6) for d in delays)) == len(delays)  # jittered, not identical
+    assert attempts <= 8  # 20 s with delays 1, 2, 4, 8, 8 (shortened by jitter): a handful, not 200
+    await driver.close()
+    await driver.close()  # twice is safe
+
+
+@pytest.mark.asyncio
+async def test_server_stop_is_bad_at_once_and_reconnects_when_it_returns() -> None:
+    tags = [TagBinding("x", ModbusAddress(table="input", address=0, type="float32"), False),
+            TagBinding("u", ModbusAddress(table="holding", address=0, type="float32"), True)]
+    clock = SimClock()
+    async with bank_and_driver(tags, clock=clock) as (bank, driver):
+        bank.set_registers("input", 0, oracle(4.0, "float32", "big", "big"))
+        assert (await driver.read(["x"]))["x"].quality is Quality.GOOD
+        await bank.stop()
+        t0 = time.monotonic()
+        r = (await driver.read(["x"]))["x"]
+        assert r.quality is Quality.BAD and r.value == 4.0
+        assert time.monotonic() - t0 < 1.0  # a closed connection is noticed, not waited out
+        with pytest.raises(DriverError):
+            await driver.write({"u": 1.0})
+        await bank.start()  # same port
+        clock._now += 60.0
+        r = (await driver.read(["x"]))["x"]
+        assert r.quality is Quality.GOOD and r.value == 4.0
+        await driver.write({"u": 1.0})
+        assert bank.registers("holding", 0, 2) == oracle(1.0, "float32", "big", "big")
+        # the server goes away while a request is in flight: not waited out either
+        bank.delay = 1.5
+        pending = asyncio.ensure_future(driver.read(["x"]))
+        await asyncio.sleep(0.2)
+        t0 = time.monotonic()
+        await bank.stop()
+        r = (await asyncio.wait_for(pending, 5.0))["x"]
+        assert r.quality is Quality.BAD
+        assert time.monotonic() - t0 < 1.0 < driver.options.timeout
+        assert driver.status.timeouts == 0
