@@ -1,0 +1,245 @@
+"""Closed loop through Modbus (lockstep plant server on 127.0.0.1) against the in-process
+simulator, a server outage mid-run, and the ``edge sim serve`` command end to end."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import re
+import sys
+from collections.abc import Awaitable, Callable
+
+import numpy as np
+import pytest
+import yaml
+
+import drivers
+from conftest import ROOT
+from drivers.simulator import SimulatorOptions
+from edge.clock import SimClock
+from edge.config import AppConfig, driver_options, parse_config
+from edge.runtime import run_async
+from sim.modbus_server import PlantModbusServer
+
+SIM_CFG = ROOT / "config" / "woodberry-sim.yaml"
+MODBUS_CFG = ROOT / "config" / "woodberry-modbus.yaml"
+MIN = 60.0
+COLUMNS = ["y1", "y2", "u1", "u2", "r_y1", "r_y2", "d", "u1_p", "u1_i", "u2_p", "u2_i"]
+
+
+@pytest.fixture(autouse=True)
+def _modbus_registered(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The registry line the lead adds to drivers/__init__.py (a no-op once it is there)."""
+    monkeypatch.setitem(drivers.BUILTIN_DRIVERS, "modbus", ("drivers.modbus", "ModbusDriver"))
+
+
+def sim_config() -> AppConfig:
+    return parse_config(yaml.safe_load(SIM_CFG.read_text(encoding="utf-8")), source=str(SIM_CFG))
+
+
+def modbus_config(port: int, dtype: str = "float32", loops: list[dict] | None = None) -> AppConfig:
+    data = yaml.safe_load(MODBUS_CFG.read_text(encoding="utf-8"))
+    data["drivers"]["plant"]["options"]["port"] = port
+    if dtype == "float64":  # the same map with 4-register values
+        for tag in data["tags"].values():
+            tag["address"] = {**tag["address"], "type": "float64", "address": tag["address"]["address"] * 2}
+    for i, fields in enumerate(loops or []):
+        data["loops"][i].update(fields)
+    return parse_config(data, source=str(MODBUS_CFG))
+
+
+def server_for(cfg: AppConfig, **kw: object) -> PlantModbusServer:
+    """The plant and scenario of the simulator config, served over Modbus."""
+    opts = driver_options(cfg)["plant"]
+    assert isinstance(opts, SimulatorOptions)
+    return PlantModbusServer(opts.plant, opts.scenario, cfg.sample_period, setpoints=opts.setpoints, step=opts.step,
+                             lockstep=True, **kw)  # type: ignore[arg-type]
+
+
+async def _both(dtype: str, minutes: float) -> tuple[dict, dict, PlantModbusServer]:
+    sim = sim_config()
+    server = server_for(sim, dtype=dtype)
+    port = await server.start()
+    try:
+        ref = await run_async(sim, clock=SimClock(), duration=minutes * MIN)
+        via = await run_async(modbus_config(port, dtype), clock=SimClock(), duration=minutes * MIN)
+    finally:
+        await server.close()
+    return ref.trend, via.trend, server
+
+
+@pytest.mark.asyncio
+async def test_lockstep_float64_equals_the_in_process_simulator_exactly() -> None:
+    ref, via, server = await _both("float64", 300)
+    assert len(via["t_min"]) == 300
+    for c in COLUMNS:
+        assert np.array_equal(ref[c], via[c]), c  # same arithmetic, same sequencing, no rounding on the wire
+    assert list(ref["q_y1"]) == list(via["q_y1"])
+    assert server.rejected_writes == 0
+
+
+@pytest.mark.asyncio
+async def test_lockstep_float32_matches_within_float32_rounding() -> None:
+    """Every value on the wire is rounded to float32 (relative 2**-24 = 6e-8, so at most
+    ~1.2e-6 for the |values| <= 20 of this run); the stable loop does not amplify it
+    (observed max ~1e-7). Tolerance 1e-5: 10x the worst single rounding, far below any
+    control-relevant difference (the setpoint steps are ~1 mol%)."""
+    ref, via, _ = await _both("float32", 900)
+    assert len(via["t_min"]) == 900
+    for c in COLUMNS:
+        diff = float(np.max(np.abs(ref[c] - via[c])))
+        assert diff <= 1e-5, (c, diff)
+    assert float(np.max(np.abs(ref["y1"] - via["y1"]))) > 0  # it really went through float32
+    assert set(via["q_y1"]) == {"good"} and set(via["state_y1"]) == {"AUTO"}
+
+
+class HookClock(SimClock):
+    """Simulated time that runs a test action when a given time is reached (between samples)."""
+
+    def __init__(self, hooks: dict[float, Callable[[], Awaitable[None]]]) -> None:
+        super().__init__()
+        self.hooks = dict(hooks)
+
+    async def sleep_until(self, deadline: float) -> None:
+        await super().sleep_until(deadline)
+        for t in sorted(self.hooks):
+            if deadline >= t:
+                await self.hooks.pop(t)()
+
+
+@pytest.mark.asyncio
+async def test_server_outage_failsafe_reconnect_and_bumpless_return() -> None:
+    sim = sim_config()
+    server = server_for(sim)
+    port = await server.start()
+    clock = HookClock({300 * MIN: server.stop, 320 * MIN: server.start})
+    cfg = modbus_config(port, loops=[{"failsafe": {"action": "hold"}},
+                                     {"failsafe": {"action": "value", "value": 0.2}}])
+    try:
+        result = await run_async(cfg, clock=clock, duration=400 * MIN)
+    finally:
+        await server.close()
+    tr = result.trend
+    t = tr["t_min"]
+    out = (t >= 300) & (t < 320)
+    # quality is bad from the first sample after the stop, good again from the first after the return
+    assert set(tr["q_y1"][out]) == {"bad"} and set(tr["q_y2"][out]) == {"bad"} and set(tr["q_d"][out]) == {"bad"}
+    assert set(tr["q_y1"][~out]) == {"good"}
+    assert set(tr["state_y1"][out]) == {"FAILSAFE"} and set(tr["state_y2"][out]) == {"FAILSAFE"}
+    assert set(tr["state_y1"][~out]) == {"AUTO"}
+    # outputs go to the configured fail-safe: hold the last output / the safe value
+    k0 = int(np.argmax(out))
+    assert np.all(tr["u1"][out] == tr["u1"][k0 - 1])
+    assert np.all(tr["u2"][out] == 0.2)
+    # the driver reconnected when the server returned, and control resumed without a bump
+    k1 = int(np.argmax(t >= 320))
+    for u, y, r, kc, ti in (("u1", "y1", "r_y1", 0.2, 4.44), ("u2", "y2", "r_y2", -0.04, 2.67)):
+        e = tr[r][k1] - tr[y][k1]
+        assert abs(tr[u][k1] - tr[u][k1 - 1]) <= abs(kc / ti * e) + 1e-12, u  # integral step only, no P kick
+    assert len(np.unique(tr["u1"][k1:])) > 10  # controlling again
+    assert result.io_errors["write_errors"] == 20  # one failed write per outage sample, none after
+    # nothing non-finite ever reached the plant; every sample outside the outage was written
+    assert server.rejected_writes == 0
+    assert all(math.isfinite(v) for _, _, v in server.writes)
+    assert server.k == 300 + 80 + 1  # 300 before, 80 after, plus the shutdown write of the safe outputs
+    assert np.all(np.isfinite(tr["u1"])) and np.all(np.isfinite(tr["u2"]))
+
+
+@pytest.mark.asyncio
+async def test_server_refuses_non_finite_outputs() -> None:
+    from pymodbus.client import AsyncModbusTcpClient
+
+    from drivers.modbus_map import ModbusAddress, encode
+
+    server = server_for(sim_config())
+    port = await server.start()
+    client = AsyncModbusTcpClient("127.0.0.1", port=port, timeout=2, retries=0, reconnect_delay=0)
+    try:
+        assert await client.connect()
+        nan_regs = [0x7FC0, 0x0000]  # float32 quiet NaN
+        good = encode(0.5, ModbusAddress(table="holding", address=0, type="float32"))
+        resp = await client.write_registers(0, nan_regs + good, device_id=1)
+        assert resp.isError() and resp.exception_code == 3  # illegal data value
+        assert server.rejected_writes == 1 and server.k == 0 and list(server.u) == [0.0, 0.0]
+        resp = await client.write_registers(0, good + good, device_id=1)
+        assert not resp.isError() and server.k == 1 and list(server.u) == [0.5, 0.5]
+        resp = await client.read_input_registers(100, count=2, device_id=1)  # past the map
+        assert resp.isError() and resp.exception_code == 2
+    finally:
+        client.close()
+        await server.close()
+
+
+@pytest.mark.asyncio
+async def test_sim_serve_command_two_terminal_demo(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """`edge sim serve` in a subprocess (terminal 1) and the controller in-process (terminal 2)."""
+    cmd = [sys.executable, "-m", "edge.cli", "sim", "serve", "--protocol", "modbus", "--port", "0",
+           "--config", str(SIM_CFG), "--lockstep", "--duration", "60 min", "--linger", "0.5", "--idle-exit", "30"]
+    proc = await asyncio.create_subprocess_exec(*cmd, cwd=str(ROOT), stdout=asyncio.subprocess.PIPE,
+                                                stderr=asyncio.subprocess.PIPE, env=_env())
+    try:
+        line = (await asyncio.wait_for(proc.stdout.readline(), 30)).decode()  # type: ignore[union-attr]
+        match = re.search(r"on 127\.0\.0\.1:(\d+) ", line)
+        assert match, line
+        result = await run_async(modbus_config(int(match.group(1))), clock=SimClock(), duration=60 * MIN)
+        out, err = await asyncio.wait_for(proc.communicate(), 30)
+    finally:
+        if proc.returncode is None:
+            with contextlib.suppress(ProcessLookupError):
+                proc.kill()
+            await proc.wait()
+    assert proc.returncode == 0, err.decode()
+    assert "server exit (duration served): 60 samples served" in out.decode()
+    assert result.samples == 60 and set(result.trend["q_y1"]) == {"good"}
+    ref = await run_async(sim_config(), clock=SimClock(), duration=60 * MIN)
+    assert float(np.max(np.abs(ref.trend["y1"] - result.trend["y1"]))) <= 1e-5
+
+
+def _env() -> dict[str, str]:
+    import os
+
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    return env
+
+
+@pytest.mark.parametrize("host", ["0.0.0.0", "10.1.2.3", "localhost", "::"])
+def test_sim_serve_refuses_non_loopback_hosts(host: str, capsys: pytest.CaptureFixture[str]) -> None:
+    from edge.cli import main
+
+    code = main(["sim", "serve", "--protocol", "modbus", "--port", "0", "--config", str(SIM_CFG), "--host", host])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert "loopback" in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--port", "70000"], "port must be 0..65535"),
+        (["--speed", "-1"], "finite number > 0"),
+        (["--protocol", "opcua"], "invalid choice"),
+        (["--duration", "10"], "needs a unit"),
+    ],
+)
+def test_sim_serve_bad_arguments(args: list[str], message: str, capsys: pytest.CaptureFixture[str]) -> None:
+    from edge.cli import main
+
+    base = {"--protocol": "modbus", "--config": str(SIM_CFG)}
+    argv = ["sim", "serve"]
+    for key, value in base.items():
+        if key not in args:
+            argv += [key, value]
+    with pytest.raises(SystemExit) as info:
+        main(argv + args)
+    assert info.value.code == 2
+    assert message in capsys.readouterr().err
+
+
+def test_sim_serve_needs_a_simulator_config(capsys: pytest.CaptureFixture[str]) -> None:
+    from edge.cli import main
+
+    code = main(["sim", "serve", "--protocol", "modbus", "--port", "0", "--config", str(MODBUS_CFG)])
+    assert code == 2
+    assert "no driver of type 'simulator'" in capsys.readouterr().err
