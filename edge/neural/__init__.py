@@ -5,6 +5,11 @@ operator methods), ``save_checkpoint`` / ``load_checkpoint``, and ``train``.
 """
 
 from edge.neural.augment import NeuralController, NeuralState, NeuralStatus
+from edge.neural.checkpoint import load_checkpoint, save_checkpoint
 from edge.neural.config import NeuralConfig, SupervisorConfig
+from edge.neural.training import LoopSpec, TrainResult, build_controller, build_neural, pi_baseline, train
 
-__all__ = ["NeuralConfig", "NeuralController", "NeuralState", "NeuralStatus", "SupervisorConfig"]
+__all__ = [
+    "LoopSpec", "NeuralConfig", "NeuralController", "NeuralState", "NeuralStatus", "SupervisorConfig", "TrainResult",
+    "build_controller", "build_neural", "load_checkpoint", "pi_baseline", "save_checkpoint", "train",
+]

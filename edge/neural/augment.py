@@ -84,7 +84,7 @@ class NeuralController:
         span = {k: _vector(v, n_disturbances if k == "d" else n_loops, f"span.{k}") for k, v in cfg.span.items()}
         if not self.safe:
             center, span = {}, {}  # the paper feeds raw (deviation) values
-        self.bpp = BPP(n_loops, n_disturbances, lags=cfg.lags, groups=cfg.signals, center=center, span=span)
+        self.bpp = BPP(n_loops, n_disturbances, lags=cfg.lags, spacing=cfg.spacing_samples(dt), groups=cfg.signals, center=center, span=span)
         self.net = Network(self.bpp.n_inputs, cfg.hidden, n_loops, alpha=self.alpha, beta=cfg.beta,
                            init_scale=cfg.init_scale, init_hidden_scale=cfg.init_hidden_scale, seed=cfg.seed)
         ratio = self.dt / cfg.eta_period
@@ -92,6 +92,7 @@ class NeuralController:
         self.eta_sample = cfg.eta * ratio
         self.decay_keep = (1.0 - cfg.weight_decay) ** ratio if self.safe else 1.0
         self._sens_floor = 1e-3
+        self._err_weight = _vector(cfg.error_weight, n_loops, "error_weight")
         self._err_clip = cfg.error_clip * self.alpha  # |T - O| <= error_clip * alpha per output
         self.supervisor = Supervisor(cfg.supervisor, n_loops, n_disturbances, dt) if self.safe else None
         self.fingerprint = cfg.fingerprint(n_loops, n_disturbances, self.dt)
@@ -157,9 +158,9 @@ class NeuralController:
         if self.safe:
             np.clip(err, -self._err_clip, self._err_clip, out=err)
             if self.cfg.rate_rule == "normalised":
-                weight = 1.0 / (self._sens_floor + self.net.sensitivity())
+                weight = self._err_weight / (self._sens_floor + self.net.sensitivity())
             else:
-                weight = 1.0
+                weight = self._err_weight
             self.net.descend(self.eta_sample, err, weight, clip=self.cfg.grad_clip)
             if self.decay_keep != 1.0:
                 self.net.w1 *= self.decay_keep
@@ -257,6 +258,10 @@ class NeuralController:
         self.good_w2[...] = fresh.w2
         self._have_prev = False
         log.info("weights reset to initial values by %s", reason)
+
+    def mark_discontinuity(self) -> None:
+        """Do not learn from the next sample (weights or history were replaced)."""
+        self._have_prev = False
 
     @property
     def status(self) -> NeuralStatus:

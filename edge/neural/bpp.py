@@ -1,12 +1,19 @@
 """Lee & Park's buffer and pre-processor (BPP): stores past samples and scales them.
 
-At sample k the network sees, for every lag n = 0 .. lags-1 (the paper: n = 0, 1, 2):
+At sample k the network sees, for every lag n = 0 .. lags-1 (the paper: n = 0, 1, 2),
+with m = n * spacing samples (spacing 1: the paper at its own 3-minute period):
 
-    Y(k-n)        the measured controlled variables
-    U(k-1-n)      the applied manipulated variables
-    R(k-n)        the setpoints
-    R(k-n+1)      the next setpoints (as known at k-n: the scenario / DCS value, else R(k-n))
-    D(k-n)        the measured disturbances
+    Y(k-m)        the measured controlled variables
+    U(k-1-m)      the applied manipulated variables
+    R(k-m)        the setpoints
+    R(k-m+1)      the next setpoints (as known at k-m: the scenario / DCS value, else R(k-m))
+    D(k-m)        the measured disturbances
+
+``spacing`` keeps the time the network looks back independent of the sample period:
+the paper's three lags at 3 min span 6 min of history, which covers most of the
+Wood-Berry dead times; three lags at 1 min would span only 2 min. With
+``lag_spacing: 3 min`` a 1-minute controller sees the same 27 signals at the same ages
+as the paper's 3-minute one (while still acting and learning every minute).
 
 Which U is "known" at k: Un(k) is an input of U(k) = Uc(k) + Un(k), so U(k) itself
 cannot be an input to the network that computes it. The most recent manipulated value
@@ -41,12 +48,16 @@ class BPP:
         n_disturbances: int,
         *,
         lags: int = 3,
+        spacing: int = 1,
         groups: Sequence[str] = GROUPS,
         center: dict[str, np.ndarray] | None = None,
         span: dict[str, np.ndarray] | None = None,
     ) -> None:
         if lags < 1:
             raise ValueError("lags must be >= 1")
+        if spacing < 1:
+            raise ValueError("lag spacing must be >= 1 sample")
+        self.spacing = spacing
         unknown = [g for g in groups if g not in GROUPS]
         if unknown:
             raise ValueError(f"unknown BPP signal group(s) {unknown}; known: {GROUPS}")
@@ -70,8 +81,9 @@ class BPP:
             s_row.append(s)
         self._center_row = np.concatenate(c_row)
         self._inv_span_row = 1.0 / np.concatenate(s_row)
-        self.hist = np.zeros((lags, self.row_width))  # scaled rows, row n = sample k-n
-        self.x = self.hist.reshape(-1)  # a view: the network input, no copy
+        self.hist = np.zeros(((lags - 1) * spacing + 1, self.row_width))  # scaled rows, row n = sample k-n
+        self._x2d = np.zeros((lags, self.row_width))
+        self.x = self._x2d.reshape(-1)  # a view of _x2d: the network input
         self._row = np.zeros(self.row_width)
         self.filled = False
 
@@ -98,11 +110,13 @@ class BPP:
         else:
             self.hist[:] = row
             self.filled = True
+        self._x2d[...] = self.hist[:: self.spacing]
         return self.x
 
     def reset(self) -> None:
         """Forget the history (after a fault or a long OFF period: old samples are stale)."""
         self.hist[:] = 0.0
+        self._x2d[:] = 0.0
         self.filled = False
 
     def state(self) -> dict[str, np.ndarray]:
@@ -113,4 +127,5 @@ class BPP:
         if hist.shape != self.hist.shape:
             raise ValueError(f"BPP history shape {hist.shape} does not match {self.hist.shape}")
         self.hist[...] = hist
+        self._x2d[...] = self.hist[:: self.spacing]
         self.filled = bool(state["filled"])

@@ -32,17 +32,19 @@ SignalGroup = Literal["y", "u", "r", "r_next", "d"]
 Scheme = Literal["literal", "safe"]
 StateName = Literal["learning", "frozen", "off"]
 
+_NETWORK = {"hidden": 10, "lags": 3, "signals": ["y", "u", "r", "r_next", "d"], "alpha": 0.2, "beta": 10.0, "seed": 0}
+
 PRESETS: dict[str, dict[str, Any]] = {
+    # the paper's numbers and scheme, as written (eta 0.4 per 3-minute sample)
     "lee-park-2000": {
-        "hidden": 10,
-        "lags": 3,
-        "signals": ["y", "u", "r", "r_next", "d"],
-        "alpha": 0.2,
-        "beta": 10.0,
-        "eta": 0.4,
-        "eta_period": "3 min",
-        "init_scale": 0.01,
-        "seed": 0,
+        **_NETWORK, "scheme": "literal", "eta": 0.4, "eta_period": "3 min", "lag_spacing": None,
+        "init_scale": 0.01, "init_hidden_scale": None,
+    },
+    # the same network made safe: the rate that stays stable (see docs/NEURAL.md), lags 3 min
+    # apart at any sample period, weight decay, bounds, clipping and the supervisor
+    "lee-park-2000-safe": {
+        **_NETWORK, "scheme": "safe", "eta": 0.001, "eta_period": "3 min", "lag_spacing": "3 min",
+        "init_scale": 0.001, "init_hidden_scale": 0.02,
     },
 }
 
@@ -63,7 +65,8 @@ class SupervisorConfig(StrictModel):
     baseline: list[list[float]] | None = None
     noise_floor: float | list[float] = Field(default=0.0, ge=0, description="PI-only ISE per minute with no excitation")
     min_reference: float = Field(default=0.05, gt=0, description="judge a window only when the PI reference ISE exceeds this")
-    degrade_ratio: float = Field(default=1.0, gt=0, description="ISE / PI reference above this on any loop: roll back")
+    calibrate: bool = Field(default=True, description="divide ratios by those of the first judged window (network still ~PI)")
+    degrade_ratio: float = Field(default=1.25, gt=0, description="ISE / PI reference above this on any loop: roll back")
     good_ratio: float = Field(default=0.9, gt=0, description="ISE / PI reference below this on every loop: keep as last good")
     max_rollbacks: int = Field(default=3, ge=1, description="rollbacks within ``strike_memory`` windows before freezing")
     strike_memory: int = Field(default=10, ge=1)
@@ -72,29 +75,32 @@ class SupervisorConfig(StrictModel):
 
 
 class NeuralConfig(StrictModel):
-    """The ``neural:`` block. Defaults are the paper's numbers with the safe scheme."""
+    """The ``neural:`` block. The defaults are the ``lee-park-2000-safe`` preset."""
 
-    preset: Literal["lee-park-2000"] | None = None
+    preset: Literal["lee-park-2000", "lee-park-2000-safe"] | None = None
     scheme: Scheme = "safe"
     initial_state: StateName = "learning"
     hidden: int = Field(default=10, ge=1, le=1000)
     lags: int = Field(default=3, ge=1, le=100)
+    lag_spacing: Duration | None = Field(default=180.0, description="time between lags (default: one sample)")
     signals: list[SignalGroup] = Field(default_factory=lambda: ["y", "u", "r", "r_next", "d"], min_length=1)
     alpha: float | list[float] = Field(default=0.2, description="output bound per loop (actuator constraint)")
     beta: float = Field(default=10.0, gt=0, description="activation slope: F(x) = alpha*tanh(beta*x)")
-    eta: float = Field(default=0.4, ge=0, description="learning coefficient per eta_period")
+    eta: float = Field(default=0.001, ge=0, description="learning coefficient per eta_period")
     eta_period: Duration = Field(default=180.0, description="sample period eta refers to (the paper: 3 min)")
-    init_scale: float = Field(default=0.01, ge=0, description="initial output-layer weights uniform in +/- this")
-    init_hidden_scale: float | None = Field(default=None, ge=0, description="initial hidden-layer weights (default: init_scale)")
+    init_scale: float = Field(default=0.001, ge=0, description="initial output-layer weights uniform in +/- this")
+    init_hidden_scale: float | None = Field(default=0.02, ge=0, description="initial hidden-layer weights (default: init_scale)")
     seed: int = 0
     center: dict[Literal["y", "u", "r", "d"], float | list[float]] = Field(default_factory=dict)
     span: dict[Literal["y", "u", "r", "d"], float | list[float]] = Field(default_factory=dict)
     # safe scheme
     rate_rule: Literal["fixed", "normalised"] = Field(
-        default="normalised", description="safe scheme: eta per sample, or eta / ||dO/dW||^2 (NLMS)")
-    weight_max: float = Field(default=3.0, gt=0, description="bound on |w| (safe scheme)")
+        default="fixed", description="safe scheme: eta per sample, or eta / ||dO/dW||^2 (NLMS)")
+    error_weight: float | list[float] = Field(
+        default=1.0, description="safe scheme: per-loop weight of the target-signal error (equalises loops with small Kc)")
+    weight_max: float = Field(default=0.3, gt=0, description="bound on |w| (safe scheme)")
     weight_decay: float = Field(default=1e-4, ge=0, description="fraction of each weight removed per eta_period")
-    grad_clip: float = Field(default=1.0, gt=0, description="bound on the norm of one learning step's gradient")
+    grad_clip: float = Field(default=10.0, gt=0, description="bound on the norm of one learning step's gradient")
     error_clip: float = Field(default=1.0, gt=0, description="bound on |T-O|/alpha per output (safe scheme)")
     supervisor: SupervisorConfig = Field(default_factory=SupervisorConfig)
 
@@ -127,9 +133,15 @@ class NeuralConfig(StrictModel):
         return self
 
     @classmethod
-    def preset_config(cls, name: str = "lee-park-2000", **overrides: Any) -> NeuralConfig:
+    def preset_config(cls, name: str = "lee-park-2000-safe", **overrides: Any) -> NeuralConfig:
         """The named preset with overrides, e.g. ``NeuralConfig.preset_config(scheme="literal")``."""
         return cls.model_validate({"preset": name, **overrides})
+
+    def spacing_samples(self, dt: float) -> int:
+        """Lag spacing in samples at period dt (at least one)."""
+        if self.lag_spacing is None:
+            return 1
+        return max(1, int(round(self.lag_spacing / dt)))
 
     def fingerprint(self, n_loops: int, n_disturbances: int, dt: float) -> str:
         """Hash of everything that gives the weights their meaning.
@@ -140,7 +152,7 @@ class NeuralConfig(StrictModel):
         are left out, so they can be retuned without losing a trained network.
         """
         meaning = {
-            "hidden": self.hidden, "lags": self.lags, "signals": sorted(self.signals),
+            "hidden": self.hidden, "lags": self.lags, "lag_spacing": self.spacing_samples(dt), "signals": sorted(self.signals),
             "alpha": self.alpha, "beta": self.beta, "center": self.center, "span": self.span,
             "scheme_inputs": self.scheme, "n_loops": n_loops, "n_disturbances": n_disturbances, "dt": dt,
         }

@@ -11,7 +11,9 @@ c_ij * s^2, so the PI-only reference ISE of a window is
 
 with c (``baseline``) measured at commissioning with the network off (one bump test per
 setpoint and disturbance, or on the simulator with ``training.pi_baseline``). The
-verdict is the ratio ISE_i / ref_i over a rolling window, judged every ``check_every``
+verdict is the ratio ISE_i / ref_i over a rolling window (divided, with ``calibrate``,
+by the ratio of the first judged window, when the network starting from near-zero weights
+still acts as PI: this removes the bias of the approximate reference), judged every ``check_every``
 and only when the window held enough excitation (ref >= min_reference) to mean
 something. The reference is approximate (overlapping steps interact; a step near the
 window edge is counted whole), so the thresholds are deliberately loose: it exists to
@@ -77,6 +79,7 @@ class Supervisor:
         self.samples_in_block = 0
         self.strikes: list[int] = []  # total_blocks at which a rollback happened
         self._last: np.ndarray | None = None  # last [r, d] seen, for step sizes
+        self.calibration: np.ndarray | None = None  # ratios of the first judged window
         self._sig = np.zeros(n_exc)
 
     def observe(self, r: np.ndarray, y: np.ndarray, d: np.ndarray, un: np.ndarray | None,
@@ -126,6 +129,12 @@ class Supervisor:
         if np.any(ref < self.cfg.min_reference):
             return Judgement(Verdict.NONE, "window not excited enough to judge")
         ratio = ise / ref
+        if self.cfg.calibrate:
+            if self.calibration is None:
+                self.calibration = ratio.copy()
+                return Judgement(Verdict.NONE, "calibrated: first window ratios " +
+                                 ", ".join(f"{v:.3f}" for v in ratio), None)
+            ratio = ratio / self.calibration
         text = ", ".join(f"loop {i + 1}: ISE {ise[i]:.4g} / PI ref {ref[i]:.4g} = {ratio[i]:.2f}"
                          for i in range(self.n_loops))
         if np.any(ratio > self.cfg.degrade_ratio):
@@ -164,6 +173,7 @@ class Supervisor:
             "sat_blocks": self.sat_blocks.copy(),
             "counters": np.array([self.blocks_seen, self.samples_in_block, self.total_blocks], dtype=np.int64),
             "strikes": np.array(self.strikes, dtype=np.int64),
+            "calibration": np.full(self.n_loops, np.nan) if self.calibration is None else self.calibration.copy(),
         }
 
     def load_state(self, state: dict[str, np.ndarray]) -> None:
@@ -175,4 +185,8 @@ class Supervisor:
         self.sat_blocks[...] = state["sat_blocks"]
         self.blocks_seen, self.samples_in_block, self.total_blocks = (int(v) for v in state["counters"])
         self.strikes = [int(v) for v in state["strikes"]]
+        cal = np.asarray(state["calibration"], dtype=float)
+        if cal.shape != (self.n_loops,):
+            raise ValueError("supervisor calibration shape does not match")
+        self.calibration = None if np.any(np.isnan(cal)) else cal.copy()
         self._last = None

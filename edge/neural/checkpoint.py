@@ -1,0 +1,162 @@
+"""Checkpoints of the neural controller: weights, last good weights, BPP, supervisor.
+
+Format: one numpy ``.npz`` (no pickle: ``allow_pickle=False`` on load) holding the
+arrays plus a JSON ``meta`` string (format version, config fingerprint, counters).
+Writing is atomic: a temporary file in the same directory, flushed and fsync'ed, then
+renamed over the old checkpoint (and the directory fsync'ed), so a crash or power loss
+leaves either the old or the new checkpoint, never half of one.
+
+Loading never crashes the controller: a missing file is a fresh start; an unreadable,
+truncated or corrupt file, a different config fingerprint (structure, scaling, sample
+period) or different array shapes give a clear warning on the ``edge.neural`` logger
+and a fresh start (``load_checkpoint`` returns False, the augment is not touched).
+Everything is validated before anything is applied.
+
+The operating state (LEARNING / FROZEN / OFF) is not restored: at start-up the
+configuration and the operator decide it; the saved state and reason are only logged.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import logging
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from edge.errors import CheckpointError
+from edge.neural.augment import NeuralController
+
+log = logging.getLogger("edge.neural")
+
+FORMAT = "edge.neural.checkpoint"
+VERSION = 1
+
+
+def _arrays(augment: NeuralController, fingerprint: str) -> dict[str, np.ndarray]:
+    meta = {
+        "format": FORMAT, "version": VERSION, "fingerprint": fingerprint,
+        "state": augment.state.value, "reason": augment.reason,
+        "updates": augment.updates, "rollbacks": augment.rollbacks,
+    }
+    arrays: dict[str, np.ndarray] = {
+        "meta": np.array(json.dumps(meta)),
+        "w1": augment.net.w1, "w2": augment.net.w2,
+        "good_w1": augment.good_w1, "good_w2": augment.good_w2,
+    }
+    arrays.update({f"bpp_{k}": v for k, v in augment.bpp.state().items()})
+    if augment.supervisor is not None:
+        arrays.update({f"sup_{k}": v for k, v in augment.supervisor.state().items()})
+    return arrays
+
+
+def save_checkpoint(path: str | Path, augment: NeuralController, fingerprint: str | None = None) -> None:
+    """Write the checkpoint atomically. Raises CheckpointError when it cannot be written."""
+    path = Path(path)
+    fingerprint = fingerprint or augment.fingerprint
+    buffer = io.BytesIO()
+    np.savez(buffer, **_arrays(augment, fingerprint))
+    directory = path.parent if str(path.parent) else Path(".")
+    tmp_name = None
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=directory, prefix=f".{path.name}.", suffix=".tmp", delete=False) as f:
+            tmp_name = f.name
+            f.write(buffer.getvalue())
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp_name, path)
+        tmp_name = None
+        try:
+            fd = os.open(directory, os.O_RDONLY)
+        except OSError:
+            return  # directories cannot be opened on some platforms: the rename is done
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+    except OSError as exc:
+        raise CheckpointError(f"{path}: cannot write checkpoint: {exc.strerror or exc}") from exc
+    finally:
+        if tmp_name is not None:
+            try:
+                os.unlink(tmp_name)
+            except OSError:
+                pass
+
+
+def read_checkpoint(path: str | Path) -> tuple[dict, dict[str, np.ndarray]]:
+    """Read and parse a checkpoint file; CheckpointError for anything unreadable."""
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            arrays = {k: data[k] for k in data.files}
+    except FileNotFoundError:
+        raise
+    except Exception as exc:  # zipfile, numpy and OS errors all mean: not a usable checkpoint
+        raise CheckpointError(f"{path}: unreadable or truncated checkpoint ({type(exc).__name__}: {exc})") from exc
+    try:
+        meta = json.loads(str(arrays.pop("meta")))
+    except (KeyError, ValueError) as exc:
+        raise CheckpointError(f"{path}: checkpoint has no valid meta record") from exc
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        raise CheckpointError(f"{path}: not an edge.neural checkpoint")
+    if meta.get("version") != VERSION:
+        raise CheckpointError(f"{path}: checkpoint format version {meta.get('version')} (this build reads {VERSION})")
+    return meta, arrays
+
+
+def _check_compatible(path: Path, augment: NeuralController, fingerprint: str, meta: dict,
+                      arrays: dict[str, np.ndarray]) -> None:
+    if meta.get("fingerprint") != fingerprint:
+        raise CheckpointError(
+            f"{path}: checkpoint was made for another configuration (fingerprint {meta.get('fingerprint')}, "
+            f"this one {fingerprint}: network size, signals, scaling, alpha/beta or sample period differ)"
+        )
+    expected = _arrays(augment, fingerprint)
+    expected.pop("meta")
+    for key, ref in expected.items():
+        if key not in arrays:
+            raise CheckpointError(f"{path}: checkpoint lacks {key!r}")
+        if arrays[key].shape != np.asarray(ref).shape:
+            raise CheckpointError(f"{path}: {key} has shape {arrays[key].shape}, expected {np.asarray(ref).shape}")
+    for key in ("w1", "w2", "good_w1", "good_w2"):
+        if not np.all(np.isfinite(arrays[key])):
+            raise CheckpointError(f"{path}: {key} holds non-finite weights")
+
+
+def load_checkpoint(path: str | Path, augment: NeuralController, fingerprint: str | None = None) -> bool:
+    """Load a compatible checkpoint into ``augment``; False (fresh start, warning logged) otherwise."""
+    path = Path(path)
+    fingerprint = fingerprint or augment.fingerprint
+    try:
+        meta, arrays = read_checkpoint(path)
+        _check_compatible(path, augment, fingerprint, meta, arrays)
+    except FileNotFoundError:
+        log.info("no checkpoint at %s: starting from fresh weights", path)
+        return False
+    except CheckpointError as exc:
+        log.warning("%s; starting from fresh weights", exc)
+        return False
+    try:
+        augment.bpp.load_state({k[4:]: v for k, v in arrays.items() if k.startswith("bpp_")})
+        if augment.supervisor is not None:
+            augment.supervisor.load_state({k[4:]: v for k, v in arrays.items() if k.startswith("sup_")})
+    except (KeyError, ValueError) as exc:  # shapes were checked; this is a defect guard
+        log.warning("%s: checkpoint state not usable (%s); starting from fresh weights", path, exc)
+        augment.bpp.reset()
+        if augment.supervisor is not None:
+            augment.supervisor.restart()
+        return False
+    augment.net.set_weights(arrays["w1"], arrays["w2"])
+    augment.good_w1[...] = arrays["good_w1"]
+    augment.good_w2[...] = arrays["good_w2"]
+    augment.updates = int(meta.get("updates", 0))
+    augment.rollbacks = int(meta.get("rollbacks", 0))
+    augment.mark_discontinuity()
+    log.info("loaded checkpoint %s (%d updates, saved in state %s: %s)", path, augment.updates,
+             meta.get("state"), meta.get("reason"))
+    return True

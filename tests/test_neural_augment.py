@@ -1,0 +1,180 @@
+"""States, operator methods, fault switch-off and bumpless hand-over through the controller."""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import pytest
+
+from edge.controller import NeuralInputs
+from edge.neural import NeuralConfig, NeuralController, NeuralState
+from edge.neural.training import build_controller, wood_berry_loops
+from sim.closed_loop import Trajectory, simulate
+from sim.plant import FOPDTMatrix, wood_berry_channels
+from sim.scenarios import MIN, servo_test
+
+DT = 60.0
+SP, DN = ["r1", "r2"], ["d"]
+
+
+def _inputs(k: int = 0, *, good: bool = True, auto: bool = True, un_prev: np.ndarray | None = None) -> NeuralInputs:
+    s = np.sin(0.3 * k)
+    return NeuralInputs(
+        y=np.array([0.2 * s, -0.1 * s]), r=np.array([0.5, 0.0]), r_next=np.array([0.5, 0.0]), d=np.array([0.1]),
+        u_prev=np.array([0.05, 0.01]), up_prev=np.array([0.06 * s, 0.01]), ud_prev=np.zeros(2),
+        un_prev=np.zeros(2) if un_prev is None else un_prev, inputs_good=good, all_auto=auto,
+    )
+
+
+def _aug(**kw: object) -> NeuralController:
+    return NeuralController(NeuralConfig(**kw), 2, 1, DT)
+
+
+def _run(aug: NeuralController, n: int, **kw: object) -> list[np.ndarray | None]:
+    out: list[np.ndarray | None] = []
+    un = np.zeros(2)
+    for k in range(n):
+        res = aug.step(_inputs(k, un_prev=un, **kw))
+        un = np.zeros(2) if res is None else res
+        out.append(res)
+    return out
+
+
+def test_learning_frozen_off_are_distinct() -> None:
+    learning = _aug()
+    w0 = learning.net.w2.copy()
+    assert all(r is not None for r in _run(learning, 20))
+    assert learning.state is NeuralState.LEARNING and learning.status.learning_now
+    assert not np.allclose(learning.net.w2, w0)
+
+    frozen = _aug(initial_state="frozen")
+    w0 = frozen.net.w2.copy()
+    assert all(r is not None for r in _run(frozen, 20))
+    assert np.array_equal(frozen.net.w2, w0) and not frozen.status.learning_now
+
+    off = _aug(initial_state="off")
+    w0 = off.net.w2.copy()
+    assert all(r is None for r in _run(off, 20))
+    assert np.array_equal(off.net.w2, w0)
+    assert off.status.state is NeuralState.OFF and off.status.reason
+
+
+def test_operator_methods_and_reasons(caplog: pytest.LogCaptureFixture) -> None:
+    aug = _aug()
+    with caplog.at_level(logging.INFO, logger="edge.neural"):
+        assert aug.freeze("DCS tag")
+        assert aug.state is NeuralState.FROZEN and "DCS tag" in aug.reason
+        assert not aug.freeze()  # already frozen: ignored, not an error
+        assert aug.unfreeze("cli")
+        assert aug.state is NeuralState.LEARNING
+        aug.disable("operator")
+        assert aug.state is NeuralState.OFF and aug.step(_inputs()) is None
+        assert not aug.unfreeze()
+        aug.enable(learning=False)
+        assert aug.state is NeuralState.FROZEN
+        aug.enable()
+        assert aug.state is NeuralState.LEARNING
+    assert sum("->" in r.getMessage() for r in caplog.records) == 5
+
+
+def test_no_learning_unless_all_auto() -> None:
+    aug = _aug()
+    _run(aug, 2)
+    w0 = aug.net.w2.copy()
+    assert all(r is not None for r in _run(aug, 10, auto=False))  # still acts
+    assert np.array_equal(aug.net.w2, w0)
+    assert aug.state is NeuralState.LEARNING and not aug.status.learning_now
+
+
+def test_bad_inputs_switch_off_and_recover_after_lags(caplog: pytest.LogCaptureFixture) -> None:
+    aug = _aug(initial_state="frozen")
+    _run(aug, 3)
+    with caplog.at_level(logging.WARNING, logger="edge.neural"):
+        assert aug.step(_inputs(good=False)) is None
+    assert aug.state is NeuralState.OFF and "inputs not good" in aug.reason
+    assert any("inputs not good" in r.getMessage() for r in caplog.records)
+    results = [aug.step(_inputs(k)) for k in range(aug.cfg.lags)]
+    assert results[:-1] == [None] * (aug.cfg.lags - 1) and results[-1] is not None
+    assert aug.state is NeuralState.FROZEN  # back to the state before the fault
+
+
+def test_nan_weights_switch_off_latched_and_roll_back(caplog: pytest.LogCaptureFixture) -> None:
+    aug = _aug()
+    _run(aug, 5)
+    good = aug.good_w1.copy()
+    aug.net.w1[0, 0] = np.nan
+    with caplog.at_level(logging.ERROR, logger="edge.neural"):
+        assert aug.step(_inputs()) is None
+    assert aug.state is NeuralState.OFF and "non-finite" in aug.reason
+    assert any("non-finite" in r.getMessage() for r in caplog.records)
+    assert np.array_equal(aug.net.w1, good)
+    assert all(r is None for r in _run(aug, 5))  # latched: good inputs do not bring it back
+    aug.enable()
+    assert all(r is not None and np.all(np.isfinite(r)) for r in _run(aug, 5))
+
+
+def test_nan_input_value_is_a_fault_not_a_nan_output() -> None:
+    aug = _aug()
+    bad = _inputs()
+    bad.y[0] = np.nan
+    assert aug.step(bad) is None
+    assert aug.state is NeuralState.OFF
+
+
+# -- through the controller and the plant ------------------------------------------------
+
+def _plant() -> FOPDTMatrix:
+    return FOPDTMatrix(wood_berry_channels(), DT)
+
+
+def _concat(parts: list[Trajectory]) -> Trajectory:
+    fields = {k: np.concatenate([getattr(p, k) for p in parts]) for k in
+              ("t", "y", "r", "d", "u", "up", "ui", "ud", "un", "network_on")}
+    return Trajectory(**fields)
+
+
+def test_near_zero_weights_give_plain_pi() -> None:
+    scenario = servo_test(SP, DN, seed=4, duration=300 * MIN)
+    pi = simulate(_plant(), build_controller(wood_berry_loops(), DT), scenario, 300)
+    aug = _aug(init_scale=1e-9, init_hidden_scale=1e-9, initial_state="frozen")
+    net = simulate(_plant(), build_controller(wood_berry_loops(), DT, aug), scenario, 300)
+    assert net.network_on.all()
+    assert np.abs(net.u - pi.u).max() < 1e-6
+    assert np.abs(net.y - pi.y).max() < 1e-6
+    assert np.abs(pi.u).max() > 0.1  # the run did something
+
+
+def _strong_network() -> NeuralController:
+    """A frozen network with large random weights: Un is a sizeable share of U."""
+    aug = _aug(initial_state="frozen", init_scale=0.1, init_hidden_scale=0.1, seed=7)
+    return aug
+
+
+@pytest.mark.parametrize("switch", ["off", "on"])
+def test_switching_network_moves_u_by_at_most_one_sample_of_pi_action(switch: str) -> None:
+    aug = _strong_network()
+    if switch == "on":
+        aug.disable()
+    ctl = build_controller(wood_berry_loops(), DT, aug)
+    plant = _plant()
+    scenario = servo_test(SP, DN, seed=2, duration=200 * MIN)
+    k0 = 70
+    first = simulate(plant, ctl, scenario, k0)
+    if switch == "off":
+        aug.disable("test")
+    else:
+        aug.enable(learning=False, reason="test")
+    second = simulate(plant, ctl, scenario, 130, t0=k0 * DT)
+    traj = _concat([first, second])
+    assert traj.network_on[k0 - 1] == (switch == "off") and traj.network_on[k0] == (switch == "on")
+    share = traj.un[k0 - 1] if switch == "off" else traj.un[k0]
+    assert np.abs(share).min() > 0.01  # a real hand-over, not a trivial one
+    bump = np.abs(traj.u[k0] - traj.u[k0 - 1])
+    # one sample of PI action: the change in P and D plus one integral increment
+    kc_t_ti = np.array([abs(s.tunings.kc) * DT / s.tunings.ti for s in wood_berry_loops()])
+    e = traj.r[k0] - traj.y[k0, :2]
+    pi_step = (np.abs(traj.up[k0] - traj.up[k0 - 1]) + np.abs(traj.ud[k0] - traj.ud[k0 - 1])
+               + kc_t_ti * np.abs(e))
+    assert np.all(bump <= pi_step + 1e-9)
+    assert np.all(bump < np.abs(share))  # dropping Un outright would have moved U by all of it
