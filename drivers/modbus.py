@@ -264,7 +264,7 @@ class ModbusDriver(Driver):
             return None
         try:
             response = task.result()
-        except (ModbusException, OSError) as exc:
+        except Exception as exc:  # noqa: BLE001 - whatever the stack raised about this answer: BAD, not a crash
             if self._client is None or not self._client.connected:
                 self._drop(f"{type(exc).__name__}: {exc}")
                 raise _Lost(str(exc)) from exc
@@ -273,15 +273,14 @@ class ModbusDriver(Driver):
         self._consecutive_timeouts = 0
         if response.isError():
             self.status.exceptions += 1
-            self._note_failure(block, f"Modbus exception code {getattr(response, 'exception_code', '?')}",
-                               code=getattr(response, "exception_code", None))
+            self._note_failure(block, f"Modbus exception code {getattr(response, 'exception_code', '?')}")
             return response
         if block.describe() in self._failing_blocks:
             self._failing_blocks.discard(block.describe())
             log.info("modbus %s: %s answers again", self.name, block.describe())
         return response
 
-    def _note_failure(self, block: Block, reason: str, code: int | None = None) -> None:
+    def _note_failure(self, block: Block, reason: str) -> None:
         self.status.failed_requests += 1
         self.status.last_error = f"{block.describe()}: {reason}"
         key = block.describe()
@@ -294,6 +293,8 @@ class ModbusDriver(Driver):
     def _plan(self, names: frozenset[str]) -> list[Block]:
         plan = self._plans.get(names)
         if plan is None:
+            if len(self._plans) >= 16:  # the runtime reads one fixed set; do not grow without bound
+                self._plans.clear()
             plan = plan_reads(((n, self.tags[n].address) for n in sorted(names)), self.options.device_id,
                               self.options.max_gap)
             self._plans[names] = plan

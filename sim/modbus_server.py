@@ -408,13 +408,47 @@ class RegisterBank(_LoopbackServer):
         if table in ("holding", "input") and self.holes.intersection(range(address, address + count)):
             return ExcCodes.ILLEGAL_ADDRESS
         store = self.tables[table]
-        if values is None:  # a read (or the read-back after a write): serve our copy
-            registers[0:len(store)] = store
-        elif table in ("coil",):
-            # bit writes: pymodbus applies them to `registers` after we return; mirror into our copy
-            registers[0:len(store)] = store
-            self.set_bits(table, address, [bool(v) for v in values])
-        else:
-            registers[0:len(store)] = store
-            self.set_registers(table, address, [int(v) for v in values])
+        # serve our copy of just the requested range (bit tables: the 16-bit words holding it)
+        lo = address // 16 if table in ("coil", "discrete") else address
+        hi = min(lo + count, len(store))
+        registers[lo:hi] = store[lo:hi]
+        if values is not None:  # a write: pymodbus applies it to `registers` after we return; mirror it
+            if table == "coil":
+                self.set_bits(table, address, [bool(v) for v in values])
+            else:
+                self.set_registers(table, address, [int(v) for v in values])
         return None
+
+
+async def _serve_bank(size: int, port: int, max_seconds: float) -> None:
+    """Serve a RegisterBank until SIGTERM / SIGINT or ``max_seconds`` (benchmarks run it in
+    its own process so the client's measurements do not share an event loop with it)."""
+    import signal
+
+    bank = RegisterBank(size, port=port)
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, stop.set)
+    bound = await bank.start()
+    print(f"register bank on 127.0.0.1:{bound}", flush=True)
+    try:
+        await asyncio.wait_for(stop.wait(), timeout=max_seconds)
+    except asyncio.TimeoutError:
+        pass
+    finally:
+        await bank.stop()
+
+
+if __name__ == "__main__":
+    import argparse
+
+    parser = argparse.ArgumentParser(description="serve a plain Modbus register bank on 127.0.0.1 (benchmarks)")
+    parser.add_argument("--size", type=int, default=4096)
+    parser.add_argument("--port", type=int, default=0)
+    parser.add_argument("--max-seconds", type=float, default=600.0)
+    ns = parser.parse_args()
+    try:
+        asyncio.run(_serve_bank(ns.size, ns.port, ns.max_seconds))
+    except ConfigError as exc:
+        raise SystemExit(f"error: {exc}") from None
