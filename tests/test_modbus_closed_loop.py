@@ -3,8 +3,6 @@ simulator, a server outage mid-run, and the ``edge sim serve`` command end to en
 
 from __future__ import annotations
 
-import asyncio
-import contextlib
 import math
 import re
 import sys
@@ -77,6 +75,7 @@ async def test_lockstep_float64_equals_the_in_process_simulator_exactly() -> Non
         assert np.array_equal(ref[c], via[c]), c  # same arithmetic, same sequencing, no rounding on the wire
     assert list(ref["q_y1"]) == list(via["q_y1"])
     assert server.rejected_writes == 0
+    assert float(np.max(np.abs(via["y1"]))) > 0.1 and float(np.max(np.abs(via["d"]))) > 0.01  # a real test run
 
 
 @pytest.mark.asyncio
@@ -171,29 +170,34 @@ async def test_server_refuses_non_finite_outputs() -> None:
         await server.close()
 
 
-@pytest.mark.asyncio
-async def test_sim_serve_command_two_terminal_demo(tmp_path) -> None:  # type: ignore[no-untyped-def]
-    """`edge sim serve` in a subprocess (terminal 1) and the controller in-process (terminal 2)."""
+def test_sim_serve_command_two_terminal_demo() -> None:
+    """`edge sim serve` in a subprocess (terminal 1) and `run_app` on the Modbus config (terminal 2)."""
+    import select
+    import subprocess
+
+    from edge.runtime import run_app
+
     cmd = [sys.executable, "-m", "edge.cli", "sim", "serve", "--protocol", "modbus", "--port", "0",
-           "--config", str(SIM_CFG), "--lockstep", "--duration", "60 min", "--linger", "0.5", "--idle-exit", "30"]
-    proc = await asyncio.create_subprocess_exec(*cmd, cwd=str(ROOT), stdout=asyncio.subprocess.PIPE,
-                                                stderr=asyncio.subprocess.PIPE, env=_env())
+           "--config", str(SIM_CFG), "--lockstep", "--duration", "200 min", "--linger", "0.5", "--idle-exit", "30"]
+    proc = subprocess.Popen(cmd, cwd=str(ROOT), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env())
     try:
-        line = (await asyncio.wait_for(proc.stdout.readline(), 30)).decode()  # type: ignore[union-attr]
+        ready, _, _ = select.select([proc.stdout], [], [], 30)
+        assert ready, "server did not start within 30 s"
+        line = proc.stdout.readline()  # type: ignore[union-attr]
         match = re.search(r"on 127\.0\.0\.1:(\d+) ", line)
         assert match, line
-        result = await run_async(modbus_config(int(match.group(1))), clock=SimClock(), duration=60 * MIN)
-        out, err = await asyncio.wait_for(proc.communicate(), 30)
+        result = run_app(modbus_config(int(match.group(1))), clock=SimClock(), duration=200 * MIN)
+        out, err = proc.communicate(timeout=30)
     finally:
-        if proc.returncode is None:
-            with contextlib.suppress(ProcessLookupError):
-                proc.kill()
-            await proc.wait()
-    assert proc.returncode == 0, err.decode()
-    assert "server exit (duration served): 60 samples served" in out.decode()
-    assert result.samples == 60 and set(result.trend["q_y1"]) == {"good"}
-    ref = await run_async(sim_config(), clock=SimClock(), duration=60 * MIN)
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate(timeout=10)
+    assert proc.returncode == 0, err
+    assert "server exit (duration served): 200 samples served" in out
+    assert result.samples == 200 and set(result.trend["q_y1"]) == {"good"}
+    ref = run_app(sim_config(), clock=SimClock(), duration=200 * MIN)
     assert float(np.max(np.abs(ref.trend["y1"] - result.trend["y1"]))) <= 1e-5
+    assert float(np.max(np.abs(ref.trend["y1"]))) > 0.1  # the scenario moved the plant
 
 
 def _env() -> dict[str, str]:
