@@ -27,6 +27,7 @@ Pure logic: no clock, no I/O; the sample period is given at construction.
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass
 from enum import Enum
 
@@ -156,7 +157,8 @@ class NeuralController:
         err += inputs.ud_prev
         err -= self.net.out
         if self.safe:
-            np.clip(err, -self._err_clip, self._err_clip, out=err)
+            np.minimum(err, self._err_clip, out=err)
+            np.maximum(err, -self._err_clip, out=err)
             if self.cfg.rate_rule == "normalised":
                 weight = self._err_weight / (self._sens_floor + self.net.sensitivity())
             else:
@@ -166,8 +168,9 @@ class NeuralController:
                 self.net.w1 *= self.decay_keep
                 self.net.w2 *= self.decay_keep
             wmax = self.cfg.weight_max
-            np.clip(self.net.w1, -wmax, wmax, out=self.net.w1)
-            np.clip(self.net.w2, -wmax, wmax, out=self.net.w2)
+            for w in (self.net.w1, self.net.w2):
+                np.minimum(w, wmax, out=w)
+                np.maximum(w, -wmax, out=w)
         else:
             self.net.descend(self.eta_sample, err)
         self.updates += 1
@@ -175,7 +178,7 @@ class NeuralController:
     def _act(self, *, pushed: bool, inputs: NeuralInputs) -> np.ndarray | None:
         x = self.bpp.x if pushed else self.bpp.push(inputs.y, inputs.u_prev, inputs.r, inputs.r_next, inputs.d)
         un = self.net.forward(x)
-        if not (np.isfinite(un).all() and self.net.weights_finite()):
+        if not (math.isfinite(float(un.sum())) and self.net.weights_finite()):
             self._restore_good()
             self._have_prev = False
             self._set(NeuralState.OFF, "non-finite network weights or output: rolled back to last good weights, "

@@ -83,9 +83,13 @@ class BPP:
         self._inv_span_row = 1.0 / np.concatenate(s_row)
         self.hist = np.zeros(((lags - 1) * spacing + 1, self.row_width))  # scaled rows, row n = sample k-n
         self._x2d = np.zeros((lags, self.row_width))
-        self.x = self._x2d.reshape(-1)  # a view of _x2d: the network input
         self._row = np.zeros(self.row_width)
         self.filled = False
+
+    @property
+    def x(self) -> np.ndarray:
+        """The current scaled network input (a view, valid until the next push)."""
+        return self._x2d.reshape(-1)
 
     @property
     def n_inputs(self) -> int:
@@ -111,7 +115,7 @@ class BPP:
             self.hist[:] = row
             self.filled = True
         self._x2d[...] = self.hist[:: self.spacing]
-        return self.x
+        return self._x2d.reshape(-1)
 
     def reset(self) -> None:
         """Forget the history (after a fault or a long OFF period: old samples are stale)."""

@@ -21,6 +21,8 @@ Pure numpy on tiny arrays: all work buffers are preallocated, and the hot path u
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
@@ -57,6 +59,7 @@ class Network:
         self.to = np.zeros(n_out)  # tanh(beta*net_out)
         self.out = np.zeros(n_out)  # alpha * to
         self._dh = np.zeros(n_hidden)
+        self._fh = np.zeros(n_hidden)
         self._do = np.zeros(n_out)
         self._g1 = np.zeros_like(self.w1)
         self._g2 = np.zeros_like(self.w2)
@@ -88,11 +91,14 @@ class Network:
         do *= self.alpha
         do *= self.beta
         do *= error
-        if not np.isscalar(weight) or weight != 1.0:
+        if not (isinstance(weight, float) and weight == 1.0):
             do *= weight
         dh = self._dh
         np.dot(do, self.w2[:, :-1], out=dh)
-        dh *= (1.0 - self.th * self.th)
+        fh = self._fh
+        np.multiply(self.th, self.th, out=fh)
+        np.subtract(1.0, fh, out=fh)
+        dh *= fh
         dh *= self.hidden_scale * self.beta
 
     def sensitivity(self) -> np.ndarray:
@@ -120,7 +126,10 @@ class Network:
         g1, g2 = self._g1, self._g2
         np.multiply(self._dh[:, None], self.xb[None, :], out=g1)
         np.multiply(self._do[:, None], self.hb[None, :], out=g2)
-        norm = float(np.sqrt(np.vdot(g1, g1) + np.vdot(g2, g2)))
+        # ||dh (x) xb||^2 = ||dh||^2 ||xb||^2: no pass over the outer products needed
+        d = self._dh
+        o = self._do
+        norm = math.sqrt(float(d @ d) * float(self.xb @ self.xb) + float(o @ o) * float(self.hb @ self.hb))
         step = eta
         if clip is not None and norm > clip:
             step = eta * clip / norm
@@ -132,7 +141,8 @@ class Network:
 
     # -- state -------------------------------------------------------------------------
     def weights_finite(self) -> bool:
-        return bool(np.isfinite(self.w1).all() and np.isfinite(self.w2).all())
+        # one sum per matrix: any NaN or inf makes the sum non-finite (inf - inf is NaN)
+        return math.isfinite(float(self.w1.sum())) and math.isfinite(float(self.w2.sum()))
 
     def get_weights(self) -> tuple[np.ndarray, np.ndarray]:
         return self.w1.copy(), self.w2.copy()

@@ -81,6 +81,8 @@ class Supervisor:
         self._last: np.ndarray | None = None  # last [r, d] seen, for step sizes
         self.calibration: np.ndarray | None = None  # ratios of the first judged window
         self._sig = np.zeros(n_exc)
+        self._step = np.zeros(n_exc)
+        self._e = np.zeros(n_loops)
 
     def observe(self, r: np.ndarray, y: np.ndarray, d: np.ndarray, un: np.ndarray | None,
                 alpha: np.ndarray) -> Judgement:
@@ -88,23 +90,34 @@ class Supervisor:
         if not self.cfg.enabled:
             return Judgement(Verdict.NONE, "")
         sig = self._sig
-        sig[: self.n_loops] = r
-        sig[self.n_loops:] = d
+        n = self.n_loops
+        sig[:n] = r
+        sig[n:] = d
         slot = self.blocks_seen % self.n_blocks
         if self.samples_in_block == 0:
             self.ise_blocks[slot] = 0.0
             self.exc_blocks[slot] = 0.0
             self.sat_blocks[slot] = 0.0
-        e = r - y
-        self.ise_blocks[slot] += e * e * self.dt_min
+        e = self._e
+        np.subtract(r, y[:n], out=e)
+        e *= e
+        e *= self.dt_min
+        self.ise_blocks[slot] += e
         if self._last is not None:
-            step = sig - self._last
-            self.exc_blocks[slot] += step * step
-            self._last[:] = sig
+            step = self._step
+            np.subtract(sig, self._last, out=step)
+            if step.any():
+                step *= step
+                self.exc_blocks[slot] += step
+                self._last[:] = sig
         else:
             self._last = sig.copy()
-        if un is not None and np.any(np.abs(un) >= self.cfg.saturation_limit * alpha):
-            self.sat_blocks[slot] += 1
+        if un is not None:
+            lim = self.cfg.saturation_limit
+            for j in range(n):
+                if abs(un[j]) >= lim * alpha[j]:
+                    self.sat_blocks[slot] += 1
+                    break
         self.samples_in_block += 1
         if self.samples_in_block < self.block:
             return Judgement(Verdict.NONE, "")
