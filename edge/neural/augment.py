@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections import deque
 from dataclasses import dataclass
 from enum import Enum
 
@@ -109,6 +110,10 @@ class NeuralController:
         self._good_run = 0
         self._held = False  # learning held because not all loops are in AUTO
         self._err = np.zeros(n_loops)
+        # weights at each supervisor block boundary over the last window (for "last good")
+        self._window_start: deque[tuple[np.ndarray, np.ndarray]] = deque()
+        if self.supervisor is not None:
+            self._window_start.append(self.net.get_weights())
         log.info("neural controller %s: %d-%d-%d, scheme %s, state %s", self.fingerprint, self.bpp.n_inputs,
                  cfg.hidden, n_loops, cfg.scheme, self.state.value)
 
@@ -194,10 +199,13 @@ class NeuralController:
         j = self.supervisor.observe(inputs.r, inputs.y, inputs.d, un, self.alpha)
         if j.ratio is not None:
             self.last_ratio = j.ratio
-        if j.verdict is Verdict.GOOD:
-            self.good_w1[...] = self.net.w1
-            self.good_w2[...] = self.net.w2
-            log.info("supervisor: %s; weights kept as last good", j.reason)
+        if j.verdict is Verdict.GOOD and len(self._window_start) > self.supervisor.n_blocks:
+            # the weights that were in use over the whole judged window, not the newest ones:
+            # weights changed an hour ago must not be vouched for by a window mostly older
+            w1, w2 = self._window_start[0]
+            self.good_w1[...] = w1
+            self.good_w2[...] = w2
+            log.info("supervisor: %s; weights from the start of the window kept as last good", j.reason)
         elif j.verdict is Verdict.DEGRADED:
             self._restore_good()
             self.rollbacks += 1
@@ -208,6 +216,12 @@ class NeuralController:
             self._set(NeuralState.FROZEN, f"supervisor: {j.reason}", logging.WARNING)
         elif j.reason:
             log.debug("supervisor: %s", j.reason)
+        if j.verdict in (Verdict.DEGRADED, Verdict.FREEZE):
+            self._window_start.clear()
+        if j.block_end:
+            self._window_start.append((self.net.w1.copy(), self.net.w2.copy()))
+            while len(self._window_start) > self.supervisor.n_blocks + 1:
+                self._window_start.popleft()
 
     def _restore_good(self) -> None:
         self.net.set_weights(self.good_w1, self.good_w2)
@@ -217,6 +231,8 @@ class NeuralController:
         self.state, self.reason = state, reason
         if state is NeuralState.LEARNING and old is not NeuralState.LEARNING and self.supervisor is not None:
             self.supervisor.restart()
+            self._window_start.clear()
+            self._window_start.append(self.net.get_weights())
         log.log(level, "neural %s -> %s: %s", old.value, state.value, reason)
 
     # -- operator ----------------------------------------------------------------------
@@ -263,8 +279,12 @@ class NeuralController:
         log.info("weights reset to initial values by %s", reason)
 
     def mark_discontinuity(self) -> None:
-        """Do not learn from the next sample (weights or history were replaced)."""
+        """Do not learn from the next sample (weights or history were replaced), and let
+        no supervisor window vouch for weights it did not see."""
         self._have_prev = False
+        if self.supervisor is not None:
+            self._window_start.clear()
+            self._window_start.append(self.net.get_weights())
 
     @property
     def status(self) -> NeuralStatus:

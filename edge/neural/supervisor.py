@@ -49,6 +49,7 @@ class Judgement:
     verdict: Verdict
     reason: str
     ratio: np.ndarray | None = None
+    block_end: bool = False  # a check block just ended (the augment snapshots its weights)
 
 
 class Supervisor:
@@ -124,7 +125,8 @@ class Supervisor:
         self.samples_in_block = 0
         self.blocks_seen += 1
         self.total_blocks += 1
-        return self._judge()
+        j = self._judge()
+        return Judgement(j.verdict, j.reason, j.ratio, block_end=True)
 
     def _judge(self) -> Judgement:
         n = min(self.blocks_seen, self.n_blocks)
