@@ -124,6 +124,10 @@ def main() -> None:
         "loopback round trip through pymodbus on both ends. With the 1-minute (or 3-minute) sample period",
         "of the Wood-Berry column, even the worst row is a negligible share of the period; the",
         "driver's 1 s cycle timeout is the bound that matters when the device misbehaves.",
+        "",
+        f"Load average when written: {', '.join(f'{x:.2f}' for x in os.getloadavg())}. On a shared 2-CPU machine the",
+        "p99 and max columns are dominated by other processes' scheduling (tens of ms stalls); the medians are",
+        "the stable figures (run-to-run variation here about 2x).",
     ]
     out = ROOT / "benchmarks" / "results" / "modbus_cycle.md"
     out.parent.mkdir(parents=True, exist_ok=True)
