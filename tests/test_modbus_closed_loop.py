@@ -247,3 +247,41 @@ def test_sim_serve_needs_a_simulator_config(capsys: pytest.CaptureFixture[str]) 
     code = main(["sim", "serve", "--protocol", "modbus", "--port", "0", "--config", str(MODBUS_CFG)])
     assert code == 2
     assert "no driver of type 'simulator'" in capsys.readouterr().err
+
+
+@pytest.mark.asyncio
+async def test_real_time_mode_advances_by_the_scaled_clock() -> None:
+    """Without lockstep the plant advances every period / speed wall seconds on its own;
+    one read of y1, y2 and k is one request, so it is a consistent snapshot."""
+    import asyncio
+    import struct
+
+    from drivers.base import TagBinding
+    from drivers.modbus import ModbusDriver, ModbusOptions
+    from drivers.modbus_map import ModbusAddress
+    from sim.plant_config import PlantOptions
+
+    server = PlantModbusServer(PlantOptions(model="wood-berry"), "regulatory", 60.0, speed=1200.0)  # 50 ms / sample
+    port = await server.start()
+    tags = [TagBinding(n, ModbusAddress(table="input", address=a, type=t), False)
+            for n, a, t in (("y1", 0, "float32"), ("y2", 2, "float32"), ("k", 14, "uint32"))]
+    driver = ModbusDriver("p", ModbusOptions(host="127.0.0.1", port=port), tags, SimClock())
+    try:
+        await driver.connect()
+        r: dict = {}
+        for _ in range(200):  # bounded: at most 200 x 50 ms
+            r = await driver.read(["y1", "y2", "k"])
+            if r["k"].value >= 12:
+                break
+            await asyncio.sleep(0.05)
+    finally:
+        await driver.close()
+        await server.close()
+    k = int(r["k"].value)
+    assert k >= 12
+    ref = PlantOptions(model="wood-berry").build(60.0)
+    for _ in range(k):
+        ref.step([0.0, 0.0, 0.34])  # u held at 0, the regulatory scenario's feed step from t = 0
+    f32 = [struct.unpack(">f", struct.pack(">f", v))[0] for v in ref.outputs]
+    assert [r["y1"].value, r["y2"].value] == f32
+    assert r["y1"].value > 0 and r["y2"].value > 0  # the feed step moved the plant (after its 8.1 / 3.4 min delays)
