@@ -214,17 +214,17 @@ async def test_slow_answers_time_out_within_the_budget_then_recover() -> None:
     async with bank_and_driver(tags, timeout="0.3 s") as (bank, driver):
         bank.set_registers("input", 0, oracle(2.0, "float32", "big", "big"))
         assert (await driver.read(["x"]))["x"].quality is Quality.GOOD
-        bank.delay = 1.0
+        bank.delay = 2.0
         t0 = time.monotonic()
         r = (await driver.read(["x"]))["x"]
         elapsed = time.monotonic() - t0
         assert r.quality is Quality.BAD and r.value == 2.0
-        assert 0.25 <= elapsed < 0.3 + 0.5  # the cycle budget, not the server's delay
+        assert 0.25 <= elapsed < 1.2  # the 0.3 s cycle budget (plus scheduling noise), not the 2 s delay
         assert driver.status.timeouts == 1
         with pytest.raises(DriverError, match="not written: u"):
             await driver.write({"u": 1.0})
         bank.delay = 0.0
-        await asyncio.sleep(1.2)  # let the late answers arrive: they must be discarded, not mistaken
+        await asyncio.sleep(2.3)  # let the late answers arrive: they must be discarded, not mistaken
         bank.set_registers("input", 0, oracle(3.0, "float32", "big", "big"))
         r = (await driver.read(["x"]))["x"]
         assert r.quality is Quality.GOOD and r.value == 3.0
