@@ -12,7 +12,6 @@ import numpy as np
 import pytest
 import yaml
 
-import drivers
 from conftest import ROOT
 from drivers.simulator import SimulatorOptions
 from edge.clock import SimClock
@@ -24,12 +23,6 @@ SIM_CFG = ROOT / "config" / "woodberry-sim.yaml"
 MODBUS_CFG = ROOT / "config" / "woodberry-modbus.yaml"
 MIN = 60.0
 COLUMNS = ["y1", "y2", "u1", "u2", "r_y1", "r_y2", "d", "u1_p", "u1_i", "u2_p", "u2_i"]
-
-
-@pytest.fixture(autouse=True)
-def _modbus_registered(monkeypatch: pytest.MonkeyPatch) -> None:
-    """The registry line the lead adds to drivers/__init__.py (a no-op once it is there)."""
-    monkeypatch.setitem(drivers.BUILTIN_DRIVERS, "modbus", ("drivers.modbus", "ModbusDriver"))
 
 
 def sim_config() -> AppConfig:

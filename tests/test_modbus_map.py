@@ -9,7 +9,6 @@ import pytest
 import yaml
 from pydantic import ValidationError
 
-import drivers
 from conftest import ROOT
 from drivers.modbus import ModbusDriver, ModbusOptions
 from drivers.modbus_map import (
@@ -28,12 +27,6 @@ from edge.config import parse_config
 from edge.errors import ConfigError
 
 MODBUS_CFG = ROOT / "config" / "woodberry-modbus.yaml"
-
-
-@pytest.fixture(autouse=True)
-def _modbus_registered(monkeypatch: pytest.MonkeyPatch) -> None:
-    """The registry line the lead adds to drivers/__init__.py (a no-op once it is there)."""
-    monkeypatch.setitem(drivers.BUILTIN_DRIVERS, "modbus", ("drivers.modbus", "ModbusDriver"))
 
 
 def A(**kw) -> ModbusAddress:  # type: ignore[no-untyped-def]
