@@ -56,6 +56,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--speed", type=_speed_arg, help="simulated clock speed-up (0: as fast as possible)")
     run.add_argument("--out", help="output folder for trend.csv, trend.png, summary.json")
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
+    run.add_argument("--network", choices=["on", "frozen", "off"],
+                     help="neural controller: learning, acting without learning, or off (pure PI)")
 
     val = sub.add_parser("validate", help="check a configuration file and report every problem with its line")
     val.add_argument("config")
@@ -98,12 +100,18 @@ def cmd_run(args: argparse.Namespace) -> int:
     cfg = load_config(args.config)
     out_dir = args.out or cfg.run.out_dir
     progress = cfg.run.progress and not args.no_progress and sys.stderr.isatty()
+    if args.network is not None and cfg.neural is None:
+        raise ConfigError(f"{args.config}: --network given but the configuration has no 'neural' block")
     result = run_app(cfg, duration=args.duration, scenario=args.scenario, speed=args.speed, out_dir=out_dir,
-                     progress=progress, handle_signals=True)
+                     progress=progress, handle_signals=True, network=args.network)
     print(f"{result.samples} samples at {cfg.sample_period / 60:g} min; overruns {result.stats.overruns}; "
           f"max lateness {result.stats.max_lateness * 1000:.1f} ms")
     for name, value in result.ise.items():
         print(f"ISE {name}: {value:.4f}  ({cfg.tags[name].unit or 'EU'}^2 min)")
+    if result.network is not None:
+        net = result.network
+        print(f"network: {net['state']} ({net['reason']}); {net['updates']} weight updates, "
+              f"{net['rollbacks']} rollbacks" + (f"; weights from {net['checkpoint']}" if net["loaded_checkpoint"] else ""))
     fs = {k: v for k, v in result.failsafe_samples.items() if v}
     if fs:
         print("fail-safe samples: " + ", ".join(f"{k}={v}" for k, v in fs.items()))

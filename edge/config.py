@@ -154,6 +154,39 @@ class RunConfig(StrictModel):
     metrics_host: str = Field(default="127.0.0.1", description="address the metrics endpoint binds to")
 
 
+class NeuralRuntimeConfig(StrictModel):
+    """The runtime side of the ``neural`` block: operator tags and checkpoints.
+
+    These keys sit in the same ``neural:`` mapping as the network's own settings
+    (``edge.neural.config.NeuralConfig``); they are split off before that schema sees
+    the rest, because they are about wiring and persistence, not about the network.
+    """
+
+    enable_tag: str | None = Field(default=None, description="DCS tag: rising to >= 0.5 switches the network on, "
+                                                             "falling below 0.5 switches it off")
+    learn_tag: str | None = Field(default=None, description="DCS tag: >= 0.5 learning, < 0.5 frozen (on changes)")
+    checkpoint: str | None = Field(default=None, description="weights file: loaded at start when compatible, "
+                                                             "saved every checkpoint_interval and at shutdown")
+    checkpoint_interval: Duration = Field(default=3600.0, description="simulated or wall time between saves")
+
+    @field_validator("checkpoint_interval")
+    @classmethod
+    def _interval_positive(cls, value: float) -> float:
+        if value <= 0:
+            raise ValueError("checkpoint_interval must be > 0")
+        return value
+
+
+NEURAL_RUNTIME_KEYS = frozenset(NeuralRuntimeConfig.model_fields)
+
+
+def split_neural(section: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(runtime keys, network keys) of a ``neural`` mapping."""
+    runtime = {k: v for k, v in section.items() if k in NEURAL_RUNTIME_KEYS}
+    network = {k: v for k, v in section.items() if k not in NEURAL_RUNTIME_KEYS}
+    return runtime, network
+
+
 class AppConfig(StrictModel):
     sample_period: Duration = 60.0
     drivers: dict[str, DriverConfig]
@@ -177,6 +210,19 @@ class AppConfig(StrictModel):
     @property
     def source(self) -> str:
         return self._source
+
+    def neural_runtime(self) -> NeuralRuntimeConfig | None:
+        if self.neural is None:
+            return None
+        return NeuralRuntimeConfig.model_validate(split_neural(self.neural)[0])
+
+    def neural_network(self) -> Any:
+        """The validated ``edge.neural.config.NeuralConfig`` (None without a ``neural`` block)."""
+        if self.neural is None:
+            return None
+        from edge.neural.config import NeuralConfig
+
+        return NeuralConfig.model_validate(split_neural(self.neural)[1])
 
     def loop_out_limits(self, loop: LoopConfig) -> Limits:
         if loop.out_limits is not None:
@@ -321,16 +367,28 @@ def parse_config(data: Any, lines: dict[KeyPath, int] | None = None, source: str
 
 
 def _check_neural(cfg: AppConfig, p: _Problems) -> None:
-    """Validate the ``neural`` section with the neural package's own schema."""
+    """Validate the ``neural`` section: runtime keys here, the rest by the network's schema."""
+    from edge.neural.config import NeuralConfig
+
+    assert cfg.neural is not None
+    runtime, network = split_neural(cfg.neural)
     try:
-        from edge.neural.config import NeuralConfig
-    except ImportError:
-        p.add(("neural",), "the neural controller is not available in this build")
-        return
-    try:
-        NeuralConfig.model_validate(cfg.neural)
+        rt = NeuralRuntimeConfig.model_validate(runtime)
     except ValidationError as exc:
         p.add_validation(("neural",), exc)
+    else:
+        for key in ("enable_tag", "learn_tag"):
+            name = getattr(rt, key)
+            if name is not None and name not in cfg.tags:
+                p.add(("neural", key), f"tag {name!r} is used but not defined under 'tags'")
+    try:
+        net = NeuralConfig.model_validate(network)
+    except ValidationError as exc:
+        p.add_validation(("neural",), exc)
+        return
+    alphas = net.alpha if isinstance(net.alpha, list) else [net.alpha]
+    if len(alphas) not in (1, len(cfg.loops)):
+        p.add(("neural", "alpha"), f"alpha needs one value or one per loop ({len(cfg.loops)})")
 
 
 def load_config(path: str | Path) -> AppConfig:

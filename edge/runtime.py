@@ -28,7 +28,7 @@ from drivers.simulator import SimulatorDriver
 from edge.clock import Clock, SimClock, WallClock
 from edge.config import AppConfig, driver_options, tag_bindings
 from edge.controller import FailSafe, FailSafeAction, Frame, LoopState, MultiLoopController, NeuralAugment
-from edge.errors import DriverError
+from edge.errors import DriverError, EdgeError
 from edge.io import TagIO
 from edge.metrics import Metrics
 from edge.pid import PID, Mode, Tunings
@@ -49,6 +49,7 @@ class RunResult:
     out_dir: Path | None
     io_errors: dict[str, Any] = field(default_factory=dict)
     failsafe_samples: dict[str, int] = field(default_factory=dict)
+    network: dict[str, Any] | None = None
 
 
 def build_pids(cfg: AppConfig) -> list[PID]:
@@ -96,11 +97,87 @@ def choose_clock(cfg: AppConfig, speed: float | None) -> Clock:
     return WallClock()
 
 
+class NeuralWiring:
+    """The neural controller's connections to the outside: operator tags, CLI switch,
+    checkpoints. Operator tags act on *changes* (edge-triggered), so an automatic
+    switch-off on a fault is not undone by a tag that merely stays at 1."""
+
+    def __init__(self, cfg: AppConfig, network: str | None = None) -> None:
+        from edge.neural.augment import NeuralController
+        from edge.neural.checkpoint import load_checkpoint
+
+        rt = cfg.neural_runtime()
+        assert rt is not None
+        self.rt = rt
+        n_loops, n_dist = len(cfg.loops), len(cfg.disturbances)
+        self.controller = NeuralController(cfg.neural_network(), n_loops, n_dist, cfg.sample_period)
+        self.fingerprint = self.controller.fingerprint
+        self.loaded = False
+        if rt.checkpoint is not None and Path(rt.checkpoint).exists():
+            self.loaded = load_checkpoint(rt.checkpoint, self.controller, self.fingerprint)
+            if self.loaded:
+                log.info("neural weights loaded from %s", rt.checkpoint)
+        elif rt.checkpoint is not None:
+            log.info("no checkpoint at %s yet: starting from fresh weights", rt.checkpoint)
+        if network == "off":
+            self.controller.disable("command line")
+        elif network == "frozen":
+            self.controller.enable(learning=False, reason="command line")
+        elif network == "on":
+            self.controller.enable(learning=True, reason="command line")
+        self._enable_last: bool | None = None
+        self._learn_last: bool | None = None
+        self._next_save: float | None = None
+
+    def operator(self, readings: dict[str, Reading]) -> None:
+        if self.rt.enable_tag is not None and readings[self.rt.enable_tag].usable:
+            on = readings[self.rt.enable_tag].value >= 0.5
+            if self._enable_last is not None and on != self._enable_last:
+                if on:
+                    self.controller.enable(learning=True, reason=f"tag {self.rt.enable_tag}")
+                else:
+                    self.controller.disable(reason=f"tag {self.rt.enable_tag}")
+            self._enable_last = on
+        if self.rt.learn_tag is not None and readings[self.rt.learn_tag].usable:
+            learn = readings[self.rt.learn_tag].value >= 0.5
+            if self._learn_last is not None and learn != self._learn_last:
+                if learn:
+                    self.controller.unfreeze(reason=f"tag {self.rt.learn_tag}")
+                else:
+                    self.controller.freeze(reason=f"tag {self.rt.learn_tag}")
+            self._learn_last = learn
+
+    def maybe_save(self, t: float, final: bool = False) -> None:
+        if self.rt.checkpoint is None:
+            return
+        if self._next_save is None:
+            self._next_save = t + self.rt.checkpoint_interval
+        if not final and t < self._next_save:
+            return
+        from edge.neural.checkpoint import save_checkpoint
+
+        try:
+            save_checkpoint(self.rt.checkpoint, self.controller, self.fingerprint)
+        except (OSError, EdgeError) as exc:  # a full disk must not stop the control loop
+            log.error("could not save checkpoint %s: %s", self.rt.checkpoint, exc)
+        else:
+            log.info("checkpoint saved to %s", self.rt.checkpoint)
+        self._next_save = t + self.rt.checkpoint_interval
+
+    @property
+    def state(self) -> str:
+        return self.controller.status.state.value
+
+
 class ControlApp:
     """The wiring of one run: drivers, tag I/O, controller, trend, and one sample's logic."""
 
     def __init__(self, cfg: AppConfig, clock: Clock, drivers: dict[str, Driver],
-                 neural: NeuralAugment | None = None) -> None:
+                 neural: NeuralAugment | None = None, network: str | None = None) -> None:
+        self.wiring: NeuralWiring | None = None
+        if neural is None and cfg.neural is not None:
+            self.wiring = NeuralWiring(cfg, network)
+            neural = self.wiring.controller
         self.cfg = cfg
         self.clock = clock
         self.io = TagIO(cfg, drivers, clock)
@@ -161,7 +238,11 @@ class ControlApp:
             self._t0 = deadline
         readings = await self.io.read_inputs()
         frame = self._frame(readings)
+        if self.wiring is not None:
+            self.wiring.operator(readings)
         out = self.controller.update(frame)
+        if self.wiring is not None:
+            self.wiring.maybe_save(deadline)
         await self.io.write_outputs({loop.out: float(out.u[i]) for i, loop in enumerate(self.loops)})
         t_min = (deadline - self._t0) / 60.0
         for i, loop in enumerate(self.loops):
@@ -180,7 +261,7 @@ class ControlApp:
                     float(out.ud[i]), float(out.un[i]), out.states[i].value, pv.quality.value]
         for name in self.cfg.disturbances:
             row += [float(readings[name].value), readings[name].quality.value]
-        row.append(int(out.network_on))
+        row.append(self.network_state(out.network_on))
         self.trend.add(row)
         if self.metrics is not None:
             self.metrics.record(
@@ -202,32 +283,47 @@ class ControlApp:
         else:
             log.info("safe outputs written: %s", ", ".join(f"{k}={v:.4g}" for k, v in values.items()))
 
+    def network_state(self, applied: bool) -> str:
+        """NONE (no network configured), OFF, FROZEN or LEARNING, as the trend shows it."""
+        if self.wiring is not None:
+            return self.wiring.state
+        if self.controller.neural is None:
+            return "NONE"
+        return "ON" if applied else "OFF"
+
     def ise(self) -> dict[str, float]:
         """ISE per controlled variable over good samples: sum e^2 * period, time in minutes."""
         dt_min = self.cfg.sample_period / 60.0
         return {pv: float(s * dt_min) for pv, s in zip(self.pv_names, self._sq)}
 
 
-def resolve_duration(cfg: AppConfig, drivers: dict[str, Driver], duration: float | None) -> float | None:
-    """CLI duration, else the config's, else the simulator scenario's length, else None (until stopped)."""
+def resolve_duration(cfg: AppConfig, drivers: dict[str, Driver], duration: float | None,
+                     scenario: str | None = None) -> float | None:
+    """The run length: the CLI's duration; else, when a scenario was chosen on the command
+    line, its length; else the config's duration; else the simulator scenario's length;
+    else None (run until stopped)."""
     if duration is not None:
         return duration
+    sim_length = next((d.scenario.duration for d in drivers.values() if isinstance(d, SimulatorDriver)
+                       and d.scenario is not None and d.scenario.name != "none"), None)
+    if scenario is not None and sim_length is not None:
+        return sim_length
     if cfg.run.duration is not None:
         return cfg.run.duration
-    for driver in drivers.values():
-        if isinstance(driver, SimulatorDriver) and driver.scenario is not None and driver.scenario.name != "none":
-            return driver.scenario.duration
-    return None
+    return sim_length
 
 
 async def run_async(
     cfg: AppConfig, *, duration: float | None = None, scenario: str | None = None, speed: float | None = None,
     out_dir: str | Path | None = None, clock: Clock | None = None, progress: bool = False,
     neural: NeuralAugment | None = None, stop: asyncio.Event | None = None, handle_signals: bool = False,
+    network: str | None = None,
 ) -> RunResult:
+    """Run until the duration is reached or ``stop`` is set. ``network`` ('on', 'frozen',
+    'off') overrides the configured initial state of the neural controller."""
     clock = clock or choose_clock(cfg, speed)
     drivers = build_drivers(cfg, clock, scenario)
-    app = ControlApp(cfg, clock, drivers, neural)
+    app = ControlApp(cfg, clock, drivers, neural, network)
     stop = stop or asyncio.Event()
     loop = asyncio.get_running_loop()
     if handle_signals:
@@ -239,7 +335,7 @@ async def run_async(
         except DriverError:
             await app.io.close()
             raise
-        total = resolve_duration(cfg, drivers, duration)
+        total = resolve_duration(cfg, drivers, duration, scenario)
         max_samples = None if total is None else max(1, int(math.ceil(total / cfg.sample_period - 1e-9)))
         scheduler = Scheduler(clock, cfg.sample_period, app.sample, max_samples=max_samples, stop=stop)
         app.overruns = lambda: scheduler.stats.overruns
@@ -258,6 +354,8 @@ async def run_async(
                 bar.stop()
             await app.write_safe_outputs()
             await app.io.close()
+            if app.wiring is not None:
+                app.wiring.maybe_save(clock.now(), final=True)
             if app.metrics is not None:
                 app.metrics.stop()
     finally:
@@ -270,10 +368,19 @@ async def run_async(
         io_errors={"read_errors": app.io.stats.read_errors, "write_errors": app.io.stats.write_errors,
                    "refused_writes": app.io.stats.refused_writes, "bad_reads": dict(app.io.stats.bad_reads)},
         failsafe_samples={lp.name: int(n) for lp, n in zip(cfg.loops, app._failsafe_samples)},
+        network=_network_summary(app),
     )
     if out_dir is not None:
         _write_outputs(app, result, Path(out_dir))
     return result
+
+
+def _network_summary(app: ControlApp) -> dict[str, Any] | None:
+    if app.wiring is None:
+        return None
+    st = app.wiring.controller.status
+    return {"state": st.state.value, "reason": st.reason, "updates": st.updates, "rollbacks": st.rollbacks,
+            "checkpoint": app.wiring.rt.checkpoint, "loaded_checkpoint": app.wiring.loaded}
 
 
 def _describe(app: ControlApp) -> str:
@@ -296,7 +403,7 @@ def _write_outputs(app: ControlApp, result: RunResult, out_dir: Path) -> None:
         "ise": result.ise, "ise_units": "EU^2 min",
         "overruns": result.stats.overruns, "skipped_samples": result.stats.skipped,
         "max_lateness_s": result.stats.max_lateness, "median_lateness_s": result.stats.median_lateness,
-        "failsafe_samples": result.failsafe_samples, "io": result.io_errors,
+        "failsafe_samples": result.failsafe_samples, "io": result.io_errors, "network": result.network,
     }
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
     try:

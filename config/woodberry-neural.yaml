@@ -1,0 +1,62 @@
+# Wood & Berry column on the simulator with the Lee & Park neural controller beside the PI.
+# Train first (writes the checkpoint), then run (loads it):
+#   edge train config/woodberry-neural.yaml --cycles 110
+#   edge run config/woodberry-neural.yaml --scenario servo-test:1
+# Deviation variables: y in mol%, u and d in lb/min. Paper tuning (Wood & Berry 1973,
+# used by Lee & Park 2000). Change sample_period to "3 min" for the paper's period.
+sample_period: 1 min
+
+run:
+  duration: 900 min          # one pass of the training pattern below
+  clock: auto                # simulated: every driver is in-process
+  out_dir: runs/neural       # trend.csv, trend.png, summary.json
+
+drivers:
+  plant:
+    type: simulator
+    options:
+      plant:
+        model: wood-berry    # or `channels:` for any FOPDT matrix (see docs/CONFIG.md)
+        noise_std: 0.0
+        seed: 0
+      scenario: training:1   # the Lee & Park pattern: random SP steps + feed steps
+
+tags:
+  y1: {driver: plant, address: y1, unit: mol%, limits: [-20, 20], description: overhead methanol}
+  y2: {driver: plant, address: y2, unit: mol%, limits: [-20, 20], description: bottoms methanol}
+  r1: {driver: plant, address: r1, unit: mol%}
+  r2: {driver: plant, address: r2, unit: mol%}
+  r1_next: {driver: plant, address: r1.next, unit: mol%}
+  r2_next: {driver: plant, address: r2.next, unit: mol%}
+  d:  {driver: plant, address: d, unit: lb/min, description: feed flow (measured)}
+  u1: {driver: plant, address: u1, writable: true, unit: lb/min, limits: [-1.9, 1.9], description: reflux}
+  u2: {driver: plant, address: u2, writable: true, unit: lb/min, limits: [-1.7, 1.7], description: steam}
+
+loops:
+  - name: top
+    pv: y1
+    sp: r1
+    sp_next: r1_next
+    out: u1
+    kc: 0.2
+    ti: 4.44 min
+    failsafe: {action: hold}
+  - name: bottom
+    pv: y2
+    sp: r2
+    sp_next: r2_next
+    out: u2
+    kc: -0.04               # reverse acting: more steam lowers bottoms methanol
+    ti: 2.67 min
+    failsafe: {action: hold}
+
+disturbances: [d]
+
+# The neural controller (docs/NEURAL.md): U = Uc + Un, learning online from the
+# target signal Up + Ud. `preset: lee-park-2000` is the paper's literal scheme;
+# `lee-park-2000-safe` adds input scaling, bounded rate, decay, clipping and the
+# performance supervisor. Switch it with `edge run --network on|frozen|off`.
+neural:
+  preset: lee-park-2000-safe
+  checkpoint: runs/woodberry-neural.npz   # loaded by `edge run`, written by `edge train`
+  checkpoint_interval: 60 min

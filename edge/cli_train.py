@@ -1,0 +1,144 @@
+"""``edge train CONFIG --cycles N``: the paper's training on the simulator, then saved weights.
+
+It repeats the 900-minute Lee & Park pattern (random setpoint steps on every loop plus
+random feed steps) back to back on the configuration's simulated plant, as fast as
+possible, with the configuration's PI loops and ``neural`` block; every cycle's ISE
+and the PI-only ISE of the same cycle are shown as it goes and written to
+``learning_curve.csv`` / ``learning_curve.png``. The weights are saved atomically to
+the configured ``neural.checkpoint`` (or ``--checkpoint``), which ``edge run`` loads.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import logging
+import math
+from pathlib import Path
+
+from edge.errors import ConfigError
+
+log = logging.getLogger("edge.train")
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if not 1 <= value <= 100_000:
+        raise argparse.ArgumentTypeError("cycles must be between 1 and 100000")
+    return value
+
+
+def add_train_commands(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("train", help="train the neural controller on the simulator (Lee & Park pattern)")
+    p.add_argument("config", help="YAML configuration with a simulator driver and a neural block")
+    p.add_argument("--cycles", type=_positive_int, default=110, help="900-minute cycles (default 110, the paper's)")
+    p.add_argument("--seed", type=int, default=1, help="seed of the training pattern (default 1)")
+    p.add_argument("--checkpoint", help="where to save the weights (default: neural.checkpoint of the config)")
+    p.add_argument("--fresh", action="store_true", help="ignore an existing checkpoint and start from new weights")
+    p.add_argument("--out", help="folder for learning_curve.csv/png (default: the config's run.out_dir)")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(handler=cmd_train)
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    import sys
+
+    from drivers.simulator import SimulatorOptions
+    from edge.config import driver_options, load_config
+    from edge.neural.checkpoint import load_checkpoint, save_checkpoint
+    from edge.neural.training import LoopSpec, build_neural, train
+    from edge.pid import Tunings
+
+    cfg = load_config(args.config)
+    if cfg.neural is None:
+        raise ConfigError(f"{args.config}: no 'neural' block: nothing to train")
+    sims = [(n, o) for n, o in driver_options(cfg).items() if isinstance(o, SimulatorOptions)]
+    if not sims:
+        raise ConfigError(f"{args.config}: training needs a simulator driver (the plant model to train on)")
+    plant_opts = sims[0][1].plant
+    rt = cfg.neural_runtime()
+    assert rt is not None
+    checkpoint = args.checkpoint or rt.checkpoint
+    if checkpoint is None:
+        raise ConfigError(f"{args.config}: set neural.checkpoint or pass --checkpoint PATH to keep the weights")
+    loops = []
+    for loop in cfg.loops:
+        lo, hi = cfg.loop_out_limits(loop)
+        loops.append(LoopSpec(Tunings(loop.kc, loop.ti, loop.td), lo, hi))
+    net_cfg = cfg.neural_network()
+    augment = build_neural(net_cfg, len(cfg.loops), len(cfg.disturbances), cfg.sample_period)
+    if not args.fresh and Path(checkpoint).exists():
+        if load_checkpoint(checkpoint, augment, augment.fingerprint):
+            print(f"continuing from {checkpoint}")
+    out_dir = Path(args.out or cfg.run.out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    show = not args.no_progress and sys.stderr.isatty()
+    bar = task = None
+    if show:
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+        bar = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                       transient=False)
+        task = bar.add_task("training", total=args.cycles)
+        bar.start()
+
+    def progress(cycle, total) -> None:  # type: ignore[no-untyped-def]
+        ratio = " ".join(f"{r:.2f}" for r in cycle.ratio)
+        text = (f"cycle {cycle.cycle}/{total}  ISE " + " ".join(f"{v:.2f}" for v in cycle.ise)
+                + f"  vs PI x{ratio}  {cycle.state}")
+        if bar is not None:
+            bar.update(task, advance=1, description=text)
+        elif cycle.cycle == 1 or cycle.cycle == total or cycle.cycle % 10 == 0:
+            print(text, flush=True)
+
+    try:
+        result = train(plant_opts, loops, net_cfg, args.cycles, seed=args.seed, dt=cfg.sample_period,
+                       augment=augment, progress=progress)
+    finally:
+        if bar is not None:
+            bar.stop()
+    save_checkpoint(checkpoint, augment, augment.fingerprint)
+    names = [lp.pv for lp in cfg.loops]
+    _write_curve(out_dir, names, result)
+    first, last = result.cycles[0], result.cycles[-1]
+    print(f"{len(result.cycles)} cycles in {result.wall_seconds:.1f} s; final state {last.state}, "
+          f"rollbacks {last.rollbacks}")
+    for i, name in enumerate(names):
+        print(f"ISE {name}: cycle 1 {first.ise[i]:.3f} -> cycle {last.cycle} {last.ise[i]:.3f} "
+              f"(PI alone {last.ise_pi[i]:.3f}, ratio {last.ratio[i]:.2f})")
+    print(f"weights saved to {checkpoint}; learning curve in {out_dir}/learning_curve.csv and .png")
+    return 0
+
+
+def _write_curve(out_dir: Path, names: list[str], result) -> None:  # type: ignore[no-untyped-def]
+    with (out_dir / "learning_curve.csv").open("w", newline="", encoding="utf-8") as fh:
+        w = csv.writer(fh)
+        w.writerow(["cycle", *[f"ise_{n}" for n in names], *[f"ise_pi_{n}" for n in names], "state", "rollbacks"])
+        for c in result.cycles:
+            w.writerow([c.cycle, *[f"{v:.6g}" for v in c.ise], *[f"{v:.6g}" for v in c.ise_pi], c.state, c.rollbacks])
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(figsize=(7, 4))
+        cycles = [c.cycle for c in result.cycles]
+        for i, n in enumerate(names):
+            line, = ax.plot(cycles, [c.ise[i] for c in result.cycles], label=f"{n}: PI + network")
+            pi = [c.ise_pi[i] for c in result.cycles]
+            if not all(math.isnan(v) for v in pi):
+                ax.plot(cycles, pi, "--", color=line.get_color(), lw=0.8, label=f"{n}: PI alone")
+        ax.set_xlabel("training cycle (900 min each)")
+        ax.set_ylabel("ISE per cycle")
+        ax.set_yscale("log")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(out_dir / "learning_curve.png", dpi=110)
+        plt.close(fig)
+    except Exception as exc:  # a plot is a convenience
+        log.warning("could not draw learning_curve.png: %s", exc)
