@@ -117,6 +117,12 @@ class NeuralWiring:
             self.loaded = load_checkpoint(rt.checkpoint, self.controller, self.fingerprint)
             if self.loaded:
                 log.info("neural weights loaded from %s", rt.checkpoint)
+            else:
+                # keep the file the operator may still want; the next save must not overwrite it
+                kept = Path(f"{rt.checkpoint}.rejected")
+                Path(rt.checkpoint).replace(kept)
+                log.warning("checkpoint %s not used (see above); kept as %s, starting from fresh weights",
+                            rt.checkpoint, kept)
         elif rt.checkpoint is not None:
             log.info("no checkpoint at %s yet: starting from fresh weights", rt.checkpoint)
         if network == "off":

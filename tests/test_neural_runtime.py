@@ -1,0 +1,117 @@
+"""The neural controller inside the runtime: edge train -> checkpoint -> edge run, the
+DCS operator tags (through a real pymodbus server on 127.0.0.1), and bad checkpoints."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from conftest import ROOT
+from edge.clock import SimClock
+from edge.config import parse_config
+from edge.runtime import run_async
+from sim.modbus_server import RegisterBank
+
+NEURAL_CFG = ROOT / "config" / "woodberry-neural.yaml"
+
+
+def _cfg_data(checkpoint: Path) -> dict:
+    data = yaml.safe_load(NEURAL_CFG.read_text())
+    data["neural"]["checkpoint"] = str(checkpoint)
+    return data
+
+
+def _train(tmp_path: Path, cycles: int = 3) -> tuple[Path, Path]:
+    ckpt = tmp_path / "w.npz"
+    cfg_path = tmp_path / "neural.yaml"
+    cfg_path.write_text(yaml.safe_dump(_cfg_data(ckpt)))
+    proc = subprocess.run([sys.executable, "-m", "edge.cli", "train", str(cfg_path), "--cycles", str(cycles),
+                           "--out", str(tmp_path / "train")], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert f"{cycles} cycles in" in proc.stdout and "weights saved" in proc.stdout
+    return ckpt, cfg_path
+
+
+def test_train_then_run_loads_the_weights(tmp_path: Path) -> None:
+    ckpt, cfg_path = _train(tmp_path)
+    curve = (tmp_path / "train" / "learning_curve.csv").read_text().splitlines()
+    assert curve[0].startswith("cycle,ise_y1,ise_y2,ise_pi_y1,ise_pi_y2") and len(curve) == 4
+    assert ckpt.stat().st_size > 1000
+    out = tmp_path / "run"
+    proc = subprocess.run([sys.executable, "-m", "edge.cli", "run", str(cfg_path), "--scenario", "servo-test:1",
+                           "--out", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["network"]["loaded_checkpoint"] is True
+    assert summary["samples"] == 600  # the scenario's length, chosen on the command line
+    assert "network: LEARNING" in proc.stdout
+
+
+def test_corrupt_checkpoint_is_kept_aside_and_run_starts_fresh(tmp_path: Path) -> None:
+    ckpt = tmp_path / "w.npz"
+    ckpt.write_bytes(b"PK\x03\x04 this is not a checkpoint")
+    cfg = parse_config(_cfg_data(ckpt), source="test")
+    result = asyncio.run(run_async(cfg, scenario="servo", duration=30 * 60))
+    assert result.network is not None and result.network["loaded_checkpoint"] is False
+    assert (tmp_path / "w.npz.rejected").read_bytes().startswith(b"PK\x03\x04 this is not")
+    assert ckpt.exists()  # the fresh weights were saved at shutdown
+    assert np.all(np.isfinite(result.trend["u1"]))
+
+
+def test_operator_tags_switch_network_bumplessly(tmp_path: Path) -> None:
+    ckpt, _ = _train(tmp_path, cycles=5)
+    data = _cfg_data(ckpt)
+    data["run"]["clock"] = "simulated"
+    data["drivers"]["dcs"] = {"type": "modbus", "options": {"host": "127.0.0.1", "port": 1, "timeout": "1 s"}}
+    data["tags"]["net_on"] = {"driver": "dcs", "address": {"table": "holding", "address": 0, "type": "uint16"}}
+    data["tags"]["learn"] = {"driver": "dcs", "address": {"table": "holding", "address": 1, "type": "uint16"}}
+    data["neural"]["enable_tag"] = "net_on"
+    data["neural"]["learn_tag"] = "learn"
+
+    async def go():  # type: ignore[no-untyped-def]
+        bank = RegisterBank(16)
+        port = await bank.start()
+        data["drivers"]["dcs"]["options"]["port"] = port
+        bank.set_registers("holding", 0, [1, 1])
+        cfg = parse_config(data, source="test")
+        run = asyncio.create_task(run_async(cfg, scenario="training:7", duration=400 * 60, clock=SimClock()))
+        plan = [(100, 0, 0), (200, 0, 1), (300, 1, 0)]  # (after n requests, register, value)
+        try:
+            for _ in range(200_000):  # bounded polling; each pass yields to the run
+                if not plan or run.done():
+                    break
+                if bank.requests >= plan[0][0]:
+                    _, reg, value = plan.pop(0)
+                    bank.set_registers("holding", reg, [value])
+                await asyncio.sleep(0.001)
+            return await asyncio.wait_for(run, timeout=120)
+        finally:
+            await bank.stop()
+
+    result = asyncio.run(go())
+    tr = result.trend
+    states = list(tr["network"])
+    # the operator's changes, in order: on(learning) -> off -> on(learning) -> frozen
+    changes = [s for i, s in enumerate(states) if i == 0 or s != states[i - 1]]
+    assert changes == ["LEARNING", "OFF", "LEARNING", "FROZEN"], changes
+    e1 = tr["r_y1"] - tr["y1"]
+    e2 = tr["r_y2"] - tr["y2"]
+    # off and on again are hand-overs: only one sample of PI action may show at the switch
+    # (freezing changes nothing in the output path, so it has no such bound)
+    switches = [i for i in range(1, len(states)) if states[i] != states[i - 1] and "OFF" in (states[i], states[i - 1])]
+    assert len(switches) == 2
+    for k in switches:
+        for e, u, kc, ti in ((e1, tr["u1"], 0.2, 4.44), (e2, tr["u2"], -0.04, 2.67)):
+            normal = abs(kc * (e[k] - e[k - 1])) + abs(kc / ti * e[k])  # one sample of PI action
+            assert abs(u[k] - u[k - 1]) <= normal + 1e-9, (k, states[k])
+        # a real share was handed over (measured ~0.009 after 5 training cycles)
+        share = abs(tr["u1_n"][k - 1]) + abs(tr["u1_n"][k]) + abs(tr["u2_n"][k - 1]) + abs(tr["u2_n"][k])
+        assert share > 2e-3
+    off = np.array(states) == "OFF"
+    assert np.all(tr["u1_n"][off] == 0.0) and np.abs(tr["u1_n"][~off]).max() > 1e-3
