@@ -14,7 +14,8 @@ from collections.abc import Sequence
 
 from edge import __version__
 from edge.errors import ConfigError, EdgeError, ScenarioError
-from edge.units import parse_duration
+from edge.cli_args import duration as duration_arg
+from edge.cli_args import number
 
 EXIT_OK, EXIT_RUNTIME, EXIT_USAGE = 0, 1, 2
 
@@ -25,21 +26,7 @@ class _Parser(argparse.ArgumentParser):
         self.exit(EXIT_USAGE, f"edge: error: {message}\n")
 
 
-def _duration_arg(text: str) -> float:
-    try:
-        return parse_duration(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
-
-
-def _speed_arg(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"speed must be a number, got {text!r}") from None
-    if not value >= 0:
-        raise argparse.ArgumentTypeError("speed must be >= 0 (0: as fast as possible)")
-    return value
+_speed_arg = number(0.0, inclusive=True, what="speed")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -50,7 +37,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     run = sub.add_parser("run", help="run the controller")
     run.add_argument("config", help="YAML configuration file")
-    run.add_argument("--duration", type=_duration_arg, help="how long, e.g. '900 min' (default: from config)")
+    run.add_argument("--duration", type=duration_arg, help="how long, e.g. '900 min' (default: from config)")
     run.add_argument("--scenario", help="simulator scenario: servo[:LOOP[:SIZE]], regulatory, training[:SEED], "
                                         "servo-test:SEED, regulatory-test:SEED, csv:PATH, none")
     run.add_argument("--speed", type=_speed_arg, help="simulated clock speed-up (0: as fast as possible)")

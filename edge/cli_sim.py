@@ -21,48 +21,17 @@ import sys
 import time
 from typing import Any
 
+from edge.cli_args import duration as duration_arg
+from edge.cli_args import int_in_range, number
 from edge.errors import ConfigError
 
 PROTOCOLS = ("modbus",)
 
 
-def _port(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"port must be an integer, got {text!r}") from None
-    if not 0 <= value <= 65535:
-        raise argparse.ArgumentTypeError(f"port must be 0..65535 (0: any free port), got {value}")
-    return value
-
-
-def _positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}")
-    return value
-
-
-def _device_id(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"device id must be an integer, got {text!r}") from None
-    if not 0 <= value <= 255:
-        raise argparse.ArgumentTypeError(f"device id must be 0..255, got {value}")
-    return value
-
-
-def _duration(text: str) -> float:
-    from edge.units import parse_duration
-
-    try:
-        return parse_duration(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
+_port = int_in_range(0, 65535, "port", " (0: any free port)")
+_positive = number(0.0, inclusive=False)
+_device_id = int_in_range(0, 255, "device id")
+_duration = duration_arg
 
 
 def add_sim_commands(subparsers: Any) -> None:

@@ -16,19 +16,13 @@ import logging
 import math
 from pathlib import Path
 
+from edge.cli_args import int_in_range
 from edge.errors import ConfigError
 
 log = logging.getLogger("edge.train")
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if not 1 <= value <= 100_000:
-        raise argparse.ArgumentTypeError("cycles must be between 1 and 100000")
-    return value
+_positive_int = int_in_range(1, 100_000, "cycles")
 
 
 def add_train_commands(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
