@@ -118,12 +118,19 @@ class FOPDTMatrix:
                 if ch is None:
                     continue
                 self._a[i, j], self._b1[i, j], self._b2[i, j], self._lag[i, j] = discretise(ch, self.dt)
-        self._cols = np.broadcast_to(np.arange(nin), (ny, nin))
         self._depth = int(self._lag.max()) + 2
+        # flat positions in the input ring of u(k-N) and u(k-N-1) for every ring head:
+        # one np.take per tap and step instead of index arithmetic in the hot path
+        heads = np.arange(self._depth)[:, None, None]
+        cols = np.arange(nin)[None, None, :]
+        rows_n = (heads - self._lag[None]) % self._depth
+        self._tap_n = (rows_n * nin + cols).reshape(self._depth, -1)
+        self._tap_n1 = (((rows_n - 1) % self._depth) * nin + cols).reshape(self._depth, -1)
         noise = np.broadcast_to(np.asarray(noise_std, dtype=float), (ny,)).copy()
         if np.any(noise < 0) or not np.all(np.isfinite(noise)):
             raise ValueError("noise_std must be finite and >= 0")
         self._noise = noise
+        self._noisy = bool(np.any(noise > 0))
         self._seed = seed
         self.reset()
 
@@ -140,7 +147,9 @@ class FOPDTMatrix:
         u0 = np.zeros(self.n_inputs) if inputs is None else np.asarray(inputs, dtype=float)
         if u0.shape != (self.n_inputs,):
             raise ValueError(f"expected {self.n_inputs} inputs")
-        self._hist = np.tile(u0, (self._depth, 1))  # row r holds u(k-1-r)
+        # ring buffer of past inputs (flat): row (head - r) % depth holds u(k-r)
+        self._hist = np.tile(u0, self._depth)
+        self._head = 0
         gains = self._b1 + self._b2
         steady_gain = np.where(self._a < 1.0, gains / np.maximum(1.0 - self._a, 1e-300), 0.0)
         self._x = steady_gain * u0[None, :]
@@ -166,22 +175,28 @@ class FOPDTMatrix:
     def step(self, inputs: Sequence[float]) -> np.ndarray:
         """Hold ``inputs`` over [k dt, (k+1) dt) and return the measured y(k+1)."""
         u = np.asarray(inputs, dtype=float)
-        if u.shape != (self.n_inputs,):
-            raise ValueError(f"expected {self.n_inputs} inputs, got shape {u.shape}")
-        if not np.all(np.isfinite(u)):
+        nin = self.n_inputs
+        if u.shape != (nin,):
+            raise ValueError(f"expected {nin} inputs, got shape {u.shape}")
+        if not math.isfinite(u.sum()):  # a NaN or an infinity anywhere makes the sum non-finite
             raise ValueError("plant inputs must be finite")
-        self._hist = np.roll(self._hist, 1, axis=0)
-        self._hist[0] = u
-        u_n = self._hist[self._lag, self._cols]
-        u_n1 = self._hist[self._lag + 1, self._cols]
-        self._x = self._a * self._x + self._b1 * u_n + self._b2 * u_n1
+        head = self._head + 1
+        if head == self._depth:
+            head = 0
+        self._head = head
+        self._hist[head * nin:(head + 1) * nin] = u
+        shape = self._x.shape
+        x = self._a * self._x
+        x += self._b1 * self._hist.take(self._tap_n[head]).reshape(shape)
+        x += self._b2 * self._hist.take(self._tap_n1[head]).reshape(shape)
+        self._x = x
         self.k += 1
         self._measured = self._measure()
         return self._measured.copy()
 
     def _measure(self) -> np.ndarray:
         y = self._x.sum(axis=1)
-        if np.any(self._noise > 0):
+        if self._noisy:
             y = y + self._rng.normal(0.0, 1.0, size=y.shape) * self._noise
         return y
 
