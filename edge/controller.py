@@ -133,67 +133,74 @@ class MultiLoopController:
         return np.array([p.output for p in self.pids])
 
     def update(self, frame: Frame) -> ControllerOutput:
-        n = self.n_loops
-        u_prev = self.outputs()
-        up_prev = np.array([p.up for p in self.pids])
-        ud_prev = np.array([p.ud for p in self.pids])
-        manual = frame.manual if frame.manual is not None else np.zeros(n, dtype=bool)
-        loop_ok = np.asarray(frame.y_good, dtype=bool) & np.asarray(frame.r_good, dtype=bool)
+        # The hot path of training (10^5 samples): per-loop scalars stay Python floats
+        # and arrays are built once, at the boundaries.
+        pids = self.pids
+        n = len(pids)
+        u_prev = [p.output for p in pids]
+        manual = frame.manual
+        y_good, r_good = frame.y_good, frame.r_good
         new_states = [
-            LoopState.FAILSAFE if not loop_ok[i] else LoopState.MAN if manual[i] else LoopState.AUTO
+            LoopState.FAILSAFE if not (y_good[i] and r_good[i])
+            else LoopState.MAN if (manual is not None and manual[i]) else LoopState.AUTO
             for i in range(n)
         ]
         all_auto = all(s is LoopState.AUTO for s in new_states)
-        un = np.zeros(n)
+        un = [0.0] * n
         network_on = False
         if self.neural is not None:
             inputs = NeuralInputs(
-                y=frame.y, r=frame.r, r_next=frame.r_next, d=frame.d, u_prev=u_prev,
-                up_prev=up_prev, ud_prev=ud_prev, un_prev=self._un.copy(),
-                inputs_good=bool(loop_ok.all() and frame.d_good),
+                y=frame.y, r=frame.r, r_next=frame.r_next, d=frame.d, u_prev=np.array(u_prev),
+                up_prev=np.array([p.up for p in pids]), ud_prev=np.array([p.ud for p in pids]),
+                un_prev=self._un.copy(),
+                inputs_good=bool(all(s is not LoopState.FAILSAFE for s in new_states) and frame.d_good),
                 all_auto=all_auto and self._was_all_auto,
             )
             result = self.neural.step(inputs)
-            if result is not None and np.all(np.isfinite(result)):
-                un = np.asarray(result, dtype=float)
-                network_on = True
+            if result is not None:
+                values = [float(v) for v in result]
+                if len(values) == n and math.isfinite(sum(values)):
+                    un = values
+                    network_on = True
         # bumpless hand-over of the network's share to / from the PI integrators
         if self._network_on and not network_on:
-            for pid, share in zip(self.pids, self._un):
-                pid.shift_integral(share)
+            for pid, share in zip(pids, self._un):
+                pid.shift_integral(float(share))
         elif network_on and not self._network_on:
-            for pid, share in zip(self.pids, un):
+            for pid, share in zip(pids, un):
                 pid.shift_integral(-share)
-        u = np.empty(n)
-        for i, pid in enumerate(self.pids):
+        y, r = frame.y, frame.r
+        u = [0.0] * n
+        for i, pid in enumerate(pids):
             state = new_states[i]
             if state is LoopState.FAILSAFE:
-                u[i] = pid.track(self.failsafes[i].output(pid.output))
+                ui = pid.track(self.failsafes[i].output(pid.output))
             elif state is LoopState.MAN:
                 if pid.mode is not Mode.MAN:
                     pid.set_manual()
                 requested = None if frame.manual_output is None else frame.manual_output[i]
                 if requested is not None and math.isfinite(requested):
                     pid.set_manual(float(requested))
-                u[i] = pid.update(frame.r[i], frame.y[i], un[i])
+                ui = pid.update(float(r[i]), float(y[i]), un[i])
             else:
                 if pid.mode is not Mode.AUTO:
                     pid.set_auto()
-                u[i] = pid.update(frame.r[i], frame.y[i], un[i])
-            if not (math.isfinite(u[i]) and pid.out_min <= u[i] <= pid.out_max):
+                ui = pid.update(float(r[i]), float(y[i]), un[i])
+            if not (math.isfinite(ui) and pid.out_min <= ui <= pid.out_max):
                 # last line of defence: never let a non-finite or out-of-limit value out
-                u[i] = pid.track(self.failsafes[i].output(u_prev[i]))
+                ui = pid.track(self.failsafes[i].output(u_prev[i]))
                 new_states[i] = LoopState.FAILSAFE
+            u[i] = ui
         self.states = new_states
         self._was_all_auto = all_auto
-        self._un = un if network_on else np.zeros(n)
+        self._un = np.array(un) if network_on else np.zeros(n)
         self._network_on = network_on
         return ControllerOutput(
-            u=u,
-            up=np.array([p.up for p in self.pids]),
-            ui=np.array([p.ui for p in self.pids]),
-            ud=np.array([p.ud for p in self.pids]),
+            u=np.array(u),
+            up=np.array([p.up for p in pids]),
+            ui=np.array([p.ui for p in pids]),
+            ud=np.array([p.ud for p in pids]),
             un=self._un.copy(),
-            states=list(new_states),
+            states=new_states,
             network_on=network_on,
         )
