@@ -69,17 +69,26 @@ def simulate(
             (("y", ny), ("r", n_loops), ("d", nd), ("u", n_loops), ("up", n_loops), ("ui", n_loops),
              ("ud", n_loops), ("un", n_loops))}
     on_log = np.zeros(shape, dtype=bool)
+    times = t0 + dt * np.arange(n_steps + 1)
+    r_all, d_all = scenario.table(times)  # the scenario read once, not per sample
+    t_log[:] = times[:n_steps]
+    logs["r"][:] = r_all[:n_steps]
+    logs["d"][:] = d_all[:n_steps]
+    y_log, u_log, up_log, ui_log, ud_log, un_log = (logs[k] for k in ("y", "u", "up", "ui", "ud", "un"))
+    inputs = np.zeros(plant.n_inputs)
     y = plant.outputs
     for k in range(n_steps):
-        t = t0 + k * dt
-        r = scenario.setpoints(t)
-        r_next = scenario.setpoints(t + dt)
-        d = scenario.disturbances(t)
-        out = controller.update(Frame(y=y[:n_loops], r=r, r_next=r_next, d=d, y_good=good, r_good=good))
-        t_log[k] = t
-        for name, value in (("y", y), ("r", r), ("d", d), ("u", out.u), ("up", out.up),
-                            ("ui", out.ui), ("ud", out.ud), ("un", out.un)):
-            logs[name][k] = value
+        d = d_all[k]
+        out = controller.update(Frame(y=y[:n_loops], r=r_all[k], r_next=r_all[k + 1], d=d, y_good=good,
+                                      r_good=good))
+        y_log[k] = y
+        u_log[k] = out.u
+        up_log[k] = out.up
+        ui_log[k] = out.ui
+        ud_log[k] = out.ud
+        un_log[k] = out.un
         on_log[k] = out.network_on
-        y = plant.step(np.concatenate([out.u, d]))
+        inputs[:n_loops] = out.u
+        inputs[n_loops:] = d
+        y = plant.step(inputs)
     return Trajectory(t=t_log, network_on=on_log, **logs)

@@ -39,6 +39,11 @@ class Scenario:
     def _row(self, t: float) -> int:
         return max(int(np.searchsorted(self.times, t + 1e-9, side="right")) - 1, 0)
 
+    def table(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Setpoints and disturbances at many times at once: (len(times), n) arrays."""
+        rows = np.maximum(np.searchsorted(self.times, np.asarray(times) + 1e-9, side="right") - 1, 0)
+        return self.setpoint_values[rows], self.disturbance_values[rows]
+
     def setpoints(self, t: float) -> np.ndarray:
         return self.setpoint_values[self._row(t)].copy()
 
