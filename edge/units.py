@@ -9,6 +9,9 @@ from __future__ import annotations
 
 import math
 import re
+from typing import Annotated
+
+from pydantic import BeforeValidator, PlainSerializer
 
 _UNITS: dict[str, float] = {
     "ms": 1e-3,
@@ -69,15 +72,8 @@ def _duration_validator(value: object) -> float:
     return parse_duration(value)
 
 
-try:  # pydantic is a hard dependency; the guard keeps parse_duration importable alone
-    from typing import Annotated
-
-    from pydantic import BeforeValidator, PlainSerializer
-
-    Duration = Annotated[float, BeforeValidator(_duration_validator), PlainSerializer(format_duration)]
-    """A config field holding a duration with an explicit unit, stored as seconds."""
-except ImportError:  # pragma: no cover
-    pass
+Duration = Annotated[float, BeforeValidator(_duration_validator), PlainSerializer(format_duration)]
+"""A config field holding a duration with an explicit unit, stored as seconds."""
 
 
 def parse_rate(text: object) -> float:
@@ -96,8 +92,5 @@ def parse_rate(text: object) -> float:
     return rate
 
 
-try:
-    Rate = Annotated[float, BeforeValidator(parse_rate)]
-    """A config field holding a rate per unit time, stored as units per second."""
-except NameError:  # pragma: no cover
-    pass
+Rate = Annotated[float, BeforeValidator(parse_rate)]
+"""A config field holding a rate per unit time, stored as units per second."""
