@@ -80,7 +80,9 @@ def fmt(r: np.ndarray) -> str:
     return f"{r[0]:.3f} / {r[1]:.3f}"
 
 
-def step_cost(dt: float, n: int = 20000) -> dict[str, float]:
+def step_cost(dt: float, n: int = 10000) -> dict[str, float]:
+    import os
+    load = os.getloadavg()[0]
     cfg = NeuralConfig()
     aug = NeuralController(cfg, 2, 1, dt)
     rng = np.random.default_rng(0)
@@ -112,7 +114,7 @@ def step_cost(dt: float, n: int = 20000) -> dict[str, float]:
         ctl_pi.update(f)
         times_p[k] = time.perf_counter_ns() - t0
     return {"augment": float(np.median(times)) / 1e3, "controller": float(np.median(times_c)) / 1e3,
-            "pi_only": float(np.median(times_p)) / 1e3}
+            "pi_only": float(np.median(times_p)) / 1e3, "load": load}
 
 
 def main() -> None:
@@ -139,12 +141,14 @@ def main() -> None:
     base = pi_baseline(PlantOptions(), loops, dt=dt)
     safe_cfg = NeuralConfig(supervisor=SupervisorConfig(baseline=base))
     literal_cfg = NeuralConfig.preset_config("lee-park-2000")
+    ff_cfg = NeuralConfig.preset_config("lee-park-2000-ff", supervisor=SupervisorConfig(baseline=base))
 
     # -- learning curves -------------------------------------------------------------
     t0 = time.perf_counter()
     safe = train(PlantOptions(), loops, safe_cfg, args.cycles, dt=dt)
     train_wall = time.perf_counter() - t0
     literal = train(PlantOptions(), loops, literal_cfg, args.cycles, dt=dt)
+    ff = train(PlantOptions(), loops, ff_cfg, args.cycles, dt=dt)
     fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharex=True)
     for i, ax in enumerate(axes):
         ax.semilogy(range(1, args.cycles + 1), safe.ise[:, i], label="PI + network (safe)")
@@ -168,7 +172,7 @@ def main() -> None:
     # -- held-out tests ----------------------------------------------------------------
     untrained = NeuralController(safe_cfg, 2, 1, dt)
     untrained.freeze("benchmark")
-    rows, ratios = [], {k: {"servo": [], "regulatory": []} for k in ("untrained", "trained", "trained_learning", "dmc")}
+    rows, ratios = [], {k: {"servo": [], "regulatory": []} for k in ("untrained", "trained", "trained_learning", "ff_trained", "dmc")}
     example: dict[str, dict[str, Trajectory]] = {}
     for kind, seed, sc in tests(seeds):
         pi = run(build_controller(loops, dt), plant(dt), sc)
@@ -176,6 +180,7 @@ def main() -> None:
             "untrained": run(build_controller(loops, dt, fresh_copy(untrained, False)), plant(dt), sc),
             "trained": run(build_controller(loops, dt, fresh_copy(safe.augment, False)), plant(dt), sc),
             "trained_learning": run(build_controller(loops, dt, fresh_copy(safe.augment, True)), plant(dt), sc),
+            "ff_trained": run(build_controller(loops, dt, fresh_copy(ff.augment, False)), plant(dt), sc),
         }
         if DMC is not None:
             res["dmc"] = run(DMC(wood_berry_channels(), dt, 2, u_min=-2.0, u_max=2.0), plant(dt), sc)
@@ -187,8 +192,10 @@ def main() -> None:
                     [fmt(res[k].ise[:2] / pi.ise[:2]) if k in res else "n/a" for k in ratios])
     md.append("## Held-out tests (paper Figs. 3 and 4)\n")
     md.append("Trained = after the training above, frozen; trained (learning) = continues to learn during the "
-              "test; DMC = exact model, measured-disturbance feed-forward (sim/dmc.py defaults).\n")
-    md.append(table(rows, ["test", "seed", "PI ISE", "untrained", "trained", "trained (learning)", "DMC"]))
+              "test; ff trained = the `lee-park-2000-ff` preset after the same training, frozen; DMC = exact model, "
+              "measured-disturbance feed-forward (sim/dmc.py defaults).\n")
+    md.append(table(rows, ["test", "seed", "PI ISE", "untrained", "trained", "trained (learning)", "ff trained",
+                           "DMC"]))
     means = [[k] + [fmt(np.mean(ratios[k][kind], axis=0)) if ratios[k][kind] else "n/a" for kind in ("servo", "regulatory")]
              for k in ratios]
     md.append("\n**Means over seeds (ratio to PI alone):**\n")
@@ -229,19 +236,25 @@ def main() -> None:
               "Plots: `heldout_servo.png`, `heldout_regulatory.png`, `u_split.png`.\n")
 
     # -- plant mismatch ----------------------------------------------------------------
-    md.append("## Plant mismatch: gains x1.3, delays x0.7\n")
-    mm = PlantOptions(gain_scale=1.3, delay_scale=0.7)
+    for gain, delay in ((1.3, 0.7), (0.7, 1.0)):
+        mismatch(md, args, safe, safe_cfg, loops, dt, seeds, gain, delay)
+    corruption_and_long_run(md, args, safe, safe_cfg, literal_cfg, loops, dt, train_wall)
+
+
+def mismatch(md, args, safe, safe_cfg, loops, dt, seeds, gain, delay) -> None:  # type: ignore[no-untyped-def]
+    md.append(f"## Plant mismatch: gains x{gain:g}, delays x{delay:g}\n")
+    mm = PlantOptions(gain_scale=gain, delay_scale=delay)
     adapted = train(mm, loops, safe_cfg, args.adapt_cycles, dt=dt, augment=fresh_copy(safe.augment, True)) \
         if args.adapt_cycles else None
     rows, acc = [], {"net_learning": [], "net_adapted": [], "dmc": []}
     for kind, seed, sc in tests(seeds):
-        pi = run(build_controller(loops, dt), plant(dt, 1.3, 0.7), sc)
-        res = {"net_learning": run(build_controller(loops, dt, fresh_copy(safe.augment, True)), plant(dt, 1.3, 0.7), sc)}
+        pi = run(build_controller(loops, dt), plant(dt, gain, delay), sc)
+        res = {"net_learning": run(build_controller(loops, dt, fresh_copy(safe.augment, True)), plant(dt, gain, delay), sc)}
         if adapted is not None:
             res["net_adapted"] = run(build_controller(loops, dt, fresh_copy(adapted.augment, True)),
-                                     plant(dt, 1.3, 0.7), sc)
+                                     plant(dt, gain, delay), sc)
         if DMC is not None:
-            res["dmc"] = run(DMC(wood_berry_channels(), dt, 2, u_min=-2.0, u_max=2.0), plant(dt, 1.3, 0.7), sc)
+            res["dmc"] = run(DMC(wood_berry_channels(), dt, 2, u_min=-2.0, u_max=2.0), plant(dt, gain, delay), sc)
         for k, traj in res.items():
             acc[k].append(traj.ise[:2] / pi.ise[:2])
         rows.append([kind, str(seed), f"{pi.ise[0]:.3f} / {pi.ise[1]:.3f}"] +
@@ -251,6 +264,10 @@ def main() -> None:
     md.append(table(rows, ["test", "seed", "PI ISE", "net (learning)", "net (adapted)", "DMC nominal model"]))
     md.append("\nMeans: " + ", ".join(f"{k} {fmt(np.mean(v, axis=0))}" for k, v in acc.items() if v) + "\n")
 
+
+
+def corruption_and_long_run(md, args, safe, safe_cfg, literal_cfg, loops, dt, train_wall) -> None:  # type: ignore[no-untyped-def]
+    out: Path = args.out
     # -- weight corruption -------------------------------------------------------------
     md.append("## Robustness: 20 % of the weights corrupted mid-run\n")
     aug = fresh_copy(safe.augment, True)
@@ -308,6 +325,8 @@ def main() -> None:
         [f"training, {args.cycles} cycles at {args.dt:g} min (incl. PI-only shadow)", f"{train_wall:.1f} s"],
     ], ["what", "measured"]))
     md.append("")
+    md.append(f"\nStep costs: median of 10000 steps, one run; load average before the run "
+              f"{cost['load']:.2f}.\n")
     (out / "control_quality.md").write_text("\n".join(md) + "\n", encoding="utf-8")
     print("\n".join(md))
 

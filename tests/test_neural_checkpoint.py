@@ -127,3 +127,67 @@ def test_fingerprint_ignores_learning_rate_but_not_structure() -> None:
     assert NeuralConfig(hidden=11).fingerprint(2, 1, 60.0) != base
     assert NeuralConfig(alpha=0.3).fingerprint(2, 1, 60.0) != base
     assert NeuralConfig().fingerprint(2, 2, 60.0) != base
+
+
+_BASE = [[1.5, 0.5, 0.2], [0.3, 2.0, 0.4]]
+
+
+def test_baseline_travels_in_the_checkpoint_when_the_config_has_none(tmp_path: Path) -> None:
+    aug = _trained()
+    assert aug.supervisor is not None and aug.supervisor.baseline is None
+    aug.supervisor.set_baseline(_BASE, "simulator")
+    path = tmp_path / "net.npz"
+    save_checkpoint(path, aug)
+    meta, _ = read_checkpoint(path)
+    assert meta["baseline"] == _BASE and meta["baseline_source"] == "simulator"
+    fresh = NeuralController(NeuralConfig(), 2, 1, 60.0)
+    assert load_checkpoint(path, fresh)
+    assert fresh.supervisor is not None and fresh.supervisor.baseline is not None
+    assert np.array_equal(fresh.supervisor.baseline, np.array(_BASE))
+    assert fresh.supervisor.baseline_source == "checkpoint"
+
+
+def test_config_baseline_wins_over_the_checkpoint(tmp_path: Path) -> None:
+    aug = _trained()
+    assert aug.supervisor is not None
+    aug.supervisor.set_baseline(_BASE, "simulator")
+    path = tmp_path / "net.npz"
+    save_checkpoint(path, aug)
+    mine = [[9.0, 9.0, 9.0], [8.0, 8.0, 8.0]]
+    fresh = NeuralController(NeuralConfig.preset_config(supervisor={"baseline": mine}), 2, 1, 60.0)
+    assert load_checkpoint(path, fresh)
+    assert fresh.supervisor is not None and fresh.supervisor.baseline is not None
+    assert np.array_equal(fresh.supervisor.baseline, np.array(mine))
+    assert fresh.supervisor.baseline_source == "config"
+
+
+def test_checkpoint_without_or_with_invalid_baseline_still_loads(tmp_path: Path, caplog) -> None:
+    aug = _trained()
+    path = tmp_path / "net.npz"
+    save_checkpoint(path, aug)  # no baseline anywhere
+    assert "baseline" not in read_checkpoint(path)[0]
+    fresh = NeuralController(NeuralConfig(), 2, 1, 60.0)
+    assert load_checkpoint(path, fresh)
+    assert fresh.supervisor is not None and fresh.supervisor.baseline is None
+    assert np.array_equal(fresh.net.w1, aug.net.w1)
+    # a baseline of the wrong shape is ignored with a warning; the weights still load
+    assert aug.supervisor is not None
+    aug.supervisor.set_baseline(_BASE, "simulator")
+    aug.supervisor.baseline = np.ones((3, 3))  # as a foreign or edited file would have it
+    save_checkpoint(path, aug)
+    fresh = NeuralController(NeuralConfig(), 2, 1, 60.0)
+    with caplog.at_level(logging.WARNING, logger="edge.neural"):
+        assert load_checkpoint(path, fresh)
+    assert fresh.supervisor is not None and fresh.supervisor.baseline is None
+    assert "PI reference ignored" in caplog.text
+
+
+def test_supervisor_strikes_of_any_count_round_trip(tmp_path: Path) -> None:
+    aug = _trained()
+    assert aug.supervisor is not None
+    aug.supervisor.strikes = [3, 7]  # rollbacks recorded: the fresh controller has none
+    path = tmp_path / "net.npz"
+    save_checkpoint(path, aug)
+    fresh = NeuralController(NeuralConfig(), 2, 1, 60.0)
+    assert load_checkpoint(path, fresh)
+    assert fresh.supervisor is not None and fresh.supervisor.strikes == [3, 7]

@@ -121,3 +121,21 @@ def test_bpp_rejects_bad_setup() -> None:
         BPP(2, 1, groups=["y", "q"])
     with pytest.raises(ValueError, match="spans > 0"):
         BPP(2, 1, span={"y": np.array([1.0, 0.0])})
+
+
+def test_copies_keep_their_work_views_attached() -> None:
+    """deepcopy (used to branch a trained controller) must not leave the preallocated
+    views pointing at the original's arrays or at detached copies."""
+    import copy
+
+    from edge.neural.network import Network
+    net = Network(5, 4, 2, alpha=0.2, beta=10.0, init_scale=0.05, seed=3)
+    twin = copy.deepcopy(net)
+    x = np.linspace(-1, 1, 5)
+    twin.descend(0.1, np.array([0.1, -0.1]))
+    twin.forward(x)
+    assert np.shares_memory(twin._w2h, twin.w2) and np.shares_memory(twin._th_in, twin.hb)
+    assert not np.array_equal(twin.w2, net.w2)
+    fresh = Network(5, 4, 2, alpha=0.2, beta=10.0, init_scale=0.05, seed=3)
+    fresh.set_weights(twin.w1, twin.w2)
+    assert np.allclose(fresh.forward(x), twin.forward(x), atol=0, rtol=0)

@@ -126,3 +126,16 @@ def test_train_rejects_bad_arguments() -> None:
     kept = copy.deepcopy(plant._x)
     train(plant, wood_berry_loops(), NeuralConfig(), 1)
     assert np.array_equal(plant._x, kept)  # the caller's plant is not advanced
+
+
+def test_train_gives_the_supervisor_a_simulator_baseline_unless_configured() -> None:
+    loops = wood_berry_loops()
+    result = train(PlantOptions(), loops, NeuralConfig(), 1, dt=DT, shadow=False)
+    sup = result.augment.supervisor if result.augment is not None else None
+    assert sup is not None and sup.baseline is not None and sup.baseline_source == "simulator"
+    assert np.allclose(sup.baseline, pi_baseline(PlantOptions(), loops, dt=DT))
+    mine = [[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]]
+    kept = train(PlantOptions(), loops, NeuralConfig(supervisor=SupervisorConfig(baseline=mine)), 1, dt=DT,
+                 shadow=False).augment
+    assert kept is not None and kept.supervisor is not None
+    assert np.array_equal(kept.supervisor.baseline, np.array(mine)) and kept.supervisor.baseline_source == "config"

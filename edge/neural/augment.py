@@ -96,6 +96,7 @@ class NeuralController:
         self._sens_floor = 1e-3
         self._err_weight = _vector(cfg.error_weight, n_loops, "error_weight")
         self._err_clip = cfg.error_clip * self.alpha  # |T - O| <= error_clip * alpha per output
+        self._neg_err_clip = -self._err_clip
         self.supervisor = Supervisor(cfg.supervisor, n_loops, n_disturbances, dt) if self.safe else None
         self.fingerprint = cfg.fingerprint(n_loops, n_disturbances, self.dt)
         self.good_w1, self.good_w2 = self.net.get_weights()
@@ -162,8 +163,7 @@ class NeuralController:
         err += inputs.ud_prev
         err -= self.net.out
         if self.safe:
-            np.minimum(err, self._err_clip, out=err)
-            np.maximum(err, -self._err_clip, out=err)
+            np.clip(err, self._neg_err_clip, self._err_clip, out=err)
             if self.cfg.rate_rule == "normalised":
                 weight = self._err_weight / (self._sens_floor + self.net.sensitivity())
             else:
@@ -173,9 +173,8 @@ class NeuralController:
                 self.net.w1 *= self.decay_keep
                 self.net.w2 *= self.decay_keep
             wmax = self.cfg.weight_max
-            for w in (self.net.w1, self.net.w2):
-                np.minimum(w, wmax, out=w)
-                np.maximum(w, -wmax, out=w)
+            np.clip(self.net.w1, -wmax, wmax, out=self.net.w1)
+            np.clip(self.net.w2, -wmax, wmax, out=self.net.w2)
         else:
             self.net.descend(self.eta_sample, err)
         self.updates += 1

@@ -33,6 +33,7 @@ from edge.neural.augment import NeuralController
 log = logging.getLogger("edge.neural")
 
 FORMAT = "edge.neural.checkpoint"
+_OPTIONAL = frozenset({"sup_cal_count"})  # added later; older checkpoints load without it
 VERSION = 1
 
 
@@ -42,6 +43,11 @@ def _arrays(augment: NeuralController, fingerprint: str) -> dict[str, np.ndarray
         "state": augment.state.value, "reason": augment.reason,
         "updates": augment.updates, "rollbacks": augment.rollbacks,
     }
+    sup = augment.supervisor
+    if sup is not None and sup.baseline is not None:
+        # the PI-only reference travels with the weights it judges (e.g. computed by train())
+        meta["baseline"] = sup.baseline.tolist()
+        meta["baseline_source"] = sup.baseline_source
     arrays: dict[str, np.ndarray] = {
         "meta": np.array(json.dumps(meta)),
         "w1": augment.net.w1, "w2": augment.net.w2,
@@ -120,12 +126,36 @@ def _check_compatible(path: Path, augment: NeuralController, fingerprint: str, m
     expected.pop("meta")
     for key, ref in expected.items():
         if key not in arrays:
+            if key in _OPTIONAL:
+                continue
             raise CheckpointError(f"{path}: checkpoint lacks {key!r}")
+        if key == "sup_strikes":  # a list of rollback times: any length, one dimension
+            if arrays[key].ndim != 1:
+                raise CheckpointError(f"{path}: {key} has shape {arrays[key].shape}, expected one dimension")
+            continue
         if arrays[key].shape != np.asarray(ref).shape:
             raise CheckpointError(f"{path}: {key} has shape {arrays[key].shape}, expected {np.asarray(ref).shape}")
     for key in ("w1", "w2", "good_w1", "good_w2"):
         if not np.all(np.isfinite(arrays[key])):
             raise CheckpointError(f"{path}: {key} holds non-finite weights")
+
+
+def _checkpoint_baseline(path: Path, augment: NeuralController, meta: dict) -> np.ndarray | None:
+    """The checkpoint's supervisor baseline, when it should be used: the configuration's
+    ``supervisor.baseline`` wins; a missing one is fine; an invalid one is ignored (with a
+    warning) rather than costing the trained weights."""
+    sup = augment.supervisor
+    raw = meta.get("baseline")
+    if raw is None or sup is None:
+        return None
+    if sup.baseline_source == "config":
+        log.info("%s: checkpoint has a PI reference; the configuration's supervisor.baseline is used instead", path)
+        return None
+    try:
+        return sup.check_baseline(raw)
+    except ValueError as exc:
+        log.warning("%s: checkpoint PI reference ignored (%s); the supervisor only watches for divergence", path, exc)
+        return None
 
 
 def load_checkpoint(path: str | Path, augment: NeuralController, fingerprint: str | None = None) -> bool:
@@ -151,11 +181,16 @@ def load_checkpoint(path: str | Path, augment: NeuralController, fingerprint: st
         if augment.supervisor is not None:
             augment.supervisor.restart()
         return False
+    baseline = _checkpoint_baseline(path, augment, meta)
     augment.net.set_weights(arrays["w1"], arrays["w2"])
     augment.good_w1[...] = arrays["good_w1"]
     augment.good_w2[...] = arrays["good_w2"]
     augment.updates = int(meta.get("updates", 0))
     augment.rollbacks = int(meta.get("rollbacks", 0))
+    if baseline is not None and augment.supervisor is not None:
+        # restored together with the calibration that was made against it
+        augment.supervisor.set_baseline(baseline, "checkpoint", keep_calibration=True)
+        log.info("supervisor PI reference taken from the checkpoint (no supervisor.baseline in the configuration)")
     augment.mark_discontinuity()
     log.info("loaded checkpoint %s (%d updates, saved in state %s: %s)", path, augment.updates,
              meta.get("state"), meta.get("reason"))

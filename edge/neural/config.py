@@ -46,6 +46,14 @@ PRESETS: dict[str, dict[str, Any]] = {
         **_NETWORK, "scheme": "safe", "eta": 0.001, "eta_period": "3 min", "lag_spacing": "3 min",
         "init_scale": 0.001, "init_hidden_scale": 0.02,
     },
+    # feedback-error learning of a pure feed-forward (docs/NEURAL.md, "Feed-forward only"):
+    # exogenous inputs only, 8 lags 3 min apart, loop errors divided by Wood-Berry's |Kc|
+    # (5 = 1/0.2, 25 = 1/0.04). Measured: regulatory 0.19 / 0.28 of PI, servo worse than PI.
+    "lee-park-2000-ff": {
+        **_NETWORK, "signals": ["r", "r_next", "d"], "lags": 8, "scheme": "safe", "eta": 0.0003,
+        "eta_period": "3 min", "lag_spacing": "3 min", "init_scale": 0.001, "init_hidden_scale": 0.02,
+        "error_weight": [5.0, 25.0],
+    },
 }
 
 
@@ -65,7 +73,9 @@ class SupervisorConfig(StrictModel):
     baseline: list[list[float]] | None = None
     noise_floor: float | list[float] = Field(default=0.0, ge=0, description="PI-only ISE per minute with no excitation")
     min_reference: float = Field(default=0.05, gt=0, description="judge a window only when the PI reference ISE exceeds this")
-    calibrate: bool = Field(default=True, description="divide ratios by those of the first judged window (network still ~PI)")
+    calibrate: bool = Field(default=True, description="divide ratios by those of the first judged windows (network still ~PI)")
+    calibrate_windows: int = Field(
+        default=16, ge=1, description="judged windows (one per check_every) whose largest ratio per loop is the calibration")
     degrade_ratio: float = Field(default=1.25, gt=0, description="ISE / PI reference above this on any loop: roll back")
     good_ratio: float = Field(default=0.9, gt=0, description="ISE / PI reference below this on every loop: keep as last good")
     max_rollbacks: int = Field(default=3, ge=1, description="rollbacks within ``strike_memory`` windows before freezing")
@@ -77,7 +87,7 @@ class SupervisorConfig(StrictModel):
 class NeuralConfig(StrictModel):
     """The ``neural:`` block. The defaults are the ``lee-park-2000-safe`` preset."""
 
-    preset: Literal["lee-park-2000", "lee-park-2000-safe"] | None = None
+    preset: Literal["lee-park-2000", "lee-park-2000-safe", "lee-park-2000-ff"] | None = None
     scheme: Scheme = "safe"
     initial_state: StateName = "learning"
     hidden: int = Field(default=10, ge=1, le=1000)

@@ -64,6 +64,25 @@ class Network:
         self._g1 = np.zeros_like(self.w1)
         self._g2 = np.zeros_like(self.w2)
         self._tmp_o = np.zeros(n_out)
+        self._make_views()
+
+    _VIEWS = ("_ab", "_w2h", "_th_in", "_dh_col", "_do_col")
+
+    def _make_views(self) -> None:
+        """Views made once (a slice or [:, None] per call costs as much as the arithmetic).
+        They must share memory with their base, so copies rebuild them (``__setstate__``)."""
+        self._ab = self.alpha * self.beta  # F'(net_out) / (1 - tanh^2)
+        self._w2h = self.w2[:, :-1]  # output weights without the bias, for back-propagation
+        self._th_in = self.hb[:-1]  # hidden outputs inside [h, 1]
+        self._dh_col = self._dh[:, None]
+        self._do_col = self._do[:, None]
+
+    def __getstate__(self) -> dict:
+        return {k: v for k, v in self.__dict__.items() if k not in self._VIEWS}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._make_views()
 
     # -- inference ---------------------------------------------------------------------
     def forward(self, x: np.ndarray) -> np.ndarray:
@@ -72,7 +91,7 @@ class Network:
         np.dot(self.w1, self.xb, out=self.th)
         self.th *= self.beta
         np.tanh(self.th, out=self.th)
-        np.multiply(self.th, self.hidden_scale, out=self.hb[:-1])
+        np.multiply(self.th, self.hidden_scale, out=self._th_in)
         np.dot(self.w2, self.hb, out=self.to)
         self.to *= self.beta
         np.tanh(self.to, out=self.to)
@@ -88,13 +107,12 @@ class Network:
         do = self._do
         np.multiply(self.to, self.to, out=do)
         np.subtract(1.0, do, out=do)
-        do *= self.alpha
-        do *= self.beta
+        do *= self._ab
         do *= error
         if not (isinstance(weight, float) and weight == 1.0):
             do *= weight
         dh = self._dh
-        np.dot(do, self.w2[:, :-1], out=dh)
+        np.dot(do, self._w2h, out=dh)
         fh = self._fh
         np.multiply(self.th, self.th, out=fh)
         np.subtract(1.0, fh, out=fh)
@@ -124,17 +142,18 @@ class Network:
         clipped to ``clip``. Returns the gradient norm before clipping."""
         self.deltas(error, weight)
         g1, g2 = self._g1, self._g2
-        np.multiply(self._dh[:, None], self.xb[None, :], out=g1)
-        np.multiply(self._do[:, None], self.hb[None, :], out=g2)
-        # ||dh (x) xb||^2 = ||dh||^2 ||xb||^2: no pass over the outer products needed
         d = self._dh
         o = self._do
+        # ||dh (x) xb||^2 = ||dh||^2 ||xb||^2: no pass over the outer products needed
         norm = math.sqrt(float(d @ d) * float(self.xb @ self.xb) + float(o @ o) * float(self.hb @ self.hb))
         step = eta
         if clip is not None and norm > clip:
             step = eta * clip / norm
-        g1 *= step
-        g2 *= step
+        # scale the short delta vectors, not the outer products
+        d *= step
+        o *= step
+        np.multiply(self._dh_col, self.xb, out=g1)
+        np.multiply(self._do_col, self.hb, out=g2)
         self.w1 += g1
         self.w2 += g2
         return norm

@@ -63,14 +63,10 @@ class Supervisor:
         self.n_blocks = max(1, int(round(cfg.window / cfg.check_every)))
         n_exc = n_loops + n_disturbances
         self.baseline: np.ndarray | None = None
+        self.baseline_source = "none"  # "config", "checkpoint", "simulator" or "none"
         if cfg.baseline is not None:
-            c = np.asarray(cfg.baseline, dtype=float)
-            if c.shape != (n_loops, n_exc) or not np.all(np.isfinite(c)) or np.any(c < 0):
-                raise ValueError(
-                    f"supervisor.baseline must be {n_loops} rows x {n_exc} columns of finite values >= 0 "
-                    f"(one row per loop; columns: setpoints then disturbances), got shape {c.shape}"
-                )
-            self.baseline = c
+            self.baseline = self.check_baseline(cfg.baseline)
+            self.baseline_source = "config"
         self.noise_floor = np.broadcast_to(np.asarray(cfg.noise_floor, dtype=float), (n_loops,)).copy()
         self.ise_blocks = np.zeros((self.n_blocks, n_loops))
         self.exc_blocks = np.zeros((self.n_blocks, n_exc))
@@ -80,10 +76,38 @@ class Supervisor:
         self.samples_in_block = 0
         self.strikes: list[int] = []  # total_blocks at which a rollback happened
         self._last: np.ndarray | None = None  # last [r, d] seen, for step sizes
-        self.calibration: np.ndarray | None = None  # ratios of the first judged window
+        self.calibration: np.ndarray | None = None  # largest ratios of the first judged windows
+        self.cal_count = 0  # judged windows in the calibration so far
         self._sig = np.zeros(n_exc)
         self._step = np.zeros(n_exc)
         self._e = np.zeros(n_loops)
+
+    def check_baseline(self, baseline: object) -> np.ndarray:
+        """The baseline as an array, or ValueError: one row per loop, one column per
+        setpoint then per disturbance, finite and >= 0 (an ISE per unit step squared)."""
+        n_exc = self.n_loops + self.n_disturbances
+        try:
+            c = np.asarray(baseline, dtype=float)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"supervisor baseline is not a table of numbers: {exc}") from exc
+        if c.shape != (self.n_loops, n_exc) or not np.all(np.isfinite(c)) or np.any(c < 0):
+            raise ValueError(
+                f"supervisor.baseline must be {self.n_loops} rows x {n_exc} columns of finite values >= 0 "
+                f"(one row per loop; columns: setpoints then disturbances), got shape {c.shape}"
+            )
+        return c.copy()
+
+    def set_baseline(self, baseline: object, source: str, *, keep_calibration: bool = False) -> None:
+        """Install a PI-only reference measured elsewhere (simulator, checkpoint).
+
+        A calibration made against another reference means nothing, so it is dropped
+        unless the caller restores the calibration that was made with this baseline
+        (a checkpoint stores both)."""
+        self.baseline = self.check_baseline(baseline)
+        self.baseline_source = source
+        if not keep_calibration:
+            self.calibration = None
+            self.cal_count = 0
 
     def observe(self, r: np.ndarray, y: np.ndarray, d: np.ndarray, un: np.ndarray | None,
                 alpha: np.ndarray) -> Judgement:
@@ -145,10 +169,15 @@ class Supervisor:
             return Judgement(Verdict.NONE, "window not excited enough to judge")
         ratio = ise / ref
         if self.cfg.calibrate:
-            if self.calibration is None:
-                self.calibration = ratio.copy()
-                return Judgement(Verdict.NONE, "calibrated: first window ratios " +
-                                 ", ".join(f"{v:.3f}" for v in ratio), None)
+            # the reference's bias depends on what a window holds (a cycle that starts at rest,
+            # overlapping steps): one window is not enough, the largest of the first few is a
+            # bias the network (still ~PI while they pass) cannot be blamed for
+            if self.cal_count < self.cfg.calibrate_windows:
+                self.calibration = ratio.copy() if self.calibration is None else np.maximum(self.calibration, ratio)
+                self.cal_count += 1
+                return Judgement(Verdict.NONE, f"calibrating ({self.cal_count}/{self.cfg.calibrate_windows}): ratios " +
+                                 ", ".join(f"{v:.3f}" for v in self.calibration), None)
+            assert self.calibration is not None
             ratio = ratio / self.calibration
         text = ", ".join(f"loop {i + 1}: ISE {ise[i]:.4g} / PI ref {ref[i]:.4g} = {ratio[i]:.2f}"
                          for i in range(self.n_loops))
@@ -189,6 +218,7 @@ class Supervisor:
             "counters": np.array([self.blocks_seen, self.samples_in_block, self.total_blocks], dtype=np.int64),
             "strikes": np.array(self.strikes, dtype=np.int64),
             "calibration": np.full(self.n_loops, np.nan) if self.calibration is None else self.calibration.copy(),
+            "cal_count": np.array(self.cal_count, dtype=np.int64),
         }
 
     def load_state(self, state: dict[str, np.ndarray]) -> None:
@@ -204,4 +234,7 @@ class Supervisor:
         if cal.shape != (self.n_loops,):
             raise ValueError("supervisor calibration shape does not match")
         self.calibration = None if np.any(np.isnan(cal)) else cal.copy()
+        # checkpoints from before the multi-window calibration hold a finished one
+        default = 0 if self.calibration is None else self.cfg.calibrate_windows
+        self.cal_count = int(state["cal_count"]) if "cal_count" in state else default
         self._last = None

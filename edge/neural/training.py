@@ -143,13 +143,16 @@ def train(
     pattern: Scenario | None = None,
     progress: ProgressCallback | None = None,
     shadow: bool = True,
+    baseline: bool = True,
 ) -> TrainResult:
     """Repeat the 900-minute training pattern ``cycles`` times, learning online.
 
     ``augment`` continues training an existing network (e.g. loaded from a checkpoint);
     else a fresh one is built from ``cfg``. ``progress(cycle_result, cycles)`` is called
     after every cycle (the CLI's progress bar). ``shadow=False`` skips the PI-only run
-    (ise_pi is then NaN).
+    (ise_pi is then NaN). With ``baseline`` (default), a supervisor without a PI-only
+    reference gets one from ``pi_baseline`` on this plant before training, so the
+    checkpoint saved afterwards carries it to the runtime (see ``load_checkpoint``).
     """
     if cycles < 0:
         raise ValueError("cycles must be >= 0")
@@ -162,6 +165,8 @@ def train(
     scenario = pattern or training_pattern(sp, d, seed=seed, dt=p.dt)
     steps = int(round(scenario.duration / p.dt))
     net = augment or build_neural(cfg, n, len(d), p.dt)
+    if baseline and net.supervisor is not None and net.supervisor.baseline is None:
+        net.supervisor.set_baseline(pi_baseline(p, loops), "simulator")
     ctl = build_controller(loops, p.dt, net)
     ref_plant = copy.deepcopy(p)
     ref_ctl = build_controller(loops, p.dt)
