@@ -155,7 +155,8 @@ def test_cli_run_prints_ise_and_writes_trend(tmp_path) -> None:  # type: ignore[
     assert (out / "trend.png").stat().st_size > 10_000
 
 
-def test_sigint_stops_cleanly_writing_safe_outputs(tmp_path) -> None:  # type: ignore[no-untyped-def]
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_signal_stops_cleanly_writing_safe_outputs(tmp_path, sig) -> None:  # type: ignore[no-untyped-def]
     out = tmp_path / "run"
     proc = subprocess.Popen([sys.executable, "-m", "edge.cli", "--log-level", "INFO", "run", str(CFG), "--speed",
                              "300", "--out", str(out)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
@@ -166,7 +167,7 @@ def test_sigint_stops_cleanly_writing_safe_outputs(tmp_path) -> None:  # type: i
             time.sleep(0.2)
             if time.monotonic() > deadline - 28:  # let it run ~2 s first
                 break
-        proc.send_signal(signal.SIGINT)
+        proc.send_signal(sig)
         stdout, stderr = proc.communicate(timeout=30)
     finally:
         if proc.poll() is None:
