@@ -162,11 +162,8 @@ def test_signal_stops_cleanly_writing_safe_outputs(tmp_path, sig) -> None:  # ty
                              "300", "--out", str(out)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True)
     try:
-        deadline = time.monotonic() + 30
-        while time.monotonic() < deadline and proc.poll() is None:
-            time.sleep(0.2)
-            if time.monotonic() > deadline - 28:  # let it run ~2 s first
-                break
+        time.sleep(2.0)  # ~10 simulated samples at --speed 300; the full run would take 180 s
+        assert proc.poll() is None, "the run ended before the signal"
         proc.send_signal(sig)
         stdout, stderr = proc.communicate(timeout=30)
     finally:
