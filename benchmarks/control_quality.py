@@ -43,6 +43,7 @@ except ImportError:  # pragma: no cover - the DMC section is skipped
     DMC = None
 
 SP, DN = ["r1", "r2"], ["d"]
+DEFAULT_PRESET = "lee-park-2000-ff"
 OUT = Path(__file__).resolve().parent / "results"
 
 
@@ -80,10 +81,9 @@ def fmt(r: np.ndarray) -> str:
     return f"{r[0]:.3f} / {r[1]:.3f}"
 
 
-def step_cost(dt: float, n: int = 10000) -> dict[str, float]:
+def step_cost(dt: float, cfg: NeuralConfig, n: int = 10000) -> dict[str, float]:
     import os
     load = os.getloadavg()[0]
-    cfg = NeuralConfig()
     aug = NeuralController(cfg, 2, 1, dt)
     rng = np.random.default_rng(0)
     inputs = [NeuralInputs(y=rng.normal(size=2), r=rng.normal(size=2), r_next=rng.normal(size=2),
@@ -139,9 +139,11 @@ def main() -> None:
                      f"+/-2 lb/min. ISE ratios are `y1 / y2`, network (or DMC) over PI alone on the same plant "
                      f"and scenario; held-out tests use seeds {seeds} (training used seed 0).\n"]
     base = pi_baseline(PlantOptions(), loops, dt=dt)
-    safe_cfg = NeuralConfig(supervisor=SupervisorConfig(baseline=base))
+    # "safe" below is the default preset of config/woodberry-neural.yaml (the feed-forward one);
+    # "safe27" the 27-input safe preset it replaced, kept as the comparison
+    safe_cfg = NeuralConfig.preset_config(DEFAULT_PRESET, supervisor=SupervisorConfig(baseline=base))
     literal_cfg = NeuralConfig.preset_config("lee-park-2000")
-    ff_cfg = NeuralConfig.preset_config("lee-park-2000-ff", supervisor=SupervisorConfig(baseline=base))
+    ff_cfg = NeuralConfig.preset_config("lee-park-2000-safe", supervisor=SupervisorConfig(baseline=base))
 
     # -- learning curves -------------------------------------------------------------
     t0 = time.perf_counter()
@@ -151,7 +153,8 @@ def main() -> None:
     ff = train(PlantOptions(), loops, ff_cfg, args.cycles, dt=dt)
     fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharex=True)
     for i, ax in enumerate(axes):
-        ax.semilogy(range(1, args.cycles + 1), safe.ise[:, i], label="PI + network (safe)")
+        ax.semilogy(range(1, args.cycles + 1), safe.ise[:, i], label=f"PI + network ({DEFAULT_PRESET})")
+        ax.semilogy(range(1, args.cycles + 1), ff.ise[:, i], label="PI + network (lee-park-2000-safe)", alpha=0.7)
         ax.semilogy(range(1, args.cycles + 1), literal.ise[:, i], label="PI + network (literal)", alpha=0.7)
         ax.semilogy(range(1, args.cycles + 1), safe.ise_pi[:, i], "k--", label="PI alone")
         ax.set_title(f"ISE of y{i + 1} per 900-min training cycle")
@@ -163,16 +166,18 @@ def main() -> None:
     plt.close(fig)
     marks = sorted({1, 10, 25, 50, args.cycles} & set(range(1, args.cycles + 1)))
     md.append("## Learning curve (training pattern, ISE ratio to PI alone of the same cycle)\n")
-    md.append(table([[str(c), fmt(safe.cycles[c - 1].ratio), fmt(literal.cycles[c - 1].ratio),
+    md.append(f"`default` = `{DEFAULT_PRESET}` (the preset of config/woodberry-neural.yaml), `safe27` = "
+              "`lee-park-2000-safe`, `literal` = `lee-park-2000`.\n")
+    md.append(table([[str(c), fmt(safe.cycles[c - 1].ratio), fmt(ff.cycles[c - 1].ratio), fmt(literal.cycles[c - 1].ratio),
                       safe.cycles[c - 1].state] for c in marks],
-                    ["cycle", "safe", "literal", "safe state"]))
-    md.append(f"\nSafe scheme: {safe.augment.rollbacks} supervisor rollbacks, final state "
+                    ["cycle", "default", "safe27", "literal", "default state"]))
+    md.append(f"\nDefault preset: {safe.augment.rollbacks} supervisor rollbacks, final state "
               f"{safe.augment.state.value}. Plot: `learning_curve.png`.\n")
 
     # -- held-out tests ----------------------------------------------------------------
     untrained = NeuralController(safe_cfg, 2, 1, dt)
     untrained.freeze("benchmark")
-    rows, ratios = [], {k: {"servo": [], "regulatory": []} for k in ("untrained", "trained", "trained_learning", "ff_trained", "dmc")}
+    rows, ratios = [], {k: {"servo": [], "regulatory": []} for k in ("untrained", "trained", "trained_learning", "safe27_trained", "dmc")}
     example: dict[str, dict[str, Trajectory]] = {}
     for kind, seed, sc in tests(seeds):
         pi = run(build_controller(loops, dt), plant(dt), sc)
@@ -180,7 +185,7 @@ def main() -> None:
             "untrained": run(build_controller(loops, dt, fresh_copy(untrained, False)), plant(dt), sc),
             "trained": run(build_controller(loops, dt, fresh_copy(safe.augment, False)), plant(dt), sc),
             "trained_learning": run(build_controller(loops, dt, fresh_copy(safe.augment, True)), plant(dt), sc),
-            "ff_trained": run(build_controller(loops, dt, fresh_copy(ff.augment, False)), plant(dt), sc),
+            "safe27_trained": run(build_controller(loops, dt, fresh_copy(ff.augment, False)), plant(dt), sc),
         }
         if DMC is not None:
             res["dmc"] = run(DMC(wood_berry_channels(), dt, 2, u_min=-2.0, u_max=2.0), plant(dt), sc)
@@ -192,9 +197,9 @@ def main() -> None:
                     [fmt(res[k].ise[:2] / pi.ise[:2]) if k in res else "n/a" for k in ratios])
     md.append("## Held-out tests (paper Figs. 3 and 4)\n")
     md.append("Trained = after the training above, frozen; trained (learning) = continues to learn during the "
-              "test; ff trained = the `lee-park-2000-ff` preset after the same training, frozen; DMC = exact model, "
+              "test; safe27 trained = the 27-input `lee-park-2000-safe` preset after the same training, frozen; DMC = exact model, "
               "measured-disturbance feed-forward (sim/dmc.py defaults).\n")
-    md.append(table(rows, ["test", "seed", "PI ISE", "untrained", "trained", "trained (learning)", "ff trained",
+    md.append(table(rows, ["test", "seed", "PI ISE", "untrained", "trained", "trained (learning)", "safe27 trained",
                            "DMC"]))
     means = [[k] + [fmt(np.mean(ratios[k][kind], axis=0)) if ratios[k][kind] else "n/a" for kind in ("servo", "regulatory")]
              for k in ratios]
@@ -238,7 +243,7 @@ def main() -> None:
     # -- plant mismatch ----------------------------------------------------------------
     for gain, delay in ((1.3, 0.7), (0.7, 1.0)):
         mismatch(md, args, safe, safe_cfg, loops, dt, seeds, gain, delay)
-    corruption_and_long_run(md, args, safe, safe_cfg, literal_cfg, loops, dt, train_wall)
+    corruption_and_long_run(md, args, safe, safe_cfg, ff_cfg, literal_cfg, loops, dt, train_wall)
 
 
 def mismatch(md, args, safe, safe_cfg, loops, dt, seeds, gain, delay) -> None:  # type: ignore[no-untyped-def]
@@ -266,7 +271,7 @@ def mismatch(md, args, safe, safe_cfg, loops, dt, seeds, gain, delay) -> None:  
 
 
 
-def corruption_and_long_run(md, args, safe, safe_cfg, literal_cfg, loops, dt, train_wall) -> None:  # type: ignore[no-untyped-def]
+def corruption_and_long_run(md, args, safe, safe_cfg, safe27_cfg, literal_cfg, loops, dt, train_wall) -> None:  # type: ignore[no-untyped-def]
     out: Path = args.out
     # -- weight corruption -------------------------------------------------------------
     md.append("## Robustness: 20 % of the weights corrupted mid-run\n")
@@ -291,7 +296,7 @@ def corruption_and_long_run(md, args, safe, safe_cfg, literal_cfg, loops, dt, tr
         md.append(f"## Long run: {args.long_cycles} training cycles\n")
         rows = []
         fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharex=True)
-        for name, cfg in (("safe", safe_cfg), ("literal", literal_cfg)):
+        for name, cfg in ((DEFAULT_PRESET, safe_cfg), ("lee-park-2000-safe", safe27_cfg), ("literal", literal_cfg)):
             t1 = time.perf_counter()
             long = train(PlantOptions(), loops, cfg, args.long_cycles, dt=dt)
             ratio = long.ise / long.ise_pi
@@ -316,12 +321,15 @@ def corruption_and_long_run(md, args, safe, safe_cfg, literal_cfg, loops, dt, tr
                   "largest deviation of a composition in the run. Plot: `long_run.png`.\n")
 
     # -- cost ------------------------------------------------------------------------------
-    cost = step_cost(dt)
+    cost = step_cost(dt, NeuralConfig())  # the 27-10-2 network the target is stated for
+    cost_ff = step_cost(dt, NeuralConfig.preset_config(DEFAULT_PRESET))
     md.append("## Cost\n")
     md.append(table([
         ["neural step (learn + forward, 27-10-2), median", f"{cost['augment']:.1f} us"],
         ["controller step: 2 PI + neural, median", f"{cost['controller']:.1f} us"],
         ["controller step: 2 PI alone, median", f"{cost['pi_only']:.1f} us"],
+        [f"neural step, {DEFAULT_PRESET} (40-10-2, learn delay 1 sample), median", f"{cost_ff['augment']:.1f} us"],
+        [f"controller step: 2 PI + {DEFAULT_PRESET}, median", f"{cost_ff['controller']:.1f} us"],
         [f"training, {args.cycles} cycles at {args.dt:g} min (incl. PI-only shadow)", f"{train_wall:.1f} s"],
     ], ["what", "measured"]))
     md.append("")

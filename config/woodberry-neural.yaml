@@ -57,6 +57,8 @@ disturbances: [d]
 # `lee-park-2000-safe` adds input scaling, bounded rate, decay, clipping and the
 # performance supervisor. Switch it with `edge run --network on|frozen|off`.
 neural:
-  preset: lee-park-2000-safe
+  # lee-park-2000-ff: the network sees only R, R(k+1) and D (a pure feed-forward beside the PI:
+  # it cannot close a second feedback loop), 8 lags 3 min apart; see docs/NEURAL.md
+  preset: lee-park-2000-ff
   checkpoint: runs/woodberry-neural.npz   # loaded by `edge run`, written by `edge train`
   checkpoint_interval: 60 min

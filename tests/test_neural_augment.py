@@ -178,3 +178,52 @@ def test_switching_network_moves_u_by_at_most_one_sample_of_pi_action(switch: st
                + kc_t_ti * np.abs(e))
     assert np.all(bump <= pi_step + 1e-9)
     assert np.all(bump < np.abs(share))  # dropping Un outright would have moved U by all of it
+
+
+def _one_update(aug: NeuralController, x_used: np.ndarray, err: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The weights one safe-scheme step should give, computed on a copy of the network."""
+    import copy
+    net = copy.deepcopy(aug.net)
+    net.forward(x_used)
+    e = np.clip(err, -aug._err_clip, aug._err_clip)
+    net.descend(aug.eta_sample, e, aug._err_weight, clip=aug.cfg.grad_clip)
+    w1, w2 = net.w1 * aug.decay_keep, net.w2 * aug.decay_keep
+    wmax = aug.cfg.weight_max
+    return np.clip(w1, -wmax, wmax), np.clip(w2, -wmax, wmax)
+
+
+def test_learn_delay_credits_the_error_to_older_inputs() -> None:
+    aug = _aug(learn_delay="2 min", weight_decay=0.0)  # 2 samples at 1 min
+    assert aug._delay == 2
+    xs, un = [], np.zeros(2)
+    w_before = aug.net.get_weights()
+    for k in range(3):  # fills the history: no update until 3 inputs are stored
+        un = aug.step(_inputs(k, un_prev=un))
+        xs.append(aug.bpp.x.copy())
+    assert np.array_equal(aug.net.w1, w_before[0]) and aug.updates == 0
+    inp = _inputs(3, un_prev=un)
+    err = inp.up_prev + inp.ud_prev  # Un was applied as computed
+    w1, w2 = _one_update(aug, xs[0], err)  # the error of sample 2 goes to the inputs of sample 0
+    aug.step(inp)
+    assert aug.updates == 1
+    assert np.allclose(aug.net.w1, w1, atol=1e-15) and np.allclose(aug.net.w2, w2, atol=1e-15)
+    # a broken sequence (network off) empties the history again
+    aug.disable("test")
+    aug.step(_inputs(4))
+    aug.enable(reason="test")
+    n = aug.updates
+    _run(aug, 3)
+    assert aug.updates == n
+
+
+def test_error_matrix_mixes_the_loop_errors() -> None:
+    m = [[0.0, 1.0], [2.0, 0.0]]
+    aug = _aug(error_matrix=m, weight_decay=0.0)
+    un = aug.step(_inputs(0))
+    x0 = aug.bpp.x.copy()
+    inp = _inputs(1, un_prev=un)
+    w1, w2 = _one_update(aug, x0, np.array(m) @ (inp.up_prev + inp.ud_prev))
+    aug.step(inp)
+    assert np.allclose(aug.net.w1, w1, atol=1e-15) and np.allclose(aug.net.w2, w2, atol=1e-15)
+    with pytest.raises(ValueError, match="error_matrix"):
+        _aug(error_matrix=[[1.0, 0.0, 0.0]])

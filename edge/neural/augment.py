@@ -97,6 +97,13 @@ class NeuralController:
         self._err_weight = _vector(cfg.error_weight, n_loops, "error_weight")
         self._err_clip = cfg.error_clip * self.alpha  # |T - O| <= error_clip * alpha per output
         self._neg_err_clip = -self._err_clip
+        self._err_matrix: np.ndarray | None = None
+        if cfg.error_matrix is not None and self.safe:
+            m = np.asarray(cfg.error_matrix, dtype=float)
+            if m.shape != (n_loops, n_loops) or not np.all(np.isfinite(m)):
+                raise ValueError(f"error_matrix must be {n_loops} x {n_loops} finite numbers, got shape {m.shape}")
+            self._err_matrix = m
+        self._err_mixed = np.zeros(n_loops)
         self.supervisor = Supervisor(cfg.supervisor, n_loops, n_disturbances, dt) if self.safe else None
         self.fingerprint = cfg.fingerprint(n_loops, n_disturbances, self.dt)
         self.good_w1, self.good_w2 = self.net.get_weights()
@@ -111,6 +118,11 @@ class NeuralController:
         self._good_run = 0
         self._held = False  # learning held because not all loops are in AUTO
         self._err = np.zeros(n_loops)
+        # inputs of the last learn_delay samples, for crediting the error to the inputs that caused it
+        self._delay = int(round(cfg.learn_delay / self.dt)) if self.safe else 0
+        self._xring = np.zeros((self._delay + 1, self.bpp.n_inputs))
+        self._ring_pos = 0
+        self._ring_n = 0  # consecutive acted samples stored
         # weights at each supervisor block boundary over the last window (for "last good")
         self._window_start: deque[tuple[np.ndarray, np.ndarray]] = deque()
         if self.supervisor is not None:
@@ -163,7 +175,15 @@ class NeuralController:
         err += inputs.ud_prev
         err -= self.net.out
         if self.safe:
+            if self._err_matrix is not None:
+                np.dot(self._err_matrix, err, out=self._err_mixed)
+                err[:] = self._err_mixed
             np.clip(err, self._neg_err_clip, self._err_clip, out=err)
+            if self._delay:
+                if self._ring_n <= self._delay:
+                    return  # not enough history yet to know which inputs caused this error
+                # gradient at the inputs of k-1-delay, with today's weights
+                self.net.forward(self._xring[(self._ring_pos - 1 - self._delay) % (self._delay + 1)])
             if self.cfg.rate_rule == "normalised":
                 weight = self._err_weight / (self._sens_floor + self.net.sensitivity())
             else:
@@ -190,6 +210,12 @@ class NeuralController:
             return None
         if self.supervisor is not None and self.state is NeuralState.LEARNING and inputs.all_auto:
             self._supervise(inputs, un)
+        if self._delay:
+            if not self._have_prev:
+                self._ring_n = 0  # the sequence of acted samples is broken
+            self._xring[self._ring_pos] = x
+            self._ring_pos = (self._ring_pos + 1) % (self._delay + 1)
+            self._ring_n += 1
         self._have_prev = True
         return un.copy()
 

@@ -47,12 +47,12 @@ PRESETS: dict[str, dict[str, Any]] = {
         "init_scale": 0.001, "init_hidden_scale": 0.02,
     },
     # feedback-error learning of a pure feed-forward (docs/NEURAL.md, "Feed-forward only"):
-    # exogenous inputs only, 8 lags 3 min apart, loop errors divided by Wood-Berry's |Kc|
-    # (5 = 1/0.2, 25 = 1/0.04). Measured: regulatory 0.19 / 0.28 of PI, servo worse than PI.
+    # exogenous inputs only (R, R(k+1), D), 8 lags 3 min apart (40-10-2), a rate 3x the
+    # safe preset's, and the error of k-1 credited to the inputs one sample older
     "lee-park-2000-ff": {
-        **_NETWORK, "signals": ["r", "r_next", "d"], "lags": 8, "scheme": "safe", "eta": 0.0003,
+        **_NETWORK, "signals": ["r", "r_next", "d"], "lags": 8, "scheme": "safe", "eta": 0.003,
         "eta_period": "3 min", "lag_spacing": "3 min", "init_scale": 0.001, "init_hidden_scale": 0.02,
-        "error_weight": [5.0, 25.0],
+        "learn_delay": "1 min",
     },
 }
 
@@ -108,6 +108,13 @@ class NeuralConfig(StrictModel):
         default="fixed", description="safe scheme: eta per sample, or eta / ||dO/dW||^2 (NLMS)")
     error_weight: float | list[float] = Field(
         default=1.0, description="safe scheme: per-loop weight of the target-signal error (equalises loops with small Kc)")
+    error_matrix: list[list[float]] | None = Field(
+        default=None, description="safe scheme: n x n matrix applied to the target error T - O (default: identity); "
+        "K^-1 diag(1/Kc) with K the plant's steady-state gains turns each loop's PI error into the move "
+        "of every manipulated variable that removes it (see docs/NEURAL.md)")
+    learn_delay: Duration = Field(
+        default=0.0, description="safe scheme: credit the error of k-1 to the inputs of this long before "
+        "(the loop's dead time: the error cannot have been caused by newer inputs)")
     weight_max: float = Field(default=0.3, gt=0, description="bound on |w| (safe scheme)")
     weight_decay: float = Field(default=1e-4, ge=0, description="fraction of each weight removed per eta_period")
     grad_clip: float = Field(default=10.0, gt=0, description="bound on the norm of one learning step's gradient")

@@ -75,12 +75,10 @@ class Supervisor:
         self.total_blocks = 0  # blocks since start, for the strike memory
         self.samples_in_block = 0
         self.strikes: list[int] = []  # total_blocks at which a rollback happened
-        self._last: np.ndarray | None = None  # last [r, d] seen, for step sizes
+        self._last_list: list[float] | None = None  # last [r, d] seen, for step sizes
         self.calibration: np.ndarray | None = None  # largest ratios of the first judged windows
         self.cal_count = 0  # judged windows in the calibration so far
-        self._sig = np.zeros(n_exc)
-        self._step = np.zeros(n_exc)
-        self._e = np.zeros(n_loops)
+        self._lists_from_arrays()
 
     def check_baseline(self, baseline: object) -> np.ndarray:
         """The baseline as an array, or ValueError: one row per loop, one column per
@@ -114,43 +112,55 @@ class Supervisor:
         """Account one sample; at the end of each block, judge the window."""
         if not self.cfg.enabled:
             return Judgement(Verdict.NONE, "")
-        sig = self._sig
         n = self.n_loops
-        sig[:n] = r
-        sig[n:] = d
         slot = self.blocks_seen % self.n_blocks
+        ise, exc = self._ise_rows[slot], self._exc_rows[slot]  # plain lists: the arrays are length 2-3
         if self.samples_in_block == 0:
-            self.ise_blocks[slot] = 0.0
-            self.exc_blocks[slot] = 0.0
-            self.sat_blocks[slot] = 0.0
-        e = self._e
-        np.subtract(r, y[:n], out=e)
-        e *= e
-        e *= self.dt_min
-        self.ise_blocks[slot] += e
-        if self._last is not None:
-            step = self._step
-            np.subtract(sig, self._last, out=step)
-            if step.any():
-                step *= step
-                self.exc_blocks[slot] += step
-                self._last[:] = sig
+            for i in range(n):
+                ise[i] = 0.0
+            for j in range(len(exc)):
+                exc[j] = 0.0
+            self._sat_row[slot] = 0
+        dtm = self.dt_min
+        for i in range(n):
+            e = float(r[i]) - float(y[i])
+            ise[i] += e * e * dtm
+        sig = [float(v) for v in r[:n]] + [float(v) for v in d]
+        last = self._last_list
+        if last is not None:
+            for j, v in enumerate(sig):
+                s = v - last[j]
+                if s != 0.0:
+                    exc[j] += s * s
+                    last[j] = v
         else:
-            self._last = sig.copy()
+            self._last_list = sig
         if un is not None:
             lim = self.cfg.saturation_limit
             for j in range(n):
-                if abs(un[j]) >= lim * alpha[j]:
-                    self.sat_blocks[slot] += 1
+                if abs(float(un[j])) >= lim * float(alpha[j]):
+                    self._sat_row[slot] += 1
                     break
         self.samples_in_block += 1
         if self.samples_in_block < self.block:
             return Judgement(Verdict.NONE, "")
+        self._sync(slot)
         self.samples_in_block = 0
         self.blocks_seen += 1
         self.total_blocks += 1
         j = self._judge()
         return Judgement(j.verdict, j.reason, j.ratio, block_end=True)
+
+    def _sync(self, slot: int) -> None:
+        """Copy the per-sample accumulators (plain lists) of one block into the arrays."""
+        self.ise_blocks[slot] = self._ise_rows[slot]
+        self.exc_blocks[slot] = self._exc_rows[slot]
+        self.sat_blocks[slot] = self._sat_row[slot]
+
+    def _lists_from_arrays(self) -> None:
+        self._ise_rows = [list(map(float, row)) for row in self.ise_blocks]
+        self._exc_rows = [list(map(float, row)) for row in self.exc_blocks]
+        self._sat_row = [float(v) for v in self.sat_blocks]
 
     def _judge(self) -> Judgement:
         n = min(self.blocks_seen, self.n_blocks)
@@ -202,16 +212,18 @@ class Supervisor:
         self.ise_blocks[:] = 0.0
         self.exc_blocks[:] = 0.0
         self.sat_blocks[:] = 0.0
+        self._lists_from_arrays()
         self.samples_in_block = 0
 
     def restart(self) -> None:
         """Start a fresh window (after the network was off, frozen or reloaded)."""
         self.blocks_seen = 0
         self._clear()
-        self._last = None
+        self._last_list = None
 
     # -- persistence -------------------------------------------------------------------
     def state(self) -> dict[str, np.ndarray]:
+        self._sync(self.blocks_seen % self.n_blocks)  # the block in progress
         return {
             "ise_blocks": self.ise_blocks.copy(), "exc_blocks": self.exc_blocks.copy(),
             "sat_blocks": self.sat_blocks.copy(),
@@ -233,8 +245,9 @@ class Supervisor:
         cal = np.asarray(state["calibration"], dtype=float)
         if cal.shape != (self.n_loops,):
             raise ValueError("supervisor calibration shape does not match")
+        self._lists_from_arrays()
         self.calibration = None if np.any(np.isnan(cal)) else cal.copy()
         # checkpoints from before the multi-window calibration hold a finished one
         default = 0 if self.calibration is None else self.cfg.calibrate_windows
         self.cal_count = int(state["cal_count"]) if "cal_count" in state else default
-        self._last = None
+        self._last_list = None
