@@ -227,3 +227,19 @@ def test_error_matrix_mixes_the_loop_errors() -> None:
     assert np.allclose(aug.net.w1, w1, atol=1e-15) and np.allclose(aug.net.w2, w2, atol=1e-15)
     with pytest.raises(ValueError, match="error_matrix"):
         _aug(error_matrix=[[1.0, 0.0, 0.0]])
+
+
+def test_decay_by_signal_sets_the_leakage_per_input_group() -> None:
+    aug = _aug(eta=0.0, weight_decay=0.1, decay_by_signal={"d": 0.0, "r": 0.5})
+    groups = aug.bpp.column_groups()
+    assert len(groups) == aug.bpp.n_inputs and groups.count("d") == aug.cfg.lags
+    w1, w2 = aug.net.get_weights()
+    un = aug.step(_inputs(0))
+    aug.step(_inputs(1, un_prev=un))  # one learning step with eta 0: only the decay acts
+    assert aug.updates == 1
+    ratio = aug.dt / aug.cfg.eta_period
+    cols = np.array(groups + ["bias"])
+    for group, rate in (("d", 0.0), ("r", 0.5), ("y", 0.1), ("bias", 0.1)):
+        sel = cols == group
+        assert np.allclose(aug.net.w1[:, sel], w1[:, sel] * (1 - rate) ** ratio, rtol=1e-12, atol=0)
+    assert np.allclose(aug.net.w2, w2 * 0.9 ** ratio, rtol=1e-12, atol=0)

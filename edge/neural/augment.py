@@ -93,8 +93,15 @@ class NeuralController:
         # the learning rate is per eta_period: same learning per unit of time at any sample period
         self.eta_sample = cfg.eta * ratio
         self.decay_keep = (1.0 - cfg.weight_decay) ** ratio if self.safe else 1.0
+        # hidden-layer decay per input column (+ bias column): groups may decay differently
+        self._decay_w1: float | np.ndarray = self.decay_keep
+        if self.safe and cfg.decay_by_signal:
+            rates = [cfg.decay_by_signal.get(g, cfg.weight_decay) for g in self.bpp.column_groups()]
+            self._decay_w1 = (1.0 - np.array(rates + [cfg.weight_decay])) ** ratio
         self._sens_floor = 1e-3
         self._err_weight = _vector(cfg.error_weight, n_loops, "error_weight")
+        # unit weights skip a multiplication in the network's back-propagation
+        self._weight_arg: float | np.ndarray = 1.0 if np.all(self._err_weight == 1.0) else self._err_weight
         self._err_clip = cfg.error_clip * self.alpha  # |T - O| <= error_clip * alpha per output
         self._neg_err_clip = -self._err_clip
         self._err_matrix: np.ndarray | None = None
@@ -118,6 +125,7 @@ class NeuralController:
         self._good_run = 0
         self._held = False  # learning held because not all loops are in AUTO
         self._err = np.zeros(n_loops)
+        self._since_check = 0
         # inputs of the last learn_delay samples, for crediting the error to the inputs that caused it
         self._delay = int(round(cfg.learn_delay / self.dt)) if self.safe else 0
         self._xring = np.zeros((self._delay + 1, self.bpp.n_inputs))
@@ -178,7 +186,8 @@ class NeuralController:
             if self._err_matrix is not None:
                 np.dot(self._err_matrix, err, out=self._err_mixed)
                 err[:] = self._err_mixed
-            np.clip(err, self._neg_err_clip, self._err_clip, out=err)
+            np.minimum(err, self._err_clip, out=err)
+            np.maximum(err, self._neg_err_clip, out=err)
             if self._delay:
                 if self._ring_n <= self._delay:
                     return  # not enough history yet to know which inputs caused this error
@@ -187,14 +196,18 @@ class NeuralController:
             if self.cfg.rate_rule == "normalised":
                 weight = self._err_weight / (self._sens_floor + self.net.sensitivity())
             else:
-                weight = self._err_weight
-            self.net.descend(self.eta_sample, err, weight, clip=self.cfg.grad_clip)
-            if self.decay_keep != 1.0:
-                self.net.w1 *= self.decay_keep
+                weight = self._weight_arg
+            norm = self.net.descend(self.eta_sample, err, weight, clip=self.cfg.grad_clip)
+            if not math.isfinite(norm):
+                self._since_check = 16  # check the weights at once
+            if self.decay_keep != 1.0 or self.cfg.decay_by_signal:
+                self.net.w1 *= self._decay_w1
                 self.net.w2 *= self.decay_keep
             wmax = self.cfg.weight_max
-            np.clip(self.net.w1, -wmax, wmax, out=self.net.w1)
-            np.clip(self.net.w2, -wmax, wmax, out=self.net.w2)
+            # np.minimum / np.maximum: np.clip's Python wrapper costs more than the arithmetic
+            for w in (self.net.w1, self.net.w2):
+                np.minimum(w, wmax, out=w)
+                np.maximum(w, -wmax, out=w)
         else:
             self.net.descend(self.eta_sample, err)
         self.updates += 1
@@ -202,7 +215,13 @@ class NeuralController:
     def _act(self, *, pushed: bool, inputs: NeuralInputs) -> np.ndarray | None:
         x = self.bpp.x if pushed else self.bpp.push(inputs.y, inputs.u_prev, inputs.r, inputs.r_next, inputs.d)
         un = self.net.forward(x)
-        if not (math.isfinite(float(un.sum())) and self.net.weights_finite()):
+        # the output is checked every sample (NaN weights make it NaN); infinite weights can hide
+        # behind a saturated tanh, so the weights themselves are summed every 16th sample
+        self._since_check += 1
+        check_w = self._since_check >= 16
+        if check_w:
+            self._since_check = 0
+        if not (math.isfinite(float(un.sum())) and (not check_w or self.net.weights_finite())):
             self._restore_good()
             self._have_prev = False
             self._set(NeuralState.OFF, "non-finite network weights or output: rolled back to last good weights, "

@@ -91,6 +91,11 @@ class BPP:
         """The current scaled network input (a view, valid until the next push)."""
         return self._x2d.reshape(-1)
 
+    def column_groups(self) -> list[str]:
+        """The signal group of every network input, in input order (lag-major rows)."""
+        row = [g for g in self.groups for _ in range(self.widths[g])]
+        return row * self.lags
+
     @property
     def n_inputs(self) -> int:
         return self.lags * self.row_width

@@ -48,11 +48,12 @@ PRESETS: dict[str, dict[str, Any]] = {
     },
     # feedback-error learning of a pure feed-forward (docs/NEURAL.md, "Feed-forward only"):
     # exogenous inputs only (R, R(k+1), D), 8 lags 3 min apart (40-10-2), a rate 3x the
-    # safe preset's, and the error of k-1 credited to the inputs one sample older
+    # safe preset's, the error of k-1 credited to the inputs one sample older, and little
+    # leakage on the disturbance path (its learning does not drift) but more on the setpoint path
     "lee-park-2000-ff": {
         **_NETWORK, "signals": ["r", "r_next", "d"], "lags": 8, "scheme": "safe", "eta": 0.003,
         "eta_period": "3 min", "lag_spacing": "3 min", "init_scale": 0.001, "init_hidden_scale": 0.02,
-        "learn_delay": "1 min",
+        "learn_delay": "1 min", "weight_decay": 2e-5, "decay_by_signal": {"r": 3e-4, "r_next": 3e-4},
     },
 }
 
@@ -115,6 +116,9 @@ class NeuralConfig(StrictModel):
     learn_delay: Duration = Field(
         default=0.0, description="safe scheme: credit the error of k-1 to the inputs of this long before "
         "(the loop's dead time: the error cannot have been caused by newer inputs)")
+    decay_by_signal: dict[SignalGroup, float] = Field(
+        default_factory=dict, description="safe scheme: weight_decay of the hidden weights fed by these "
+        "signal groups (the rest, and the output layer, use weight_decay)")
     weight_max: float = Field(default=0.3, gt=0, description="bound on |w| (safe scheme)")
     weight_decay: float = Field(default=1e-4, ge=0, description="fraction of each weight removed per eta_period")
     grad_clip: float = Field(default=10.0, gt=0, description="bound on the norm of one learning step's gradient")

@@ -64,6 +64,7 @@ class Network:
         self._g1 = np.zeros_like(self.w1)
         self._g2 = np.zeros_like(self.w2)
         self._tmp_o = np.zeros(n_out)
+        self._defer_hidden_scale = False
         self._make_views()
 
     _VIEWS = ("_ab", "_w2h", "_th_in", "_dh_col", "_do_col")
@@ -117,7 +118,8 @@ class Network:
         np.multiply(self.th, self.th, out=fh)
         np.subtract(1.0, fh, out=fh)
         dh *= fh
-        dh *= self.hidden_scale * self.beta
+        if not self._defer_hidden_scale:
+            dh *= self.hidden_scale * self.beta
 
     def sensitivity(self) -> np.ndarray:
         """||dO_j/dW||^2 per output j at the last forward pass (W1 and W2 together).
@@ -140,17 +142,22 @@ class Network:
                 clip: float | None = None) -> float:
         """W <- W - eta*dL/dW (the paper's update), optionally with the gradient norm
         clipped to ``clip``. Returns the gradient norm before clipping."""
-        self.deltas(error, weight)
+        self._defer_hidden_scale = True  # the hidden deltas lack a_h*beta: folded into the step below
+        try:
+            self.deltas(error, weight)
+        finally:
+            self._defer_hidden_scale = False
         g1, g2 = self._g1, self._g2
         d = self._dh
         o = self._do
+        hsb = self.hidden_scale * self.beta
         # ||dh (x) xb||^2 = ||dh||^2 ||xb||^2: no pass over the outer products needed
-        norm = math.sqrt(float(d @ d) * float(self.xb @ self.xb) + float(o @ o) * float(self.hb @ self.hb))
+        norm = math.sqrt(hsb * hsb * float(d @ d) * float(self.xb @ self.xb) + float(o @ o) * float(self.hb @ self.hb))
         step = eta
         if clip is not None and norm > clip:
             step = eta * clip / norm
         # scale the short delta vectors, not the outer products
-        d *= step
+        d *= step * hsb
         o *= step
         np.multiply(self._dh_col, self.xb, out=g1)
         np.multiply(self._do_col, self.hb, out=g2)

@@ -52,6 +52,9 @@ class Judgement:
     block_end: bool = False  # a check block just ended (the augment snapshots its weights)
 
 
+_NOTHING = Judgement(Verdict.NONE, "")  # the answer of almost every sample: built once
+
+
 class Supervisor:
     """Rolling-window ISE ratio to a PI-only reference, plus a saturation watch."""
 
@@ -111,7 +114,7 @@ class Supervisor:
                 alpha: np.ndarray) -> Judgement:
         """Account one sample; at the end of each block, judge the window."""
         if not self.cfg.enabled:
-            return Judgement(Verdict.NONE, "")
+            return _NOTHING
         n = self.n_loops
         slot = self.blocks_seen % self.n_blocks
         ise, exc = self._ise_rows[slot], self._exc_rows[slot]  # plain lists: the arrays are length 2-3
@@ -143,7 +146,7 @@ class Supervisor:
                     break
         self.samples_in_block += 1
         if self.samples_in_block < self.block:
-            return Judgement(Verdict.NONE, "")
+            return _NOTHING
         self._sync(slot)
         self.samples_in_block = 0
         self.blocks_seen += 1
@@ -166,12 +169,12 @@ class Supervisor:
         n = min(self.blocks_seen, self.n_blocks)
         samples = n * self.block
         if self.blocks_seen < self.n_blocks:
-            return Judgement(Verdict.NONE, "")  # wait for one full window
+            return _NOTHING  # wait for one full window
         sat = self.sat_blocks.sum() / samples
         if sat >= self.cfg.saturation_fraction:
             return self._strike(f"network output saturated in {100 * sat:.0f}% of the window", None)
         if self.baseline is None:
-            return Judgement(Verdict.NONE, "")
+            return _NOTHING
         ise = self.ise_blocks.sum(axis=0)
         exc = self.exc_blocks.sum(axis=0)
         ref = self.baseline @ exc + self.noise_floor * samples * self.dt_min
