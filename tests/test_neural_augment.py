@@ -243,3 +243,20 @@ def test_decay_by_signal_sets_the_leakage_per_input_group() -> None:
         sel = cols == group
         assert np.allclose(aug.net.w1[:, sel], w1[:, sel] * (1 - rate) ** ratio, rtol=1e-12, atol=0)
     assert np.allclose(aug.net.w2, w2 * 0.9 ** ratio, rtol=1e-12, atol=0)
+
+
+def test_weight_bound_holds_every_sample_and_catches_outside_writes() -> None:
+    aug = _aug(eta=50.0, weight_max=0.05, weight_decay=0.0)  # a rate that hits the bound at once
+    un = np.zeros(2)
+    for k in range(40):
+        res = aug.step(_inputs(k, un_prev=un))
+        un = np.zeros(2) if res is None else res
+        assert aug.net.largest_weight() <= 0.05 + 1e-15
+    slow = _aug(eta=1e-6, weight_max=0.05)
+    _run(slow, 3)
+    slow.net.w1[0, 0] = 0.5  # written from outside, e.g. a corrupted memory cell
+    un = np.zeros(2)
+    for k in range(18):  # the periodic check (every 16 samples) sees it, the next update clips it
+        res = slow.step(_inputs(k, un_prev=un))
+        un = np.zeros(2) if res is None else res
+    assert slow.net.largest_weight() <= 0.05

@@ -126,6 +126,7 @@ class NeuralController:
         self._held = False  # learning held because not all loops are in AUTO
         self._err = np.zeros(n_loops)
         self._since_check = 0
+        self._w_bound = self.net.largest_weight()
         # inputs of the last learn_delay samples, for crediting the error to the inputs that caused it
         self._delay = int(round(cfg.learn_delay / self.dt)) if self.safe else 0
         self._xring = np.zeros((self._delay + 1, self.bpp.n_inputs))
@@ -203,11 +204,17 @@ class NeuralController:
             if self.decay_keep != 1.0 or self.cfg.decay_by_signal:
                 self.net.w1 *= self._decay_w1
                 self.net.w2 *= self.decay_keep
+            # the hard bound |w| <= weight_max. _w_bound is an upper bound of max |w|: this step
+            # moved no weight by more than its Frobenius norm eta*min(norm, clip), decay only
+            # shrinks, so the bound passes over the matrices are skipped while it is below the limit
             wmax = self.cfg.weight_max
-            # np.minimum / np.maximum: np.clip's Python wrapper costs more than the arithmetic
-            for w in (self.net.w1, self.net.w2):
-                np.minimum(w, wmax, out=w)
-                np.maximum(w, -wmax, out=w)
+            self._w_bound += self.eta_sample * min(norm, self.cfg.grad_clip) if math.isfinite(norm) else math.inf
+            if not self._w_bound <= wmax:
+                # np.minimum / np.maximum: np.clip's Python wrapper costs more than the arithmetic
+                for w in (self.net.w1, self.net.w2):
+                    np.minimum(w, wmax, out=w)
+                    np.maximum(w, -wmax, out=w)
+                self._w_bound = self.net.largest_weight()
         else:
             self.net.descend(self.eta_sample, err)
         self.updates += 1
@@ -221,7 +228,9 @@ class NeuralController:
         check_w = self._since_check >= 16
         if check_w:
             self._since_check = 0
-        if not (math.isfinite(float(un.sum())) and (not check_w or self.net.weights_finite())):
+        if check_w:
+            self._w_bound = self.net.largest_weight()  # also catches weights written from outside
+        if not (math.isfinite(float(un.sum())) and (not check_w or math.isfinite(self._w_bound))):
             self._restore_good()
             self._have_prev = False
             self._set(NeuralState.OFF, "non-finite network weights or output: rolled back to last good weights, "
@@ -269,6 +278,7 @@ class NeuralController:
 
     def _restore_good(self) -> None:
         self.net.set_weights(self.good_w1, self.good_w2)
+        self._w_bound = self.net.largest_weight()
 
     def _set(self, state: NeuralState, reason: str, level: int = logging.INFO) -> None:
         old = self.state
@@ -317,6 +327,7 @@ class NeuralController:
         fresh = Network(self.bpp.n_inputs, self.cfg.hidden, self.n_loops, alpha=self.alpha, beta=self.cfg.beta,
                         init_scale=self.cfg.init_scale, seed=self.cfg.seed)
         self.net.set_weights(fresh.w1, fresh.w2)
+        self._w_bound = self.net.largest_weight()
         self.good_w1[...] = fresh.w1
         self.good_w2[...] = fresh.w2
         self._have_prev = False
@@ -326,6 +337,7 @@ class NeuralController:
         """Do not learn from the next sample (weights or history were replaced), and let
         no supervisor window vouch for weights it did not see."""
         self._have_prev = False
+        self._w_bound = self.net.largest_weight()
         if self.supervisor is not None:
             self._window_start.clear()
             self._window_start.append(self.net.get_weights())

@@ -68,6 +68,13 @@ class BPP:
         widths = {"y": n_loops, "u": n_loops, "r": n_loops, "r_next": n_loops, "d": n_disturbances}
         self.widths = {g: widths[g] for g in self.groups}
         self.row_width = sum(self.widths.values())
+        # (source index in push's arguments, start, end) of every non-empty group in the row
+        self._slots: list[tuple[int, int, int]] = []
+        pos = 0
+        for g in self.groups:
+            if self.widths[g]:
+                self._slots.append((GROUPS.index(g), pos, pos + self.widths[g]))
+                pos += self.widths[g]
         if self.row_width == 0:
             raise ValueError("the selected BPP signal groups are empty")
         c_row, s_row = [], []
@@ -104,13 +111,9 @@ class BPP:
              d: np.ndarray) -> np.ndarray:
         """Store sample k and return the scaled input vector (a view, reused)."""
         row = self._row
-        pos = 0
-        for g in self.groups:
-            w = self.widths[g]
-            if w:
-                src = y if g == "y" else u_prev if g == "u" else r if g == "r" else r_next if g == "r_next" else d
-                row[pos:pos + w] = src
-                pos += w
+        srcs = (y, u_prev, r, r_next, d)
+        for i, a, b in self._slots:
+            row[a:b] = srcs[i]
         row -= self._center_row
         row *= self._inv_span_row
         if self.filled:

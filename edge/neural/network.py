@@ -64,7 +64,6 @@ class Network:
         self._g1 = np.zeros_like(self.w1)
         self._g2 = np.zeros_like(self.w2)
         self._tmp_o = np.zeros(n_out)
-        self._defer_hidden_scale = False
         self._make_views()
 
     _VIEWS = ("_ab", "_w2h", "_th_in", "_dh_col", "_do_col")
@@ -100,7 +99,7 @@ class Network:
         return self.out
 
     # -- learning ----------------------------------------------------------------------
-    def deltas(self, error: np.ndarray, weight: np.ndarray | float = 1.0) -> None:
+    def deltas(self, error: np.ndarray, weight: np.ndarray | float = 1.0, *, hidden_scaled: bool = True) -> None:
         """Back-propagate the output error (T - O) of the last forward pass into _do, _dh.
 
         F'(net) = alpha*beta*(1 - tanh^2) at the output, a_h*beta*(1 - tanh^2) hidden.
@@ -118,7 +117,7 @@ class Network:
         np.multiply(self.th, self.th, out=fh)
         np.subtract(1.0, fh, out=fh)
         dh *= fh
-        if not self._defer_hidden_scale:
+        if hidden_scaled:  # else the caller folds a_h*beta into its own scaling
             dh *= self.hidden_scale * self.beta
 
     def sensitivity(self) -> np.ndarray:
@@ -142,11 +141,7 @@ class Network:
                 clip: float | None = None) -> float:
         """W <- W - eta*dL/dW (the paper's update), optionally with the gradient norm
         clipped to ``clip``. Returns the gradient norm before clipping."""
-        self._defer_hidden_scale = True  # the hidden deltas lack a_h*beta: folded into the step below
-        try:
-            self.deltas(error, weight)
-        finally:
-            self._defer_hidden_scale = False
+        self.deltas(error, weight, hidden_scaled=False)  # a_h*beta is folded into the step below
         g1, g2 = self._g1, self._g2
         d = self._dh
         o = self._do
@@ -166,6 +161,10 @@ class Network:
         return norm
 
     # -- state -------------------------------------------------------------------------
+    def largest_weight(self) -> float:
+        """max |w| over both layers; NaN or inf when a weight is not finite."""
+        return max(float(np.abs(self.w1).max()), float(np.abs(self.w2).max()))
+
     def weights_finite(self) -> bool:
         # one sum per matrix: any NaN or inf makes the sum non-finite (inf - inf is NaN)
         return math.isfinite(float(self.w1.sum())) and math.isfinite(float(self.w2.sum()))

@@ -1,0 +1,54 @@
+"""Cost of one controller step with the neural augmentation (not a test).
+
+    PYTHONPATH=. python benchmarks/step_cost.py [--steps 20000]
+
+Median wall time of one ``NeuralController.step`` (learn + forward + supervisor) and of one
+``MultiLoopController.update`` (2 PI + network), for the 27-10-2 network of the
+``lee-park-2000-safe`` preset (the size the cost target is stated for) and the 40-10-2
+``lee-park-2000-ff`` preset of config/woodberry-neural.yaml, plus 2 PI alone; one run each,
+the load average is quoted. Writes benchmarks/results/step_cost.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from control_quality import step_cost  # noqa: E402
+
+from edge.neural import NeuralConfig  # noqa: E402
+
+OUT = Path(__file__).resolve().parent / "results"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--steps", type=int, default=20000, help="steps per measurement (median over them)")
+    ap.add_argument("--dt", type=float, default=1.0, help="sample period in minutes")
+    args = ap.parse_args()
+    load = os.getloadavg()
+    rows = []
+    for name in ("lee-park-2000-safe", "lee-park-2000-ff"):
+        c = step_cost(args.dt * 60.0, NeuralConfig.preset_config(name), n=args.steps)
+        rows.append(f"| {name} | {c['augment']:.1f} us | {c['controller']:.1f} us | {c['pi_only']:.1f} us |")
+    md = "\n".join([
+        "# Step cost of the neural controller\n",
+        f"Command: `PYTHONPATH=. python benchmarks/step_cost.py --steps {args.steps}`; median of {args.steps} steps, "
+        f"one run; {os.cpu_count()} CPUs, load average {load[0]:.2f} / {load[1]:.2f} / {load[2]:.2f} (1 / 5 / 15 min) "
+        "at the start. Target: neural step of the 27-10-2 network < 30 us.\n",
+        "| preset | neural step (learn + forward + supervisor) | controller step (2 PI + network) | 2 PI alone |",
+        "|---|---|---|---|",
+        *rows, "",
+    ])
+    OUT.mkdir(parents=True, exist_ok=True)
+    (OUT / "step_cost.md").write_text(md, encoding="utf-8")
+    print(md)
+
+
+if __name__ == "__main__":
+    main()
