@@ -168,6 +168,9 @@ class NeuralRuntimeConfig(StrictModel):
     checkpoint: str | None = Field(default=None, description="weights file: loaded at start when compatible, "
                                                              "saved every checkpoint_interval and at shutdown")
     checkpoint_interval: Duration = Field(default=3600.0, description="simulated or wall time between saves")
+    learning_rate_scale: float = Field(
+        default=1.0, gt=0, le=1, description="edge run learns at this fraction of the training rate (eta); "
+        "below 1 a trained network adapts without refitting itself to the latest pattern")
 
     @field_validator("checkpoint_interval")
     @classmethod

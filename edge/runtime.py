@@ -111,6 +111,9 @@ class NeuralWiring:
         self.rt = rt
         n_loops, n_dist = len(cfg.loops), len(cfg.disturbances)
         self.controller = NeuralController(cfg.neural_network(), n_loops, n_dist, cfg.sample_period)
+        # online adaptation slower than training (docs/NEURAL.md: learning at the full
+        # training rate during operation refits the network to the latest pattern)
+        self.controller.eta_sample *= rt.learning_rate_scale
         self.fingerprint = self.controller.fingerprint
         self.loaded = False
         if rt.checkpoint is not None and Path(rt.checkpoint).exists():

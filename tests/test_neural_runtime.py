@@ -115,3 +115,20 @@ def test_operator_tags_switch_network_bumplessly(tmp_path: Path) -> None:
         assert share > 2e-3
     off = np.array(states) == "OFF"
     assert np.all(tr["u1_n"][off] == 0.0) and np.abs(tr["u1_n"][~off]).max() > 1e-3
+
+
+def test_run_time_learning_rate_scale(tmp_path: Path) -> None:
+    from edge.runtime import NeuralWiring
+
+    data = _cfg_data(tmp_path / "none.npz")
+    full = NeuralWiring(parse_config(data, source="test")).controller.eta_sample
+    data["neural"]["learning_rate_scale"] = 0.3
+    slow = NeuralWiring(parse_config(data, source="test")).controller.eta_sample
+    assert full > 0 and slow == full * 0.3
+    data["neural"]["learning_rate_scale"] = 0
+    try:
+        parse_config(data, source="test")
+    except Exception as exc:  # ConfigError naming the key
+        assert "neural.learning_rate_scale" in str(exc)
+    else:
+        raise AssertionError("a zero learning-rate scale must be refused")
