@@ -10,11 +10,13 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 import yaml
 
 from conftest import ROOT
 from edge.clock import SimClock
 from edge.config import parse_config
+from edge.errors import ConfigError
 from edge.runtime import run_async
 from sim.modbus_server import RegisterBank
 
@@ -126,9 +128,5 @@ def test_run_time_learning_rate_scale(tmp_path: Path) -> None:
     slow = NeuralWiring(parse_config(data, source="test")).controller.eta_sample
     assert full > 0 and slow == full * 0.3
     data["neural"]["learning_rate_scale"] = 0
-    try:
+    with pytest.raises(ConfigError, match="neural.learning_rate_scale"):
         parse_config(data, source="test")
-    except Exception as exc:  # ConfigError naming the key
-        assert "neural.learning_rate_scale" in str(exc)
-    else:
-        raise AssertionError("a zero learning-rate scale must be refused")
