@@ -72,7 +72,10 @@ class Frame:
 
 @dataclass
 class NeuralInputs:
-    """What the neural augmentation needs each sample (Lee & Park's BPP inputs + target)."""
+    """What the neural augmentation needs each sample (Lee & Park's BPP inputs + target).
+
+    The arrays are the controller's buffers, valid during ``step`` only: copy what you keep.
+    """
 
     y: np.ndarray
     r: np.ndarray
@@ -124,6 +127,11 @@ class MultiLoopController:
         self._un = np.zeros(n)
         self._network_on = False
         self._was_all_auto = False
+        # reused each sample for NeuralInputs (valid during the neural step only)
+        self._u_prev = np.zeros(n)
+        self._up_prev = np.zeros(n)
+        self._ud_prev = np.zeros(n)
+        self._un_prev = np.zeros(n)
 
     @property
     def n_loops(self) -> int:
@@ -149,16 +157,20 @@ class MultiLoopController:
         un = [0.0] * n
         network_on = False
         if self.neural is not None:
+            for i, p in enumerate(pids):
+                self._u_prev[i] = u_prev[i]
+                self._up_prev[i] = p.up
+                self._ud_prev[i] = p.ud
+            self._un_prev[:] = self._un
             inputs = NeuralInputs(
-                y=frame.y, r=frame.r, r_next=frame.r_next, d=frame.d, u_prev=np.array(u_prev),
-                up_prev=np.array([p.up for p in pids]), ud_prev=np.array([p.ud for p in pids]),
-                un_prev=self._un.copy(),
+                y=frame.y, r=frame.r, r_next=frame.r_next, d=frame.d, u_prev=self._u_prev,
+                up_prev=self._up_prev, ud_prev=self._ud_prev, un_prev=self._un_prev,
                 inputs_good=bool(all(s is not LoopState.FAILSAFE for s in new_states) and frame.d_good),
                 all_auto=all_auto and self._was_all_auto,
             )
             result = self.neural.step(inputs)
             if result is not None:
-                values = [float(v) for v in result]
+                values = result.tolist() if isinstance(result, np.ndarray) else [float(v) for v in result]
                 if len(values) == n and math.isfinite(sum(values)):
                     un = values
                     network_on = True

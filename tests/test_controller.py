@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -40,7 +41,9 @@ class ScriptedNetwork:
         self.seen: list[NeuralInputs] = []
 
     def step(self, inputs: NeuralInputs) -> np.ndarray | None:
-        self.seen.append(inputs)
+        # the arrays are the controller's buffers: keep copies, as the contract says
+        self.seen.append(replace(inputs, **{k: getattr(inputs, k).copy() for k in
+                                            ("u_prev", "up_prev", "ud_prev", "un_prev")}))
         return self.script[len(self.seen) - 1]
 
 
