@@ -53,9 +53,12 @@ loops:
 disturbances: [d]
 
 # The neural controller (docs/NEURAL.md): U = Uc + Un, learning online from the
-# target signal Up + Ud. `preset: lee-park-2000` is the paper's literal scheme;
-# `lee-park-2000-safe` adds input scaling, bounded rate, decay, clipping and the
-# performance supervisor. Switch it with `edge run --network on|frozen|off`.
+# target signal Up + Ud. Presets: `lee-park-2000` is the paper's literal scheme (27
+# inputs, kept for comparison: it drifts unstable on long runs); `lee-park-2000-safe`
+# the same 27 inputs made safe (scaling, bounded rate, decay, clipping, supervisor);
+# `lee-park-2000-ff` (the default here) the safe scheme on exogenous inputs only.
+# Switch it with `edge run --network on|frozen|off`, or from the DCS with
+# `enable_tag` / `learn_tag` (tags that are >= 0.5 for on / learning).
 neural:
   # lee-park-2000-ff: the network sees only R, R(k+1) and D (a pure feed-forward beside the PI:
   # it cannot close a second feedback loop), 8 lags 3 min apart; see docs/NEURAL.md
