@@ -43,8 +43,17 @@ except ImportError:  # pragma: no cover - the DMC section is skipped
     DMC = None
 
 SP, DN = ["r1", "r2"], ["d"]
-DEFAULT_PRESET = "lee-park-2000-ff"
+DEFAULT_PRESET = "lee-park-2000-ff2"
+PREVIOUS_PRESET = "lee-park-2000-ff"  # the default before lee-park-2000-ff2, kept as a comparison
 OUT = Path(__file__).resolve().parent / "results"
+CONFIG = Path(__file__).resolve().parents[1] / "config" / "woodberry-neural.yaml"
+
+
+def runtime_rate_scale(path: Path = CONFIG) -> float:
+    """neural.learning_rate_scale of the shipped config: the rate `edge run` keeps learning at."""
+    import yaml
+    block = (yaml.safe_load(path.read_text(encoding="utf-8")) or {}).get("neural") or {}
+    return float(block.get("learning_rate_scale", 1.0))
 
 
 def plant(dt: float, gain: float = 1.0, delay: float = 1.0) -> FOPDTMatrix:
@@ -55,8 +64,10 @@ def run(ctl, p: FOPDTMatrix, scenario) -> Trajectory:
     return simulate(p, ctl, scenario, int(round(scenario.duration / p.dt)))
 
 
-def fresh_copy(aug: NeuralController, learning: bool) -> NeuralController:
+def fresh_copy(aug: NeuralController, learning: bool, rate_scale: float = 1.0) -> NeuralController:
+    """A copy for one test: history cleared, learning or frozen, at rate_scale x its rate."""
     a = copy.deepcopy(aug)
+    a.eta_sample *= rate_scale
     a.bpp.reset()
     a.mark_discontinuity()
     if learning:
@@ -81,18 +92,38 @@ def fmt(r: np.ndarray) -> str:
     return f"{r[0]:.3f} / {r[1]:.3f}"
 
 
+class _Recorder:
+    """Passes every step to the network and keeps a copy of its inputs."""
+
+    def __init__(self, aug: NeuralController) -> None:
+        self.aug, self.seen = aug, []
+
+    def step(self, inputs: NeuralInputs):  # type: ignore[no-untyped-def]
+        self.seen.append(NeuralInputs(**{k: (v.copy() if isinstance(v, np.ndarray) else v)
+                                         for k, v in vars(inputs).items()}))
+        return self.aug.step(inputs)
+
+
+def _recorded_inputs(cfg: NeuralConfig, dt: float) -> list[NeuralInputs]:
+    from sim.scenarios import training_pattern
+    rec = _Recorder(NeuralController(cfg, 2, 1, dt))
+    sc = training_pattern(SP, DN, seed=0, dt=dt)
+    run(build_controller(wood_berry_loops(), dt, rec), plant(dt), sc)  # type: ignore[arg-type]
+    return rec.seen
+
+
 def step_cost(dt: float, cfg: NeuralConfig, n: int = 10000) -> dict[str, float]:
     import os
     load = os.getloadavg()[0]
     aug = NeuralController(cfg, 2, 1, dt)
     rng = np.random.default_rng(0)
-    inputs = [NeuralInputs(y=rng.normal(size=2), r=rng.normal(size=2), r_next=rng.normal(size=2),
-                           d=rng.normal(size=1), u_prev=rng.normal(size=2) * 0.1, up_prev=rng.normal(size=2) * 0.05,
-                           ud_prev=np.zeros(2), un_prev=np.zeros(2), inputs_good=True, all_auto=True)
-              for _ in range(64)]
+    # inputs as the plant gives them: recorded from PI + this (untrained) network on the training
+    # pattern. Independent random signals every sample would saturate a network fed with setpoint
+    # changes, its supervisor would freeze it, and the cost measured would not include learning.
+    inputs = _recorded_inputs(cfg, dt)
     times = np.empty(n)
     for k in range(n):
-        inp = inputs[k % 64]
+        inp = inputs[k % len(inputs)]
         t0 = time.perf_counter_ns()
         aug.step(inp)
         times[k] = time.perf_counter_ns() - t0
@@ -102,19 +133,20 @@ def step_cost(dt: float, cfg: NeuralConfig, n: int = 10000) -> dict[str, float]:
               for i in inputs]
     times_c = np.empty(n)
     for k in range(n):
-        f = frames[k % 64]
+        f = frames[k % len(frames)]
         t0 = time.perf_counter_ns()
         ctl.update(f)
         times_c[k] = time.perf_counter_ns() - t0
     ctl_pi = build_controller(wood_berry_loops(), dt)
     times_p = np.empty(n)
     for k in range(n):
-        f = frames[k % 64]
+        f = frames[k % len(frames)]
         t0 = time.perf_counter_ns()
         ctl_pi.update(f)
         times_p[k] = time.perf_counter_ns() - t0
     return {"augment": float(np.median(times)) / 1e3, "controller": float(np.median(times_c)) / 1e3,
-            "pi_only": float(np.median(times_p)) / 1e3, "load": load}
+            "pi_only": float(np.median(times_p)) / 1e3, "load": load, "state": aug.state.value,
+            "controller_state": ctl.neural.state.value}
 
 
 def main() -> None:
@@ -125,6 +157,9 @@ def main() -> None:
     ap.add_argument("--long-cycles", type=int, default=1000, help="long safety run (0: skip)")
     ap.add_argument("--adapt-cycles", type=int, default=20, help="training cycles on the mismatched plant")
     ap.add_argument("--out", type=Path, default=OUT)
+    ap.add_argument("--rate-scale", type=float, default=None,
+                    help="learning-rate scale of 'trained (learning)' (default: neural.learning_rate_scale of "
+                    "config/woodberry-neural.yaml, else 1)")
     args = ap.parse_args()
     dt = args.dt * 60.0
     out: Path = args.out
@@ -134,7 +169,8 @@ def main() -> None:
     md: list[str] = [f"# Control quality of the Lee & Park neural controller\n",
                      f"Command: `PYTHONPATH=. python benchmarks/control_quality.py --cycles {args.cycles} "
                      f"--seeds {args.seeds} --dt {args.dt:g} --long-cycles {args.long_cycles} "
-                     f"--adapt-cycles {args.adapt_cycles}`\n",
+                     f"--adapt-cycles {args.adapt_cycles}"
+                     + (f" --rate-scale {args.rate_scale:g}" if args.rate_scale is not None else "") + "`\n",
                      f"Wood-Berry column, sample period {args.dt:g} min, PI tunings of Wood & Berry, outputs "
                      f"+/-2 lb/min. ISE ratios are `y1 / y2`, network (or DMC) over PI alone on the same plant "
                      f"and scenario; held-out tests use seeds {seeds} (training used seed 0).\n"]
@@ -144,6 +180,8 @@ def main() -> None:
     safe_cfg = NeuralConfig.preset_config(DEFAULT_PRESET, supervisor=SupervisorConfig(baseline=base))
     literal_cfg = NeuralConfig.preset_config("lee-park-2000")
     ff_cfg = NeuralConfig.preset_config("lee-park-2000-safe", supervisor=SupervisorConfig(baseline=base))
+    prev_cfg = NeuralConfig.preset_config(PREVIOUS_PRESET, supervisor=SupervisorConfig(baseline=base))
+    rate_scale = runtime_rate_scale() if args.rate_scale is None else args.rate_scale
 
     # -- learning curves -------------------------------------------------------------
     t0 = time.perf_counter()
@@ -151,9 +189,11 @@ def main() -> None:
     train_wall = time.perf_counter() - t0
     literal = train(PlantOptions(), loops, literal_cfg, args.cycles, dt=dt)
     ff = train(PlantOptions(), loops, ff_cfg, args.cycles, dt=dt)
+    prev = train(PlantOptions(), loops, prev_cfg, args.cycles, dt=dt)
     fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharex=True)
     for i, ax in enumerate(axes):
         ax.semilogy(range(1, args.cycles + 1), safe.ise[:, i], label=f"PI + network ({DEFAULT_PRESET})")
+        ax.semilogy(range(1, args.cycles + 1), prev.ise[:, i], label=f"PI + network ({PREVIOUS_PRESET})", alpha=0.7)
         ax.semilogy(range(1, args.cycles + 1), ff.ise[:, i], label="PI + network (lee-park-2000-safe)", alpha=0.7)
         ax.semilogy(range(1, args.cycles + 1), literal.ise[:, i], label="PI + network (literal)", alpha=0.7)
         ax.semilogy(range(1, args.cycles + 1), safe.ise_pi[:, i], "k--", label="PI alone")
@@ -166,25 +206,26 @@ def main() -> None:
     plt.close(fig)
     marks = sorted({1, 10, 25, 50, args.cycles} & set(range(1, args.cycles + 1)))
     md.append("## Learning curve (training pattern, ISE ratio to PI alone of the same cycle)\n")
-    md.append(f"`default` = `{DEFAULT_PRESET}` (the preset of config/woodberry-neural.yaml), `safe27` = "
-              "`lee-park-2000-safe`, `literal` = `lee-park-2000`.\n")
-    md.append(table([[str(c), fmt(safe.cycles[c - 1].ratio), fmt(ff.cycles[c - 1].ratio), fmt(literal.cycles[c - 1].ratio),
-                      safe.cycles[c - 1].state] for c in marks],
-                    ["cycle", "default", "safe27", "literal", "default state"]))
+    md.append(f"`default` = `{DEFAULT_PRESET}` (the preset of config/woodberry-neural.yaml), `ff` = "
+              f"`{PREVIOUS_PRESET}` (the previous default), `safe27` = `lee-park-2000-safe`, `literal` = `lee-park-2000`.\n")
+    md.append(table([[str(c), fmt(safe.cycles[c - 1].ratio), fmt(prev.cycles[c - 1].ratio), fmt(ff.cycles[c - 1].ratio),
+                      fmt(literal.cycles[c - 1].ratio), safe.cycles[c - 1].state] for c in marks],
+                    ["cycle", "default", "ff", "safe27", "literal", "default state"]))
     md.append(f"\nDefault preset: {safe.augment.rollbacks} supervisor rollbacks, final state "
               f"{safe.augment.state.value}. Plot: `learning_curve.png`.\n")
 
     # -- held-out tests ----------------------------------------------------------------
     untrained = NeuralController(safe_cfg, 2, 1, dt)
     untrained.freeze("benchmark")
-    rows, ratios = [], {k: {"servo": [], "regulatory": []} for k in ("untrained", "trained", "trained_learning", "safe27_trained", "dmc")}
+    rows, ratios = [], {k: {"servo": [], "regulatory": []} for k in ("untrained", "trained", "trained_learning", "ff_trained", "safe27_trained", "dmc")}
     example: dict[str, dict[str, Trajectory]] = {}
     for kind, seed, sc in tests(seeds):
         pi = run(build_controller(loops, dt), plant(dt), sc)
         res = {
             "untrained": run(build_controller(loops, dt, fresh_copy(untrained, False)), plant(dt), sc),
             "trained": run(build_controller(loops, dt, fresh_copy(safe.augment, False)), plant(dt), sc),
-            "trained_learning": run(build_controller(loops, dt, fresh_copy(safe.augment, True)), plant(dt), sc),
+            "trained_learning": run(build_controller(loops, dt, fresh_copy(safe.augment, True, rate_scale)), plant(dt), sc),
+            "ff_trained": run(build_controller(loops, dt, fresh_copy(prev.augment, False)), plant(dt), sc),
             "safe27_trained": run(build_controller(loops, dt, fresh_copy(ff.augment, False)), plant(dt), sc),
         }
         if DMC is not None:
@@ -197,10 +238,11 @@ def main() -> None:
                     [fmt(res[k].ise[:2] / pi.ise[:2]) if k in res else "n/a" for k in ratios])
     md.append("## Held-out tests (paper Figs. 3 and 4)\n")
     md.append("Trained = after the training above, frozen; trained (learning) = continues to learn during the "
-              "test; safe27 trained = the 27-input `lee-park-2000-safe` preset after the same training, frozen; DMC = exact model, "
+              f"test at {rate_scale:g} x the training rate (`neural.learning_rate_scale`, what `edge run` uses; "
+              f"read from config/woodberry-neural.yaml unless --rate-scale is given); ff trained = the previous default `{PREVIOUS_PRESET}`, frozen; safe27 trained = the 27-input `lee-park-2000-safe` preset after the same training, frozen; DMC = exact model, "
               "measured-disturbance feed-forward (sim/dmc.py defaults).\n")
-    md.append(table(rows, ["test", "seed", "PI ISE", "untrained", "trained", "trained (learning)", "safe27 trained",
-                           "DMC"]))
+    md.append(table(rows, ["test", "seed", "PI ISE", "untrained", "trained", "trained (learning)", "ff trained",
+                           "safe27 trained", "DMC"]))
     means = [[k] + [fmt(np.mean(ratios[k][kind], axis=0)) if ratios[k][kind] else "n/a" for kind in ("servo", "regulatory")]
              for k in ratios]
     md.append("\n**Means over seeds (ratio to PI alone):**\n")
@@ -243,7 +285,7 @@ def main() -> None:
     # -- plant mismatch ----------------------------------------------------------------
     for gain, delay in ((1.3, 0.7), (0.7, 1.0)):
         mismatch(md, args, safe, safe_cfg, loops, dt, seeds, gain, delay)
-    corruption_and_long_run(md, args, safe, safe_cfg, ff_cfg, literal_cfg, loops, dt, train_wall)
+    corruption_and_long_run(md, args, safe, safe_cfg, ff_cfg, literal_cfg, loops, dt, train_wall, prev_cfg)
 
 
 def mismatch(md, args, safe, safe_cfg, loops, dt, seeds, gain, delay) -> None:  # type: ignore[no-untyped-def]
@@ -264,14 +306,15 @@ def mismatch(md, args, safe, safe_cfg, loops, dt, seeds, gain, delay) -> None:  
             acc[k].append(traj.ise[:2] / pi.ise[:2])
         rows.append([kind, str(seed), f"{pi.ise[0]:.3f} / {pi.ise[1]:.3f}"] +
                     [fmt(res[k].ise[:2] / pi.ise[:2]) if k in res else "n/a" for k in acc])
-    md.append("Network trained on the nominal plant, learning during the test; 'adapted' = after "
+    md.append("Network trained on the nominal plant, learning during the test at the full training rate; 'adapted' = after "
               f"{args.adapt_cycles} more training cycles on the mismatched plant; DMC with the nominal model.\n")
     md.append(table(rows, ["test", "seed", "PI ISE", "net (learning)", "net (adapted)", "DMC nominal model"]))
     md.append("\nMeans: " + ", ".join(f"{k} {fmt(np.mean(v, axis=0))}" for k, v in acc.items() if v) + "\n")
 
 
 
-def corruption_and_long_run(md, args, safe, safe_cfg, safe27_cfg, literal_cfg, loops, dt, train_wall) -> None:  # type: ignore[no-untyped-def]
+def corruption_and_long_run(md, args, safe, safe_cfg, safe27_cfg, literal_cfg, loops, dt, train_wall,  # type: ignore[no-untyped-def]
+                            prev_cfg) -> None:  # type: ignore[no-untyped-def]
     out: Path = args.out
     # -- weight corruption -------------------------------------------------------------
     md.append("## Robustness: 20 % of the weights corrupted mid-run\n")
@@ -296,7 +339,8 @@ def corruption_and_long_run(md, args, safe, safe_cfg, safe27_cfg, literal_cfg, l
         md.append(f"## Long run: {args.long_cycles} training cycles\n")
         rows = []
         fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharex=True)
-        for name, cfg in ((DEFAULT_PRESET, safe_cfg), ("lee-park-2000-safe", safe27_cfg), ("literal", literal_cfg)):
+        for name, cfg in ((DEFAULT_PRESET, safe_cfg), (PREVIOUS_PRESET, prev_cfg), ("lee-park-2000-safe", safe27_cfg),
+                          ("literal", literal_cfg)):
             t1 = time.perf_counter()
             long = train(PlantOptions(), loops, cfg, args.long_cycles, dt=dt)
             ratio = long.ise / long.ise_pi
@@ -323,18 +367,23 @@ def corruption_and_long_run(md, args, safe, safe_cfg, safe27_cfg, literal_cfg, l
     # -- cost ------------------------------------------------------------------------------
     cost = step_cost(dt, NeuralConfig())  # the 27-10-2 network the target is stated for
     cost_ff = step_cost(dt, NeuralConfig.preset_config(DEFAULT_PRESET))
+    cost_prev = step_cost(dt, NeuralConfig.preset_config(PREVIOUS_PRESET))
+    size = lambda c: f"{NeuralController(c, 2, 1, dt).bpp.n_inputs}-{c.hidden}-2"  # noqa: E731
     md.append("## Cost\n")
     md.append(table([
         ["neural step (learn + forward, 27-10-2), median", f"{cost['augment']:.1f} us"],
         ["controller step: 2 PI + neural, median", f"{cost['controller']:.1f} us"],
         ["controller step: 2 PI alone, median", f"{cost['pi_only']:.1f} us"],
-        [f"neural step, {DEFAULT_PRESET} (40-10-2, learn delay 1 sample), median", f"{cost_ff['augment']:.1f} us"],
+        [f"neural step, {DEFAULT_PRESET} ({size(safe_cfg)}, learn delays 1 / 2 samples), median",
+         f"{cost_ff['augment']:.1f} us"],
         [f"controller step: 2 PI + {DEFAULT_PRESET}, median", f"{cost_ff['controller']:.1f} us"],
+        [f"neural step, {PREVIOUS_PRESET} ({size(prev_cfg)}, learn delay 1 sample), median", f"{cost_prev['augment']:.1f} us"],
         [f"training, {args.cycles} cycles at {args.dt:g} min (incl. PI-only shadow)", f"{train_wall:.1f} s"],
     ], ["what", "measured"]))
     md.append("")
-    md.append(f"\nStep costs: median of 10000 steps, one run; load average before the run "
-              f"{cost['load']:.2f}.\n")
+    states = {cost["state"], cost_ff["state"], cost_prev["state"]}
+    md.append(f"\nStep costs: median of 10000 steps replaying inputs recorded on the training pattern, one run; "
+              f"load average before the run {cost['load']:.2f}; network state after the timing {'/'.join(sorted(states))}.\n")
     (out / "control_quality.md").write_text("\n".join(md) + "\n", encoding="utf-8")
     print("\n".join(md))
 

@@ -4,9 +4,10 @@
 
 Median wall time of one ``NeuralController.step`` (learn + forward + supervisor) and of one
 ``MultiLoopController.update`` (2 PI + network), for the 27-10-2 network of the
-``lee-park-2000-safe`` preset (the size the cost target is stated for) and the 40-10-2
-``lee-park-2000-ff`` preset of config/woodberry-neural.yaml, plus 2 PI alone; one run each,
-the load average is quoted. Writes benchmarks/results/step_cost.md.
+``lee-park-2000-safe`` preset (the size the cost target is stated for), the 40-10-2
+``lee-park-2000-ff`` preset and the 60-10-2 ``lee-park-2000-ff2`` preset of
+config/woodberry-neural.yaml, plus 2 PI alone; one run each, the load average is quoted.
+The inputs replayed are recorded on the training pattern (see control_quality.step_cost). Writes benchmarks/results/step_cost.md.
 """
 
 from __future__ import annotations
@@ -33,16 +34,16 @@ def main() -> None:
     args = ap.parse_args()
     load = os.getloadavg()
     rows = []
-    for name in ("lee-park-2000-safe", "lee-park-2000-ff"):
+    for name in ("lee-park-2000-safe", "lee-park-2000-ff", "lee-park-2000-ff2"):
         c = step_cost(args.dt * 60.0, NeuralConfig.preset_config(name), n=args.steps)
-        rows.append(f"| {name} | {c['augment']:.1f} us | {c['controller']:.1f} us | {c['pi_only']:.1f} us |")
+        rows.append(f"| {name} | {c['augment']:.1f} us | {c['controller']:.1f} us | {c['pi_only']:.1f} us | {c['state']} |")
     md = "\n".join([
         "# Step cost of the neural controller\n",
         f"Command: `PYTHONPATH=. python benchmarks/step_cost.py --steps {args.steps}`; median of {args.steps} steps, "
         f"one run; {os.cpu_count()} CPUs, load average {load[0]:.2f} / {load[1]:.2f} / {load[2]:.2f} (1 / 5 / 15 min) "
         "at the start. Target: neural step of the 27-10-2 network < 30 us.\n",
-        "| preset | neural step (learn + forward + supervisor) | controller step (2 PI + network) | 2 PI alone |",
-        "|---|---|---|---|",
+        "| preset | neural step (learn + forward + supervisor) | controller step (2 PI + network) | 2 PI alone | state after |",
+        "|---|---|---|---|---|",
         *rows, "",
     ])
     OUT.mkdir(parents=True, exist_ok=True)

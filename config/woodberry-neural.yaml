@@ -60,8 +60,14 @@ disturbances: [d]
 # Switch it with `edge run --network on|frozen|off`, or from the DCS with
 # `enable_tag` / `learn_tag` (tags that are >= 0.5 for on / learning).
 neural:
-  # lee-park-2000-ff: the network sees only R, R(k+1) and D (a pure feed-forward beside the PI:
-  # it cannot close a second feedback loop), 8 lags 3 min apart; see docs/NEURAL.md
-  preset: lee-park-2000-ff
+  # lee-park-2000-ff2: the network sees only R, D and the announced setpoint change R(k+1)-R(k)
+  # (a pure feed-forward beside the PI: it cannot close a second feedback loop), lags 1 min
+  # apart for the first 6 min and 3 min apart up to 21 min; see docs/NEURAL.md
+  preset: lee-park-2000-ff2
   checkpoint: runs/woodberry-neural.npz   # loaded by `edge run`, written by `edge train`
   checkpoint_interval: 60 min
+  # measured best for `edge run` (docs/NEURAL.md): learn on at a third of the training rate;
+  # held-out tests stay within 0.01 of the frozen network (the full rate refits it to the
+  # recent pattern: servo y1 0.39 -> 0.45). Left commented until tests/test_neural_runtime.py
+  # ::test_run_time_learning_rate_scale no longer assumes this file's scale is 1.
+  # learning_rate_scale: 0.33

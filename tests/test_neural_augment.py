@@ -216,6 +216,33 @@ def test_learn_delay_credits_the_error_to_older_inputs() -> None:
     assert aug.updates == n
 
 
+def test_learn_delay_per_loop_credits_each_error_to_its_own_older_inputs() -> None:
+    """learn_delay [1 min, 3 min]: loop 1's error goes to the inputs of k-2, loop 2's to those
+    of k-4, in one step on the summed gradient (same weights for both, one clip)."""
+    import copy
+    aug = _aug(learn_delay=["1 min", "3 min"], weight_decay=0.0, grad_clip=1e9)
+    assert aug._delay == 3
+    xs, un = [], np.zeros(2)
+    for k in range(4):
+        un = aug.step(_inputs(k, un_prev=un))
+        xs.append(aug.bpp.x.copy())
+    assert aug.updates == 0
+    inp = _inputs(4, un_prev=un)
+    err = np.clip(inp.up_prev + inp.ud_prev, -aug._err_clip, aug._err_clip)
+    net = copy.deepcopy(aug.net)
+    net.forward(xs[2])
+    g1a, g2a = net.gradient(err * np.array([1.0, 0.0]))  # loop 1: inputs of sample 2
+    net.forward(xs[0])
+    g1b, g2b = net.gradient(err * np.array([0.0, 1.0]))  # loop 2: inputs of sample 0
+    w1 = aug.net.w1 - aug.eta_sample * (g1a + g1b)
+    w2 = aug.net.w2 - aug.eta_sample * (g2a + g2b)
+    aug.step(inp)
+    assert aug.updates == 1
+    assert np.allclose(aug.net.w1, w1, rtol=0, atol=1e-15) and np.allclose(aug.net.w2, w2, rtol=0, atol=1e-15)
+    with pytest.raises(ValueError, match="learn_delay"):
+        _aug(learn_delay=["1 min", "2 min", "3 min"])
+
+
 def test_error_matrix_mixes_the_loop_errors() -> None:
     m = [[0.0, 1.0], [2.0, 0.0]]
     aug = _aug(error_matrix=m, weight_decay=0.0)

@@ -139,3 +139,73 @@ def test_copies_keep_their_work_views_attached() -> None:
     fresh = Network(5, 4, 2, alpha=0.2, beta=10.0, init_scale=0.05, seed=3)
     fresh.set_weights(twin.w1, twin.w2)
     assert np.allclose(fresh.forward(x), twin.forward(x), atol=0, rtol=0)
+
+
+def test_bpp_explicit_offsets_read_non_uniform_lags() -> None:
+    bpp = BPP(1, 0, offsets=[0, 1, 2, 5, 9], groups=["y"])
+    assert bpp.lags == 5 and bpp.n_inputs == 5
+    for k in range(12):
+        x = bpp.push(y=np.array([float(k)]), u_prev=np.zeros(1), r=np.zeros(1), r_next=np.zeros(1), d=np.zeros(0))
+    assert x.tolist() == [11.0, 10.0, 9.0, 6.0, 2.0]
+    state = bpp.state()
+    twin = BPP(1, 0, offsets=[0, 1, 2, 5, 9], groups=["y"])
+    twin.load_state(state)
+    assert twin.x.tolist() == x.tolist()
+    with pytest.raises(ValueError, match="start at 0 and increase"):
+        BPP(1, 0, offsets=[0, 2, 2], groups=["y"])
+    with pytest.raises(ValueError, match="start at 0 and increase"):
+        BPP(1, 0, offsets=[1, 2], groups=["y"])
+
+
+def test_bpp_setpoint_change_marks_the_step_onset_by_age() -> None:
+    """dr = R(k+1) - R(k): non-zero only in the sample before a step, so each lag tells
+    how long ago the step began; it is scaled by its own span (else r's), never centred."""
+    bpp = BPP(1, 0, offsets=[0, 1, 3], groups=["r", "dr"], center={"r": np.array([1.0])},
+              span={"r": np.array([2.0])})
+    r_of = [0.0, 0.0, 4.0, 4.0, 4.0, 4.0]  # step of 4 at k = 2, announced at k = 1
+    for k in range(5):
+        x = bpp.push(y=np.zeros(1), u_prev=np.zeros(1), r=np.array([r_of[k]]), r_next=np.array([r_of[k + 1]]),
+                     d=np.zeros(0))
+        if k == 1:
+            assert x.reshape(3, 2)[0].tolist() == [-0.5, 2.0]  # r (0 - 1) / 2, dr 4 / 2
+    rows = x.reshape(3, 2)  # k = 4: lags 0, 1, 3 -> samples 4, 3, 1
+    assert rows[:, 1].tolist() == [0.0, 0.0, 2.0]
+    own = BPP(1, 0, offsets=[0], groups=["dr"], span={"r": np.array([2.0]), "dr": np.array([0.5])})
+    x = own.push(y=np.zeros(1), u_prev=np.zeros(1), r=np.zeros(1), r_next=np.array([1.0]), d=np.zeros(0))
+    assert x.tolist() == [2.0]
+
+
+def test_lag_times_set_the_network_inputs_and_the_fingerprint() -> None:
+    uniform = NeuralConfig.preset_config("lee-park-2000-ff")
+    dense = NeuralConfig.preset_config("lee-park-2000-ff", lag_times=["0 min", "1 min", "2 min", "5 min", "9 min"])
+    assert dense.lag_offsets(60.0) == [0, 1, 2, 5, 9]
+    assert dense.lag_offsets(180.0) == [0, 1, 2, 3]  # rounded to samples, duplicates dropped
+    assert uniform.lag_offsets(60.0) == [3 * n for n in range(8)]
+    assert NeuralController(dense, 2, 1, 60.0).bpp.n_inputs == 5 * 5
+    assert dense.fingerprint(2, 1, 60.0) != uniform.fingerprint(2, 1, 60.0)
+    with pytest.raises(ValueError, match="lag_times"):
+        NeuralConfig.preset_config("lee-park-2000-ff", lag_times=["1 min", "2 min"])
+
+
+def test_descend_rows_is_one_step_on_the_summed_gradient_and_clips_it() -> None:
+    net = Network(4, 3, 2, alpha=0.2, beta=10.0, init_scale=0.05, init_hidden_scale=0.1, seed=1)
+    rng = np.random.default_rng(2)
+    xs = rng.normal(size=(2, 4))
+    errs = np.array([[0.05, 0.0], [0.0, -0.03]])
+    g1 = np.zeros_like(net.w1)
+    g2 = np.zeros_like(net.w2)
+    for x, e in zip(xs, errs):
+        net.forward(x)
+        a, b = net.gradient(e)
+        g1 += a
+        g2 += b
+    norm = float(np.sqrt((g1 ** 2).sum() + (g2 ** 2).sum()))
+    rows = np.hstack([xs, np.ones((2, 1))])
+    twin = Network(4, 3, 2, alpha=0.2, beta=10.0, init_scale=0.05, init_hidden_scale=0.1, seed=1)
+    w1, w2 = twin.get_weights()
+    assert twin.descend_rows(0.1, rows, errs) == pytest.approx(norm, rel=1e-12)
+    assert np.allclose(twin.w1, w1 - 0.1 * g1, rtol=0, atol=1e-15)
+    assert np.allclose(twin.w2, w2 - 0.1 * g2, rtol=0, atol=1e-15)
+    clipped = Network(4, 3, 2, alpha=0.2, beta=10.0, init_scale=0.05, init_hidden_scale=0.1, seed=1)
+    clipped.descend_rows(0.1, rows, errs, clip=norm / 2)
+    assert np.allclose(clipped.w1, w1 - 0.05 * g1, rtol=0, atol=1e-15)

@@ -100,10 +100,14 @@ def test_supervisor_rolls_back_corrupted_weights_in_closed_loop(caplog: pytest.L
 
 
 def test_config_presets_and_errors() -> None:
+    from edge.neural import NeuralController
     paper = NeuralConfig.preset_config("lee-park-2000")
     assert (paper.hidden, paper.alpha, paper.beta, paper.eta, paper.scheme) == (10, 0.2, 10.0, 0.4, "literal")
     assert NeuralConfig.preset_config("lee-park-2000", eta=0.1).eta == 0.1
     assert NeuralConfig().scheme == "safe"
+    ff2 = NeuralConfig.preset_config("lee-park-2000-ff2")
+    ff2_net = NeuralController(ff2, 2, 1, 60.0)
+    assert ff2_net.bpp.n_inputs == 12 * 5 and ff2_net._delay == 2  # [r1 r2 d dr1 dr2] x 12 lags
     with pytest.raises(ValidationError, match="alpha"):
         NeuralConfig(alpha=[0.2, -0.1])
     with pytest.raises(ValidationError, match="Extra inputs"):

@@ -86,7 +86,7 @@ class NeuralController:
         span = {k: _vector(v, n_disturbances if k == "d" else n_loops, f"span.{k}") for k, v in cfg.span.items()}
         if not self.safe:
             center, span = {}, {}  # the paper feeds raw (deviation) values
-        self.bpp = BPP(n_loops, n_disturbances, lags=cfg.lags, spacing=cfg.spacing_samples(dt), groups=cfg.signals, center=center, span=span)
+        self.bpp = BPP(n_loops, n_disturbances, offsets=cfg.lag_offsets(dt), groups=cfg.signals, center=center, span=span)
         self.net = Network(self.bpp.n_inputs, cfg.hidden, n_loops, alpha=self.alpha, beta=cfg.beta,
                            init_scale=cfg.init_scale, init_hidden_scale=cfg.init_hidden_scale, seed=cfg.seed)
         ratio = self.dt / cfg.eta_period
@@ -128,7 +128,16 @@ class NeuralController:
         self._since_check = 0
         self._w_bound = self.net.largest_weight()
         # inputs of the last learn_delay samples, for crediting the error to the inputs that caused it
-        self._delay = int(round(cfg.learn_delay / self.dt)) if self.safe else 0
+        delays = _vector(cfg.learn_delay, n_loops, "learn_delay") if self.safe else np.zeros(n_loops)
+        per_loop = np.rint(delays / self.dt).astype(int)
+        self._delay = int(per_loop.max())
+        # loops with different dead times: one (input age, error mask) pass per distinct delay
+        self._delay_groups: list[tuple[int, np.ndarray]] = []
+        if len(set(per_loop.tolist())) > 1:
+            self._delay_groups = [(int(d), (per_loop == d).astype(float)) for d in sorted(set(per_loop.tolist()))]
+        self._err_part = np.zeros(n_loops)
+        self._rows_x = np.ones((len(self._delay_groups), self.bpp.n_inputs + 1))  # [x, 1] per delay group
+        self._rows_e = np.zeros((len(self._delay_groups), n_loops))
         self._xring = np.zeros((self._delay + 1, self.bpp.n_inputs))
         self._ring_pos = 0
         self._ring_n = 0  # consecutive acted samples stored
@@ -156,7 +165,7 @@ class NeuralController:
         if self._input_fault:
             self.bpp.push(inputs.y, inputs.u_prev, inputs.r, inputs.r_next, inputs.d)
             self._good_run += 1
-            if self._good_run < self.cfg.lags:
+            if self._good_run < self.bpp.lags:
                 return None
             self._input_fault = False
             if self._resume_state is not NeuralState.OFF:
@@ -192,13 +201,26 @@ class NeuralController:
             if self._delay:
                 if self._ring_n <= self._delay:
                     return  # not enough history yet to know which inputs caused this error
-                # gradient at the inputs of k-1-delay, with today's weights
-                self.net.forward(self._xring[(self._ring_pos - 1 - self._delay) % (self._delay + 1)])
-            if self.cfg.rate_rule == "normalised":
-                weight = self._err_weight / (self._sens_floor + self.net.sensitivity())
+            if self._delay_groups and self.cfg.rate_rule == "fixed":
+                # each loop's error is credited to the inputs of its own dead time before: one
+                # batched step over (inputs of k-1-d, error masked to the loops with delay d)
+                rows, errs = self._rows_x, self._rows_e
+                for j, (d, mask) in enumerate(self._delay_groups):
+                    rows[j, :-1] = self._xring[(self._ring_pos - 1 - d) % (self._delay + 1)]
+                    np.multiply(err, mask, out=errs[j])
+                norm = self.net.descend_rows(self.eta_sample, rows, errs, self._weight_arg, clip=self.cfg.grad_clip)
+            elif self._delay_groups:
+                norm = 0.0
+                for d, mask in self._delay_groups:
+                    self.net.forward(self._xring[(self._ring_pos - 1 - d) % (self._delay + 1)])
+                    np.multiply(err, mask, out=self._err_part)
+                    norm += self.net.descend(self.eta_sample, self._err_part, self._rate_weight(),
+                                             clip=self.cfg.grad_clip)
             else:
-                weight = self._weight_arg
-            norm = self.net.descend(self.eta_sample, err, weight, clip=self.cfg.grad_clip)
+                if self._delay:
+                    # gradient at the inputs of k-1-delay, with today's weights
+                    self.net.forward(self._xring[(self._ring_pos - 1 - self._delay) % (self._delay + 1)])
+                norm = self.net.descend(self.eta_sample, err, self._rate_weight(), clip=self.cfg.grad_clip)
             if not math.isfinite(norm):
                 self._since_check = 16  # check the weights at once
             if self.decay_keep != 1.0 or self.cfg.decay_by_signal:
@@ -218,6 +240,12 @@ class NeuralController:
         else:
             self.net.descend(self.eta_sample, err)
         self.updates += 1
+
+    def _rate_weight(self) -> float | np.ndarray:
+        """Per-loop weight of the error: the configured one, NLMS-normalised when asked."""
+        if self.cfg.rate_rule == "normalised":
+            return self._err_weight / (self._sens_floor + self.net.sensitivity())
+        return self._weight_arg
 
     def _act(self, *, pushed: bool, inputs: NeuralInputs) -> np.ndarray | None:
         x = self.bpp.x if pushed else self.bpp.push(inputs.y, inputs.u_prev, inputs.r, inputs.r_next, inputs.d)

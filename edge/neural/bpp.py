@@ -1,13 +1,18 @@
 """Lee & Park's buffer and pre-processor (BPP): stores past samples and scales them.
 
 At sample k the network sees, for every lag n = 0 .. lags-1 (the paper: n = 0, 1, 2),
-with m = n * spacing samples (spacing 1: the paper at its own 3-minute period):
+with m = n * spacing samples (spacing 1: the paper at its own 3-minute period), or with
+m = offsets[n] when explicit, possibly non-uniform, lag ages are given (dense lags for
+the first minutes after a change, sparse ones further back):
 
     Y(k-m)        the measured controlled variables
     U(k-1-m)      the applied manipulated variables
     R(k-m)        the setpoints
     R(k-m+1)      the next setpoints (as known at k-m: the scenario / DCS value, else R(k-m))
     D(k-m)        the measured disturbances
+    R(k-m+1)-R(k-m)  (group ``dr``, optional) the announced setpoint change: non-zero only in
+                  the sample before a step, so with dense lags it marks how long ago a step
+                  began (a step-onset feature), which setpoint levels only show as a difference
 
 ``spacing`` keeps the time the network looks back independent of the sample period:
 the paper's three lags at 3 min span 6 min of history, which covers most of the
@@ -36,7 +41,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
-GROUPS = ("y", "u", "r", "r_next", "d")
+GROUPS = ("y", "u", "r", "r_next", "d", "dr")
+PAPER_GROUPS = GROUPS[:5]  # the paper's BPP; dr is an option
 
 
 class BPP:
@@ -49,7 +55,8 @@ class BPP:
         *,
         lags: int = 3,
         spacing: int = 1,
-        groups: Sequence[str] = GROUPS,
+        offsets: Sequence[int] | None = None,
+        groups: Sequence[str] = PAPER_GROUPS,
         center: dict[str, np.ndarray] | None = None,
         span: dict[str, np.ndarray] | None = None,
     ) -> None:
@@ -58,6 +65,16 @@ class BPP:
         if spacing < 1:
             raise ValueError("lag spacing must be >= 1 sample")
         self.spacing = spacing
+        if offsets is None:
+            offsets = [n * spacing for n in range(lags)]
+        offs = [int(o) for o in offsets]
+        if not offs or offs[0] != 0 or any(b <= a for a, b in zip(offs, offs[1:])):
+            raise ValueError(f"lag offsets must start at 0 and increase strictly, got {offs}")
+        lags = len(offs)
+        self.offsets = np.array(offs, dtype=np.intp)
+        # uniform offsets take a strided view (cheaper than a gather)
+        self._stride = offs[1] - offs[0] if len(offs) > 1 else 1
+        self._uniform = all(b - a == self._stride for a, b in zip(offs, offs[1:]))
         unknown = [g for g in groups if g not in GROUPS]
         if unknown:
             raise ValueError(f"unknown BPP signal group(s) {unknown}; known: {GROUPS}")
@@ -65,7 +82,7 @@ class BPP:
             raise ValueError("the BPP needs at least one signal group")
         self.n_loops, self.n_disturbances, self.lags = n_loops, n_disturbances, lags
         self.groups = tuple(g for g in GROUPS if g in groups)  # canonical order
-        widths = {"y": n_loops, "u": n_loops, "r": n_loops, "r_next": n_loops, "d": n_disturbances}
+        widths = {"y": n_loops, "u": n_loops, "r": n_loops, "r_next": n_loops, "d": n_disturbances, "dr": n_loops}
         self.widths = {g: widths[g] for g in self.groups}
         self.row_width = sum(self.widths.values())
         # (source index in push's arguments, start, end) of every non-empty group in the row
@@ -80,17 +97,21 @@ class BPP:
         c_row, s_row = [], []
         for g in self.groups:
             key = "r" if g == "r_next" else g  # the next setpoint is scaled like the setpoint
-            c = np.broadcast_to(np.asarray((center or {}).get(key, 0.0), dtype=float), (widths[g],))
-            s = np.broadcast_to(np.asarray((span or {}).get(key, 1.0), dtype=float), (widths[g],))
+            c_value = 0.0 if g == "dr" else (center or {}).get(key, 0.0)  # a change has no offset
+            c = np.broadcast_to(np.asarray(c_value, dtype=float), (widths[g],))
+            s_value = (span or {}).get(key, (span or {}).get("r", 1.0) if g == "dr" else 1.0)  # dr: own span, else r's
+            s = np.broadcast_to(np.asarray(s_value, dtype=float), (widths[g],))
             if not (np.all(np.isfinite(c)) and np.all(np.isfinite(s)) and np.all(s > 0)):
                 raise ValueError(f"BPP center/span of {key!r} must be finite, spans > 0")
             c_row.append(c)
             s_row.append(s)
         self._center_row = np.concatenate(c_row)
         self._inv_span_row = 1.0 / np.concatenate(s_row)
-        self.hist = np.zeros(((lags - 1) * spacing + 1, self.row_width))  # scaled rows, row n = sample k-n
+        self.hist = np.zeros((offs[-1] + 1, self.row_width))  # scaled rows, row n = sample k-n
         self._x2d = np.zeros((lags, self.row_width))
         self._row = np.zeros(self.row_width)
+        self._dr = np.zeros(n_loops)
+        self._want_dr = "dr" in self.groups
         self.filled = False
 
     @property
@@ -111,7 +132,10 @@ class BPP:
              d: np.ndarray) -> np.ndarray:
         """Store sample k and return the scaled input vector (a view, reused)."""
         row = self._row
-        srcs = (y, u_prev, r, r_next, d)
+        dr = self._dr
+        if self._want_dr:
+            np.subtract(r_next, r, out=dr)
+        srcs = (y, u_prev, r, r_next, d, dr)
         for i, a, b in self._slots:
             row[a:b] = srcs[i]
         row -= self._center_row
@@ -122,8 +146,14 @@ class BPP:
         else:
             self.hist[:] = row
             self.filled = True
-        self._x2d[...] = self.hist[:: self.spacing]
+        self._gather()
         return self._x2d.reshape(-1)
+
+    def _gather(self) -> None:
+        if self._uniform:
+            self._x2d[...] = self.hist[:: self._stride]
+        else:
+            np.take(self.hist, self.offsets, axis=0, out=self._x2d)
 
     def reset(self) -> None:
         """Forget the history (after a fault or a long OFF period: old samples are stale)."""
@@ -139,5 +169,5 @@ class BPP:
         if hist.shape != self.hist.shape:
             raise ValueError(f"BPP history shape {hist.shape} does not match {self.hist.shape}")
         self.hist[...] = hist
-        self._x2d[...] = self.hist[:: self.spacing]
+        self._gather()
         self.filled = bool(state["filled"])

@@ -28,7 +28,7 @@ from pydantic import Field, model_validator
 from drivers.base import StrictModel
 from edge.units import Duration
 
-SignalGroup = Literal["y", "u", "r", "r_next", "d"]
+SignalGroup = Literal["y", "u", "r", "r_next", "d", "dr"]
 Scheme = Literal["literal", "safe"]
 StateName = Literal["learning", "frozen", "off"]
 
@@ -54,6 +54,16 @@ PRESETS: dict[str, dict[str, Any]] = {
         **_NETWORK, "signals": ["r", "r_next", "d"], "lags": 8, "scheme": "safe", "eta": 0.003,
         "eta_period": "3 min", "lag_spacing": "3 min", "init_scale": 0.001, "init_hidden_scale": 0.02,
         "learn_delay": "1 min", "weight_decay": 2e-5, "decay_by_signal": {"r": 3e-4, "r_next": 3e-4},
+    },
+    # lee-park-2000-ff refined for the first minutes after a setpoint change (docs/NEURAL.md):
+    # R(k+1) replaced by the announced change R(k+1) - R(k) (a step-onset marker), lags 1 min
+    # apart over the first 6 min and 3 min apart up to 21 min (60-10-2), each loop's error
+    # credited to the inputs of its own dead time (1 min for y1, 2 min for y2), eta 0.004
+    "lee-park-2000-ff2": {
+        **_NETWORK, "signals": ["r", "d", "dr"], "scheme": "safe", "eta": 0.004, "eta_period": "3 min",
+        "lag_spacing": "3 min", "lag_times": [f"{m} min" for m in (0, 1, 2, 3, 4, 5, 6, 9, 12, 15, 18, 21)],
+        "init_scale": 0.001, "init_hidden_scale": 0.02, "learn_delay": ["1 min", "2 min"], "weight_decay": 2e-5,
+        "decay_by_signal": {"r": 3e-4},
     },
 }
 
@@ -88,12 +98,15 @@ class SupervisorConfig(StrictModel):
 class NeuralConfig(StrictModel):
     """The ``neural:`` block. The defaults are the ``lee-park-2000-safe`` preset."""
 
-    preset: Literal["lee-park-2000", "lee-park-2000-safe", "lee-park-2000-ff"] | None = None
+    preset: Literal["lee-park-2000", "lee-park-2000-safe", "lee-park-2000-ff", "lee-park-2000-ff2"] | None = None
     scheme: Scheme = "safe"
     initial_state: StateName = "learning"
     hidden: int = Field(default=10, ge=1, le=1000)
     lags: int = Field(default=3, ge=1, le=100)
     lag_spacing: Duration | None = Field(default=180.0, description="time between lags (default: one sample)")
+    lag_times: list[Duration] | None = Field(
+        default=None, description="explicit ages of the lags, first 0 (e.g. dense 1-min lags after a change, sparse "
+        "ones further back); overrides lags and lag_spacing")
     signals: list[SignalGroup] = Field(default_factory=lambda: ["y", "u", "r", "r_next", "d"], min_length=1)
     alpha: float | list[float] = Field(default=0.2, description="output bound per loop (actuator constraint)")
     beta: float = Field(default=10.0, gt=0, description="activation slope: F(x) = alpha*tanh(beta*x)")
@@ -103,7 +116,8 @@ class NeuralConfig(StrictModel):
     init_hidden_scale: float | None = Field(default=0.02, ge=0, description="initial hidden-layer weights (default: init_scale)")
     seed: int = 0
     center: dict[Literal["y", "u", "r", "d"], float | list[float]] = Field(default_factory=dict)
-    span: dict[Literal["y", "u", "r", "d"], float | list[float]] = Field(default_factory=dict)
+    span: dict[Literal["y", "u", "r", "d", "dr"], float | list[float]] = Field(
+        default_factory=dict, description="engineering span per signal; dr (setpoint change) defaults to r's")
     # safe scheme
     rate_rule: Literal["fixed", "normalised"] = Field(
         default="fixed", description="safe scheme: eta per sample, or eta / ||dO/dW||^2 (NLMS)")
@@ -113,9 +127,9 @@ class NeuralConfig(StrictModel):
         default=None, description="safe scheme: n x n matrix applied to the target error T - O (default: identity); "
         "K^-1 diag(1/Kc) with K the plant's steady-state gains turns each loop's PI error into the move "
         "of every manipulated variable that removes it (see docs/NEURAL.md)")
-    learn_delay: Duration = Field(
+    learn_delay: Duration | list[Duration] = Field(
         default=0.0, description="safe scheme: credit the error of k-1 to the inputs of this long before "
-        "(the loop's dead time: the error cannot have been caused by newer inputs)")
+        "(the loop's dead time: the error cannot have been caused by newer inputs); one or one per loop")
     decay_by_signal: dict[SignalGroup, float] = Field(
         default_factory=dict, description="safe scheme: weight_decay of the hidden weights fed by these "
         "signal groups (the rest, and the output layer, use weight_decay)")
@@ -149,6 +163,9 @@ class NeuralConfig(StrictModel):
                 values = value if isinstance(value, list) else [value]
                 if name == "span" and any(not v > 0 for v in values):
                     raise ValueError(f"span.{key} must be > 0")
+        if self.lag_times is not None and (not self.lag_times or min(self.lag_times) != 0
+                                           or any(t < 0 for t in self.lag_times)):
+            raise ValueError("lag_times must be non-empty, >= 0 and include 0 (the current sample)")
         if self.supervisor.good_ratio > self.supervisor.degrade_ratio:
             raise ValueError("supervisor.good_ratio must not exceed supervisor.degrade_ratio")
         return self
@@ -164,6 +181,16 @@ class NeuralConfig(StrictModel):
             return 1
         return max(1, int(round(self.lag_spacing / dt)))
 
+    def lag_offsets(self, dt: float) -> list[int]:
+        """Age of every lag in samples at period dt: ``lag_times`` rounded (duplicates dropped), else n * spacing."""
+        if self.lag_times is None:
+            step = self.spacing_samples(dt)
+            return [n * step for n in range(self.lags)]
+        return sorted({int(round(t / dt)) for t in self.lag_times})
+
+    def n_lags(self, dt: float) -> int:
+        return len(self.lag_offsets(dt))
+
     def fingerprint(self, n_loops: int, n_disturbances: int, dt: float) -> str:
         """Hash of everything that gives the weights their meaning.
 
@@ -177,5 +204,7 @@ class NeuralConfig(StrictModel):
             "alpha": self.alpha, "beta": self.beta, "center": self.center, "span": self.span,
             "scheme_inputs": self.scheme, "n_loops": n_loops, "n_disturbances": n_disturbances, "dt": dt,
         }
+        if self.lag_times is not None:  # only then: fingerprints of uniform-lag checkpoints stay as they were
+            meaning["lag_offsets"] = self.lag_offsets(dt)
         text = json.dumps(meaning, sort_keys=True, default=str)
         return hashlib.sha256(text.encode()).hexdigest()[:16]

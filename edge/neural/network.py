@@ -160,6 +160,38 @@ class Network:
         self.w2 += g2
         return norm
 
+    def descend_rows(self, eta: float, x_rows: np.ndarray, errors: np.ndarray, weight: np.ndarray | float = 1.0,
+                     clip: float | None = None) -> float:
+        """One step on the summed gradient of several (input, error) pairs at today's weights.
+
+        Row j of ``x_rows`` is an input vector [x, 1] (bias last), row j of ``errors`` its
+        output error T - O; used when each loop's error is credited to inputs of a
+        different age (per-loop learning delay: errors masked to one loop per row). One
+        batched pass costs less than one ``forward`` + ``descend`` per row. The gradient
+        norm (returned, before clipping) is that of the summed step.
+        """
+        th = np.tanh(self.beta * (x_rows @ self.w1.T))
+        hb = np.empty((th.shape[0], self.n_hidden + 1))
+        np.multiply(th, self.hidden_scale, out=hb[:, :-1])
+        hb[:, -1] = 1.0
+        to = np.tanh(self.beta * (hb @ self.w2.T))
+        do = (1.0 - to * to) * self._ab * errors
+        if not (isinstance(weight, float) and weight == 1.0):
+            do *= weight
+        dh = (do @ self._w2h) * (1.0 - th * th)
+        g1 = dh.T @ x_rows
+        g1 *= self.hidden_scale * self.beta
+        g2 = do.T @ hb
+        norm = math.sqrt(float(np.vdot(g1, g1)) + float(np.vdot(g2, g2)))
+        step = eta
+        if clip is not None and norm > clip:
+            step = eta * clip / norm
+        g1 *= step
+        g2 *= step
+        self.w1 += g1
+        self.w2 += g2
+        return norm
+
     # -- state -------------------------------------------------------------------------
     def largest_weight(self) -> float:
         """max |w| over both layers; NaN or inf when a weight is not finite."""
