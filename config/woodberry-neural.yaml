@@ -56,7 +56,8 @@ disturbances: [d]
 # target signal Up + Ud. Presets: `lee-park-2000` is the paper's literal scheme (27
 # inputs, kept for comparison: it drifts unstable on long runs); `lee-park-2000-safe`
 # the same 27 inputs made safe (scaling, bounded rate, decay, clipping, supervisor);
-# `lee-park-2000-ff` (the default here) the safe scheme on exogenous inputs only.
+# `lee-park-2000-ff` the safe scheme on exogenous inputs only; `lee-park-2000-ff2` (the
+# default here) the same with denser recent lags and the announced setpoint change.
 # Switch it with `edge run --network on|frozen|off`, or from the DCS with
 # `enable_tag` / `learn_tag` (tags that are >= 0.5 for on / learning).
 neural:
@@ -68,6 +69,5 @@ neural:
   checkpoint_interval: 60 min
   # measured best for `edge run` (docs/NEURAL.md): learn on at a third of the training rate;
   # held-out tests stay within 0.01 of the frozen network (the full rate refits it to the
-  # recent pattern: servo y1 0.39 -> 0.45). Left commented until tests/test_neural_runtime.py
-  # ::test_run_time_learning_rate_scale no longer assumes this file's scale is 1.
-  # learning_rate_scale: 0.33
+  # recent pattern: servo y1 0.39 -> 0.45)
+  learning_rate_scale: 0.33

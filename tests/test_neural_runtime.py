@@ -123,6 +123,7 @@ def test_run_time_learning_rate_scale(tmp_path: Path) -> None:
     from edge.runtime import NeuralWiring
 
     data = _cfg_data(tmp_path / "none.npz")
+    data["neural"]["learning_rate_scale"] = 1.0
     full = NeuralWiring(parse_config(data, source="test")).controller.eta_sample
     data["neural"]["learning_rate_scale"] = 0.3
     slow = NeuralWiring(parse_config(data, source="test")).controller.eta_sample
