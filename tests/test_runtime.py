@@ -193,3 +193,20 @@ def test_engineering_unit_scaling_both_ways() -> None:
         return drivers["plant"]._u[0]  # type: ignore[attr-defined]
 
     assert asyncio.run(applied()) == pytest.approx((0.5 - 0.1) / 2.0)
+
+
+def test_scheduler_on_wall_clock_waits_for_deadlines() -> None:
+    from edge.clock import WallClock
+
+    clock = WallClock()
+    starts: list[float] = []
+
+    async def step(k: int, deadline: float) -> None:
+        starts.append(clock.now() - deadline)
+
+    t0 = time.monotonic()
+    stats = asyncio.run(Scheduler(clock, 0.05, step, max_samples=10).run())
+    elapsed = time.monotonic() - t0
+    assert stats.samples == 10 and len(starts) == 10
+    assert elapsed >= 9 * 0.05 - 1e-3  # it really waited for the absolute deadlines
+    assert elapsed < 5.0 and min(starts) >= 0.0  # never started before its deadline
