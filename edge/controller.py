@@ -34,6 +34,12 @@ class LoopState(str, Enum):
     FAILSAFE = "FAILSAFE"
 
 
+# enum members bound once: attribute access on an Enum class costs ~70 ns, and the
+# update below would pay it a dozen times per sample
+_AUTO, _MAN, _FAILSAFE = LoopState.AUTO, LoopState.MAN, LoopState.FAILSAFE
+_MODE_AUTO, _MODE_MAN = Mode.AUTO, Mode.MAN
+
+
 class FailSafeAction(str, Enum):
     HOLD = "hold"
     VALUE = "value"
@@ -146,14 +152,15 @@ class MultiLoopController:
         pids = self.pids
         n = len(pids)
         u_prev = [p.output for p in pids]
-        manual = frame.manual
-        y_good, r_good = frame.y_good, frame.r_good
+        manual = [False] * n if frame.manual is None else np.asarray(frame.manual).tolist()
+        y_good = np.asarray(frame.y_good).tolist()
+        r_good = np.asarray(frame.r_good).tolist()
         new_states = [
-            LoopState.FAILSAFE if not (y_good[i] and r_good[i])
-            else LoopState.MAN if (manual is not None and manual[i]) else LoopState.AUTO
+            _FAILSAFE if not (y_good[i] and r_good[i])
+            else _MAN if manual[i] else _AUTO
             for i in range(n)
         ]
-        all_auto = all(s is LoopState.AUTO for s in new_states)
+        all_auto = all(s is _AUTO for s in new_states)
         un = [0.0] * n
         network_on = False
         if self.neural is not None:
@@ -165,7 +172,7 @@ class MultiLoopController:
             inputs = NeuralInputs(
                 y=frame.y, r=frame.r, r_next=frame.r_next, d=frame.d, u_prev=self._u_prev,
                 up_prev=self._up_prev, ud_prev=self._ud_prev, un_prev=self._un_prev,
-                inputs_good=bool(all(s is not LoopState.FAILSAFE for s in new_states) and frame.d_good),
+                inputs_good=bool(all(s is not _FAILSAFE for s in new_states) and frame.d_good),
                 all_auto=all_auto and self._was_all_auto,
             )
             result = self.neural.step(inputs)
@@ -181,38 +188,35 @@ class MultiLoopController:
         elif network_on and not self._network_on:
             for pid, share in zip(pids, un):
                 pid.shift_integral(-share)
-        y, r = frame.y, frame.r
+        y, r = np.asarray(frame.y, dtype=float).tolist(), np.asarray(frame.r, dtype=float).tolist()
         u = [0.0] * n
         for i, pid in enumerate(pids):
             state = new_states[i]
-            if state is LoopState.FAILSAFE:
+            if state is _FAILSAFE:
                 ui = pid.track(self.failsafes[i].output(pid.output))
-            elif state is LoopState.MAN:
-                if pid.mode is not Mode.MAN:
+            elif state is _MAN:
+                if pid.mode is not _MODE_MAN:
                     pid.set_manual()
                 requested = None if frame.manual_output is None else frame.manual_output[i]
                 if requested is not None and math.isfinite(requested):
                     pid.set_manual(float(requested))
-                ui = pid.update(float(r[i]), float(y[i]), un[i])
+                ui = pid.update(r[i], y[i], un[i])
             else:
-                if pid.mode is not Mode.AUTO:
+                if pid.mode is not _MODE_AUTO:
                     pid.set_auto()
-                ui = pid.update(float(r[i]), float(y[i]), un[i])
+                ui = pid.update(r[i], y[i], un[i])
             if not (math.isfinite(ui) and pid.out_min <= ui <= pid.out_max):
                 # last line of defence: never let a non-finite or out-of-limit value out
                 ui = pid.track(self.failsafes[i].output(u_prev[i]))
-                new_states[i] = LoopState.FAILSAFE
+                new_states[i] = _FAILSAFE
             u[i] = ui
         self.states = new_states
         self._was_all_auto = all_auto
-        self._un = np.array(un) if network_on else np.zeros(n)
         self._network_on = network_on
-        return ControllerOutput(
-            u=np.array(u),
-            up=np.array([p.up for p in pids]),
-            ui=np.array([p.ui for p in pids]),
-            ud=np.array([p.ud for p in pids]),
-            un=self._un.copy(),
-            states=new_states,
-            network_on=network_on,
-        )
+        if not network_on:
+            un = [0.0] * n
+        # one array for all parts (rows are views): fewer allocations per sample
+        parts = np.array([u, [p.up for p in pids], [p.ui for p in pids], [p.ud for p in pids], un])
+        self._un = parts[4].copy()
+        return ControllerOutput(u=parts[0], up=parts[1], ui=parts[2], ud=parts[3], un=parts[4],
+                                states=new_states, network_on=network_on)

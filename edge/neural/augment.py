@@ -49,6 +49,12 @@ class NeuralState(str, Enum):
     OFF = "OFF"
 
 
+# enum members bound once: attribute access on an Enum class costs ~70 ns and the
+# per-sample path tests the state several times
+_LEARNING, _FROZEN, _OFF = NeuralState.LEARNING, NeuralState.FROZEN, NeuralState.OFF
+_GOOD, _DEGRADED, _FREEZE = Verdict.GOOD, Verdict.DEGRADED, Verdict.FREEZE
+
+
 @dataclass(frozen=True)
 class NeuralStatus:
     """What a faceplate shows: state, why, and whether a weight update happens now."""
@@ -155,8 +161,8 @@ class NeuralController:
             if not self._input_fault:
                 self._input_fault = True
                 self._resume_state = self.state
-                if self.state is not NeuralState.OFF:
-                    self._set(NeuralState.OFF, "inputs not good: network off until they are good again",
+                if self.state is not _OFF:
+                    self._set(_OFF, "inputs not good: network off until they are good again",
                               logging.WARNING)
             self._good_run = 0
             self._have_prev = False
@@ -168,14 +174,14 @@ class NeuralController:
             if self._good_run < self.bpp.lags:
                 return None
             self._input_fault = False
-            if self._resume_state is not NeuralState.OFF:
+            if self._resume_state is not _OFF:
                 self._set(self._resume_state, f"inputs good for {self._good_run} samples: resumed")
-            return self._act(pushed=True, inputs=inputs) if self.state is not NeuralState.OFF else None
-        if self.state is NeuralState.OFF:
+            return self._act(pushed=True, inputs=inputs) if self.state is not _OFF else None
+        if self.state is _OFF:
             self.bpp.push(inputs.y, inputs.u_prev, inputs.r, inputs.r_next, inputs.d)
             self._have_prev = False
             return None
-        if self.state is NeuralState.LEARNING and self._have_prev:
+        if self.state is _LEARNING and self._have_prev:
             if inputs.all_auto:
                 if self._held:
                     self._held = False
@@ -261,10 +267,10 @@ class NeuralController:
         if not (math.isfinite(float(un.sum())) and (not check_w or math.isfinite(self._w_bound))):
             self._restore_good()
             self._have_prev = False
-            self._set(NeuralState.OFF, "non-finite network weights or output: rolled back to last good weights, "
+            self._set(_OFF, "non-finite network weights or output: rolled back to last good weights, "
                       "network off until enabled", logging.ERROR)
             return None
-        if self.supervisor is not None and self.state is NeuralState.LEARNING and inputs.all_auto:
+        if self.supervisor is not None and self.state is _LEARNING and inputs.all_auto:
             self._supervise(inputs, un)
         if self._delay:
             if not self._have_prev:
@@ -280,24 +286,24 @@ class NeuralController:
         j = self.supervisor.observe(inputs.r, inputs.y, inputs.d, un, self.alpha)
         if j.ratio is not None:
             self.last_ratio = j.ratio
-        if j.verdict is Verdict.GOOD and len(self._window_start) > self.supervisor.n_blocks:
+        if j.verdict is _GOOD and len(self._window_start) > self.supervisor.n_blocks:
             # the weights that were in use over the whole judged window, not the newest ones:
             # weights changed an hour ago must not be vouched for by a window mostly older
             w1, w2 = self._window_start[0]
             self.good_w1[...] = w1
             self.good_w2[...] = w2
             log.info("supervisor: %s; weights from the start of the window kept as last good", j.reason)
-        elif j.verdict is Verdict.DEGRADED:
+        elif j.verdict is _DEGRADED:
             self._restore_good()
             self.rollbacks += 1
             log.warning("supervisor: %s; rolled back to last good weights", j.reason)
-        elif j.verdict is Verdict.FREEZE:
+        elif j.verdict is _FREEZE:
             self._restore_good()
             self.rollbacks += 1
-            self._set(NeuralState.FROZEN, f"supervisor: {j.reason}", logging.WARNING)
+            self._set(_FROZEN, f"supervisor: {j.reason}", logging.WARNING)
         elif j.reason:
             log.debug("supervisor: %s", j.reason)
-        if j.verdict in (Verdict.DEGRADED, Verdict.FREEZE):
+        if j.verdict in (_DEGRADED, _FREEZE):
             self._window_start.clear()
         if j.block_end:
             self._window_start.append((self.net.w1.copy(), self.net.w2.copy()))
@@ -311,7 +317,7 @@ class NeuralController:
     def _set(self, state: NeuralState, reason: str, level: int = logging.INFO) -> None:
         old = self.state
         self.state, self.reason = state, reason
-        if state is NeuralState.LEARNING and old is not NeuralState.LEARNING and self.supervisor is not None:
+        if state is _LEARNING and old is not _LEARNING and self.supervisor is not None:
             self.supervisor.restart()
             self._window_start.clear()
             self._window_start.append(self.net.get_weights())
@@ -325,29 +331,29 @@ class NeuralController:
             self._restore_good()
         self._input_fault = False
         self._have_prev = False
-        self._set(NeuralState.LEARNING if learning else NeuralState.FROZEN, f"enabled by {reason}")
+        self._set(_LEARNING if learning else _FROZEN, f"enabled by {reason}")
 
     def disable(self, reason: str = "operator") -> None:
         """Network off: Un is handed to the PI integrators by the controller, no bump."""
         self._input_fault = False
         self._have_prev = False
-        self._set(NeuralState.OFF, f"disabled by {reason}")
+        self._set(_OFF, f"disabled by {reason}")
 
     def freeze(self, reason: str = "operator") -> bool:
         """Stop learning, keep acting. Ignored (False) unless LEARNING."""
-        if self.state is not NeuralState.LEARNING:
+        if self.state is not _LEARNING:
             log.info("freeze by %s ignored: state is %s", reason, self.state.value)
             return False
-        self._set(NeuralState.FROZEN, f"frozen by {reason}")
+        self._set(_FROZEN, f"frozen by {reason}")
         return True
 
     def unfreeze(self, reason: str = "operator") -> bool:
         """Resume learning. Ignored (False) unless FROZEN."""
-        if self.state is not NeuralState.FROZEN:
+        if self.state is not _FROZEN:
             log.info("unfreeze by %s ignored: state is %s", reason, self.state.value)
             return False
         self._have_prev = False  # do not learn from a sample taken before the switch
-        self._set(NeuralState.LEARNING, f"unfrozen by {reason}")
+        self._set(_LEARNING, f"unfrozen by {reason}")
         return True
 
     def reset_weights(self, reason: str = "operator") -> None:
@@ -372,6 +378,6 @@ class NeuralController:
 
     @property
     def status(self) -> NeuralStatus:
-        learning_now = self.state is NeuralState.LEARNING and not self._held and not self._input_fault
+        learning_now = self.state is _LEARNING and not self._held and not self._input_fault
         ratio = None if self.last_ratio is None else tuple(float(v) for v in self.last_ratio)
         return NeuralStatus(self.state, self.reason, learning_now, self.updates, self.rollbacks, ratio)
