@@ -112,38 +112,32 @@ def _recorded_inputs(cfg: NeuralConfig, dt: float) -> list[NeuralInputs]:
     return rec.seen
 
 
+def _step_times(step, items: list, n: int) -> np.ndarray:  # type: ignore[no-untyped-def]
+    """Nanoseconds of ``step(item)`` for n calls, cycling through ``items``."""
+    times = np.empty(n)
+    for k in range(n):
+        item = items[k % len(items)]
+        t0 = time.perf_counter_ns()
+        step(item)
+        times[k] = time.perf_counter_ns() - t0
+    return times
+
+
 def step_cost(dt: float, cfg: NeuralConfig, n: int = 10000) -> dict[str, float]:
     import os
     load = os.getloadavg()[0]
     aug = NeuralController(cfg, 2, 1, dt)
-    rng = np.random.default_rng(0)
     # inputs as the plant gives them: recorded from PI + this (untrained) network on the training
     # pattern. Independent random signals every sample would saturate a network fed with setpoint
     # changes, its supervisor would freeze it, and the cost measured would not include learning.
     inputs = _recorded_inputs(cfg, dt)
-    times = np.empty(n)
-    for k in range(n):
-        inp = inputs[k % len(inputs)]
-        t0 = time.perf_counter_ns()
-        aug.step(inp)
-        times[k] = time.perf_counter_ns() - t0
     from edge.controller import Frame
     ctl = build_controller(wood_berry_loops(), dt, NeuralController(cfg, 2, 1, dt))
     frames = [Frame(y=i.y, r=i.r, r_next=i.r_next, d=i.d, y_good=np.ones(2, bool), r_good=np.ones(2, bool))
               for i in inputs]
-    times_c = np.empty(n)
-    for k in range(n):
-        f = frames[k % len(frames)]
-        t0 = time.perf_counter_ns()
-        ctl.update(f)
-        times_c[k] = time.perf_counter_ns() - t0
-    ctl_pi = build_controller(wood_berry_loops(), dt)
-    times_p = np.empty(n)
-    for k in range(n):
-        f = frames[k % len(frames)]
-        t0 = time.perf_counter_ns()
-        ctl_pi.update(f)
-        times_p[k] = time.perf_counter_ns() - t0
+    times = _step_times(aug.step, inputs, n)
+    times_c = _step_times(ctl.update, frames, n)
+    times_p = _step_times(build_controller(wood_berry_loops(), dt).update, frames, n)
     return {"augment": float(np.median(times)) / 1e3, "controller": float(np.median(times_c)) / 1e3,
             "pi_only": float(np.median(times_p)) / 1e3, "load": load, "state": aug.state.value,
             "controller_state": ctl.neural.state.value}
