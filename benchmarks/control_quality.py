@@ -23,22 +23,22 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import matplotlib  # noqa: E402
+import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
+import matplotlib.pyplot as plt
 
-from edge.controller import NeuralInputs  # noqa: E402
-from edge.neural import NeuralConfig, NeuralController, pi_baseline, train  # noqa: E402
-from edge.neural.config import SupervisorConfig  # noqa: E402
-from edge.neural.training import build_controller, wood_berry_loops  # noqa: E402
-from sim.closed_loop import Trajectory, simulate  # noqa: E402
-from sim.plant import FOPDTMatrix, apply_overrides, wood_berry_channels  # noqa: E402
-from sim.plant_config import PlantOptions  # noqa: E402
-from sim.scenarios import regulatory_test, servo_test  # noqa: E402
+from edge.controller import NeuralInputs
+from edge.neural import NeuralConfig, NeuralController, pi_baseline, train
+from edge.neural.config import SupervisorConfig
+from edge.neural.training import build_controller, wood_berry_loops
+from sim.closed_loop import Trajectory, simulate
+from sim.plant import FOPDTMatrix, apply_overrides, wood_berry_channels
+from sim.plant_config import PlantOptions
+from sim.scenarios import regulatory_test, servo_test
 
 try:
-    from sim.dmc import DMC  # noqa: E402
+    from sim.dmc import DMC
 except ImportError:  # pragma: no cover - the DMC section is skipped
     DMC = None
 
@@ -52,6 +52,7 @@ CONFIG = Path(__file__).resolve().parents[1] / "config" / "woodberry-neural.yaml
 def runtime_rate_scale(path: Path = CONFIG) -> float:
     """neural.learning_rate_scale of the shipped config: the rate `edge run` keeps learning at."""
     import yaml
+
     block = (yaml.safe_load(path.read_text(encoding="utf-8")) or {}).get("neural") or {}
     return float(block.get("learning_rate_scale", 1.0))
 
@@ -79,7 +80,8 @@ def fresh_copy(aug: NeuralController, learning: bool, rate_scale: float = 1.0) -
 
 def tests(seeds: list[int]):
     return [("servo", s, servo_test(SP, DN, seed=s)) for s in seeds] + [
-        ("regulatory", s, regulatory_test(SP, DN, seed=s)) for s in seeds]
+        ("regulatory", s, regulatory_test(SP, DN, seed=s)) for s in seeds
+    ]
 
 
 def table(rows: list[list[str]], head: list[str]) -> str:
@@ -99,13 +101,15 @@ class _Recorder:
         self.aug, self.seen = aug, []
 
     def step(self, inputs: NeuralInputs):  # type: ignore[no-untyped-def]
-        self.seen.append(NeuralInputs(**{k: (v.copy() if isinstance(v, np.ndarray) else v)
-                                         for k, v in vars(inputs).items()}))
+        self.seen.append(
+            NeuralInputs(**{k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in vars(inputs).items()})
+        )
         return self.aug.step(inputs)
 
 
 def _recorded_inputs(cfg: NeuralConfig, dt: float) -> list[NeuralInputs]:
     from sim.scenarios import training_pattern
+
     rec = _Recorder(NeuralController(cfg, 2, 1, dt))
     sc = training_pattern(SP, DN, seed=0, dt=dt)
     run(build_controller(wood_berry_loops(), dt, rec), plant(dt), sc)  # type: ignore[arg-type]
@@ -125,6 +129,7 @@ def _step_times(step, items: list, n: int) -> np.ndarray:  # type: ignore[no-unt
 
 def step_cost(dt: float, cfg: NeuralConfig, n: int = 10000) -> dict[str, float]:
     import os
+
     load = os.getloadavg()[0]
     aug = NeuralController(cfg, 2, 1, dt)
     # inputs as the plant gives them: recorded from PI + this (untrained) network on the training
@@ -132,15 +137,22 @@ def step_cost(dt: float, cfg: NeuralConfig, n: int = 10000) -> dict[str, float]:
     # changes, its supervisor would freeze it, and the cost measured would not include learning.
     inputs = _recorded_inputs(cfg, dt)
     from edge.controller import Frame
+
     ctl = build_controller(wood_berry_loops(), dt, NeuralController(cfg, 2, 1, dt))
-    frames = [Frame(y=i.y, r=i.r, r_next=i.r_next, d=i.d, y_good=np.ones(2, bool), r_good=np.ones(2, bool))
-              for i in inputs]
+    frames = [
+        Frame(y=i.y, r=i.r, r_next=i.r_next, d=i.d, y_good=np.ones(2, bool), r_good=np.ones(2, bool)) for i in inputs
+    ]
     times = _step_times(aug.step, inputs, n)
     times_c = _step_times(ctl.update, frames, n)
     times_p = _step_times(build_controller(wood_berry_loops(), dt).update, frames, n)
-    return {"augment": float(np.median(times)) / 1e3, "controller": float(np.median(times_c)) / 1e3,
-            "pi_only": float(np.median(times_p)) / 1e3, "load": load, "state": aug.state.value,
-            "controller_state": ctl.neural.state.value}
+    return {
+        "augment": float(np.median(times)) / 1e3,
+        "controller": float(np.median(times_c)) / 1e3,
+        "pi_only": float(np.median(times_p)) / 1e3,
+        "load": load,
+        "state": aug.state.value,
+        "controller_state": ctl.neural.state.value,
+    }
 
 
 def main() -> None:
@@ -151,23 +163,30 @@ def main() -> None:
     ap.add_argument("--long-cycles", type=int, default=1000, help="long safety run (0: skip)")
     ap.add_argument("--adapt-cycles", type=int, default=20, help="training cycles on the mismatched plant")
     ap.add_argument("--out", type=Path, default=OUT)
-    ap.add_argument("--rate-scale", type=float, default=None,
-                    help="learning-rate scale of 'trained (learning)' (default: neural.learning_rate_scale of "
-                    "config/woodberry-neural.yaml, else 1)")
+    ap.add_argument(
+        "--rate-scale",
+        type=float,
+        default=None,
+        help="learning-rate scale of 'trained (learning)' (default: neural.learning_rate_scale of "
+        "config/woodberry-neural.yaml, else 1)",
+    )
     args = ap.parse_args()
     dt = args.dt * 60.0
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
     seeds = list(range(1, args.seeds + 1))
     loops = wood_berry_loops()
-    md: list[str] = [f"# Control quality of the Lee & Park neural controller\n",
-                     f"Command: `PYTHONPATH=. python benchmarks/control_quality.py --cycles {args.cycles} "
-                     f"--seeds {args.seeds} --dt {args.dt:g} --long-cycles {args.long_cycles} "
-                     f"--adapt-cycles {args.adapt_cycles}"
-                     + (f" --rate-scale {args.rate_scale:g}" if args.rate_scale is not None else "") + "`\n",
-                     f"Wood-Berry column, sample period {args.dt:g} min, PI tunings of Wood & Berry, outputs "
-                     f"+/-2 lb/min. ISE ratios are `y1 / y2`, network (or DMC) over PI alone on the same plant "
-                     f"and scenario; held-out tests use seeds {seeds} (training used seed 0).\n"]
+    md: list[str] = [
+        "# Control quality of the Lee & Park neural controller\n",
+        f"Command: `PYTHONPATH=. python benchmarks/control_quality.py --cycles {args.cycles} "
+        f"--seeds {args.seeds} --dt {args.dt:g} --long-cycles {args.long_cycles} "
+        f"--adapt-cycles {args.adapt_cycles}"
+        + (f" --rate-scale {args.rate_scale:g}" if args.rate_scale is not None else "")
+        + "`\n",
+        f"Wood-Berry column, sample period {args.dt:g} min, PI tunings of Wood & Berry, outputs "
+        f"+/-2 lb/min. ISE ratios are `y1 / y2`, network (or DMC) over PI alone on the same plant "
+        f"and scenario; held-out tests use seeds {seeds} (training used seed 0).\n",
+    ]
     base = pi_baseline(PlantOptions(), loops, dt=dt)
     # "safe" below is the default preset of config/woodberry-neural.yaml (the feed-forward one);
     # "safe27" the 27-input safe preset it replaced, kept as the comparison
@@ -200,25 +219,50 @@ def main() -> None:
     plt.close(fig)
     marks = sorted({1, 10, 25, 50, args.cycles} & set(range(1, args.cycles + 1)))
     md.append("## Learning curve (training pattern, ISE ratio to PI alone of the same cycle)\n")
-    md.append(f"`default` = `{DEFAULT_PRESET}` (the preset of config/woodberry-neural.yaml), `ff` = "
-              f"`{PREVIOUS_PRESET}` (the previous default), `safe27` = `lee-park-2000-safe`, `literal` = `lee-park-2000`.\n")
-    md.append(table([[str(c), fmt(safe.cycles[c - 1].ratio), fmt(prev.cycles[c - 1].ratio), fmt(ff.cycles[c - 1].ratio),
-                      fmt(literal.cycles[c - 1].ratio), safe.cycles[c - 1].state] for c in marks],
-                    ["cycle", "default", "ff", "safe27", "literal", "default state"]))
-    md.append(f"\nDefault preset: {safe.augment.rollbacks} supervisor rollbacks, final state "
-              f"{safe.augment.state.value}. Plot: `learning_curve.png`.\n")
+    md.append(
+        f"`default` = `{DEFAULT_PRESET}` (the preset of config/woodberry-neural.yaml), `ff` = "
+        f"`{PREVIOUS_PRESET}` (the previous default), `safe27` = `lee-park-2000-safe`, `literal` = `lee-park-2000`.\n"
+    )
+    md.append(
+        table(
+            [
+                [
+                    str(c),
+                    fmt(safe.cycles[c - 1].ratio),
+                    fmt(prev.cycles[c - 1].ratio),
+                    fmt(ff.cycles[c - 1].ratio),
+                    fmt(literal.cycles[c - 1].ratio),
+                    safe.cycles[c - 1].state,
+                ]
+                for c in marks
+            ],
+            ["cycle", "default", "ff", "safe27", "literal", "default state"],
+        )
+    )
+    md.append(
+        f"\nDefault preset: {safe.augment.rollbacks} supervisor rollbacks, final state "
+        f"{safe.augment.state.value}. Plot: `learning_curve.png`.\n"
+    )
 
     # -- held-out tests ----------------------------------------------------------------
     untrained = NeuralController(safe_cfg, 2, 1, dt)
     untrained.freeze("benchmark")
-    rows, ratios = [], {k: {"servo": [], "regulatory": []} for k in ("untrained", "trained", "trained_learning", "ff_trained", "safe27_trained", "dmc")}
+    rows, ratios = (
+        [],
+        {
+            k: {"servo": [], "regulatory": []}
+            for k in ("untrained", "trained", "trained_learning", "ff_trained", "safe27_trained", "dmc")
+        },
+    )
     example: dict[str, dict[str, Trajectory]] = {}
     for kind, seed, sc in tests(seeds):
         pi = run(build_controller(loops, dt), plant(dt), sc)
         res = {
             "untrained": run(build_controller(loops, dt, fresh_copy(untrained, False)), plant(dt), sc),
             "trained": run(build_controller(loops, dt, fresh_copy(safe.augment, False)), plant(dt), sc),
-            "trained_learning": run(build_controller(loops, dt, fresh_copy(safe.augment, True, rate_scale)), plant(dt), sc),
+            "trained_learning": run(
+                build_controller(loops, dt, fresh_copy(safe.augment, True, rate_scale)), plant(dt), sc
+            ),
             "ff_trained": run(build_controller(loops, dt, fresh_copy(prev.augment, False)), plant(dt), sc),
             "safe27_trained": run(build_controller(loops, dt, fresh_copy(ff.augment, False)), plant(dt), sc),
         }
@@ -228,17 +272,37 @@ def main() -> None:
             ratios[k][kind].append(traj.ise[:2] / pi.ise[:2])
         if seed == 1:
             example[kind] = {"pi": pi, **res}
-        rows.append([kind, str(seed), f"{pi.ise[0]:.3f} / {pi.ise[1]:.3f}"] +
-                    [fmt(res[k].ise[:2] / pi.ise[:2]) if k in res else "n/a" for k in ratios])
+        rows.append(
+            [kind, str(seed), f"{pi.ise[0]:.3f} / {pi.ise[1]:.3f}"]
+            + [fmt(res[k].ise[:2] / pi.ise[:2]) if k in res else "n/a" for k in ratios]
+        )
     md.append("## Held-out tests (paper Figs. 3 and 4)\n")
-    md.append("Trained = after the training above, frozen; trained (learning) = continues to learn during the "
-              f"test at {rate_scale:g} x the training rate (`neural.learning_rate_scale`, what `edge run` uses; "
-              f"read from config/woodberry-neural.yaml unless --rate-scale is given); ff trained = the previous default `{PREVIOUS_PRESET}`, frozen; safe27 trained = the 27-input `lee-park-2000-safe` preset after the same training, frozen; DMC = exact model, "
-              "measured-disturbance feed-forward (sim/dmc.py defaults).\n")
-    md.append(table(rows, ["test", "seed", "PI ISE", "untrained", "trained", "trained (learning)", "ff trained",
-                           "safe27 trained", "DMC"]))
-    means = [[k] + [fmt(np.mean(ratios[k][kind], axis=0)) if ratios[k][kind] else "n/a" for kind in ("servo", "regulatory")]
-             for k in ratios]
+    md.append(
+        "Trained = after the training above, frozen; trained (learning) = continues to learn during the "
+        f"test at {rate_scale:g} x the training rate (`neural.learning_rate_scale`, what `edge run` uses; "
+        f"read from config/woodberry-neural.yaml unless --rate-scale is given); ff trained = the previous default `{PREVIOUS_PRESET}`, frozen; safe27 trained = the 27-input `lee-park-2000-safe` preset after the same training, frozen; DMC = exact model, "
+        "measured-disturbance feed-forward (sim/dmc.py defaults).\n"
+    )
+    md.append(
+        table(
+            rows,
+            [
+                "test",
+                "seed",
+                "PI ISE",
+                "untrained",
+                "trained",
+                "trained (learning)",
+                "ff trained",
+                "safe27 trained",
+                "DMC",
+            ],
+        )
+    )
+    means = [
+        [k] + [fmt(np.mean(ratios[k][kind], axis=0)) if ratios[k][kind] else "n/a" for kind in ("servo", "regulatory")]
+        for k in ratios
+    ]
     md.append("\n**Means over seeds (ratio to PI alone):**\n")
     md.append(table(means, ["controller", "servo", "regulatory"]))
     for kind, trajs in example.items():
@@ -273,8 +337,10 @@ def main() -> None:
     fig.savefig(out / "u_split.png", dpi=110)
     plt.close(fig)
     share = np.abs(tr.un).sum(axis=0) / (np.abs(tr.un).sum(axis=0) + np.abs(tr.u - tr.un).sum(axis=0))
-    md.append(f"\nShare of |Un| in |Uc| + |Un| on the servo test (seed 1): u1 {share[0]:.2f}, u2 {share[1]:.2f}. "
-              "Plots: `heldout_servo.png`, `heldout_regulatory.png`, `u_split.png`.\n")
+    md.append(
+        f"\nShare of |Un| in |Uc| + |Un| on the servo test (seed 1): u1 {share[0]:.2f}, u2 {share[1]:.2f}. "
+        "Plots: `heldout_servo.png`, `heldout_regulatory.png`, `u_split.png`.\n"
+    )
 
     # -- plant mismatch ----------------------------------------------------------------
     for gain, delay in ((1.3, 0.7), (0.7, 1.0)):
@@ -285,30 +351,49 @@ def main() -> None:
 def mismatch(md, args, safe, safe_cfg, loops, dt, seeds, gain, delay) -> None:  # type: ignore[no-untyped-def]
     md.append(f"## Plant mismatch: gains x{gain:g}, delays x{delay:g}\n")
     mm = PlantOptions(gain_scale=gain, delay_scale=delay)
-    adapted = train(mm, loops, safe_cfg, args.adapt_cycles, dt=dt, augment=fresh_copy(safe.augment, True)) \
-        if args.adapt_cycles else None
+    adapted = (
+        train(mm, loops, safe_cfg, args.adapt_cycles, dt=dt, augment=fresh_copy(safe.augment, True))
+        if args.adapt_cycles
+        else None
+    )
     rows, acc = [], {"net_learning": [], "net_adapted": [], "dmc": []}
     for kind, seed, sc in tests(seeds):
         pi = run(build_controller(loops, dt), plant(dt, gain, delay), sc)
-        res = {"net_learning": run(build_controller(loops, dt, fresh_copy(safe.augment, True)), plant(dt, gain, delay), sc)}
+        res = {
+            "net_learning": run(build_controller(loops, dt, fresh_copy(safe.augment, True)), plant(dt, gain, delay), sc)
+        }
         if adapted is not None:
-            res["net_adapted"] = run(build_controller(loops, dt, fresh_copy(adapted.augment, True)),
-                                     plant(dt, gain, delay), sc)
+            res["net_adapted"] = run(
+                build_controller(loops, dt, fresh_copy(adapted.augment, True)), plant(dt, gain, delay), sc
+            )
         if DMC is not None:
             res["dmc"] = run(DMC(wood_berry_channels(), dt, 2, u_min=-2.0, u_max=2.0), plant(dt, gain, delay), sc)
         for k, traj in res.items():
             acc[k].append(traj.ise[:2] / pi.ise[:2])
-        rows.append([kind, str(seed), f"{pi.ise[0]:.3f} / {pi.ise[1]:.3f}"] +
-                    [fmt(res[k].ise[:2] / pi.ise[:2]) if k in res else "n/a" for k in acc])
-    md.append("Network trained on the nominal plant, learning during the test at the full training rate; 'adapted' = after "
-              f"{args.adapt_cycles} more training cycles on the mismatched plant; DMC with the nominal model.\n")
+        rows.append(
+            [kind, str(seed), f"{pi.ise[0]:.3f} / {pi.ise[1]:.3f}"]
+            + [fmt(res[k].ise[:2] / pi.ise[:2]) if k in res else "n/a" for k in acc]
+        )
+    md.append(
+        "Network trained on the nominal plant, learning during the test at the full training rate; 'adapted' = after "
+        f"{args.adapt_cycles} more training cycles on the mismatched plant; DMC with the nominal model.\n"
+    )
     md.append(table(rows, ["test", "seed", "PI ISE", "net (learning)", "net (adapted)", "DMC nominal model"]))
     md.append("\nMeans: " + ", ".join(f"{k} {fmt(np.mean(v, axis=0))}" for k, v in acc.items() if v) + "\n")
 
 
-
-def corruption_and_long_run(md, args, safe, safe_cfg, safe27_cfg, literal_cfg, loops, dt, train_wall,  # type: ignore[no-untyped-def]
-                            prev_cfg) -> None:  # type: ignore[no-untyped-def]
+def corruption_and_long_run(
+    md,
+    args,
+    safe,
+    safe_cfg,
+    safe27_cfg,
+    literal_cfg,
+    loops,
+    dt,
+    train_wall,  # type: ignore[no-untyped-def]
+    prev_cfg,
+) -> None:  # type: ignore[no-untyped-def]
     out: Path = args.out
     # -- weight corruption -------------------------------------------------------------
     md.append("## Robustness: 20 % of the weights corrupted mid-run\n")
@@ -323,8 +408,10 @@ def corruption_and_long_run(md, args, safe, safe_cfg, safe27_cfg, literal_cfg, l
     after = train(before.plant, loops, safe_cfg, 10, dt=dt, augment=aug)
     rows = [[f"before {c.cycle}", fmt(c.ratio), c.state] for c in before.cycles]
     rows += [[f"after {c.cycle}", fmt(c.ratio), c.state] for c in after.cycles]
-    md.append("Training pattern, cycles before and after 20 % of W1 and W2 were set to random values in "
-              f"+/-weight_max ({safe_cfg.weight_max}); learning and the supervisor stay on.\n")
+    md.append(
+        "Training pattern, cycles before and after 20 % of W1 and W2 were set to random values in "
+        f"+/-weight_max ({safe_cfg.weight_max}); learning and the supervisor stay on.\n"
+    )
     md.append(table(rows, ["cycle", "ratio to PI", "state"]))
     md.append(f"\nSupervisor rollbacks after the corruption: {aug.rollbacks - rollbacks_before}.\n")
 
@@ -333,16 +420,30 @@ def corruption_and_long_run(md, args, safe, safe_cfg, safe27_cfg, literal_cfg, l
         md.append(f"## Long run: {args.long_cycles} training cycles\n")
         rows = []
         fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharex=True)
-        for name, cfg in ((DEFAULT_PRESET, safe_cfg), (PREVIOUS_PRESET, prev_cfg), ("lee-park-2000-safe", safe27_cfg),
-                          ("literal", literal_cfg)):
+        for name, cfg in (
+            (DEFAULT_PRESET, safe_cfg),
+            (PREVIOUS_PRESET, prev_cfg),
+            ("lee-park-2000-safe", safe27_cfg),
+            ("literal", literal_cfg),
+        ):
             t1 = time.perf_counter()
             long = train(PlantOptions(), loops, cfg, args.long_cycles, dt=dt)
             ratio = long.ise / long.ise_pi
             worst = ratio.max(axis=0)
             over = int(np.sum(np.any(ratio > 1.1, axis=1)))
-            rows.append([name, fmt(ratio[-1]), fmt(worst), str(over),
-                         f"{max(c.u_max for c in long.cycles):.3f}", f"{max(c.y_max for c in long.cycles):.3f}",
-                         long.augment.state.value, str(long.augment.rollbacks), f"{time.perf_counter() - t1:.0f}"])
+            rows.append(
+                [
+                    name,
+                    fmt(ratio[-1]),
+                    fmt(worst),
+                    str(over),
+                    f"{max(c.u_max for c in long.cycles):.3f}",
+                    f"{max(c.y_max for c in long.cycles):.3f}",
+                    long.augment.state.value,
+                    str(long.augment.rollbacks),
+                    f"{time.perf_counter() - t1:.0f}",
+                ]
+            )
             for i in range(2):
                 axes[i].semilogy(ratio[:, i], label=name)
         for i in range(2):
@@ -353,10 +454,26 @@ def corruption_and_long_run(md, args, safe, safe_cfg, safe27_cfg, literal_cfg, l
         fig.tight_layout()
         fig.savefig(out / "long_run.png", dpi=110)
         plt.close(fig)
-        md.append(table(rows, ["scheme", "last cycle", "worst cycle", "cycles > 1.1 x PI", "max |U|", "max |Y|",
-                               "final state", "rollbacks", "wall s"]))
-        md.append("\nPI outputs are clamped to +/-2 lb/min by the PID, so U never leaves its limits; max |Y| is the "
-                  "largest deviation of a composition in the run. Plot: `long_run.png`.\n")
+        md.append(
+            table(
+                rows,
+                [
+                    "scheme",
+                    "last cycle",
+                    "worst cycle",
+                    "cycles > 1.1 x PI",
+                    "max |U|",
+                    "max |Y|",
+                    "final state",
+                    "rollbacks",
+                    "wall s",
+                ],
+            )
+        )
+        md.append(
+            "\nPI outputs are clamped to +/-2 lb/min by the PID, so U never leaves its limits; max |Y| is the "
+            "largest deviation of a composition in the run. Plot: `long_run.png`.\n"
+        )
 
     # -- cost ------------------------------------------------------------------------------
     cost = step_cost(dt, NeuralConfig())  # the 27-10-2 network the target is stated for
@@ -364,20 +481,32 @@ def corruption_and_long_run(md, args, safe, safe_cfg, safe27_cfg, literal_cfg, l
     cost_prev = step_cost(dt, NeuralConfig.preset_config(PREVIOUS_PRESET))
     size = lambda c: f"{NeuralController(c, 2, 1, dt).bpp.n_inputs}-{c.hidden}-2"  # noqa: E731
     md.append("## Cost\n")
-    md.append(table([
-        ["neural step (learn + forward, 27-10-2), median", f"{cost['augment']:.1f} us"],
-        ["controller step: 2 PI + neural, median", f"{cost['controller']:.1f} us"],
-        ["controller step: 2 PI alone, median", f"{cost['pi_only']:.1f} us"],
-        [f"neural step, {DEFAULT_PRESET} ({size(safe_cfg)}, learn delays 1 / 2 samples), median",
-         f"{cost_ff['augment']:.1f} us"],
-        [f"controller step: 2 PI + {DEFAULT_PRESET}, median", f"{cost_ff['controller']:.1f} us"],
-        [f"neural step, {PREVIOUS_PRESET} ({size(prev_cfg)}, learn delay 1 sample), median", f"{cost_prev['augment']:.1f} us"],
-        [f"training, {args.cycles} cycles at {args.dt:g} min (incl. PI-only shadow)", f"{train_wall:.1f} s"],
-    ], ["what", "measured"]))
+    md.append(
+        table(
+            [
+                ["neural step (learn + forward, 27-10-2), median", f"{cost['augment']:.1f} us"],
+                ["controller step: 2 PI + neural, median", f"{cost['controller']:.1f} us"],
+                ["controller step: 2 PI alone, median", f"{cost['pi_only']:.1f} us"],
+                [
+                    f"neural step, {DEFAULT_PRESET} ({size(safe_cfg)}, learn delays 1 / 2 samples), median",
+                    f"{cost_ff['augment']:.1f} us",
+                ],
+                [f"controller step: 2 PI + {DEFAULT_PRESET}, median", f"{cost_ff['controller']:.1f} us"],
+                [
+                    f"neural step, {PREVIOUS_PRESET} ({size(prev_cfg)}, learn delay 1 sample), median",
+                    f"{cost_prev['augment']:.1f} us",
+                ],
+                [f"training, {args.cycles} cycles at {args.dt:g} min (incl. PI-only shadow)", f"{train_wall:.1f} s"],
+            ],
+            ["what", "measured"],
+        )
+    )
     md.append("")
     states = {cost["state"], cost_ff["state"], cost_prev["state"]}
-    md.append(f"\nStep costs: median of 10000 steps replaying inputs recorded on the training pattern, one run; "
-              f"load average before the run {cost['load']:.2f}; network state after the timing {'/'.join(sorted(states))}.\n")
+    md.append(
+        f"\nStep costs: median of 10000 steps replaying inputs recorded on the training pattern, one run; "
+        f"load average before the run {cost['load']:.2f}; network state after the timing {'/'.join(sorted(states))}.\n"
+    )
     (out / "control_quality.md").write_text("\n".join(md) + "\n", encoding="utf-8")
     print("\n".join(md))
 

@@ -35,8 +35,12 @@ from edge.clock import WallClock  # noqa: E402
 def tags_for(n: int, layout: str) -> list[TagBinding]:
     half = n // 2
     step = 2 if layout == "packed" else 2 + 20  # scattered: gaps of 20 > max_gap 8
-    ins = [TagBinding(f"y{i}", ModbusAddress(table="input", address=i * step, type="float32"), False) for i in range(half)]
-    outs = [TagBinding(f"u{i}", ModbusAddress(table="holding", address=i * step, type="float32"), True) for i in range(half)]
+    ins = [
+        TagBinding(f"y{i}", ModbusAddress(table="input", address=i * step, type="float32"), False) for i in range(half)
+    ]
+    outs = [
+        TagBinding(f"u{i}", ModbusAddress(table="holding", address=i * step, type="float32"), True) for i in range(half)
+    ]
     return ins + outs
 
 
@@ -67,8 +71,13 @@ async def measure(port: int, n: int, layout: str, cycles: int, warmup: int) -> d
     finally:
         await driver.close()
     times.sort()
-    return {"median": statistics.median(times), "p99": percentile(times, 0.99), "max": times[-1],
-            "requests": requests_per_cycle, "bad": bad}
+    return {
+        "median": statistics.median(times),
+        "p99": percentile(times, 0.99),
+        "max": times[-1],
+        "requests": requests_per_cycle,
+        "bad": bad,
+    }
 
 
 def main() -> None:
@@ -78,9 +87,13 @@ def main() -> None:
     args = parser.parse_args()
     if args.cycles < 1 or args.warmup < 0:
         parser.error("--cycles must be >= 1 and --warmup >= 0")
-    server = subprocess.Popen([sys.executable, "-m", "sim.modbus_server", "--size", "30000", "--max-seconds", "1800"],
-                              cwd=ROOT, stdout=subprocess.PIPE, text=True,
-                              env={**os.environ, "PYTHONPATH": str(ROOT)})
+    server = subprocess.Popen(
+        [sys.executable, "-m", "sim.modbus_server", "--size", "30000", "--max-seconds", "1800"],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+    )
     try:
         line = server.stdout.readline() if server.stdout else ""
         if "127.0.0.1:" not in line:
@@ -90,8 +103,11 @@ def main() -> None:
         for n, layout in [(10, "packed"), (100, "packed"), (1000, "packed"), (10, "scattered"), (100, "scattered")]:
             r = asyncio.run(measure(port, n, layout, args.cycles, args.warmup))
             rows.append((n, layout, r))
-            print(f"{n:5d} tags {layout:9s}: median {r['median']:.3f} ms  p99 {r['p99']:.3f} ms  max {r['max']:.3f} ms  "
-                  f"{r['requests']:.0f} requests/cycle  bad {r['bad']}", flush=True)
+            print(
+                f"{n:5d} tags {layout:9s}: median {r['median']:.3f} ms  p99 {r['p99']:.3f} ms  max {r['max']:.3f} ms  "
+                f"{r['requests']:.0f} requests/cycle  bad {r['bad']}",
+                flush=True,
+            )
     finally:
         server.terminate()
         try:
@@ -116,8 +132,10 @@ def main() -> None:
         "|---:|---|---:|---:|---:|---:|---:|",
     ]
     for n, layout, r in rows:
-        lines.append(f"| {n} | {layout} | {r['requests']:.0f} | {r['median']:.3f} ms | {r['p99']:.3f} ms | "
-                     f"{r['max']:.3f} ms | {r['bad']:.0f} |")
+        lines.append(
+            f"| {n} | {layout} | {r['requests']:.0f} | {r['median']:.3f} ms | {r['p99']:.3f} ms | "
+            f"{r['max']:.3f} ms | {r['bad']:.0f} |"
+        )
     lines += [
         "",
         "The cycle grows with the number of requests, not with the number of tags: each request is one",

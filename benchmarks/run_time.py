@@ -33,8 +33,13 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for i in range(args.repeats):
             t = time.perf_counter()
-            subprocess.run([sys.executable, "-m", "edge.cli", "run", str(cfg_path), "--out", f"{tmp}/r{i}"],
-                           cwd=ROOT, check=True, capture_output=True, timeout=120)
+            subprocess.run(
+                [sys.executable, "-m", "edge.cli", "run", str(cfg_path), "--out", f"{tmp}/r{i}"],
+                cwd=ROOT,
+                check=True,
+                capture_output=True,
+                timeout=120,
+            )
             cli.append(time.perf_counter() - t)
             cfg = load_config(cfg_path)
             t = time.perf_counter()

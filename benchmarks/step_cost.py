@@ -20,9 +20,9 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from control_quality import step_cost  # noqa: E402
+from control_quality import step_cost
 
-from edge.neural import NeuralConfig  # noqa: E402
+from edge.neural import NeuralConfig
 
 OUT = Path(__file__).resolve().parent / "results"
 
@@ -36,16 +36,21 @@ def main() -> None:
     rows = []
     for name in ("lee-park-2000-safe", "lee-park-2000-ff", "lee-park-2000-ff2"):
         c = step_cost(args.dt * 60.0, NeuralConfig.preset_config(name), n=args.steps)
-        rows.append(f"| {name} | {c['augment']:.1f} us | {c['controller']:.1f} us | {c['pi_only']:.1f} us | {c['state']} |")
-    md = "\n".join([
-        "# Step cost of the neural controller\n",
-        f"Command: `PYTHONPATH=. python benchmarks/step_cost.py --steps {args.steps}`; median of {args.steps} steps, "
-        f"one run; {os.cpu_count()} CPUs, load average {load[0]:.2f} / {load[1]:.2f} / {load[2]:.2f} (1 / 5 / 15 min) "
-        "at the start. Target: neural step of the 27-10-2 network < 30 us.\n",
-        "| preset | neural step (learn + forward + supervisor) | controller step (2 PI + network) | 2 PI alone | state after |",
-        "|---|---|---|---|---|",
-        *rows, "",
-    ])
+        rows.append(
+            f"| {name} | {c['augment']:.1f} us | {c['controller']:.1f} us | {c['pi_only']:.1f} us | {c['state']} |"
+        )
+    md = "\n".join(
+        [
+            "# Step cost of the neural controller\n",
+            f"Command: `PYTHONPATH=. python benchmarks/step_cost.py --steps {args.steps}`; median of {args.steps} steps, "
+            f"one run; {os.cpu_count()} CPUs, load average {load[0]:.2f} / {load[1]:.2f} / {load[2]:.2f} (1 / 5 / 15 min) "
+            "at the start. Target: neural step of the 27-10-2 network < 30 us.\n",
+            "| preset | neural step (learn + forward + supervisor) | controller step (2 PI + network) | 2 PI alone | state after |",
+            "|---|---|---|---|---|",
+            *rows,
+            "",
+        ]
+    )
     OUT.mkdir(parents=True, exist_ok=True)
     (OUT / "step_cost.md").write_text(md, encoding="utf-8")
     print(md)

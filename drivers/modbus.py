@@ -108,7 +108,7 @@ async def _cancel(task: asyncio.Future) -> None:  # type: ignore[type-arg]
     task.cancel()
     try:
         await task
-    except BaseException:  # noqa: BLE001 - its outcome no longer matters; ours is decided
+    except BaseException:
         pass
 
 
@@ -143,8 +143,13 @@ class ModbusDriver(Driver):
         """First connection attempt. A device that is not there yet is not fatal: reads are BAD
         and later cycles retry (the controller must start beside a DCS that is still booting)."""
         if not await self._ensure_connected(time.monotonic() + self.options.timeout):
-            log.warning("modbus %s: %s:%d not reachable yet (%s); will retry", self.name, self.options.host,
-                        self.options.port, self.status.last_error)
+            log.warning(
+                "modbus %s: %s:%d not reachable yet (%s); will retry",
+                self.name,
+                self.options.host,
+                self.options.port,
+                self.status.last_error,
+            )
 
     def _backoff_delay(self) -> float:
         base = min(self.options.reconnect_max, self.options.reconnect_min * 2.0 ** min(self._backoff_step, 60))
@@ -163,8 +168,9 @@ class ModbusDriver(Driver):
         self._backoff_step = 0
         self.status.next_attempt = -math.inf
         if was:
-            log.warning("modbus %s: connection to %s:%d lost: %s", self.name, self.options.host, self.options.port,
-                        reason)
+            log.warning(
+                "modbus %s: connection to %s:%d lost: %s", self.name, self.options.host, self.options.port, reason
+            )
 
     async def _ensure_connected(self, deadline: float) -> bool:
         if self._client is not None and self._client.connected and self._lost is not None and not self._lost.done():
@@ -183,12 +189,17 @@ class ModbusDriver(Driver):
                 lost.set_result(True)
 
         client = AsyncModbusTcpClient(
-            self.options.host, port=self.options.port, timeout=max(min(budget, self.options.timeout), 1e-3),
-            retries=0, reconnect_delay=0, name=f"edge-{self.name}", trace_connect=on_connection,
+            self.options.host,
+            port=self.options.port,
+            timeout=max(min(budget, self.options.timeout), 1e-3),
+            retries=0,
+            reconnect_delay=0,
+            name=f"edge-{self.name}",
+            trace_connect=on_connection,
         )
         try:
             ok = await asyncio.wait_for(client.connect(), timeout=budget)
-        except (asyncio.TimeoutError, OSError, ModbusException) as exc:
+        except (TimeoutError, OSError, ModbusException) as exc:
             ok, err = False, f"connect failed: {exc or type(exc).__name__}"
         else:
             err = "connect failed (refused or unreachable)"
@@ -233,15 +244,23 @@ class ModbusDriver(Driver):
         kw = {"device_id": block.device_id}
         if values is None:
             call = {
-                "holding": client.read_holding_registers, "input": client.read_input_registers,
-                "coil": client.read_coils, "discrete": client.read_discrete_inputs,
+                "holding": client.read_holding_registers,
+                "input": client.read_input_registers,
+                "coil": client.read_coils,
+                "discrete": client.read_discrete_inputs,
             }[block.table](block.start, count=block.count, **kw)
         elif block.is_bits:
-            call = (client.write_coil(block.start, bool(values[0]), **kw) if block.count == 1
-                    else client.write_coils(block.start, [bool(v) for v in values], **kw))
+            call = (
+                client.write_coil(block.start, bool(values[0]), **kw)
+                if block.count == 1
+                else client.write_coils(block.start, [bool(v) for v in values], **kw)
+            )
         else:
-            call = (client.write_register(block.start, int(values[0]), **kw) if block.count == 1
-                    else client.write_registers(block.start, [int(v) for v in values], **kw))
+            call = (
+                client.write_register(block.start, int(values[0]), **kw)
+                if block.count == 1
+                else client.write_registers(block.start, [int(v) for v in values], **kw)
+            )
         self.status.requests += 1
         task = asyncio.ensure_future(call)
         lost = self._lost
@@ -264,7 +283,7 @@ class ModbusDriver(Driver):
             return None
         try:
             response = task.result()
-        except Exception as exc:  # noqa: BLE001 - whatever the stack raised about this answer: BAD, not a crash
+        except Exception as exc:
             if self._client is None or not self._client.connected:
                 self._drop(f"{type(exc).__name__}: {exc}")
                 raise _Lost(str(exc)) from exc
@@ -295,8 +314,9 @@ class ModbusDriver(Driver):
         if plan is None:
             if len(self._plans) >= 16:  # the runtime reads one fixed set; do not grow without bound
                 self._plans.clear()
-            plan = plan_reads(((n, self.tags[n].address) for n in sorted(names)), self.options.device_id,
-                              self.options.max_gap)
+            plan = plan_reads(
+                ((n, self.tags[n].address) for n in sorted(names)), self.options.device_id, self.options.max_gap
+            )
             self._plans[names] = plan
         return plan
 
@@ -314,7 +334,7 @@ class ModbusDriver(Driver):
             if block.is_bits:
                 value = 1.0 if data[slot.offset] else 0.0
             else:
-                value = decode(data[slot.offset:slot.offset + slot.addr.width], slot.addr)
+                value = decode(data[slot.offset : slot.offset + slot.addr.width], slot.addr)
             if math.isfinite(value):
                 self._last[slot.name] = value
                 out[slot.name] = Reading(value, quality, started)
@@ -336,13 +356,21 @@ class ModbusDriver(Driver):
                 while i < len(plan):  # bounded: a block is split at most once (split blocks have no gaps)
                     block = plan[i]
                     response = await self._request(block, deadline)
-                    if (response is not None and response.isError() and block.has_gaps
-                            and getattr(response, "exception_code", None) == ILLEGAL_ADDRESS):
+                    if (
+                        response is not None
+                        and response.isError()
+                        and block.has_gaps
+                        and getattr(response, "exception_code", None) == ILLEGAL_ADDRESS
+                    ):
                         # the device refuses the unmapped registers we spanned: read the tags without gaps
                         parts = split_at_gaps(block)
-                        log.info("modbus %s: %s refused (illegal address); splitting into %d gap-free reads",
-                                 self.name, block.describe(), len(parts))
-                        plan[i:i + 1] = parts
+                        log.info(
+                            "modbus %s: %s refused (illegal address); splitting into %d gap-free reads",
+                            self.name,
+                            block.describe(),
+                            len(parts),
+                        )
+                        plan[i : i + 1] = parts
                         continue
                     if response is not None and not response.isError():
                         self._decode_block(block, response, started, out)
@@ -371,8 +399,9 @@ class ModbusDriver(Driver):
             return
         deadline = time.monotonic() + self.options.timeout
         if not await self._ensure_connected(deadline):
-            raise DriverError(f"modbus {self.name!r}: not connected ({self.status.last_error}); "
-                              f"not written: {', '.join(encoded)}")
+            raise DriverError(
+                f"modbus {self.name!r}: not connected ({self.status.last_error}); not written: {', '.join(encoded)}"
+            )
         failed: list[str] = []
         blocks = plan_writes(((n, self.tags[n].address) for n in sorted(encoded)), self.options.device_id)
         lost = False

@@ -201,7 +201,9 @@ class Block:
         return f"device {self.device_id} {self.table}[{self.start}..{self.start + self.count - 1}]"
 
 
-def _group(items: Iterable[tuple[str, ModbusAddress]], default_device: int) -> dict[tuple[int, str], list[tuple[str, ModbusAddress]]]:
+def _group(
+    items: Iterable[tuple[str, ModbusAddress]], default_device: int
+) -> dict[tuple[int, str], list[tuple[str, ModbusAddress]]]:
     groups: dict[tuple[int, str], list[tuple[str, ModbusAddress]]] = {}
     for name, addr in items:
         device = default_device if addr.device_id is None else addr.device_id
@@ -211,9 +213,7 @@ def _group(items: Iterable[tuple[str, ModbusAddress]], default_device: int) -> d
     return groups
 
 
-def _merge(
-    device: int, table: str, members: list[tuple[str, ModbusAddress]], max_gap: int, limit: int
-) -> list[Block]:
+def _merge(device: int, table: str, members: list[tuple[str, ModbusAddress]], max_gap: int, limit: int) -> list[Block]:
     blocks: list[Block] = []
     current: list[tuple[str, ModbusAddress]] = []
     start = end = 0

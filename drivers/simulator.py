@@ -75,8 +75,10 @@ class SimulatorDriver(Driver):
         readable = set(outs) | set(mvs) | set(dists) | set(sps) | {f"{s}.next" for s in sps}
         for tag in tags:
             if tag.address not in readable:
-                raise ValueError(f"tag {tag.name!r}: address {tag.address!r} is not a signal of the simulated plant "
-                                 f"(known: {', '.join(sorted(readable))})")
+                raise ValueError(
+                    f"tag {tag.name!r}: address {tag.address!r} is not a signal of the simulated plant "
+                    f"(known: {', '.join(sorted(readable))})"
+                )
             if tag.writable and tag.address not in mvs:
                 raise ValueError(f"tag {tag.name!r}: only manipulated inputs ({', '.join(mvs)}) can be written")
         names = {t.name for t in tags}

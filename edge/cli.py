@@ -13,9 +13,9 @@ import sys
 from collections.abc import Sequence
 
 from edge import __version__
-from edge.errors import ConfigError, EdgeError, ScenarioError
 from edge.cli_args import duration as duration_arg
 from edge.cli_args import number
+from edge.errors import ConfigError, EdgeError, ScenarioError
 
 EXIT_OK, EXIT_RUNTIME, EXIT_USAGE = 0, 1, 2
 
@@ -38,13 +38,19 @@ def build_parser() -> argparse.ArgumentParser:
     run = sub.add_parser("run", help="run the controller")
     run.add_argument("config", help="YAML configuration file")
     run.add_argument("--duration", type=duration_arg, help="how long, e.g. '900 min' (default: from config)")
-    run.add_argument("--scenario", help="simulator scenario: servo[:LOOP[:SIZE]], regulatory, training[:SEED], "
-                                        "servo-test:SEED, regulatory-test:SEED, csv:PATH, none")
+    run.add_argument(
+        "--scenario",
+        help="simulator scenario: servo[:LOOP[:SIZE]], regulatory, training[:SEED], "
+        "servo-test:SEED, regulatory-test:SEED, csv:PATH, none",
+    )
     run.add_argument("--speed", type=_speed_arg, help="simulated clock speed-up (0: as fast as possible)")
     run.add_argument("--out", help="output folder for trend.csv, trend.png, summary.json")
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
-    run.add_argument("--network", choices=["on", "frozen", "off"],
-                     help="neural controller: learning, acting without learning, or off (pure PI)")
+    run.add_argument(
+        "--network",
+        choices=["on", "frozen", "off"],
+        help="neural controller: learning, acting without learning, or off (pure PI)",
+    )
 
     val = sub.add_parser("validate", help="check a configuration file and report every problem with its line")
     val.add_argument("config")
@@ -75,8 +81,10 @@ def cmd_validate(args: argparse.Namespace) -> int:
     from edge.config import load_config
 
     cfg = load_config(args.config)
-    print(f"{args.config}: OK ({len(cfg.loops)} loops, {len(cfg.tags)} tags, {len(cfg.drivers)} driver(s), "
-          f"sample period {cfg.sample_period:g} s)")
+    print(
+        f"{args.config}: OK ({len(cfg.loops)} loops, {len(cfg.tags)} tags, {len(cfg.drivers)} driver(s), "
+        f"sample period {cfg.sample_period:g} s)"
+    )
     return EXIT_OK
 
 
@@ -89,16 +97,29 @@ def cmd_run(args: argparse.Namespace) -> int:
     progress = cfg.run.progress and not args.no_progress and sys.stderr.isatty()
     if args.network is not None and cfg.neural is None:
         raise ConfigError(f"{args.config}: --network given but the configuration has no 'neural' block")
-    result = run_app(cfg, duration=args.duration, scenario=args.scenario, speed=args.speed, out_dir=out_dir,
-                     progress=progress, handle_signals=True, network=args.network)
-    print(f"{result.samples} samples at {cfg.sample_period / 60:g} min; overruns {result.stats.overruns}; "
-          f"max lateness {result.stats.max_lateness * 1000:.1f} ms")
+    result = run_app(
+        cfg,
+        duration=args.duration,
+        scenario=args.scenario,
+        speed=args.speed,
+        out_dir=out_dir,
+        progress=progress,
+        handle_signals=True,
+        network=args.network,
+    )
+    print(
+        f"{result.samples} samples at {cfg.sample_period / 60:g} min; overruns {result.stats.overruns}; "
+        f"max lateness {result.stats.max_lateness * 1000:.1f} ms"
+    )
     for name, value in result.ise.items():
         print(f"ISE {name}: {value:.4f}  ({cfg.tags[name].unit or 'EU'}^2 min)")
     if result.network is not None:
         net = result.network
-        print(f"network: {net['state']} ({net['reason']}); {net['updates']} weight updates, "
-              f"{net['rollbacks']} rollbacks" + (f"; weights from {net['checkpoint']}" if net["loaded_checkpoint"] else ""))
+        print(
+            f"network: {net['state']} ({net['reason']}); {net['updates']} weight updates, "
+            f"{net['rollbacks']} rollbacks"
+            + (f"; weights from {net['checkpoint']}" if net["loaded_checkpoint"] else "")
+        )
     fs = {k: v for k, v in result.failsafe_samples.items() if v}
     if fs:
         print("fail-safe samples: " + ", ".join(f"{k}={v}" for k, v in fs.items()))
@@ -112,7 +133,9 @@ COMMANDS = {"run": cmd_run, "validate": cmd_validate}
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    logging.basicConfig(level=getattr(logging, args.log_level), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(
+        level=getattr(logging, args.log_level), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
+    )
     handler = COMMANDS.get(args.command) or getattr(args, "handler", None)
     if handler is None:
         parser.error(f"unknown command {args.command!r}")

@@ -43,18 +43,30 @@ def add_sim_commands(subparsers: Any) -> None:
     serve.add_argument("--config", required=True, help="a config with a `simulator` driver (plant + scenario)")
     serve.add_argument("--port", type=_port, default=5020, help="TCP port (default 5020; 0: any free port)")
     serve.add_argument("--host", default="127.0.0.1", help="loopback address to bind (only loopback is accepted)")
-    serve.add_argument("--lockstep", action="store_true",
-                       help="advance one sample each time the client has written all outputs (deterministic)")
-    serve.add_argument("--speed", type=_positive, default=1.0,
-                       help="real-time mode: simulated seconds per wall second (default 1)")
+    serve.add_argument(
+        "--lockstep",
+        action="store_true",
+        help="advance one sample each time the client has written all outputs (deterministic)",
+    )
+    serve.add_argument(
+        "--speed", type=_positive, default=1.0, help="real-time mode: simulated seconds per wall second (default 1)"
+    )
     serve.add_argument("--device-id", type=_device_id, default=1, help="Modbus unit id served (default 1)")
     serve.add_argument("--dtype", choices=("float32", "float64"), default="float32", help="register data type")
     serve.add_argument("--driver", help="which simulator driver of the config to serve (if it has several)")
     serve.add_argument("--duration", type=_duration, help="simulated time to serve (default: the config's)")
-    serve.add_argument("--linger", type=_positive, default=2.0,
-                       help="after the duration: exit once the client has been quiet this many seconds")
-    serve.add_argument("--idle-exit", type=_positive, default=600.0,
-                       help="exit when no request arrived for this many seconds (default 600)")
+    serve.add_argument(
+        "--linger",
+        type=_positive,
+        default=2.0,
+        help="after the duration: exit once the client has been quiet this many seconds",
+    )
+    serve.add_argument(
+        "--idle-exit",
+        type=_positive,
+        default=600.0,
+        help="exit when no request arrived for this many seconds (default 600)",
+    )
     serve.set_defaults(handler=cmd_sim_serve)
 
 
@@ -69,7 +81,9 @@ def build_server(args: argparse.Namespace):  # type: ignore[no-untyped-def]
     sims = [name for name, d in cfg.drivers.items() if d.type == "simulator"]
     if args.driver is not None:
         if args.driver not in sims:
-            raise ConfigError(f"{args.config}: no simulator driver named {args.driver!r} (have: {', '.join(sims) or 'none'})")
+            raise ConfigError(
+                f"{args.config}: no simulator driver named {args.driver!r} (have: {', '.join(sims) or 'none'})"
+            )
         sims = [args.driver]
     if not sims:
         raise ConfigError(f"{args.config}: no driver of type 'simulator' to serve; use e.g. config/woodberry-sim.yaml")
@@ -78,14 +92,25 @@ def build_server(args: argparse.Namespace):  # type: ignore[no-untyped-def]
     opts = driver_options(cfg)[sims[0]]
     assert isinstance(opts, SimulatorOptions)
     if opts.faults:
-        print("note: the simulator's `faults` are not served over Modbus (stop the server to test outages)",
-              file=sys.stderr)
+        print(
+            "note: the simulator's `faults` are not served over Modbus (stop the server to test outages)",
+            file=sys.stderr,
+        )
     duration = args.duration if args.duration is not None else cfg.run.duration
     max_samples = None if duration is None else max(1, int(math.ceil(duration / cfg.sample_period - 1e-9)))
     return PlantModbusServer(
-        opts.plant, opts.scenario, cfg.sample_period, setpoints=opts.setpoints, step=opts.step,
-        host=args.host, port=args.port, device_id=args.device_id, lockstep=args.lockstep, speed=args.speed,
-        dtype=args.dtype, max_samples=max_samples,
+        opts.plant,
+        opts.scenario,
+        cfg.sample_period,
+        setpoints=opts.setpoints,
+        step=opts.step,
+        host=args.host,
+        port=args.port,
+        device_id=args.device_id,
+        lockstep=args.lockstep,
+        speed=args.speed,
+        dtype=args.dtype,
+        max_samples=max_samples,
     )
 
 
@@ -97,8 +122,10 @@ async def _serve(server, args: argparse.Namespace) -> int:  # type: ignore[no-un
     try:
         port = await server.start()
         mode = "lockstep" if server.lockstep else f"real time x{server.speed:g}"
-        print(f"serving plant over Modbus TCP on {server.host}:{port} (device {server.device_id}, {mode}, "
-              f"{server.period / 60:g} min sample, {server.max_samples or 'unlimited'} samples)")
+        print(
+            f"serving plant over Modbus TCP on {server.host}:{port} (device {server.device_id}, {mode}, "
+            f"{server.period / 60:g} min sample, {server.max_samples or 'unlimited'} samples)"
+        )
         print(server.map.describe(), flush=True)
         reason = "stopped"
         while True:  # bounded: every pass waits at most 0.2 s, and idle/linger limits end it
@@ -106,7 +133,7 @@ async def _serve(server, args: argparse.Namespace) -> int:  # type: ignore[no-un
                 await asyncio.wait_for(stop.wait(), timeout=0.2)
                 reason = "signal"
                 break
-            except asyncio.TimeoutError:
+            except TimeoutError:
                 pass
             quiet = time.monotonic() - server.last_request
             if server.finished and quiet >= args.linger:
@@ -119,8 +146,11 @@ async def _serve(server, args: argparse.Namespace) -> int:  # type: ignore[no-un
         await server.close()
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.remove_signal_handler(sig)
-    print(f"server exit ({reason}): {server.k} samples served, plant time {server.time / 60:g} min, "
-          f"{len(server.writes)} output writes, {server.rejected_writes} refused", flush=True)
+    print(
+        f"server exit ({reason}): {server.k} samples served, plant time {server.time / 60:g} min, "
+        f"{len(server.writes)} output writes, {server.rejected_writes} refused",
+        flush=True,
+    )
     return 0
 
 

@@ -64,9 +64,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         loops.append(LoopSpec(Tunings(loop.kc, loop.ti, loop.td), lo, hi))
     net_cfg = cfg.neural_network()
     augment = build_neural(net_cfg, len(cfg.loops), len(cfg.disturbances), cfg.sample_period)
-    if not args.fresh and Path(checkpoint).exists():
-        if load_checkpoint(checkpoint, augment, augment.fingerprint):
-            print(f"continuing from {checkpoint}")
+    if not args.fresh and Path(checkpoint).exists() and load_checkpoint(checkpoint, augment, augment.fingerprint):
+        print(f"continuing from {checkpoint}")
     out_dir = Path(args.out or cfg.run.out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     show = not args.no_progress and sys.stderr.isatty()
@@ -74,23 +73,35 @@ def cmd_train(args: argparse.Namespace) -> int:
     if show:
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-        bar = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                       transient=False)
+        bar = Progress(
+            TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), transient=False
+        )
         task = bar.add_task("training", total=args.cycles)
         bar.start()
 
     def progress(cycle, total) -> None:  # type: ignore[no-untyped-def]
         ratio = " ".join(f"{r:.2f}" for r in cycle.ratio)
-        text = (f"cycle {cycle.cycle}/{total}  ISE " + " ".join(f"{v:.2f}" for v in cycle.ise)
-                + f"  vs PI x{ratio}  {cycle.state}")
+        text = (
+            f"cycle {cycle.cycle}/{total}  ISE "
+            + " ".join(f"{v:.2f}" for v in cycle.ise)
+            + f"  vs PI x{ratio}  {cycle.state}"
+        )
         if bar is not None:
             bar.update(task, advance=1, description=text)
         elif cycle.cycle == 1 or cycle.cycle == total or cycle.cycle % 10 == 0:
             print(text, flush=True)
 
     try:
-        result = train(plant_opts, loops, net_cfg, args.cycles, seed=args.seed, dt=cfg.sample_period,
-                       augment=augment, progress=progress)
+        result = train(
+            plant_opts,
+            loops,
+            net_cfg,
+            args.cycles,
+            seed=args.seed,
+            dt=cfg.sample_period,
+            augment=augment,
+            progress=progress,
+        )
     finally:
         if bar is not None:
             bar.stop()
@@ -98,11 +109,15 @@ def cmd_train(args: argparse.Namespace) -> int:
     names = [lp.pv for lp in cfg.loops]
     _write_curve(out_dir, names, result)
     first, last = result.cycles[0], result.cycles[-1]
-    print(f"{len(result.cycles)} cycles in {result.wall_seconds:.1f} s; final state {last.state}, "
-          f"rollbacks {last.rollbacks}")
+    print(
+        f"{len(result.cycles)} cycles in {result.wall_seconds:.1f} s; final state {last.state}, "
+        f"rollbacks {last.rollbacks}"
+    )
     for i, name in enumerate(names):
-        print(f"ISE {name}: cycle 1 {first.ise[i]:.3f} -> cycle {last.cycle} {last.ise[i]:.3f} "
-              f"(PI alone {last.ise_pi[i]:.3f}, ratio {last.ratio[i]:.2f})")
+        print(
+            f"ISE {name}: cycle 1 {first.ise[i]:.3f} -> cycle {last.cycle} {last.ise[i]:.3f} "
+            f"(PI alone {last.ise_pi[i]:.3f}, ratio {last.ratio[i]:.2f})"
+        )
     print(f"weights saved to {checkpoint}; learning curve in {out_dir}/learning_curve.csv and .png")
     return 0
 
@@ -122,7 +137,7 @@ def _write_curve(out_dir: Path, names: list[str], result) -> None:  # type: igno
         fig, ax = plt.subplots(figsize=(7, 4))
         cycles = [c.cycle for c in result.cycles]
         for i, n in enumerate(names):
-            line, = ax.plot(cycles, [c.ise[i] for c in result.cycles], label=f"{n}: PI + network")
+            (line,) = ax.plot(cycles, [c.ise[i] for c in result.cycles], label=f"{n}: PI + network")
             pi = [c.ise_pi[i] for c in result.cycles]
             if not all(math.isnan(v) for v in pi):
                 ax.plot(cycles, pi, "--", color=line.get_color(), lw=0.8, label=f"{n}: PI alone")

@@ -162,15 +162,22 @@ class NeuralRuntimeConfig(StrictModel):
     the rest, because they are about wiring and persistence, not about the network.
     """
 
-    enable_tag: str | None = Field(default=None, description="DCS tag: rising to >= 0.5 switches the network on, "
-                                                             "falling below 0.5 switches it off")
+    enable_tag: str | None = Field(
+        default=None, description="DCS tag: rising to >= 0.5 switches the network on, falling below 0.5 switches it off"
+    )
     learn_tag: str | None = Field(default=None, description="DCS tag: >= 0.5 learning, < 0.5 frozen (on changes)")
-    checkpoint: str | None = Field(default=None, description="weights file: loaded at start when compatible, "
-                                                             "saved every checkpoint_interval and at shutdown")
+    checkpoint: str | None = Field(
+        default=None,
+        description="weights file: loaded at start when compatible, saved every checkpoint_interval and at shutdown",
+    )
     checkpoint_interval: Duration = Field(default=3600.0, description="simulated or wall time between saves")
     learning_rate_scale: float = Field(
-        default=1.0, gt=0, le=1, description="edge run learns at this fraction of the training rate (eta); "
-        "below 1 a trained network adapts without refitting itself to the latest pattern")
+        default=1.0,
+        gt=0,
+        le=1,
+        description="edge run learns at this fraction of the training rate (eta); "
+        "below 1 a trained network adapts without refitting itself to the latest pattern",
+    )
 
     @field_validator("checkpoint_interval")
     @classmethod
@@ -268,7 +275,10 @@ def _cross_check(cfg: AppConfig, p: _Problems) -> dict[str, Any]:
     driver_options: dict[str, Any] = {}
     for name, drv in cfg.drivers.items():
         if drv.type not in available_drivers():
-            p.add(("drivers", name, "type"), f"unknown driver type {drv.type!r}; available: {', '.join(available_drivers())}")
+            p.add(
+                ("drivers", name, "type"),
+                f"unknown driver type {drv.type!r}; available: {', '.join(available_drivers())}",
+            )
             continue
         try:
             cls = load_driver_class(drv.type)
@@ -334,15 +344,23 @@ def _cross_check(cfg: AppConfig, p: _Problems) -> dict[str, Any]:
         if limits is None and out_tag is not None:
             p.add(base + ("out_limits",), f"no output limits: set out_limits here or limits on tag {loop.out!r}")
         elif limits is not None:
-            if tag_limits is not None and loop.out_limits is not None and not (
-                tag_limits[0] <= limits[0] and limits[1] <= tag_limits[1]
+            if (
+                tag_limits is not None
+                and loop.out_limits is not None
+                and not (tag_limits[0] <= limits[0] and limits[1] <= tag_limits[1])
             ):
-                p.add(base + ("out_limits",), f"out_limits {list(limits)} exceed tag {loop.out!r} limits {list(tag_limits)}")
+                p.add(
+                    base + ("out_limits",),
+                    f"out_limits {list(limits)} exceed tag {loop.out!r} limits {list(tag_limits)}",
+                )
             if not limits[0] <= loop.initial_output <= limits[1]:
                 p.add(base + ("initial_output",), f"initial_output {loop.initial_output:g} is outside {list(limits)}")
             fs = loop.failsafe
             if fs.action == "value" and fs.value is not None and not limits[0] <= fs.value <= limits[1]:
-                p.add(base + ("failsafe", "value"), f"fail-safe value {fs.value:g} is outside the output limits {list(limits)}")
+                p.add(
+                    base + ("failsafe", "value"),
+                    f"fail-safe value {fs.value:g} is outside the output limits {list(limits)}",
+                )
     for j, dname in enumerate(cfg.disturbances):
         need_tag(("disturbances", j), dname)
     return driver_options

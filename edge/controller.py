@@ -155,11 +155,7 @@ class MultiLoopController:
         manual = [False] * n if frame.manual is None else np.asarray(frame.manual).tolist()
         y_good = np.asarray(frame.y_good).tolist()
         r_good = np.asarray(frame.r_good).tolist()
-        new_states = [
-            _FAILSAFE if not (y_good[i] and r_good[i])
-            else _MAN if manual[i] else _AUTO
-            for i in range(n)
-        ]
+        new_states = [_FAILSAFE if not (y_good[i] and r_good[i]) else _MAN if manual[i] else _AUTO for i in range(n)]
         all_auto = all(s is _AUTO for s in new_states)
         un = [0.0] * n
         network_on = False
@@ -170,8 +166,14 @@ class MultiLoopController:
                 self._ud_prev[i] = p.ud
             self._un_prev[:] = self._un
             inputs = NeuralInputs(
-                y=frame.y, r=frame.r, r_next=frame.r_next, d=frame.d, u_prev=self._u_prev,
-                up_prev=self._up_prev, ud_prev=self._ud_prev, un_prev=self._un_prev,
+                y=frame.y,
+                r=frame.r,
+                r_next=frame.r_next,
+                d=frame.d,
+                u_prev=self._u_prev,
+                up_prev=self._up_prev,
+                ud_prev=self._ud_prev,
+                un_prev=self._un_prev,
                 inputs_good=bool(all(s is not _FAILSAFE for s in new_states) and frame.d_good),
                 all_auto=all_auto and self._was_all_auto,
             )
@@ -218,5 +220,6 @@ class MultiLoopController:
         # one array for all parts (rows are views): fewer allocations per sample
         parts = np.array([u, [p.up for p in pids], [p.ui for p in pids], [p.ud for p in pids], un])
         self._un = parts[4].copy()
-        return ControllerOutput(u=parts[0], up=parts[1], ui=parts[2], ud=parts[3], un=parts[4],
-                                states=new_states, network_on=network_on)
+        return ControllerOutput(
+            u=parts[0], up=parts[1], ui=parts[2], ud=parts[3], un=parts[4], states=new_states, network_on=network_on
+        )

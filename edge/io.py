@@ -61,9 +61,7 @@ class TagIO:
         value = raw.value * gain + offset if math.isfinite(raw.value) else math.nan
         quality = raw.quality
         if quality is Quality.GOOD:
-            if not math.isfinite(value):
-                quality = Quality.BAD
-            elif tag.limits is not None and not tag.limits[0] <= value <= tag.limits[1]:
+            if not math.isfinite(value) or (tag.limits is not None and not tag.limits[0] <= value <= tag.limits[1]):
                 quality = Quality.BAD
             elif tag.max_age is not None and now - raw.timestamp > tag.max_age:
                 quality = Quality.STALE

@@ -25,8 +25,9 @@ class Metrics:
         self.registry = CollectorRegistry()
         r = self.registry
         self.tag_value = Gauge("edge_tag_value", "Last value read, engineering units", ["tag"], registry=r)
-        self.tag_quality = Gauge("edge_tag_quality", "Quality of the last read: 0 good, 1 stale, 2 bad", ["tag"],
-                                 registry=r)
+        self.tag_quality = Gauge(
+            "edge_tag_quality", "Quality of the last read: 0 good, 1 stale, 2 bad", ["tag"], registry=r
+        )
         self.loop_sp = Gauge("edge_loop_setpoint", "Setpoint in use", ["loop"], registry=r)
         self.loop_pv = Gauge("edge_loop_pv", "Measurement", ["loop"], registry=r)
         self.loop_out = Gauge("edge_loop_output", "Output written", ["loop"], registry=r)
@@ -37,8 +38,12 @@ class Metrics:
         self.overruns = Gauge("edge_overruns", "Samples that ended after the next deadline", registry=r)
         self.bad_reads = Counter("edge_bad_reads", "Reads with bad or stale quality", ["tag"], registry=r)
         self.write_errors = Gauge("edge_write_errors", "Driver write failures", registry=r)
-        self.lateness = Histogram("edge_sample_lateness_seconds", "Sample start minus its deadline", registry=r,
-                                  buckets=(0.0005, 0.001, 0.005, 0.01, 0.05, 0.1, 0.5, 1.0, 5.0))
+        self.lateness = Histogram(
+            "edge_sample_lateness_seconds",
+            "Sample start minus its deadline",
+            registry=r,
+            buckets=(0.0005, 0.001, 0.005, 0.01, 0.05, 0.1, 0.5, 1.0, 5.0),
+        )
         self._loops = list(loops)
         self._server = None
 
@@ -56,8 +61,15 @@ class Metrics:
             self._server.server_close()
             self._server = None
 
-    def record(self, readings: Mapping[str, Reading], loops: Sequence[tuple[float, float, float, float, str]],
-               network_on: bool, lateness: float, overruns: int, write_errors: int) -> None:
+    def record(
+        self,
+        readings: Mapping[str, Reading],
+        loops: Sequence[tuple[float, float, float, float, str]],
+        network_on: bool,
+        lateness: float,
+        overruns: int,
+        write_errors: int,
+    ) -> None:
         """One sample. ``loops``: (sp, pv, out, un, state) per loop, in config order."""
         self.samples.inc()
         self.lateness.observe(max(lateness, 0.0))

@@ -56,20 +56,26 @@ def build_pids(cfg: AppConfig) -> list[PID]:
     pids = []
     for loop in cfg.loops:
         lo, hi = cfg.loop_out_limits(loop)
-        pids.append(PID(
-            Tunings(loop.kc, loop.ti, loop.td), cfg.sample_period, out_min=lo, out_max=hi,
-            rate_limit=loop.rate_limit, setpoint_weight=loop.setpoint_weight,
-            derivative_filter=loop.derivative_filter, tracking_time=loop.tracking_time,
-            anti_windup=loop.anti_windup, initial_output=loop.initial_output,
-            mode=Mode.MAN if loop.mode == "MAN" else Mode.AUTO,
-        ))
+        pids.append(
+            PID(
+                Tunings(loop.kc, loop.ti, loop.td),
+                cfg.sample_period,
+                out_min=lo,
+                out_max=hi,
+                rate_limit=loop.rate_limit,
+                setpoint_weight=loop.setpoint_weight,
+                derivative_filter=loop.derivative_filter,
+                tracking_time=loop.tracking_time,
+                anti_windup=loop.anti_windup,
+                initial_output=loop.initial_output,
+                mode=Mode.MAN if loop.mode == "MAN" else Mode.AUTO,
+            )
+        )
     return pids
 
 
 def build_failsafes(cfg: AppConfig) -> list[FailSafe]:
-    return [
-        FailSafe(FailSafeAction(loop.failsafe.action), loop.failsafe.value or 0.0) for loop in cfg.loops
-    ]
+    return [FailSafe(FailSafeAction(loop.failsafe.action), loop.failsafe.value or 0.0) for loop in cfg.loops]
 
 
 def build_drivers(cfg: AppConfig, clock: Clock, scenario: str | None = None) -> dict[str, Driver]:
@@ -124,8 +130,9 @@ class NeuralWiring:
                 # keep the file the operator may still want; the next save must not overwrite it
                 kept = Path(f"{rt.checkpoint}.rejected")
                 Path(rt.checkpoint).replace(kept)
-                log.warning("checkpoint %s not used (see above); kept as %s, starting from fresh weights",
-                            rt.checkpoint, kept)
+                log.warning(
+                    "checkpoint %s not used (see above); kept as %s, starting from fresh weights", rt.checkpoint, kept
+                )
         elif rt.checkpoint is not None:
             log.info("no checkpoint at %s yet: starting from fresh weights", rt.checkpoint)
         if network == "off":
@@ -181,8 +188,14 @@ class NeuralWiring:
 class ControlApp:
     """The wiring of one run: drivers, tag I/O, controller, trend, and one sample's logic."""
 
-    def __init__(self, cfg: AppConfig, clock: Clock, drivers: dict[str, Driver],
-                 neural: NeuralAugment | None = None, network: str | None = None) -> None:
+    def __init__(
+        self,
+        cfg: AppConfig,
+        clock: Clock,
+        drivers: dict[str, Driver],
+        neural: NeuralAugment | None = None,
+        network: str | None = None,
+    ) -> None:
         self.wiring: NeuralWiring | None = None
         if neural is None and cfg.neural is not None:
             self.wiring = NeuralWiring(cfg, network)
@@ -194,8 +207,9 @@ class ControlApp:
         self.loops = cfg.loops
         n = len(self.loops)
         self.pv_names = [loop.pv for loop in self.loops]
-        self.trend = TrendRecorder([lp.name for lp in self.loops], self.pv_names, [lp.out for lp in self.loops],
-                                   cfg.disturbances)
+        self.trend = TrendRecorder(
+            [lp.name for lp in self.loops], self.pv_names, [lp.out for lp in self.loops], cfg.disturbances
+        )
         self._manual = np.array([loop.mode == "MAN" for loop in self.loops])
         self._manual_out = np.full(n, math.nan)
         self._r_last = np.array([loop.sp if isinstance(loop.sp, float) else 0.0 for loop in self.loops])
@@ -239,8 +253,17 @@ class ControlApp:
         d_read = [readings[name] for name in self.cfg.disturbances]
         d = np.array([x.value if x.usable else 0.0 for x in d_read])
         d_good = all(x.usable for x in d_read)
-        return Frame(y=y, r=r, r_next=r_next, d=d, y_good=y_good, r_good=r_good, d_good=d_good,
-                     manual=self._manual.copy(), manual_output=self._manual_out.copy())
+        return Frame(
+            y=y,
+            r=r,
+            r_next=r_next,
+            d=d,
+            y_good=y_good,
+            r_good=r_good,
+            d_good=d_good,
+            manual=self._manual.copy(),
+            manual_output=self._manual_out.copy(),
+        )
 
     async def sample(self, k: int, deadline: float) -> None:
         if self._t0 is None:
@@ -257,8 +280,16 @@ class ControlApp:
         for i, loop in enumerate(self.loops):
             if out.states[i] is not self._states[i]:
                 level = logging.WARNING if out.states[i] is LoopState.FAILSAFE else logging.INFO
-                log.log(level, "t=%.1f min loop %s: %s -> %s (pv %s %s)", t_min, loop.name, self._states[i].value,
-                        out.states[i].value, loop.pv, readings[loop.pv].quality.value)
+                log.log(
+                    level,
+                    "t=%.1f min loop %s: %s -> %s (pv %s %s)",
+                    t_min,
+                    loop.name,
+                    self._states[i].value,
+                    out.states[i].value,
+                    loop.pv,
+                    readings[loop.pv].quality.value,
+                )
         self._states = list(out.states)
         good = frame.y_good & frame.r_good
         self._sq += np.where(good, (frame.r - frame.y) ** 2, 0.0)
@@ -266,8 +297,17 @@ class ControlApp:
         row: list[object] = [t_min]
         for i, loop in enumerate(self.loops):
             pv = readings[loop.pv]
-            row += [float(frame.r[i]), float(pv.value), float(out.u[i]), float(out.up[i]), float(out.ui[i]),
-                    float(out.ud[i]), float(out.un[i]), out.states[i].value, pv.quality.value]
+            row += [
+                float(frame.r[i]),
+                float(pv.value),
+                float(out.u[i]),
+                float(out.up[i]),
+                float(out.ui[i]),
+                float(out.ud[i]),
+                float(out.un[i]),
+                out.states[i].value,
+                pv.quality.value,
+            ]
         for name in self.cfg.disturbances:
             row += [float(readings[name].value), readings[name].quality.value]
         row.append(self.network_state(out.network_on))
@@ -275,9 +315,20 @@ class ControlApp:
         if self.metrics is not None:
             self.metrics.record(
                 readings,
-                [(float(frame.r[i]), float(readings[lp.pv].value), float(out.u[i]), float(out.un[i]),
-                  out.states[i].value) for i, lp in enumerate(self.loops)],
-                out.network_on, self.clock.now() - deadline, self.overruns(), self.io.stats.write_errors,
+                [
+                    (
+                        float(frame.r[i]),
+                        float(readings[lp.pv].value),
+                        float(out.u[i]),
+                        float(out.un[i]),
+                        out.states[i].value,
+                    )
+                    for i, lp in enumerate(self.loops)
+                ],
+                out.network_on,
+                self.clock.now() - deadline,
+                self.overruns(),
+                self.io.stats.write_errors,
             )
         if self.on_sample is not None:
             self.on_sample(k)
@@ -306,15 +357,22 @@ class ControlApp:
         return {pv: float(s * dt_min) for pv, s in zip(self.pv_names, self._sq)}
 
 
-def resolve_duration(cfg: AppConfig, drivers: dict[str, Driver], duration: float | None,
-                     scenario: str | None = None) -> float | None:
+def resolve_duration(
+    cfg: AppConfig, drivers: dict[str, Driver], duration: float | None, scenario: str | None = None
+) -> float | None:
     """The run length: the CLI's duration; else, when a scenario was chosen on the command
     line, its length; else the config's duration; else the simulator scenario's length;
     else None (run until stopped)."""
     if duration is not None:
         return duration
-    sim_length = next((d.scenario.duration for d in drivers.values() if isinstance(d, SimulatorDriver)
-                       and d.scenario is not None and d.scenario.name != "none"), None)
+    sim_length = next(
+        (
+            d.scenario.duration
+            for d in drivers.values()
+            if isinstance(d, SimulatorDriver) and d.scenario is not None and d.scenario.name != "none"
+        ),
+        None,
+    )
     if scenario is not None and sim_length is not None:
         return sim_length
     if cfg.run.duration is not None:
@@ -323,9 +381,17 @@ def resolve_duration(cfg: AppConfig, drivers: dict[str, Driver], duration: float
 
 
 async def run_async(
-    cfg: AppConfig, *, duration: float | None = None, scenario: str | None = None, speed: float | None = None,
-    out_dir: str | Path | None = None, clock: Clock | None = None, progress: bool = False,
-    neural: NeuralAugment | None = None, stop: asyncio.Event | None = None, handle_signals: bool = False,
+    cfg: AppConfig,
+    *,
+    duration: float | None = None,
+    scenario: str | None = None,
+    speed: float | None = None,
+    out_dir: str | Path | None = None,
+    clock: Clock | None = None,
+    progress: bool = False,
+    neural: NeuralAugment | None = None,
+    stop: asyncio.Event | None = None,
+    handle_signals: bool = False,
     network: str | None = None,
 ) -> RunResult:
     """Run until the duration is reached or ``stop`` is set. ``network`` ('on', 'frozen',
@@ -372,10 +438,17 @@ async def run_async(
             for sig in (signal.SIGINT, signal.SIGTERM):
                 loop.remove_signal_handler(sig)
     result = RunResult(
-        trend=app.trend.as_arrays(), ise=app.ise(), stats=stats, samples=stats.samples,
+        trend=app.trend.as_arrays(),
+        ise=app.ise(),
+        stats=stats,
+        samples=stats.samples,
         out_dir=Path(out_dir) if out_dir is not None else None,
-        io_errors={"read_errors": app.io.stats.read_errors, "write_errors": app.io.stats.write_errors,
-                   "refused_writes": app.io.stats.refused_writes, "bad_reads": dict(app.io.stats.bad_reads)},
+        io_errors={
+            "read_errors": app.io.stats.read_errors,
+            "write_errors": app.io.stats.write_errors,
+            "refused_writes": app.io.stats.refused_writes,
+            "bad_reads": dict(app.io.stats.bad_reads),
+        },
         failsafe_samples={lp.name: int(n) for lp, n in zip(cfg.loops, app._failsafe_samples)},
         network=_network_summary(app),
     )
@@ -388,8 +461,14 @@ def _network_summary(app: ControlApp) -> dict[str, Any] | None:
     if app.wiring is None:
         return None
     st = app.wiring.controller.status
-    return {"state": st.state.value, "reason": st.reason, "updates": st.updates, "rollbacks": st.rollbacks,
-            "checkpoint": app.wiring.rt.checkpoint, "loaded_checkpoint": app.wiring.loaded}
+    return {
+        "state": st.state.value,
+        "reason": st.reason,
+        "updates": st.updates,
+        "rollbacks": st.rollbacks,
+        "checkpoint": app.wiring.rt.checkpoint,
+        "loaded_checkpoint": app.wiring.loaded,
+    }
 
 
 def _describe(app: ControlApp) -> str:
@@ -400,19 +479,27 @@ def _describe(app: ControlApp) -> str:
 def _progress(total: int | None):  # type: ignore[no-untyped-def]
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                    transient=True)
+    return Progress(
+        TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), transient=True
+    )
 
 
 def _write_outputs(app: ControlApp, result: RunResult, out_dir: Path) -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
     app.trend.write_csv(out_dir / "trend.csv")
     summary = {
-        "source": app.cfg.source, "samples": result.samples, "sample_period_s": app.cfg.sample_period,
-        "ise": result.ise, "ise_units": "EU^2 min",
-        "overruns": result.stats.overruns, "skipped_samples": result.stats.skipped,
-        "max_lateness_s": result.stats.max_lateness, "median_lateness_s": result.stats.median_lateness,
-        "failsafe_samples": result.failsafe_samples, "io": result.io_errors, "network": result.network,
+        "source": app.cfg.source,
+        "samples": result.samples,
+        "sample_period_s": app.cfg.sample_period,
+        "ise": result.ise,
+        "ise_units": "EU^2 min",
+        "overruns": result.stats.overruns,
+        "skipped_samples": result.stats.skipped,
+        "max_lateness_s": result.stats.max_lateness,
+        "median_lateness_s": result.stats.median_lateness,
+        "failsafe_samples": result.failsafe_samples,
+        "io": result.io_errors,
+        "network": result.network,
     }
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
     try:

@@ -43,8 +43,14 @@ class Scheduler:
     """Calls ``step(k, deadline)`` once per period until ``max_samples`` or ``stop`` is set."""
 
     def __init__(
-        self, clock: Clock, period: float, step: StepFn, *, max_samples: int | None = None,
-        stop: asyncio.Event | None = None, keep_lateness: int = 100_000,
+        self,
+        clock: Clock,
+        period: float,
+        step: StepFn,
+        *,
+        max_samples: int | None = None,
+        stop: asyncio.Event | None = None,
+        keep_lateness: int = 100_000,
     ) -> None:
         if not period > 0:
             raise ValueError("period must be > 0")

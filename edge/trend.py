@@ -16,8 +16,9 @@ import numpy as np
 
 
 class TrendRecorder:
-    def __init__(self, loop_names: Sequence[str], pv_names: Sequence[str], out_names: Sequence[str],
-                 dist_names: Sequence[str]) -> None:
+    def __init__(
+        self, loop_names: Sequence[str], pv_names: Sequence[str], out_names: Sequence[str], dist_names: Sequence[str]
+    ) -> None:
         self.loops = list(loop_names)
         self.pv_names = list(pv_names)
         self.out_names = list(out_names)

@@ -37,7 +37,7 @@ def parse_duration(text: object) -> float:
     Raises ValueError (which pydantic turns into a located config error) for a bare
     number, an unknown unit, or a non-finite value.
     """
-    if isinstance(text, bool) or isinstance(text, (int, float)):
+    if isinstance(text, (bool, int, float)):
         raise ValueError(f"a duration needs a unit, e.g. '{text} min' or '{text} s'")
     if not isinstance(text, str):
         raise ValueError("a duration must be a string such as '1 min' or '60 s'")

@@ -25,7 +25,9 @@ def _walk(node: yaml.Node, path: KeyPath, lines: dict[KeyPath, int], source: str
         for key_node, value_node in node.value:
             key = key_node.value
             if key in seen:
-                raise ConfigError(f"{source}:{key_node.start_mark.line + 1}: {format_path(path + (key,))}: duplicate key")
+                raise ConfigError(
+                    f"{source}:{key_node.start_mark.line + 1}: {format_path(path + (key,))}: duplicate key"
+                )
             seen.add(key)
             lines[path + (key,)] = key_node.start_mark.line + 1
             _walk(value_node, path + (key,), lines, source)

@@ -65,9 +65,19 @@ def simulate(
     good = np.ones(n_loops, dtype=bool)
     shape = (n_steps,)
     t_log = np.zeros(shape)
-    logs = {k: np.zeros(shape + (w,)) for k, w in
-            (("y", ny), ("r", n_loops), ("d", nd), ("u", n_loops), ("up", n_loops), ("ui", n_loops),
-             ("ud", n_loops), ("un", n_loops))}
+    logs = {
+        k: np.zeros(shape + (w,))
+        for k, w in (
+            ("y", ny),
+            ("r", n_loops),
+            ("d", nd),
+            ("u", n_loops),
+            ("up", n_loops),
+            ("ui", n_loops),
+            ("ud", n_loops),
+            ("un", n_loops),
+        )
+    }
     on_log = np.zeros(shape, dtype=bool)
     times = t0 + dt * np.arange(n_steps + 1)
     r_all, d_all = scenario.table(times)  # the scenario read once, not per sample
@@ -79,8 +89,7 @@ def simulate(
     y = plant.outputs
     for k in range(n_steps):
         d = d_all[k]
-        out = controller.update(Frame(y=y[:n_loops], r=r_all[k], r_next=r_all[k + 1], d=d, y_good=good,
-                                      r_good=good))
+        out = controller.update(Frame(y=y[:n_loops], r=r_all[k], r_next=r_all[k + 1], d=d, y_good=good, r_good=good))
         y_log[k] = y
         u_log[k] = out.u
         up_log[k] = out.up

@@ -98,9 +98,7 @@ MAX_PREDICTION_HORIZON = 150
 MAX_MODEL_HORIZON = 5000
 
 
-def step_response_model(
-    channels: Sequence[Sequence[FOPDT | None]], dt: float, n_samples: int
-) -> np.ndarray:
+def step_response_model(channels: Sequence[Sequence[FOPDT | None]], dt: float, n_samples: int) -> np.ndarray:
     """Unit-step responses of the exact discrete plant: array ``s[n, i, j]``, n = 0..n_samples.
 
     Stepping ``FOPDTMatrix`` rather than sampling the analytic curve keeps the model
@@ -218,8 +216,8 @@ class DMC:
         # dynamic matrix: row (l-1)*ny + i, column m*nu + j  ->  s[l-m, i, j]  (0 if l <= m)
         a = np.zeros((self.P * ny, self.M * nu))
         for m in range(self.M):
-            for l in range(m + 1, self.P + 1):
-                a[(l - 1) * ny:l * ny, m * nu:(m + 1) * nu] = self.step_response[l - m, :, :nu]
+            for row in range(m + 1, self.P + 1):
+                a[(row - 1) * ny : row * ny, m * nu : (m + 1) * nu] = self.step_response[row - m, :, :nu]
         q = np.tile(self.output_weights**2, self.P)
         lam = np.tile(self.move_suppression**2, self.M)
         self._hessian = a.T @ (q[:, None] * a) + np.diag(lam)
@@ -280,7 +278,7 @@ class DMC:
         if y_ok:
             self.bias = y - self._free[0]
         if y_ok and r_ok:
-            error = (r[None, :] - self._free[1:self.P + 1] - self.bias[None, :]).ravel()
+            error = (r[None, :] - self._free[1 : self.P + 1] - self.bias[None, :]).ravel()
             du = self._first_move(error, fixed)
         else:
             du = np.array([fixed.get(j, 0.0) for j in range(nu)])

@@ -88,8 +88,14 @@ class RegisterMap:
     entries: tuple[MapEntry, ...]
 
     @classmethod
-    def build(cls, outputs: Sequence[str], manipulated: Sequence[str], disturbances: Sequence[str],
-              setpoints: Sequence[str], dtype: RegisterType = "float32") -> RegisterMap:
+    def build(
+        cls,
+        outputs: Sequence[str],
+        manipulated: Sequence[str],
+        disturbances: Sequence[str],
+        setpoints: Sequence[str],
+        dtype: RegisterType = "float32",
+    ) -> RegisterMap:
         w = 2 if dtype == "float32" else 4
         entries: list[MapEntry] = []
         addr = 0
@@ -122,13 +128,15 @@ class RegisterMap:
 
 
 def _to_regs(value: float | int, dtype: str) -> list[int]:
-    return ModbusClientMixin.convert_to_registers(value, {"float32": _DT.FLOAT32, "float64": _DT.FLOAT64,
-                                                          "uint32": _DT.UINT32}[dtype])
+    return ModbusClientMixin.convert_to_registers(
+        value, {"float32": _DT.FLOAT32, "float64": _DT.FLOAT64, "uint32": _DT.UINT32}[dtype]
+    )
 
 
 def _from_regs(regs: Sequence[int], dtype: str) -> float:
-    return float(ModbusClientMixin.convert_from_registers(list(regs), {"float32": _DT.FLOAT32,
-                                                                     "float64": _DT.FLOAT64}[dtype]))  # type: ignore[arg-type]
+    return float(
+        ModbusClientMixin.convert_from_registers(list(regs), {"float32": _DT.FLOAT32, "float64": _DT.FLOAT64}[dtype])
+    )  # type: ignore[arg-type]
 
 
 class _LoopbackServer:
@@ -244,11 +252,15 @@ class PlantModbusServer(_LoopbackServer):
         d = self.scenario.disturbances(t)
         r = self.scenario.setpoints(t)
         r_next = self.scenario.setpoints(t + self.period)
-        values = {**dict(zip(outs, y)), **dict(zip(dists, d)), **dict(zip(sps, r)),
-                  **{f"{s}.next": v for s, v in zip(sps, r_next)}}
+        values = {
+            **dict(zip(outs, y)),
+            **dict(zip(dists, d)),
+            **dict(zip(sps, r)),
+            **{f"{s}.next": v for s, v in zip(sps, r_next)},
+        }
         for e in self.map.table("input"):
             regs = _to_regs(self.k, "uint32") if e.name == "k" else _to_regs(float(values[e.name]), e.type)
-            self._inputs[e.address:e.address + e.width] = regs
+            self._inputs[e.address : e.address + e.width] = regs
 
     def advance(self) -> None:
         """One sample: hold the last written U and the scenario's D over the period."""
@@ -287,28 +299,29 @@ class PlantModbusServer(_LoopbackServer):
             action=self._action,
         )
 
-    async def _action(self, fc: int, start: int, address: int, count: int, registers: list[int],
-                      values: list[int] | list[bool] | None) -> ExcCodes | None:
+    async def _action(
+        self, fc: int, start: int, address: int, count: int, registers: list[int], values: list[int] | list[bool] | None
+    ) -> ExcCodes | None:
         """pymodbus calls this on every access, before it answers: serve our registers and
         take the client's writes."""
         self.last_request = time.monotonic()
         if fc == FC_READ_INPUT and values is None:
-            registers[0:len(self._inputs)] = self._inputs
+            registers[0 : len(self._inputs)] = self._inputs
         elif fc == FC_READ_HOLDING and values is None:
-            registers[0:len(self._holding)] = self._holding
+            registers[0 : len(self._holding)] = self._holding
         elif fc in (FC_WRITE_REGISTER, FC_WRITE_REGISTERS, FC_READ_WRITE) and values is not None:
             return self._take_write(address, [int(v) for v in values])
         return None
 
     def _take_write(self, address: int, values: list[int]) -> ExcCodes | None:
         shadow = list(self._holding)
-        shadow[address:address + len(values)] = values
+        shadow[address : address + len(values)] = values
         _, mvs, _, _ = self.names
         new_u = self.u.copy()
         touched: list[tuple[str, float]] = []
-        for j, e in enumerate(self.map.table("holding")):
+        for e in self.map.table("holding"):
             if address <= e.address + e.width - 1 and e.address <= address + len(values) - 1:
-                value = _from_regs(shadow[e.address:e.address + e.width], e.type)
+                value = _from_regs(shadow[e.address : e.address + e.width], e.type)
                 if not math.isfinite(value):
                     self.rejected_writes += 1
                     log.error("refused non-finite write %s = %r", e.name, value)
@@ -360,14 +373,25 @@ class RegisterBank(_LoopbackServer):
         self.requests = 0
         self.holes: set[int] = set()
         self.tables: dict[str, list[int]] = {
-            "holding": [0] * size, "input": [0] * size,
-            "coil": [0] * ((size + 15) // 16), "discrete": [0] * ((size + 15) // 16),
+            "holding": [0] * size,
+            "input": [0] * size,
+            "coil": [0] * ((size + 15) // 16),
+            "discrete": [0] * ((size + 15) // 16),
         }
-        self._fc_table = {1: "coil", 5: "coil", 15: "coil", 2: "discrete", 3: "holding", 6: "holding",
-                          16: "holding", 23: "holding", 4: "input"}
+        self._fc_table = {
+            1: "coil",
+            5: "coil",
+            15: "coil",
+            2: "discrete",
+            3: "holding",
+            6: "holding",
+            16: "holding",
+            23: "holding",
+            4: "input",
+        }
 
     def set_registers(self, table: str, address: int, registers: Sequence[int]) -> None:
-        self.tables[table][address:address + len(registers)] = [int(r) & 0xFFFF for r in registers]
+        self.tables[table][address : address + len(registers)] = [int(r) & 0xFFFF for r in registers]
 
     def set_bits(self, table: str, address: int, bits: Sequence[bool]) -> None:
         words = self.tables[table]
@@ -379,7 +403,7 @@ class RegisterBank(_LoopbackServer):
                 words[a // 16] &= ~(1 << (a % 16))
 
     def registers(self, table: str, address: int, count: int) -> list[int]:
-        return list(self.tables[table][address:address + count])
+        return list(self.tables[table][address : address + count])
 
     def bits(self, table: str, address: int, count: int) -> list[bool]:
         words = self.tables[table]
@@ -397,8 +421,9 @@ class RegisterBank(_LoopbackServer):
             action=self._action,
         )
 
-    async def _action(self, fc: int, start: int, address: int, count: int, registers: list[int],
-                      values: list[int] | list[bool] | None) -> ExcCodes | None:
+    async def _action(
+        self, fc: int, start: int, address: int, count: int, registers: list[int], values: list[int] | list[bool] | None
+    ) -> ExcCodes | None:
         self.requests += 1
         if self.delay > 0:
             await asyncio.sleep(self.delay)
@@ -434,7 +459,7 @@ async def _serve_bank(size: int, port: int, max_seconds: float) -> None:
     print(f"register bank on 127.0.0.1:{bound}", flush=True)
     try:
         await asyncio.wait_for(stop.wait(), timeout=max_seconds)
-    except asyncio.TimeoutError:
+    except TimeoutError:
         pass
     finally:
         await bank.stop()

@@ -184,7 +184,7 @@ class FOPDTMatrix:
         if head == self._depth:
             head = 0
         self._head = head
-        self._hist[head * nin:(head + 1) * nin] = u
+        self._hist[head * nin : (head + 1) * nin] = u
         shape = self._x.shape
         x = self._a * self._x
         x += self._b1 * self._hist.take(self._tap_n[head]).reshape(shape)
@@ -229,6 +229,4 @@ def apply_overrides(
     for (i, j), fields in (overrides or {}).items():
         base = out[i][j] or FOPDT(0.0, 0.0, 0.0)
         out[i][j] = replace(base, **dict(fields))
-    return [
-        [None if ch is None else ch.scaled(gain_scale, tau_scale, delay_scale) for ch in row] for row in out
-    ]
+    return [[None if ch is None else ch.scaled(gain_scale, tau_scale, delay_scale) for ch in row] for row in out]

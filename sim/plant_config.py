@@ -14,7 +14,7 @@ from pydantic import Field, model_validator
 
 from drivers.base import StrictModel
 from edge.units import Duration
-from sim.plant import PRESETS, FOPDT, FOPDTMatrix, apply_overrides
+from sim.plant import FOPDT, PRESETS, FOPDTMatrix, apply_overrides
 
 PRESET_NAMES = {"wood-berry": (("y1", "y2"), ("u1", "u2"), ("d",))}
 

@@ -85,8 +85,13 @@ def _table(
 
 
 def servo_step(
-    sp_names: Sequence[str], d_names: Sequence[str], *, loop: int = 0, size: float = 1.0,
-    at: float = 0.0, duration: float = 200 * MIN,
+    sp_names: Sequence[str],
+    d_names: Sequence[str],
+    *,
+    loop: int = 0,
+    size: float = 1.0,
+    at: float = 0.0,
+    duration: float = 200 * MIN,
 ) -> Scenario:
     """A step of ``size`` on setpoint ``loop`` at time ``at``; all else at zero."""
     sp = [[(at, size)] if i == loop else [] for i in range(len(sp_names))]
@@ -94,8 +99,13 @@ def servo_step(
 
 
 def disturbance_step(
-    sp_names: Sequence[str], d_names: Sequence[str], *, index: int = 0, size: float = 0.34,
-    at: float = 0.0, duration: float = 200 * MIN,
+    sp_names: Sequence[str],
+    d_names: Sequence[str],
+    *,
+    index: int = 0,
+    size: float = 0.34,
+    at: float = 0.0,
+    duration: float = 200 * MIN,
 ) -> Scenario:
     """A step of ``size`` on disturbance ``index`` at ``at`` (default: Wood-Berry's 0.34 lb/min feed step)."""
     d = [[(at, size)] if i == index else [] for i in range(len(d_names))]
@@ -103,7 +113,11 @@ def disturbance_step(
 
 
 def _random_steps(
-    rng: np.random.Generator, duration: float, dt: float, hold: tuple[float, float], amplitude: float,
+    rng: np.random.Generator,
+    duration: float,
+    dt: float,
+    hold: tuple[float, float],
+    amplitude: float,
 ) -> list[tuple[float, float]]:
     """Consecutive steps to uniform random levels in [-amplitude, amplitude], held for
     a uniform random time in ``hold``, aligned to multiples of ``dt``."""
@@ -116,9 +130,16 @@ def _random_steps(
 
 
 def training_pattern(
-    sp_names: Sequence[str], d_names: Sequence[str], *, seed: int = 0, duration: float = 900 * MIN,
-    dt: float = MIN, sp_amplitude: float = 1.0, d_amplitude: float = 0.5,
-    hold: tuple[float, float] = (60 * MIN, 150 * MIN), start_at_rest: bool = True,
+    sp_names: Sequence[str],
+    d_names: Sequence[str],
+    *,
+    seed: int = 0,
+    duration: float = 900 * MIN,
+    dt: float = MIN,
+    sp_amplitude: float = 1.0,
+    d_amplitude: float = 0.5,
+    hold: tuple[float, float] = (60 * MIN, 150 * MIN),
+    start_at_rest: bool = True,
 ) -> Scenario:
     """Lee & Park's pattern: consecutive random setpoint steps on each loop and
     consecutive random disturbance steps, reproducible from ``seed``.
@@ -139,7 +160,12 @@ def training_pattern(
 
 
 def servo_test(
-    sp_names: Sequence[str], d_names: Sequence[str], *, seed: int, duration: float = 600 * MIN, dt: float = MIN,
+    sp_names: Sequence[str],
+    d_names: Sequence[str],
+    *,
+    seed: int,
+    duration: float = 600 * MIN,
+    dt: float = MIN,
 ) -> Scenario:
     """Held-out servo test: random consecutive setpoint steps only (no disturbance)."""
     rng = np.random.default_rng(10_000 + seed)
@@ -148,7 +174,12 @@ def servo_test(
 
 
 def regulatory_test(
-    sp_names: Sequence[str], d_names: Sequence[str], *, seed: int, duration: float = 600 * MIN, dt: float = MIN,
+    sp_names: Sequence[str],
+    d_names: Sequence[str],
+    *,
+    seed: int,
+    duration: float = 600 * MIN,
+    dt: float = MIN,
 ) -> Scenario:
     """Held-out regulatory test: random consecutive disturbance steps, setpoints at zero."""
     rng = np.random.default_rng(20_000 + seed)
@@ -206,14 +237,22 @@ def from_csv(path: str | Path, sp_names: Sequence[str], d_names: Sequence[str]) 
     step = times[-1] - times[-2] if len(times) > 1 else MIN
     n_sp = len(sp_names)
     return Scenario(
-        name=path.stem, setpoint_names=tuple(sp_names), disturbance_names=tuple(d_names),
-        times=np.asarray(times), setpoint_values=table[:, :n_sp], disturbance_values=table[:, n_sp:],
+        name=path.stem,
+        setpoint_names=tuple(sp_names),
+        disturbance_names=tuple(d_names),
+        times=np.asarray(times),
+        setpoint_values=table[:, :n_sp],
+        disturbance_values=table[:, n_sp:],
         duration=times[-1] + step,
     )
 
 
 def parse_scenario_spec(
-    spec: str, sp_names: Sequence[str], d_names: Sequence[str], *, dt: float = MIN,
+    spec: str,
+    sp_names: Sequence[str],
+    d_names: Sequence[str],
+    *,
+    dt: float = MIN,
     duration: float | None = None,
 ) -> Scenario:
     """Build a scenario from a short spec, as written in YAML or on the command line.

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from conftest import MIN, paper_pi
+
 from sim.closed_loop import simulate
 from sim.plant import FOPDTMatrix, wood_berry_channels
 from sim.scenarios import disturbance_step, servo_step
@@ -18,8 +18,9 @@ SP, D = ["r1", "r2"], ["d"]
 @pytest.mark.parametrize("dt_min, settled_after", [(1.0, 300), (3.0, 400)])
 def test_offset_free_servo_and_stable(dt_min: float, settled_after: int) -> None:
     dt = dt_min * MIN
-    traj = simulate(FOPDTMatrix(wood_berry_channels(), dt), paper_pi(dt), servo_step(SP, D, duration=500 * MIN),
-                    int(500 / dt_min))
+    traj = simulate(
+        FOPDTMatrix(wood_berry_channels(), dt), paper_pi(dt), servo_step(SP, D, duration=500 * MIN), int(500 / dt_min)
+    )
     late = traj.t >= settled_after * MIN
     assert np.abs(traj.r[late] - traj.y[late]).max() < 1e-3
     # stable: the error envelope decays (last 100 min much quieter than the first 100)
@@ -30,8 +31,12 @@ def test_offset_free_servo_and_stable(dt_min: float, settled_after: int) -> None
 @pytest.mark.parametrize("dt_min, settled_after", [(1.0, 300), (3.0, 400)])
 def test_feed_step_rejected(dt_min: float, settled_after: int) -> None:
     dt = dt_min * MIN
-    traj = simulate(FOPDTMatrix(wood_berry_channels(), dt), paper_pi(dt), disturbance_step(SP, D, duration=500 * MIN),
-                    int(500 / dt_min))
+    traj = simulate(
+        FOPDTMatrix(wood_berry_channels(), dt),
+        paper_pi(dt),
+        disturbance_step(SP, D, duration=500 * MIN),
+        int(500 / dt_min),
+    )
     assert np.abs(traj.y).max() > 0.1  # the disturbance did act
     assert np.abs(traj.y[traj.t >= settled_after * MIN]).max() < 1e-3
 

@@ -7,8 +7,8 @@ import subprocess
 import sys
 
 import pytest
-
 from conftest import ROOT
+
 from edge.cli import main
 from edge.config import load_config
 from edge.errors import ConfigError
@@ -67,17 +67,20 @@ def _line_of(text: str, needle: str) -> int:
     raise AssertionError(needle)
 
 
-@pytest.mark.parametrize("case, edit, key, needle", [
-    ("missing key", ("    kc: 0.2\n", ""), "loops[0].kc", "  - name: top"),
-    ("wrong unit", ("ti: 4.44 min", "ti: 4.44 fortnights"), "loops[0].ti", "ti: 4.44 fortnights"),
-    ("bare number time", ("ti: 2.67 min", "ti: 2.67"), "loops[1].ti", "ti: 2.67"),
-    ("unknown driver", ("type: simulator", "type: profibus"), "drivers.plant.type", "type: profibus"),
-    ("undefined tag", ("sp: r1", "sp: r1_missing"), "loops[0].sp", "sp: r1_missing"),
-    ("limits lo >= hi", ("limits: [-1.9, 1.9]", "limits: [1.9, -1.9]"), "tags.u1.limits", "limits: [1.9, -1.9]"),
-    ("unknown key", ("    kc: 0.2\n", "    kc: 0.2\n    kp: 1\n"), "loops[0].kp", "kp: 1"),
-    ("output not writable", ("writable: true, limits: [-1.9", "limits: [-1.9"), "loops[0].out", "out: u1"),
-    ("bad address", ("address: y2}", "address: y9}"), "drivers.plant", "plant:"),
-])
+@pytest.mark.parametrize(
+    "case, edit, key, needle",
+    [
+        ("missing key", ("    kc: 0.2\n", ""), "loops[0].kc", "  - name: top"),
+        ("wrong unit", ("ti: 4.44 min", "ti: 4.44 fortnights"), "loops[0].ti", "ti: 4.44 fortnights"),
+        ("bare number time", ("ti: 2.67 min", "ti: 2.67"), "loops[1].ti", "ti: 2.67"),
+        ("unknown driver", ("type: simulator", "type: profibus"), "drivers.plant.type", "type: profibus"),
+        ("undefined tag", ("sp: r1", "sp: r1_missing"), "loops[0].sp", "sp: r1_missing"),
+        ("limits lo >= hi", ("limits: [-1.9, 1.9]", "limits: [1.9, -1.9]"), "tags.u1.limits", "limits: [1.9, -1.9]"),
+        ("unknown key", ("    kc: 0.2\n", "    kc: 0.2\n    kp: 1\n"), "loops[0].kp", "kp: 1"),
+        ("output not writable", ("writable: true, limits: [-1.9", "limits: [-1.9"), "loops[0].out", "out: u1"),
+        ("bad address", ("address: y2}", "address: y9}"), "drivers.plant", "plant:"),
+    ],
+)
 def test_bad_config_names_key_and_line(write_config, case, edit, key, needle) -> None:  # type: ignore[no-untyped-def]
     text = GOOD.replace(*edit)
     assert text != GOOD, case
@@ -118,13 +121,24 @@ def test_cli_validate_exit_codes(write_config, capsys) -> None:  # type: ignore[
 
 def test_cli_as_a_process_no_traceback(write_config) -> None:  # type: ignore[no-untyped-def]
     bad = write_config(GOOD.replace("type: simulator", "type: nope"))
-    proc = subprocess.run([sys.executable, "-m", "edge.cli", "run", str(bad)], capture_output=True, text=True,
-                          timeout=60, cwd=ROOT)
+    proc = subprocess.run(
+        [sys.executable, "-m", "edge.cli", "run", str(bad)], capture_output=True, text=True, timeout=60, cwd=ROOT
+    )
     assert proc.returncode == 2
     assert "drivers.plant.type" in proc.stderr and "Traceback" not in proc.stderr
-    proc = subprocess.run([sys.executable, "-m", "edge.cli", "run", str(bad), "--duration", "5"],
-                          capture_output=True, text=True, timeout=60, cwd=ROOT)
+    proc = subprocess.run(
+        [sys.executable, "-m", "edge.cli", "run", str(bad), "--duration", "5"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=ROOT,
+    )
     assert proc.returncode == 2 and "needs a unit" in proc.stderr
-    proc = subprocess.run([sys.executable, "-m", "edge.cli", "validate", "/nonexistent.yaml"],
-                          capture_output=True, text=True, timeout=60, cwd=ROOT)
+    proc = subprocess.run(
+        [sys.executable, "-m", "edge.cli", "validate", "/nonexistent.yaml"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=ROOT,
+    )
     assert proc.returncode == 2 and "no such file" in proc.stderr

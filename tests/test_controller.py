@@ -7,17 +7,24 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-
 from conftest import MIN, paper_pi
+
 from edge.controller import Frame, LoopState, NeuralInputs
 
 KI = np.array([0.2 / 4.44, -0.04 / 2.67])  # Kc*T/tauI at 1 min
 
 
 def frame(y, r, manual=(False, False), manual_output=(math.nan, math.nan), good=(True, True)) -> Frame:  # type: ignore[no-untyped-def]
-    return Frame(y=np.array(y, float), r=np.array(r, float), r_next=np.array(r, float), d=np.zeros(1),
-                 y_good=np.array(good), r_good=np.array([True, True]), manual=np.array(manual),
-                 manual_output=np.array(manual_output, float))
+    return Frame(
+        y=np.array(y, float),
+        r=np.array(r, float),
+        r_next=np.array(r, float),
+        d=np.zeros(1),
+        y_good=np.array(good),
+        r_good=np.array([True, True]),
+        manual=np.array(manual),
+        manual_output=np.array(manual_output, float),
+    )
 
 
 def test_manual_and_back_through_frame() -> None:
@@ -42,8 +49,9 @@ class ScriptedNetwork:
 
     def step(self, inputs: NeuralInputs) -> np.ndarray | None:
         # the arrays are the controller's buffers: keep copies, as the contract says
-        self.seen.append(replace(inputs, **{k: getattr(inputs, k).copy() for k in
-                                            ("u_prev", "up_prev", "ud_prev", "un_prev")}))
+        self.seen.append(
+            replace(inputs, **{k: getattr(inputs, k).copy() for k in ("u_prev", "up_prev", "ud_prev", "un_prev")})
+        )
         return self.script[len(self.seen) - 1]
 
 

@@ -18,7 +18,7 @@ from edge.errors import ConfigError
 from edge.pid import PID, Tunings
 from sim.closed_loop import simulate
 from sim.dmc import DMC, step_response_model
-from sim.plant import MIN, FOPDT, FOPDTMatrix, apply_overrides, wood_berry_channels
+from sim.plant import FOPDT, MIN, FOPDTMatrix, apply_overrides, wood_berry_channels
 from sim.scenarios import disturbance_step, regulatory_test, servo_step, servo_test
 
 SP, D = ("y1", "y2"), ("d",)
@@ -54,10 +54,11 @@ def test_step_response_model_equals_analytic_fopdt(dt: float) -> None:
 
 def test_controller_model_covers_settling_and_defaults() -> None:
     c = dmc()
-    assert c.P == math.ceil((8.1 + 4 * 21.0) * MIN / DT)
+    assert math.ceil((8.1 + 4 * 21.0) * MIN / DT) == c.P
     assert c.M == 8
-    np.testing.assert_allclose(c.step_response[-1], FOPDTMatrix(wood_berry_channels(), DT).steady_state_gain(),
-                               rtol=1e-5)
+    np.testing.assert_allclose(
+        c.step_response[-1], FOPDTMatrix(wood_berry_channels(), DT).steady_state_gain(), rtol=1e-5
+    )
     assert c.dynamic_matrix.shape == (2 * c.P, 2 * c.M)
 
 
@@ -116,8 +117,14 @@ def test_reoptimising_after_a_clip_beats_plain_clipping() -> None:
     """When u1 hits its limit, u2 is re-chosen knowing it; plain clipping would not."""
     c = dmc(move_suppression=0.3, u_max=[0.2, math.inf], u_min=[-0.2, -math.inf])
     unconstrained = dmc(move_suppression=0.3)
-    frame = Frame(y=np.zeros(2), r=np.array([1.0, 0.0]), r_next=np.array([1.0, 0.0]), d=np.zeros(1),
-                  y_good=np.ones(2, bool), r_good=np.ones(2, bool))
+    frame = Frame(
+        y=np.zeros(2),
+        r=np.array([1.0, 0.0]),
+        r_next=np.array([1.0, 0.0]),
+        d=np.zeros(1),
+        y_good=np.ones(2, bool),
+        r_good=np.ones(2, bool),
+    )
     free = unconstrained.update(frame).u
     clipped = c.update(frame).u
     assert free[0] > 0.2 and clipped[0] == pytest.approx(0.2)
@@ -131,8 +138,18 @@ def test_bad_measurement_holds_and_manual_input_is_respected() -> None:
     first = c.update(Frame(y=np.zeros(2), r=r, r_next=r, d=np.zeros(1), y_good=good, r_good=good)).u
     held = c.update(Frame(y=np.array([np.nan, 0.0]), r=r, r_next=r, d=np.zeros(1), y_good=good, r_good=good)).u
     np.testing.assert_array_equal(held, first)
-    manual = c.update(Frame(y=np.zeros(2), r=r, r_next=r, d=np.zeros(1), y_good=good, r_good=good,
-                            manual=np.array([True, False]), manual_output=np.array([0.05, np.nan]))).u
+    manual = c.update(
+        Frame(
+            y=np.zeros(2),
+            r=r,
+            r_next=r,
+            d=np.zeros(1),
+            y_good=good,
+            r_good=good,
+            manual=np.array([True, False]),
+            manual_output=np.array([0.05, np.nan]),
+        )
+    ).u
     assert manual[0] == 0.05 and np.all(np.isfinite(manual))
     c.reset()
     again = c.update(Frame(y=np.zeros(2), r=r, r_next=r, d=np.zeros(1), y_good=good, r_good=good)).u
@@ -140,8 +157,16 @@ def test_bad_measurement_holds_and_manual_input_is_respected() -> None:
 
 
 def test_output_plugs_into_simulate_contract() -> None:
-    out = dmc().update(Frame(y=np.zeros(2), r=np.ones(2), r_next=np.ones(2), d=np.zeros(1),
-                             y_good=np.ones(2, bool), r_good=np.ones(2, bool)))
+    out = dmc().update(
+        Frame(
+            y=np.zeros(2),
+            r=np.ones(2),
+            r_next=np.ones(2),
+            d=np.zeros(1),
+            y_good=np.ones(2, bool),
+            r_good=np.ones(2, bool),
+        )
+    )
     assert out.states == [] and out.network_on is False
     for part in (out.up, out.ui, out.ud, out.un):
         np.testing.assert_array_equal(part, np.zeros(2))

@@ -7,8 +7,8 @@ import socket
 import urllib.request
 
 import yaml
-
 from conftest import ROOT
+
 from edge.clock import SimClock
 from edge.config import parse_config
 from edge.runtime import run_async
@@ -34,7 +34,8 @@ def test_metrics_scraped_during_run() -> None:
             await asyncio.sleep(0.1)
             try:
                 text = await asyncio.to_thread(
-                    lambda: urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=2).read().decode())
+                    lambda: urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=2).read().decode()
+                )
             except OSError:
                 continue
             if 'edge_bad_reads_total{tag="y1"} 5.0' in text:

@@ -11,8 +11,8 @@ from collections.abc import Awaitable, Callable
 import numpy as np
 import pytest
 import yaml
-
 from conftest import ROOT
+
 from drivers.simulator import SimulatorOptions
 from edge.clock import SimClock
 from edge.config import AppConfig, driver_options, parse_config
@@ -44,8 +44,9 @@ def server_for(cfg: AppConfig, **kw: object) -> PlantModbusServer:
     """The plant and scenario of the simulator config, served over Modbus."""
     opts = driver_options(cfg)["plant"]
     assert isinstance(opts, SimulatorOptions)
-    return PlantModbusServer(opts.plant, opts.scenario, cfg.sample_period, setpoints=opts.setpoints, step=opts.step,
-                             lockstep=True, **kw)  # type: ignore[arg-type]
+    return PlantModbusServer(
+        opts.plant, opts.scenario, cfg.sample_period, setpoints=opts.setpoints, step=opts.step, lockstep=True, **kw
+    )  # type: ignore[arg-type]
 
 
 async def _both(dtype: str, minutes: float) -> tuple[dict, dict, PlantModbusServer]:
@@ -106,8 +107,7 @@ async def test_server_outage_failsafe_reconnect_and_bumpless_return() -> None:
     server = server_for(sim)
     port = await server.start()
     clock = HookClock({300 * MIN: server.stop, 320 * MIN: server.start})
-    cfg = modbus_config(port, loops=[{"failsafe": {"action": "hold"}},
-                                     {"failsafe": {"action": "value", "value": 0.2}}])
+    cfg = modbus_config(port, loops=[{"failsafe": {"action": "hold"}}, {"failsafe": {"action": "value", "value": 0.2}}])
     try:
         result = await run_async(cfg, clock=clock, duration=400 * MIN)
     finally:
@@ -170,8 +170,26 @@ def test_sim_serve_command_two_terminal_demo() -> None:
 
     from edge.runtime import run_app
 
-    cmd = [sys.executable, "-m", "edge.cli", "sim", "serve", "--protocol", "modbus", "--port", "0",
-           "--config", str(SIM_CFG), "--lockstep", "--duration", "200 min", "--linger", "0.5", "--idle-exit", "30"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "edge.cli",
+        "sim",
+        "serve",
+        "--protocol",
+        "modbus",
+        "--port",
+        "0",
+        "--config",
+        str(SIM_CFG),
+        "--lockstep",
+        "--duration",
+        "200 min",
+        "--linger",
+        "0.5",
+        "--idle-exit",
+        "30",
+    ]
     proc = subprocess.Popen(cmd, cwd=str(ROOT), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env())
     try:
         ready, _, _ = select.select([proc.stdout], [], [], 30)
@@ -256,8 +274,10 @@ async def test_real_time_mode_advances_by_the_scaled_clock() -> None:
 
     server = PlantModbusServer(PlantOptions(model="wood-berry"), "regulatory", 60.0, speed=1200.0)  # 50 ms / sample
     port = await server.start()
-    tags = [TagBinding(n, ModbusAddress(table="input", address=a, type=t), False)
-            for n, a, t in (("y1", 0, "float32"), ("y2", 2, "float32"), ("k", 14, "uint32"))]
+    tags = [
+        TagBinding(n, ModbusAddress(table="input", address=a, type=t), False)
+        for n, a, t in (("y1", 0, "float32"), ("y2", 2, "float32"), ("k", 14, "uint32"))
+    ]
     driver = ModbusDriver("p", ModbusOptions(host="127.0.0.1", port=port), tags, SimClock())
     try:
         await driver.connect()

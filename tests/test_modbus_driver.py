@@ -43,7 +43,7 @@ VALUES: dict[str, list[float]] = {
 def oracle(value: float, kind: str, word_order: str, byte_order: str) -> list[int]:
     """Registers of a value as a device with that layout holds them."""
     raw = struct.pack(FMT[kind], int(value) if kind in ("int16", "uint16", "int32", "uint32") else value)
-    words = [raw[i:i + 2] for i in range(0, len(raw), 2)]
+    words = [raw[i : i + 2] for i in range(0, len(raw), 2)]
     if word_order == "little":
         words.reverse()
     if byte_order == "little":
@@ -91,7 +91,9 @@ async def test_every_type_and_order_round_trips_through_holding_registers_to_the
     async with bank_and_driver(tags) as (bank, driver):
         await driver.write({t.name: v for t, v, *_ in layout})
         for tag, value, kind, word, byte in layout:  # what the device holds is the documented layout
-            assert bank.registers("holding", tag.address.address, tag.address.width) == oracle(value, kind, word, byte), tag.name
+            assert bank.registers("holding", tag.address.address, tag.address.width) == oracle(
+                value, kind, word, byte
+            ), tag.name
         readings = await driver.read([t.name for t in tags])
     for tag, value, *_ in layout:
         r = readings[tag.name]
@@ -147,8 +149,10 @@ async def test_one_read_and_one_write_request_for_contiguous_tags() -> None:
 
 @pytest.mark.asyncio
 async def test_modbus_exception_marks_only_that_request_bad() -> None:
-    tags = [TagBinding("ok", ModbusAddress(table="input", address=0, type="float32"), False),
-            TagBinding("missing", ModbusAddress(table="input", address=5000, type="float32"), False)]
+    tags = [
+        TagBinding("ok", ModbusAddress(table="input", address=0, type="float32"), False),
+        TagBinding("missing", ModbusAddress(table="input", address=5000, type="float32"), False),
+    ]
     async with bank_and_driver(tags, size=1000) as (bank, driver):
         bank.set_registers("input", 0, oracle(1.25, "float32", "big", "big"))
         r = await driver.read(["ok", "missing"])
@@ -164,8 +168,10 @@ async def test_modbus_exception_marks_only_that_request_bad() -> None:
 
 @pytest.mark.asyncio
 async def test_merged_read_over_an_unmapped_gap_falls_back_to_gap_free_reads() -> None:
-    tags = [TagBinding("a", ModbusAddress(table="holding", address=10, type="float32"), False),
-            TagBinding("b", ModbusAddress(table="holding", address=14, type="float32"), False)]
+    tags = [
+        TagBinding("a", ModbusAddress(table="holding", address=10, type="float32"), False),
+        TagBinding("b", ModbusAddress(table="holding", address=14, type="float32"), False),
+    ]
     async with bank_and_driver(tags, max_gap=4) as (bank, driver):
         bank.holes = {12, 13}
         bank.set_registers("holding", 10, oracle(1.5, "float32", "big", "big"))
@@ -192,13 +198,19 @@ async def test_non_finite_decoded_float_is_bad_and_keeps_the_last_value() -> Non
 
 @pytest.mark.asyncio
 async def test_writes_are_refused_before_anything_is_sent() -> None:
-    tags = [TagBinding("u", ModbusAddress(table="holding", address=0, type="int16"), True),
-            TagBinding("v", ModbusAddress(table="holding", address=1, type="float32"), True),
-            TagBinding("y", ModbusAddress(table="input", address=0, type="float32"), False)]
+    tags = [
+        TagBinding("u", ModbusAddress(table="holding", address=0, type="int16"), True),
+        TagBinding("v", ModbusAddress(table="holding", address=1, type="float32"), True),
+        TagBinding("y", ModbusAddress(table="input", address=0, type="float32"), False),
+    ]
     async with bank_and_driver(tags) as (bank, driver):
         before = bank.requests
-        for values, message in (({"u": 1, "v": math.nan}, "non-finite"), ({"u": 70000, "v": 1.0}, "does not fit int16"),
-                                ({"y": 1.0}, "not a writable tag"), ({"zz": 1.0}, "not a writable tag")):
+        for values, message in (
+            ({"u": 1, "v": math.nan}, "non-finite"),
+            ({"u": 70000, "v": 1.0}, "does not fit int16"),
+            ({"y": 1.0}, "not a writable tag"),
+            ({"zz": 1.0}, "not a writable tag"),
+        ):
             with pytest.raises(DriverError, match=message):
                 await driver.write(values)
         assert bank.requests == before
@@ -209,8 +221,10 @@ async def test_writes_are_refused_before_anything_is_sent() -> None:
 
 @pytest.mark.asyncio
 async def test_slow_answers_time_out_within_the_budget_then_recover() -> None:
-    tags = [TagBinding("x", ModbusAddress(table="input", address=0, type="float32"), False),
-            TagBinding("u", ModbusAddress(table="holding", address=0, type="float32"), True)]
+    tags = [
+        TagBinding("x", ModbusAddress(table="input", address=0, type="float32"), False),
+        TagBinding("u", ModbusAddress(table="holding", address=0, type="float32"), True),
+    ]
     async with bank_and_driver(tags, timeout="0.3 s") as (bank, driver):
         bank.set_registers("input", 0, oracle(2.0, "float32", "big", "big"))
         assert (await driver.read(["x"]))["x"].quality is Quality.GOOD
@@ -251,8 +265,17 @@ async def test_unreachable_device_backs_off_exponentially_with_jitter() -> None:
     port = await bank.start()
     await bank.stop()  # a loopback port with nobody listening: connection refused at once
     clock = SimClock()
-    opts = ModbusOptions.model_validate({"host": "127.0.0.1", "port": port, "timeout": "1 s", "reconnect_min": "1 s",
-                                         "reconnect_max": "8 s", "reconnect_jitter": 0.5, "seed": 3})
+    opts = ModbusOptions.model_validate(
+        {
+            "host": "127.0.0.1",
+            "port": port,
+            "timeout": "1 s",
+            "reconnect_min": "1 s",
+            "reconnect_max": "8 s",
+            "reconnect_jitter": 0.5,
+            "seed": 3,
+        }
+    )
     tags = [TagBinding("x", ModbusAddress(table="input", address=0, type="float32"), False)]
     driver = ModbusDriver("dev", opts, tags, clock)
     await driver.connect()  # not fatal
@@ -277,8 +300,10 @@ async def test_unreachable_device_backs_off_exponentially_with_jitter() -> None:
 
 @pytest.mark.asyncio
 async def test_server_stop_is_bad_at_once_and_reconnects_when_it_returns() -> None:
-    tags = [TagBinding("x", ModbusAddress(table="input", address=0, type="float32"), False),
-            TagBinding("u", ModbusAddress(table="holding", address=0, type="float32"), True)]
+    tags = [
+        TagBinding("x", ModbusAddress(table="input", address=0, type="float32"), False),
+        TagBinding("u", ModbusAddress(table="holding", address=0, type="float32"), True),
+    ]
     clock = SimClock()
     async with bank_and_driver(tags, clock=clock) as (bank, driver):
         bank.set_registers("input", 0, oracle(4.0, "float32", "big", "big"))

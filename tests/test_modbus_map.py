@@ -7,9 +7,9 @@ import math
 
 import pytest
 import yaml
+from conftest import ROOT
 from pydantic import ValidationError
 
-from conftest import ROOT
 from drivers.modbus import ModbusDriver, ModbusOptions
 from drivers.modbus_map import (
     MAX_READ_BITS,
@@ -71,8 +71,14 @@ def test_layout_refuses_overlaps_and_writes_to_read_only_tables() -> None:
     with pytest.raises(ValueError, match="discrete is a read-only table"):
         check_layout([("w", A(table="discrete", address=0), True)], 1)
     # the same address in another table or on another device is not an overlap
-    check_layout([("a", f32(0), True), ("b", f32(0, "input"), False),
-                  ("c", A(table="holding", address=0, type="float32", device_id=2), True)], 1)
+    check_layout(
+        [
+            ("a", f32(0), True),
+            ("b", f32(0, "input"), False),
+            ("c", A(table="holding", address=0, type="float32", device_id=2), True),
+        ],
+        1,
+    )
     # an explicit device id equal to the default is the same device
     with pytest.raises(ValueError, match="overlap"):
         check_layout([("a", f32(0), True), ("b", A(table="holding", address=1, type="int16", device_id=1), True)], 1)
@@ -96,23 +102,36 @@ def test_reads_merge_across_small_gaps_and_split_at_protocol_limits() -> None:
 
 
 def test_reads_group_by_table_and_device() -> None:
-    items = [("a", A(table="input", address=0, type="int16")), ("b", A(table="holding", address=1, type="int16")),
-             ("c", A(table="input", address=1, type="int16", device_id=7)), ("d", A(table="input", address=1, type="int16"))]
+    items = [
+        ("a", A(table="input", address=0, type="int16")),
+        ("b", A(table="holding", address=1, type="int16")),
+        ("c", A(table="input", address=1, type="int16", device_id=7)),
+        ("d", A(table="input", address=1, type="int16")),
+    ]
     blocks = plan_reads(items, 1, max_gap=8)
     assert {(b.device_id, b.table, tuple(s.name for s in b.slots)) for b in blocks} == {
-        (1, "input", ("a", "d")), (1, "holding", ("b",)), (7, "input", ("c",))}
+        (1, "input", ("a", "d")),
+        (1, "holding", ("b",)),
+        (7, "input", ("c",)),
+    }
 
 
 def test_writes_merge_only_contiguous_registers() -> None:
-    items = [("u1", A(table="holding", address=0, type="float32")), ("u2", A(table="holding", address=2, type="float32")),
-             ("u3", A(table="holding", address=5, type="int16"))]
+    items = [
+        ("u1", A(table="holding", address=0, type="float32")),
+        ("u2", A(table="holding", address=2, type="float32")),
+        ("u3", A(table="holding", address=5, type="int16")),
+    ]
     blocks = plan_writes(items, 1)
     assert [(b.start, b.count) for b in blocks] == [(0, 4), (5, 1)]
 
 
 def test_split_at_gaps_keeps_every_tag() -> None:
-    items = [("a", A(table="input", address=0, type="float32")), ("b", A(table="input", address=2, type="int16")),
-             ("c", A(table="input", address=6, type="float32"))]
+    items = [
+        ("a", A(table="input", address=0, type="float32")),
+        ("b", A(table="input", address=2, type="int16")),
+        ("c", A(table="input", address=6, type="float32")),
+    ]
     (block,) = plan_reads(items, 1, max_gap=8)
     assert block.has_gaps
     parts = split_at_gaps(block)
@@ -170,19 +189,27 @@ def test_shipped_modbus_config_is_valid_and_matches_the_served_map() -> None:
         signal = name.replace("_next", ".next")
         entry = served[signal]
         assert (tag.address["table"], tag.address["address"], tag.address["type"]) == (
-            entry.table, entry.address, entry.type), name
+            entry.table,
+            entry.address,
+            entry.type,
+        ), name
     assert cfg.drivers["plant"].options["host"] == "127.0.0.1"
 
 
 def test_config_errors_are_located(write_config) -> None:  # type: ignore[no-untyped-def]
     text = MODBUS_CFG.read_text(encoding="utf-8")
     # y2 moved onto y1's second register; d made writable on the input table; r1 past the end
-    text = text.replace("{table: input, address: 2, type: float32}, unit: mol%",
-                        "{table: input, address: 1, type: float32}, unit: mol%")
-    text = text.replace("unit: lb/min, max_age: 3 min, description: feed flow",
-                        "writable: true, unit: lb/min, max_age: 3 min, description: feed flow")
-    text = text.replace("r1: {driver: plant, address: {table: input, address: 6, type: float32}",
-                        "r1: {driver: plant, address: {table: input, address: 65535, type: float32}")
+    text = text.replace(
+        "{table: input, address: 2, type: float32}, unit: mol%", "{table: input, address: 1, type: float32}, unit: mol%"
+    )
+    text = text.replace(
+        "unit: lb/min, max_age: 3 min, description: feed flow",
+        "writable: true, unit: lb/min, max_age: 3 min, description: feed flow",
+    )
+    text = text.replace(
+        "r1: {driver: plant, address: {table: input, address: 6, type: float32}",
+        "r1: {driver: plant, address: {table: input, address: 65535, type: float32}",
+    )
     from edge.config import load_config
 
     with pytest.raises(ConfigError) as info:
@@ -202,5 +229,10 @@ def test_driver_check_bindings_is_the_config_hook() -> None:
 
     opts = ModbusOptions(host="127.0.0.1")
     with pytest.raises(ValueError, match="overlap"):
-        ModbusDriver.check_bindings(opts, [TagBinding("a", A(table="holding", address=0, type="float64"), True),
-                                           TagBinding("b", A(table="holding", address=3, type="int16"), True)])
+        ModbusDriver.check_bindings(
+            opts,
+            [
+                TagBinding("a", A(table="holding", address=0, type="float64"), True),
+                TagBinding("b", A(table="holding", address=3, type="int16"), True),
+            ],
+        )

@@ -21,9 +21,16 @@ SP, DN = ["r1", "r2"], ["d"]
 def _inputs(k: int = 0, *, good: bool = True, auto: bool = True, un_prev: np.ndarray | None = None) -> NeuralInputs:
     s = np.sin(0.3 * k)
     return NeuralInputs(
-        y=np.array([0.2 * s, -0.1 * s]), r=np.array([0.5, 0.0]), r_next=np.array([0.5, 0.0]), d=np.array([0.1]),
-        u_prev=np.array([0.05, 0.01]), up_prev=np.array([0.06 * s, 0.01]), ud_prev=np.zeros(2),
-        un_prev=np.zeros(2) if un_prev is None else un_prev, inputs_good=good, all_auto=auto,
+        y=np.array([0.2 * s, -0.1 * s]),
+        r=np.array([0.5, 0.0]),
+        r_next=np.array([0.5, 0.0]),
+        d=np.array([0.1]),
+        u_prev=np.array([0.05, 0.01]),
+        up_prev=np.array([0.06 * s, 0.01]),
+        ud_prev=np.zeros(2),
+        un_prev=np.zeros(2) if un_prev is None else un_prev,
+        inputs_good=good,
+        all_auto=auto,
     )
 
 
@@ -124,13 +131,16 @@ def test_nan_input_value_is_a_fault_not_a_nan_output() -> None:
 
 # -- through the controller and the plant ------------------------------------------------
 
+
 def _plant() -> FOPDTMatrix:
     return FOPDTMatrix(wood_berry_channels(), DT)
 
 
 def _concat(parts: list[Trajectory]) -> Trajectory:
-    fields = {k: np.concatenate([getattr(p, k) for p in parts]) for k in
-              ("t", "y", "r", "d", "u", "up", "ui", "ud", "un", "network_on")}
+    fields = {
+        k: np.concatenate([getattr(p, k) for p in parts])
+        for k in ("t", "y", "r", "d", "u", "up", "ui", "ud", "un", "network_on")
+    }
     return Trajectory(**fields)
 
 
@@ -174,8 +184,7 @@ def test_switching_network_moves_u_by_at_most_one_sample_of_pi_action(switch: st
     # one sample of PI action: the change in P and D plus one integral increment
     kc_t_ti = np.array([abs(s.tunings.kc) * DT / s.tunings.ti for s in wood_berry_loops()])
     e = traj.r[k0] - traj.y[k0, :2]
-    pi_step = (np.abs(traj.up[k0] - traj.up[k0 - 1]) + np.abs(traj.ud[k0] - traj.ud[k0 - 1])
-               + kc_t_ti * np.abs(e))
+    pi_step = np.abs(traj.up[k0] - traj.up[k0 - 1]) + np.abs(traj.ud[k0] - traj.ud[k0 - 1]) + kc_t_ti * np.abs(e)
     assert np.all(bump <= pi_step + 1e-9)
     assert np.all(bump < np.abs(share))  # dropping Un outright would have moved U by all of it
 
@@ -183,6 +192,7 @@ def test_switching_network_moves_u_by_at_most_one_sample_of_pi_action(switch: st
 def _one_update(aug: NeuralController, x_used: np.ndarray, err: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The weights one safe-scheme step should give, computed on a copy of the network."""
     import copy
+
     net = copy.deepcopy(aug.net)
     net.forward(x_used)
     e = np.clip(err, -aug._err_clip, aug._err_clip)
@@ -220,6 +230,7 @@ def test_learn_delay_per_loop_credits_each_error_to_its_own_older_inputs() -> No
     """learn_delay [1 min, 3 min]: loop 1's error goes to the inputs of k-2, loop 2's to those
     of k-4, in one step on the summed gradient (same weights for both, one clip)."""
     import copy
+
     aug = _aug(learn_delay=["1 min", "3 min"], weight_decay=0.0, grad_clip=1e9)
     assert aug._delay == 3
     xs, un = [], np.zeros(2)
@@ -269,7 +280,7 @@ def test_decay_by_signal_sets_the_leakage_per_input_group() -> None:
     for group, rate in (("d", 0.0), ("r", 0.5), ("y", 0.1), ("bias", 0.1)):
         sel = cols == group
         assert np.allclose(aug.net.w1[:, sel], w1[:, sel] * (1 - rate) ** ratio, rtol=1e-12, atol=0)
-    assert np.allclose(aug.net.w2, w2 * 0.9 ** ratio, rtol=1e-12, atol=0)
+    assert np.allclose(aug.net.w2, w2 * 0.9**ratio, rtol=1e-12, atol=0)
 
 
 def test_weight_bound_holds_every_sample_and_catches_outside_writes() -> None:

@@ -16,9 +16,18 @@ from edge.neural.checkpoint import read_checkpoint
 
 def _inputs(k: int, un: np.ndarray) -> NeuralInputs:
     s = np.sin(0.2 * k)
-    return NeuralInputs(y=np.array([s, -s]), r=np.array([1.0, 0.0]), r_next=np.array([1.0, 0.0]),
-                        d=np.array([0.2 * s]), u_prev=np.array([0.1 * s, 0.0]), up_prev=np.array([0.05 * s, 0.01]),
-                        ud_prev=np.zeros(2), un_prev=un, inputs_good=True, all_auto=True)
+    return NeuralInputs(
+        y=np.array([s, -s]),
+        r=np.array([1.0, 0.0]),
+        r_next=np.array([1.0, 0.0]),
+        d=np.array([0.2 * s]),
+        u_prev=np.array([0.1 * s, 0.0]),
+        up_prev=np.array([0.05 * s, 0.01]),
+        ud_prev=np.zeros(2),
+        un_prev=un,
+        inputs_good=True,
+        all_auto=True,
+    )
 
 
 def _trained(cfg: NeuralConfig | None = None, n: int = 30) -> NeuralController:
@@ -64,14 +73,16 @@ def test_save_replaces_atomically_and_reports_unwritable(tmp_path: Path) -> None
         save_checkpoint(blocker / "sub" / "net.npz", aug)
 
 
-def _assert_fresh_start(path: Path, caplog: pytest.LogCaptureFixture, match: str,
-                        cfg: NeuralConfig | None = None) -> None:
+def _assert_fresh_start(
+    path: Path, caplog: pytest.LogCaptureFixture, match: str, cfg: NeuralConfig | None = None
+) -> None:
     target = NeuralController(cfg or NeuralConfig(), 2, 1, 60.0)
     before = target.net.get_weights()
     with caplog.at_level(logging.WARNING, logger="edge.neural"):
         assert load_checkpoint(path, target) is False
-    assert any(match in r.getMessage() and "fresh weights" in r.getMessage() for r in caplog.records), \
-        [r.getMessage() for r in caplog.records]
+    assert any(match in r.getMessage() and "fresh weights" in r.getMessage() for r in caplog.records), [
+        r.getMessage() for r in caplog.records
+    ]
     after = target.net.get_weights()
     assert np.array_equal(before[0], after[0]) and np.array_equal(before[1], after[1])
 

@@ -17,7 +17,9 @@ def _loss(net: Network, x: np.ndarray, target: np.ndarray) -> float:
     return 0.5 * float(np.sum((target - out) ** 2))
 
 
-def _numeric_gradient(net: Network, x: np.ndarray, target: np.ndarray, h: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
+def _numeric_gradient(
+    net: Network, x: np.ndarray, target: np.ndarray, h: float = 1e-6
+) -> tuple[np.ndarray, np.ndarray]:
     grads = []
     for w in (net.w1, net.w2):
         g = np.zeros_like(w)
@@ -57,9 +59,16 @@ def test_augment_update_is_eta_times_target_signal_gradient() -> None:
 
     def inputs(un_prev: np.ndarray) -> NeuralInputs:
         return NeuralInputs(
-            y=rng.normal(size=2), r=rng.normal(size=2), r_next=rng.normal(size=2), d=rng.normal(size=1),
-            u_prev=rng.normal(size=2) * 0.2, up_prev=np.array([0.07, -0.02]), ud_prev=np.array([0.01, 0.003]),
-            un_prev=un_prev, inputs_good=True, all_auto=True,
+            y=rng.normal(size=2),
+            r=rng.normal(size=2),
+            r_next=rng.normal(size=2),
+            d=rng.normal(size=1),
+            u_prev=rng.normal(size=2) * 0.2,
+            up_prev=np.array([0.07, -0.02]),
+            ud_prev=np.array([0.01, 0.003]),
+            un_prev=un_prev,
+            inputs_good=True,
+            all_auto=True,
         )
 
     un0 = aug.step(inputs(np.zeros(2)))
@@ -95,15 +104,20 @@ def test_sensitivity_is_squared_norm_of_output_gradient() -> None:
         e[j] = 1.0
         # dL/dW for L = 0.5*(T-O)^2 with T-O = e_j is -dO_j/dW
         g1, g2 = net.gradient(e * np.array([1.0, 1.0]), weight=e)
-        assert sens[j] == pytest.approx(float((g1 ** 2).sum() + (g2 ** 2).sum()), rel=1e-9)
+        assert sens[j] == pytest.approx(float((g1**2).sum() + (g2**2).sum()), rel=1e-9)
 
 
 def test_bpp_holds_lagged_scaled_signals_in_paper_order() -> None:
     bpp = BPP(2, 1, lags=3, center={"y": np.array([1.0, 0.0])}, span={"u": np.array([0.5, 0.5])})
     assert bpp.n_inputs == 27
     for k in range(4):
-        x = bpp.push(y=np.array([k + 1.0, 10.0 * k]), u_prev=np.array([k, -k]), r=np.array([2.0 * k, 0.0]),
-                     r_next=np.array([2.0 * k + 2, 0.0]), d=np.array([-k]))
+        x = bpp.push(
+            y=np.array([k + 1.0, 10.0 * k]),
+            u_prev=np.array([k, -k]),
+            r=np.array([2.0 * k, 0.0]),
+            r_next=np.array([2.0 * k + 2, 0.0]),
+            d=np.array([-k]),
+        )
     rows = x.reshape(3, 9)  # row n = sample k-n: [y1 y2 u1 u2 r1 r2 rn1 rn2 d]
     assert rows[0].tolist() == [3.0, 30.0, 6.0, -6.0, 6.0, 0.0, 8.0, 0.0, -3.0]
     assert rows[2].tolist() == [1.0, 10.0, 2.0, -2.0, 2.0, 0.0, 4.0, 0.0, -1.0]
@@ -129,6 +143,7 @@ def test_copies_keep_their_work_views_attached() -> None:
     import copy
 
     from edge.neural.network import Network
+
     net = Network(5, 4, 2, alpha=0.2, beta=10.0, init_scale=0.05, seed=3)
     twin = copy.deepcopy(net)
     x = np.linspace(-1, 1, 5)
@@ -160,12 +175,12 @@ def test_bpp_explicit_offsets_read_non_uniform_lags() -> None:
 def test_bpp_setpoint_change_marks_the_step_onset_by_age() -> None:
     """dr = R(k+1) - R(k): non-zero only in the sample before a step, so each lag tells
     how long ago the step began; it is scaled by its own span (else r's), never centred."""
-    bpp = BPP(1, 0, offsets=[0, 1, 3], groups=["r", "dr"], center={"r": np.array([1.0])},
-              span={"r": np.array([2.0])})
+    bpp = BPP(1, 0, offsets=[0, 1, 3], groups=["r", "dr"], center={"r": np.array([1.0])}, span={"r": np.array([2.0])})
     r_of = [0.0, 0.0, 4.0, 4.0, 4.0, 4.0]  # step of 4 at k = 2, announced at k = 1
     for k in range(5):
-        x = bpp.push(y=np.zeros(1), u_prev=np.zeros(1), r=np.array([r_of[k]]), r_next=np.array([r_of[k + 1]]),
-                     d=np.zeros(0))
+        x = bpp.push(
+            y=np.zeros(1), u_prev=np.zeros(1), r=np.array([r_of[k]]), r_next=np.array([r_of[k + 1]]), d=np.zeros(0)
+        )
         if k == 1:
             assert x.reshape(3, 2)[0].tolist() == [-0.5, 2.0]  # r (0 - 1) / 2, dr 4 / 2
     rows = x.reshape(3, 2)  # k = 4: lags 0, 1, 3 -> samples 4, 3, 1
@@ -199,7 +214,7 @@ def test_descend_rows_is_one_step_on_the_summed_gradient_and_clips_it() -> None:
         a, b = net.gradient(e)
         g1 += a
         g2 += b
-    norm = float(np.sqrt((g1 ** 2).sum() + (g2 ** 2).sum()))
+    norm = float(np.sqrt((g1**2).sum() + (g2**2).sum()))
     rows = np.hstack([xs, np.ones((2, 1))])
     twin = Network(4, 3, 2, alpha=0.2, beta=10.0, init_scale=0.05, init_hidden_scale=0.1, seed=1)
     w1, w2 = twin.get_weights()

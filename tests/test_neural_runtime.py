@@ -12,8 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-
 from conftest import ROOT
+
 from edge.clock import SimClock
 from edge.config import parse_config
 from edge.errors import ConfigError
@@ -33,8 +33,23 @@ def _train(tmp_path: Path, cycles: int = 3) -> tuple[Path, Path]:
     ckpt = tmp_path / "w.npz"
     cfg_path = tmp_path / "neural.yaml"
     cfg_path.write_text(yaml.safe_dump(_cfg_data(ckpt)))
-    proc = subprocess.run([sys.executable, "-m", "edge.cli", "train", str(cfg_path), "--cycles", str(cycles),
-                           "--out", str(tmp_path / "train")], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "edge.cli",
+            "train",
+            str(cfg_path),
+            "--cycles",
+            str(cycles),
+            "--out",
+            str(tmp_path / "train"),
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 0, proc.stderr
     assert f"{cycles} cycles in" in proc.stdout and "weights saved" in proc.stdout
     return ckpt, cfg_path
@@ -46,8 +61,13 @@ def test_train_then_run_loads_the_weights(tmp_path: Path) -> None:
     assert curve[0].startswith("cycle,ise_y1,ise_y2,ise_pi_y1,ise_pi_y2") and len(curve) == 4
     assert ckpt.stat().st_size > 1000
     out = tmp_path / "run"
-    proc = subprocess.run([sys.executable, "-m", "edge.cli", "run", str(cfg_path), "--scenario", "servo-test:1",
-                           "--out", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(
+        [sys.executable, "-m", "edge.cli", "run", str(cfg_path), "--scenario", "servo-test:1", "--out", str(out)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 0, proc.stderr
     summary = json.loads((out / "summary.json").read_text())
     assert summary["network"]["loaded_checkpoint"] is True
@@ -129,5 +149,5 @@ def test_run_time_learning_rate_scale(tmp_path: Path) -> None:
     slow = NeuralWiring(parse_config(data, source="test")).controller.eta_sample
     assert full > 0 and slow == full * 0.3
     data["neural"]["learning_rate_scale"] = 0
-    with pytest.raises(ConfigError, match="neural.learning_rate_scale"):
+    with pytest.raises(ConfigError, match=r"neural\.learning_rate_scale"):
         parse_config(data, source="test")

@@ -23,8 +23,9 @@ DT = 180.0  # the paper's 3-minute period keeps the CI run short
 
 def test_short_training_beats_pi_on_held_out_scenarios() -> None:
     seen: list[int] = []
-    result = train(PlantOptions(), wood_berry_loops(), NeuralConfig(), 15, dt=DT,
-                   progress=lambda c, n: seen.append(c.cycle))
+    result = train(
+        PlantOptions(), wood_berry_loops(), NeuralConfig(), 15, dt=DT, progress=lambda c, n: seen.append(c.cycle)
+    )
     assert seen == list(range(1, 16))
     assert result.ise.shape == (15, 2) and np.all(np.isfinite(result.ise_pi))
     assert np.all(result.ise[-1] < result.ise[0])  # the learning curve goes down
@@ -37,8 +38,9 @@ def test_short_training_beats_pi_on_held_out_scenarios() -> None:
         pi = simulate(FOPDTMatrix(wood_berry_channels(), DT), build_controller(wood_berry_loops(), DT), scenario, steps)
         aug.mark_discontinuity()
         aug.bpp.reset()
-        nn = simulate(FOPDTMatrix(wood_berry_channels(), DT), build_controller(wood_berry_loops(), DT, aug),
-                      scenario, steps)
+        nn = simulate(
+            FOPDTMatrix(wood_berry_channels(), DT), build_controller(wood_berry_loops(), DT, aug), scenario, steps
+        )
         ratio = nn.ise / pi.ise
         assert np.all(ratio < 0.9), (scenario.name, ratio)
 
@@ -63,8 +65,9 @@ def _feed(sup: Supervisor, blocks: int, e: float, step_every: int = 10) -> list:
 
 
 def test_supervisor_flags_degradation_then_freezes() -> None:
-    cfg = SupervisorConfig(window="60 min", check_every="20 min", baseline=[[0.1, 0, 0], [0.1, 0, 0]],
-                           calibrate=False, max_rollbacks=2)
+    cfg = SupervisorConfig(
+        window="60 min", check_every="20 min", baseline=[[0.1, 0, 0], [0.1, 0, 0]], calibrate=False, max_rollbacks=2
+    )
     sup = Supervisor(cfg, 2, 1, 60.0)
     good = _feed(sup, 3, e=0.05)  # ISE far below the reference
     assert good and all(j.verdict is Verdict.GOOD for j in good)
@@ -101,6 +104,7 @@ def test_supervisor_rolls_back_corrupted_weights_in_closed_loop(caplog: pytest.L
 
 def test_config_presets_and_errors() -> None:
     from edge.neural import NeuralController
+
     paper = NeuralConfig.preset_config("lee-park-2000")
     assert (paper.hidden, paper.alpha, paper.beta, paper.eta, paper.scheme) == (10, 0.2, 10.0, 0.4, "literal")
     assert NeuralConfig.preset_config("lee-park-2000", eta=0.1).eta == 0.1
@@ -118,6 +122,7 @@ def test_config_presets_and_errors() -> None:
         NeuralConfig.model_validate({"preset": "nope"})
     with pytest.raises(ValueError, match="one value or 2 values"):
         from edge.neural import NeuralController
+
         NeuralController(NeuralConfig(alpha=[0.2, 0.2, 0.2]), 2, 1, 60.0)
 
 
@@ -139,7 +144,8 @@ def test_train_gives_the_supervisor_a_simulator_baseline_unless_configured() -> 
     assert sup is not None and sup.baseline is not None and sup.baseline_source == "simulator"
     assert np.allclose(sup.baseline, pi_baseline(PlantOptions(), loops, dt=DT))
     mine = [[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]]
-    kept = train(PlantOptions(), loops, NeuralConfig(supervisor=SupervisorConfig(baseline=mine)), 1, dt=DT,
-                 shadow=False).augment
+    kept = train(
+        PlantOptions(), loops, NeuralConfig(supervisor=SupervisorConfig(baseline=mine)), 1, dt=DT, shadow=False
+    ).augment
     assert kept is not None and kept.supervisor is not None
     assert np.array_equal(kept.supervisor.baseline, np.array(mine)) and kept.supervisor.baseline_source == "config"

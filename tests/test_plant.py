@@ -82,10 +82,15 @@ def test_noise_is_seeded_and_only_on_measurement() -> None:
 
 
 def test_general_matrix_from_yaml_options() -> None:
-    opts = PlantOptions.model_validate({
-        "model": None, "outputs": ["T"], "manipulated": ["valve"], "disturbances": ["load"],
-        "channels": [[{"gain": 2.0, "tau": "5 min", "delay": "30 s"}, {"gain": -1.0, "tau": "2 min"}]],
-    })
+    opts = PlantOptions.model_validate(
+        {
+            "model": None,
+            "outputs": ["T"],
+            "manipulated": ["valve"],
+            "disturbances": ["load"],
+            "channels": [[{"gain": 2.0, "tau": "5 min", "delay": "30 s"}, {"gain": -1.0, "tau": "2 min"}]],
+        }
+    )
     plant = opts.build(30.0)
     assert plant.output_names == ["T"] and plant.input_names == ["valve", "load"]
     y = [plant.step([1.0, 0.0])[0] for _ in range(20)]
@@ -101,8 +106,9 @@ def test_reset_to_steady_state() -> None:
     assert np.allclose(y, y0) and np.allclose(y0, plant.steady_state_gain()[:, :2] @ [0.1, 0.05])
 
 
-@pytest.mark.parametrize("bad", [dict(gain=math.nan, tau=1, delay=0), dict(gain=1, tau=-1, delay=0),
-                                 dict(gain=1, tau=1, delay=-2)])
+@pytest.mark.parametrize(
+    "bad", [dict(gain=math.nan, tau=1, delay=0), dict(gain=1, tau=-1, delay=0), dict(gain=1, tau=1, delay=-2)]
+)
 def test_invalid_channel_rejected(bad: dict) -> None:
     with pytest.raises(ValueError):
         FOPDT(**bad)

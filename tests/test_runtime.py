@@ -13,9 +13,8 @@ import time
 
 import numpy as np
 import pytest
-
 from conftest import ROOT
-from drivers.base import Quality
+
 from edge.clock import SimClock
 from edge.config import load_config, parse_config
 from edge.io import TagIO
@@ -74,15 +73,19 @@ def test_bad_input_holds_output_and_recovers_bumplessly(kind: str) -> None:
 
 
 def test_failsafe_value_action() -> None:
-    cfg = _with_faults([{"tag": "y1", "start": "100 min", "end": "110 min"}], failsafe={"action": "value", "value": -0.5})
+    cfg = _with_faults(
+        [{"tag": "y1", "start": "100 min", "end": "110 min"}], failsafe={"action": "value", "value": -0.5}
+    )
     tr = run_app(cfg, scenario="servo", duration=150 * 60).trend
     window = (tr["t_min"] >= 100) & (tr["t_min"] < 110)
     assert np.all(tr["u1"][window] == -0.5)
 
 
 def test_stale_value_detected_by_age() -> None:
-    cfg = _with_faults([{"tag": "y1", "start": "100 min", "end": "120 min", "kind": "freeze"}],
-                       extra_tag={"y1": {"max_age": "2.5 min"}})
+    cfg = _with_faults(
+        [{"tag": "y1", "start": "100 min", "end": "120 min", "kind": "freeze"}],
+        extra_tag={"y1": {"max_age": "2.5 min"}},
+    )
     tr = run_app(cfg, scenario="servo", duration=150 * 60).trend
     q = tr["q_y1"]
     t = tr["t_min"]
@@ -103,7 +106,7 @@ def test_tag_io_refuses_non_finite_and_out_of_limit_writes() -> None:
         await io.write_outputs({"u1": 0.5})
         await io.write_outputs({"u1": math.nan})
         await io.write_outputs({"u1": 7.0})
-        readback = (await io.read_inputs())
+        readback = await io.read_inputs()
         assert "u1" not in readback  # outputs are not read as inputs
         await io.close()
         return io.stats.refused_writes, io.drivers["plant"]._u[0]  # type: ignore[attr-defined]
@@ -143,8 +146,13 @@ def test_scheduler_absolute_deadlines_and_overruns() -> None:
 
 def test_cli_run_prints_ise_and_writes_trend(tmp_path) -> None:  # type: ignore[no-untyped-def]
     out = tmp_path / "run"
-    proc = subprocess.run([sys.executable, "-m", "edge.cli", "run", str(CFG), "--out", str(out)], cwd=ROOT,
-                          capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, "-m", "edge.cli", "run", str(CFG), "--out", str(out)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 0, proc.stderr
     assert "ISE y1:" in proc.stdout and "ISE y2:" in proc.stdout and "900 samples" in proc.stdout
     summary = json.loads((out / "summary.json").read_text())
@@ -158,14 +166,18 @@ def test_cli_run_prints_ise_and_writes_trend(tmp_path) -> None:  # type: ignore[
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_signal_stops_cleanly_writing_safe_outputs(tmp_path, sig) -> None:  # type: ignore[no-untyped-def]
     out = tmp_path / "run"
-    proc = subprocess.Popen([sys.executable, "-m", "edge.cli", "--log-level", "INFO", "run", str(CFG), "--speed",
-                             "300", "--out", str(out)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "edge.cli", "--log-level", "INFO", "run", str(CFG), "--speed", "300", "--out", str(out)],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         time.sleep(2.0)  # ~10 simulated samples at --speed 300; the full run would take 180 s
         assert proc.poll() is None, "the run ended before the signal"
         proc.send_signal(sig)
-        stdout, stderr = proc.communicate(timeout=30)
+        _stdout, stderr = proc.communicate(timeout=30)
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -177,8 +189,9 @@ def test_signal_stops_cleanly_writing_safe_outputs(tmp_path, sig) -> None:  # ty
 
 def test_engineering_unit_scaling_both_ways() -> None:
     """u1 in EU = raw * 2 + 0.1 and y1 from a raw range: the plant sees raw values."""
-    cfg = _with_faults([], extra_tag={"u1": {"scale": {"gain": 2.0, "offset": 0.1}},
-                                      "y1": {"scale": {"raw": [0, 10], "eu": [0, 20]}}})
+    cfg = _with_faults(
+        [], extra_tag={"u1": {"scale": {"gain": 2.0, "offset": 0.1}}, "y1": {"scale": {"raw": [0, 10], "eu": [0, 20]}}}
+    )
     result = run_app(cfg, scenario="servo", duration=50 * 60)
     tr = result.trend
     # y1 (EU) = 2 * plant y1: the loop regulates the scaled value to the unit setpoint

@@ -40,12 +40,15 @@ def test_csv_replay(tmp_path) -> None:  # type: ignore[no-untyped-def]
     assert s.duration == 35 * MIN
 
 
-@pytest.mark.parametrize("text, fragment", [
-    ("time,r1,d\n0,1,0\n", "missing column(s) r2"),
-    ("time,r1,r2,d\n0,1,0,0\n0,1,0,0\n", ":3: times must"),
-    ("time,r1,r2,d\n0,x,0,0\n", ":2: not a number"),
-    ("t,r1,r2,d\n0,1,0,0\n", "first column"),
-])
+@pytest.mark.parametrize(
+    "text, fragment",
+    [
+        ("time,r1,d\n0,1,0\n", "missing column(s) r2"),
+        ("time,r1,r2,d\n0,1,0,0\n0,1,0,0\n", ":3: times must"),
+        ("time,r1,r2,d\n0,x,0,0\n", ":2: not a number"),
+        ("t,r1,r2,d\n0,1,0,0\n", "first column"),
+    ],
+)
 def test_csv_errors_name_the_line(tmp_path, text: str, fragment: str) -> None:  # type: ignore[no-untyped-def]
     path = tmp_path / "bad.csv"
     path.write_text(text, encoding="utf-8")

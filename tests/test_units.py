@@ -7,14 +7,25 @@ import pytest
 from edge.units import format_duration, parse_duration, parse_rate
 
 
-@pytest.mark.parametrize("text, seconds", [("1 min", 60.0), ("60 s", 60.0), ("0.5h", 1800.0), ("250 ms", 0.25),
-                                           ("4.44 min", 266.4), ("1e1 s", 10.0)])
+@pytest.mark.parametrize(
+    "text, seconds",
+    [("1 min", 60.0), ("60 s", 60.0), ("0.5h", 1800.0), ("250 ms", 0.25), ("4.44 min", 266.4), ("1e1 s", 10.0)],
+)
 def test_durations(text: str, seconds: float) -> None:
     assert parse_duration(text) == pytest.approx(seconds)
 
 
-@pytest.mark.parametrize("bad, fragment", [(5, "needs a unit"), ("5", "needs a unit"), ("5 parsecs", "unknown time unit"),
-                                           ("min", "cannot read"), (None, "must be a string"), (True, "needs a unit")])
+@pytest.mark.parametrize(
+    "bad, fragment",
+    [
+        (5, "needs a unit"),
+        ("5", "needs a unit"),
+        ("5 parsecs", "unknown time unit"),
+        ("min", "cannot read"),
+        (None, "must be a string"),
+        (True, "needs a unit"),
+    ],
+)
 def test_bad_durations(bad: object, fragment: str) -> None:
     with pytest.raises(ValueError, match=fragment):
         parse_duration(bad)

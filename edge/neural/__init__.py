@@ -10,6 +10,17 @@ from edge.neural.config import NeuralConfig, SupervisorConfig
 from edge.neural.training import LoopSpec, TrainResult, build_controller, build_neural, pi_baseline, train
 
 __all__ = [
-    "LoopSpec", "NeuralConfig", "NeuralController", "NeuralState", "NeuralStatus", "SupervisorConfig", "TrainResult",
-    "build_controller", "build_neural", "load_checkpoint", "pi_baseline", "save_checkpoint", "train",
+    "LoopSpec",
+    "NeuralConfig",
+    "NeuralController",
+    "NeuralState",
+    "NeuralStatus",
+    "SupervisorConfig",
+    "TrainResult",
+    "build_controller",
+    "build_neural",
+    "load_checkpoint",
+    "pi_baseline",
+    "save_checkpoint",
+    "train",
 ]

@@ -92,9 +92,19 @@ class NeuralController:
         span = {k: _vector(v, n_disturbances if k == "d" else n_loops, f"span.{k}") for k, v in cfg.span.items()}
         if not self.safe:
             center, span = {}, {}  # the paper feeds raw (deviation) values
-        self.bpp = BPP(n_loops, n_disturbances, offsets=cfg.lag_offsets(dt), groups=cfg.signals, center=center, span=span)
-        self.net = Network(self.bpp.n_inputs, cfg.hidden, n_loops, alpha=self.alpha, beta=cfg.beta,
-                           init_scale=cfg.init_scale, init_hidden_scale=cfg.init_hidden_scale, seed=cfg.seed)
+        self.bpp = BPP(
+            n_loops, n_disturbances, offsets=cfg.lag_offsets(dt), groups=cfg.signals, center=center, span=span
+        )
+        self.net = Network(
+            self.bpp.n_inputs,
+            cfg.hidden,
+            n_loops,
+            alpha=self.alpha,
+            beta=cfg.beta,
+            init_scale=cfg.init_scale,
+            init_hidden_scale=cfg.init_hidden_scale,
+            seed=cfg.seed,
+        )
         ratio = self.dt / cfg.eta_period
         # the learning rate is per eta_period: same learning per unit of time at any sample period
         self.eta_sample = cfg.eta * ratio
@@ -151,8 +161,15 @@ class NeuralController:
         self._window_start: deque[tuple[np.ndarray, np.ndarray]] = deque()
         if self.supervisor is not None:
             self._window_start.append(self.net.get_weights())
-        log.info("neural controller %s: %d-%d-%d, scheme %s, state %s", self.fingerprint, self.bpp.n_inputs,
-                 cfg.hidden, n_loops, cfg.scheme, self.state.value)
+        log.info(
+            "neural controller %s: %d-%d-%d, scheme %s, state %s",
+            self.fingerprint,
+            self.bpp.n_inputs,
+            cfg.hidden,
+            n_loops,
+            cfg.scheme,
+            self.state.value,
+        )
 
     # -- the NeuralAugment interface -----------------------------------------------------
     def step(self, inputs: NeuralInputs) -> np.ndarray | None:
@@ -162,8 +179,7 @@ class NeuralController:
                 self._input_fault = True
                 self._resume_state = self.state
                 if self.state is not _OFF:
-                    self._set(_OFF, "inputs not good: network off until they are good again",
-                              logging.WARNING)
+                    self._set(_OFF, "inputs not good: network off until they are good again", logging.WARNING)
             self._good_run = 0
             self._have_prev = False
             self.bpp.reset()
@@ -204,9 +220,8 @@ class NeuralController:
                 err[:] = self._err_mixed
             np.minimum(err, self._err_clip, out=err)
             np.maximum(err, self._neg_err_clip, out=err)
-            if self._delay:
-                if self._ring_n <= self._delay:
-                    return  # not enough history yet to know which inputs caused this error
+            if self._delay and self._ring_n <= self._delay:
+                return  # not enough history yet to know which inputs caused this error
             if self._delay_groups and self.cfg.rate_rule == "fixed":
                 # each loop's error is credited to the inputs of its own dead time before: one
                 # batched step over (inputs of k-1-d, error masked to the loops with delay d)
@@ -220,8 +235,9 @@ class NeuralController:
                 for d, mask in self._delay_groups:
                     self.net.forward(self._xring[(self._ring_pos - 1 - d) % (self._delay + 1)])
                     np.multiply(err, mask, out=self._err_part)
-                    norm += self.net.descend(self.eta_sample, self._err_part, self._rate_weight(),
-                                             clip=self.cfg.grad_clip)
+                    norm += self.net.descend(
+                        self.eta_sample, self._err_part, self._rate_weight(), clip=self.cfg.grad_clip
+                    )
             else:
                 if self._delay:
                     # gradient at the inputs of k-1-delay, with today's weights
@@ -267,8 +283,11 @@ class NeuralController:
         if not (math.isfinite(float(un.sum())) and (not check_w or math.isfinite(self._w_bound))):
             self._restore_good()
             self._have_prev = False
-            self._set(_OFF, "non-finite network weights or output: rolled back to last good weights, "
-                      "network off until enabled", logging.ERROR)
+            self._set(
+                _OFF,
+                "non-finite network weights or output: rolled back to last good weights, network off until enabled",
+                logging.ERROR,
+            )
             return None
         if self.supervisor is not None and self.state is _LEARNING and inputs.all_auto:
             self._supervise(inputs, un)
@@ -358,8 +377,15 @@ class NeuralController:
 
     def reset_weights(self, reason: str = "operator") -> None:
         """Start again from fresh small random weights (the PI-like untrained network)."""
-        fresh = Network(self.bpp.n_inputs, self.cfg.hidden, self.n_loops, alpha=self.alpha, beta=self.cfg.beta,
-                        init_scale=self.cfg.init_scale, seed=self.cfg.seed)
+        fresh = Network(
+            self.bpp.n_inputs,
+            self.cfg.hidden,
+            self.n_loops,
+            alpha=self.alpha,
+            beta=self.cfg.beta,
+            init_scale=self.cfg.init_scale,
+            seed=self.cfg.seed,
+        )
         self.net.set_weights(fresh.w1, fresh.w2)
         self._w_bound = self.net.largest_weight()
         self.good_w1[...] = fresh.w1

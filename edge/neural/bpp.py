@@ -128,8 +128,7 @@ class BPP:
     def n_inputs(self) -> int:
         return self.lags * self.row_width
 
-    def push(self, y: np.ndarray, u_prev: np.ndarray, r: np.ndarray, r_next: np.ndarray,
-             d: np.ndarray) -> np.ndarray:
+    def push(self, y: np.ndarray, u_prev: np.ndarray, r: np.ndarray, r_next: np.ndarray, d: np.ndarray) -> np.ndarray:
         """Store sample k and return the scaled input vector (a view, reused)."""
         row = self._row
         dr = self._dr

@@ -39,9 +39,13 @@ VERSION = 1
 
 def _arrays(augment: NeuralController, fingerprint: str) -> dict[str, np.ndarray]:
     meta = {
-        "format": FORMAT, "version": VERSION, "fingerprint": fingerprint,
-        "state": augment.state.value, "reason": augment.reason,
-        "updates": augment.updates, "rollbacks": augment.rollbacks,
+        "format": FORMAT,
+        "version": VERSION,
+        "fingerprint": fingerprint,
+        "state": augment.state.value,
+        "reason": augment.reason,
+        "updates": augment.updates,
+        "rollbacks": augment.rollbacks,
     }
     sup = augment.supervisor
     if sup is not None and sup.baseline is not None:
@@ -50,8 +54,10 @@ def _arrays(augment: NeuralController, fingerprint: str) -> dict[str, np.ndarray
         meta["baseline_source"] = sup.baseline_source
     arrays: dict[str, np.ndarray] = {
         "meta": np.array(json.dumps(meta)),
-        "w1": augment.net.w1, "w2": augment.net.w2,
-        "good_w1": augment.good_w1, "good_w2": augment.good_w2,
+        "w1": augment.net.w1,
+        "w2": augment.net.w2,
+        "good_w1": augment.good_w1,
+        "good_w2": augment.good_w2,
     }
     arrays.update({f"bpp_{k}": v for k, v in augment.bpp.state().items()})
     if augment.supervisor is not None:
@@ -115,8 +121,9 @@ def read_checkpoint(path: str | Path) -> tuple[dict, dict[str, np.ndarray]]:
     return meta, arrays
 
 
-def _check_compatible(path: Path, augment: NeuralController, fingerprint: str, meta: dict,
-                      arrays: dict[str, np.ndarray]) -> None:
+def _check_compatible(
+    path: Path, augment: NeuralController, fingerprint: str, meta: dict, arrays: dict[str, np.ndarray]
+) -> None:
     if meta.get("fingerprint") != fingerprint:
         raise CheckpointError(
             f"{path}: checkpoint was made for another configuration (fingerprint {meta.get('fingerprint')}, "
@@ -192,6 +199,11 @@ def load_checkpoint(path: str | Path, augment: NeuralController, fingerprint: st
         augment.supervisor.set_baseline(baseline, "checkpoint", keep_calibration=True)
         log.info("supervisor PI reference taken from the checkpoint (no supervisor.baseline in the configuration)")
     augment.mark_discontinuity()
-    log.info("loaded checkpoint %s (%d updates, saved in state %s: %s)", path, augment.updates,
-             meta.get("state"), meta.get("reason"))
+    log.info(
+        "loaded checkpoint %s (%d updates, saved in state %s: %s)",
+        path,
+        augment.updates,
+        meta.get("state"),
+        meta.get("reason"),
+    )
     return True

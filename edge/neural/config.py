@@ -37,32 +37,59 @@ _NETWORK = {"hidden": 10, "lags": 3, "signals": ["y", "u", "r", "r_next", "d"], 
 PRESETS: dict[str, dict[str, Any]] = {
     # the paper's numbers and scheme, as written (eta 0.4 per 3-minute sample)
     "lee-park-2000": {
-        **_NETWORK, "scheme": "literal", "eta": 0.4, "eta_period": "3 min", "lag_spacing": None,
-        "init_scale": 0.01, "init_hidden_scale": None,
+        **_NETWORK,
+        "scheme": "literal",
+        "eta": 0.4,
+        "eta_period": "3 min",
+        "lag_spacing": None,
+        "init_scale": 0.01,
+        "init_hidden_scale": None,
     },
     # the same network made safe: the rate that stays stable (see docs/NEURAL.md), lags 3 min
     # apart at any sample period, weight decay, bounds, clipping and the supervisor
     "lee-park-2000-safe": {
-        **_NETWORK, "scheme": "safe", "eta": 0.001, "eta_period": "3 min", "lag_spacing": "3 min",
-        "init_scale": 0.001, "init_hidden_scale": 0.02,
+        **_NETWORK,
+        "scheme": "safe",
+        "eta": 0.001,
+        "eta_period": "3 min",
+        "lag_spacing": "3 min",
+        "init_scale": 0.001,
+        "init_hidden_scale": 0.02,
     },
     # feedback-error learning of a pure feed-forward (docs/NEURAL.md, "Feed-forward only"):
     # exogenous inputs only (R, R(k+1), D), 8 lags 3 min apart (40-10-2), a rate 3x the
     # safe preset's, the error of k-1 credited to the inputs one sample older, and little
     # leakage on the disturbance path (its learning does not drift) but more on the setpoint path
     "lee-park-2000-ff": {
-        **_NETWORK, "signals": ["r", "r_next", "d"], "lags": 8, "scheme": "safe", "eta": 0.003,
-        "eta_period": "3 min", "lag_spacing": "3 min", "init_scale": 0.001, "init_hidden_scale": 0.02,
-        "learn_delay": "1 min", "weight_decay": 2e-5, "decay_by_signal": {"r": 3e-4, "r_next": 3e-4},
+        **_NETWORK,
+        "signals": ["r", "r_next", "d"],
+        "lags": 8,
+        "scheme": "safe",
+        "eta": 0.003,
+        "eta_period": "3 min",
+        "lag_spacing": "3 min",
+        "init_scale": 0.001,
+        "init_hidden_scale": 0.02,
+        "learn_delay": "1 min",
+        "weight_decay": 2e-5,
+        "decay_by_signal": {"r": 3e-4, "r_next": 3e-4},
     },
     # lee-park-2000-ff refined for the first minutes after a setpoint change (docs/NEURAL.md):
     # R(k+1) replaced by the announced change R(k+1) - R(k) (a step-onset marker), lags 1 min
     # apart over the first 6 min and 3 min apart up to 21 min (60-10-2), each loop's error
     # credited to the inputs of its own dead time (1 min for y1, 2 min for y2), eta 0.004
     "lee-park-2000-ff2": {
-        **_NETWORK, "signals": ["r", "d", "dr"], "scheme": "safe", "eta": 0.004, "eta_period": "3 min",
-        "lag_spacing": "3 min", "lag_times": [f"{m} min" for m in (0, 1, 2, 3, 4, 5, 6, 9, 12, 15, 18, 21)],
-        "init_scale": 0.001, "init_hidden_scale": 0.02, "learn_delay": ["1 min", "2 min"], "weight_decay": 2e-5,
+        **_NETWORK,
+        "signals": ["r", "d", "dr"],
+        "scheme": "safe",
+        "eta": 0.004,
+        "eta_period": "3 min",
+        "lag_spacing": "3 min",
+        "lag_times": [f"{m} min" for m in (0, 1, 2, 3, 4, 5, 6, 9, 12, 15, 18, 21)],
+        "init_scale": 0.001,
+        "init_hidden_scale": 0.02,
+        "learn_delay": ["1 min", "2 min"],
+        "weight_decay": 2e-5,
         "decay_by_signal": {"r": 3e-4},
     },
 }
@@ -83,16 +110,29 @@ class SupervisorConfig(StrictModel):
     check_every: Duration = Field(default=60 * 60.0, description="how often the window is judged")
     baseline: list[list[float]] | None = None
     noise_floor: float | list[float] = Field(default=0.0, ge=0, description="PI-only ISE per minute with no excitation")
-    min_reference: float = Field(default=0.05, gt=0, description="judge a window only when the PI reference ISE exceeds this")
-    calibrate: bool = Field(default=True, description="divide ratios by those of the first judged windows (network still ~PI)")
+    min_reference: float = Field(
+        default=0.05, gt=0, description="judge a window only when the PI reference ISE exceeds this"
+    )
+    calibrate: bool = Field(
+        default=True, description="divide ratios by those of the first judged windows (network still ~PI)"
+    )
     calibrate_windows: int = Field(
-        default=16, ge=1, description="judged windows (one per check_every) whose largest ratio per loop is the calibration")
+        default=16,
+        ge=1,
+        description="judged windows (one per check_every) whose largest ratio per loop is the calibration",
+    )
     degrade_ratio: float = Field(default=1.25, gt=0, description="ISE / PI reference above this on any loop: roll back")
-    good_ratio: float = Field(default=0.9, gt=0, description="ISE / PI reference below this on every loop: keep as last good")
-    max_rollbacks: int = Field(default=3, ge=1, description="rollbacks within ``strike_memory`` windows before freezing")
+    good_ratio: float = Field(
+        default=0.9, gt=0, description="ISE / PI reference below this on every loop: keep as last good"
+    )
+    max_rollbacks: int = Field(
+        default=3, ge=1, description="rollbacks within ``strike_memory`` windows before freezing"
+    )
     strike_memory: int = Field(default=10, ge=1)
     saturation_limit: float = Field(default=0.98, gt=0, le=1, description="|Un|/alpha above this counts as saturated")
-    saturation_fraction: float = Field(default=0.5, gt=0, le=1, description="saturated share of a window that means divergence")
+    saturation_fraction: float = Field(
+        default=0.5, gt=0, le=1, description="saturated share of a window that means divergence"
+    )
 
 
 class NeuralConfig(StrictModel):
@@ -105,34 +145,48 @@ class NeuralConfig(StrictModel):
     lags: int = Field(default=3, ge=1, le=100)
     lag_spacing: Duration | None = Field(default=180.0, description="time between lags (default: one sample)")
     lag_times: list[Duration] | None = Field(
-        default=None, description="explicit ages of the lags, first 0 (e.g. dense 1-min lags after a change, sparse "
-        "ones further back); overrides lags and lag_spacing")
+        default=None,
+        description="explicit ages of the lags, first 0 (e.g. dense 1-min lags after a change, sparse "
+        "ones further back); overrides lags and lag_spacing",
+    )
     signals: list[SignalGroup] = Field(default_factory=lambda: ["y", "u", "r", "r_next", "d"], min_length=1)
     alpha: float | list[float] = Field(default=0.2, description="output bound per loop (actuator constraint)")
     beta: float = Field(default=10.0, gt=0, description="activation slope: F(x) = alpha*tanh(beta*x)")
     eta: float = Field(default=0.001, ge=0, description="learning coefficient per eta_period")
     eta_period: Duration = Field(default=180.0, description="sample period eta refers to (the paper: 3 min)")
     init_scale: float = Field(default=0.001, ge=0, description="initial output-layer weights uniform in +/- this")
-    init_hidden_scale: float | None = Field(default=0.02, ge=0, description="initial hidden-layer weights (default: init_scale)")
+    init_hidden_scale: float | None = Field(
+        default=0.02, ge=0, description="initial hidden-layer weights (default: init_scale)"
+    )
     seed: int = 0
     center: dict[Literal["y", "u", "r", "d"], float | list[float]] = Field(default_factory=dict)
     span: dict[Literal["y", "u", "r", "d", "dr"], float | list[float]] = Field(
-        default_factory=dict, description="engineering span per signal; dr (setpoint change) defaults to r's")
+        default_factory=dict, description="engineering span per signal; dr (setpoint change) defaults to r's"
+    )
     # safe scheme
     rate_rule: Literal["fixed", "normalised"] = Field(
-        default="fixed", description="safe scheme: eta per sample, or eta / ||dO/dW||^2 (NLMS)")
+        default="fixed", description="safe scheme: eta per sample, or eta / ||dO/dW||^2 (NLMS)"
+    )
     error_weight: float | list[float] = Field(
-        default=1.0, description="safe scheme: per-loop weight of the target-signal error (equalises loops with small Kc)")
+        default=1.0,
+        description="safe scheme: per-loop weight of the target-signal error (equalises loops with small Kc)",
+    )
     error_matrix: list[list[float]] | None = Field(
-        default=None, description="safe scheme: n x n matrix applied to the target error T - O (default: identity); "
+        default=None,
+        description="safe scheme: n x n matrix applied to the target error T - O (default: identity); "
         "K^-1 diag(1/Kc) with K the plant's steady-state gains turns each loop's PI error into the move "
-        "of every manipulated variable that removes it (see docs/NEURAL.md)")
+        "of every manipulated variable that removes it (see docs/NEURAL.md)",
+    )
     learn_delay: Duration | list[Duration] = Field(
-        default=0.0, description="safe scheme: credit the error of k-1 to the inputs of this long before "
-        "(the loop's dead time: the error cannot have been caused by newer inputs); one or one per loop")
+        default=0.0,
+        description="safe scheme: credit the error of k-1 to the inputs of this long before "
+        "(the loop's dead time: the error cannot have been caused by newer inputs); one or one per loop",
+    )
     decay_by_signal: dict[SignalGroup, float] = Field(
-        default_factory=dict, description="safe scheme: weight_decay of the hidden weights fed by these "
-        "signal groups (the rest, and the output layer, use weight_decay)")
+        default_factory=dict,
+        description="safe scheme: weight_decay of the hidden weights fed by these "
+        "signal groups (the rest, and the output layer, use weight_decay)",
+    )
     weight_max: float = Field(default=0.3, gt=0, description="bound on |w| (safe scheme)")
     weight_decay: float = Field(default=1e-4, ge=0, description="fraction of each weight removed per eta_period")
     grad_clip: float = Field(default=10.0, gt=0, description="bound on the norm of one learning step's gradient")
@@ -163,8 +217,9 @@ class NeuralConfig(StrictModel):
                 values = value if isinstance(value, list) else [value]
                 if name == "span" and any(not v > 0 for v in values):
                     raise ValueError(f"span.{key} must be > 0")
-        if self.lag_times is not None and (not self.lag_times or min(self.lag_times) != 0
-                                           or any(t < 0 for t in self.lag_times)):
+        if self.lag_times is not None and (
+            not self.lag_times or min(self.lag_times) != 0 or any(t < 0 for t in self.lag_times)
+        ):
             raise ValueError("lag_times must be non-empty, >= 0 and include 0 (the current sample)")
         if self.supervisor.good_ratio > self.supervisor.degrade_ratio:
             raise ValueError("supervisor.good_ratio must not exceed supervisor.degrade_ratio")
@@ -200,9 +255,18 @@ class NeuralConfig(StrictModel):
         are left out, so they can be retuned without losing a trained network.
         """
         meaning = {
-            "hidden": self.hidden, "lags": self.lags, "lag_spacing": self.spacing_samples(dt), "signals": sorted(self.signals),
-            "alpha": self.alpha, "beta": self.beta, "center": self.center, "span": self.span,
-            "scheme_inputs": self.scheme, "n_loops": n_loops, "n_disturbances": n_disturbances, "dt": dt,
+            "hidden": self.hidden,
+            "lags": self.lags,
+            "lag_spacing": self.spacing_samples(dt),
+            "signals": sorted(self.signals),
+            "alpha": self.alpha,
+            "beta": self.beta,
+            "center": self.center,
+            "span": self.span,
+            "scheme_inputs": self.scheme,
+            "n_loops": n_loops,
+            "n_disturbances": n_disturbances,
+            "dt": dt,
         }
         if self.lag_times is not None:  # only then: fingerprints of uniform-lag checkpoints stay as they were
             meaning["lag_offsets"] = self.lag_offsets(dt)

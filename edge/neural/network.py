@@ -137,8 +137,9 @@ class Network:
         self.deltas(np.asarray(error, dtype=float), weight)
         return -np.outer(self._dh, self.xb), -np.outer(self._do, self.hb)
 
-    def descend(self, eta: float, error: np.ndarray, weight: np.ndarray | float = 1.0,
-                clip: float | None = None) -> float:
+    def descend(
+        self, eta: float, error: np.ndarray, weight: np.ndarray | float = 1.0, clip: float | None = None
+    ) -> float:
         """W <- W - eta*dL/dW (the paper's update), optionally with the gradient norm
         clipped to ``clip``. Returns the gradient norm before clipping."""
         self.deltas(error, weight, hidden_scaled=False)  # a_h*beta is folded into the step below
@@ -160,8 +161,14 @@ class Network:
         self.w2 += g2
         return norm
 
-    def descend_rows(self, eta: float, x_rows: np.ndarray, errors: np.ndarray, weight: np.ndarray | float = 1.0,
-                     clip: float | None = None) -> float:
+    def descend_rows(
+        self,
+        eta: float,
+        x_rows: np.ndarray,
+        errors: np.ndarray,
+        weight: np.ndarray | float = 1.0,
+        clip: float | None = None,
+    ) -> float:
         """One step on the summed gradient of several (input, error) pairs at today's weights.
 
         Row j of ``x_rows`` is an input vector [x, 1] (bias last), row j of ``errors`` its

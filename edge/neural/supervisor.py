@@ -110,8 +110,9 @@ class Supervisor:
             self.calibration = None
             self.cal_count = 0
 
-    def observe(self, r: np.ndarray, y: np.ndarray, d: np.ndarray, un: np.ndarray | None,
-                alpha: np.ndarray) -> Judgement:
+    def observe(
+        self, r: np.ndarray, y: np.ndarray, d: np.ndarray, un: np.ndarray | None, alpha: np.ndarray
+    ) -> Judgement:
         """Account one sample; at the end of each block, judge the window."""
         if not self.cfg.enabled:
             return _NOTHING
@@ -188,12 +189,17 @@ class Supervisor:
             if self.cal_count < self.cfg.calibrate_windows:
                 self.calibration = ratio.copy() if self.calibration is None else np.maximum(self.calibration, ratio)
                 self.cal_count += 1
-                return Judgement(Verdict.NONE, f"calibrating ({self.cal_count}/{self.cfg.calibrate_windows}): ratios " +
-                                 ", ".join(f"{v:.3f}" for v in self.calibration), None)
+                return Judgement(
+                    Verdict.NONE,
+                    f"calibrating ({self.cal_count}/{self.cfg.calibrate_windows}): ratios "
+                    + ", ".join(f"{v:.3f}" for v in self.calibration),
+                    None,
+                )
             assert self.calibration is not None
             ratio = ratio / self.calibration
-        text = ", ".join(f"loop {i + 1}: ISE {ise[i]:.4g} / PI ref {ref[i]:.4g} = {ratio[i]:.2f}"
-                         for i in range(self.n_loops))
+        text = ", ".join(
+            f"loop {i + 1}: ISE {ise[i]:.4g} / PI ref {ref[i]:.4g} = {ratio[i]:.2f}" for i in range(self.n_loops)
+        )
         if np.any(ratio > self.cfg.degrade_ratio):
             return self._strike(f"performance worse than PI reference ({text})", ratio)
         if np.all(ratio <= self.cfg.good_ratio):
@@ -228,7 +234,8 @@ class Supervisor:
     def state(self) -> dict[str, np.ndarray]:
         self._sync(self.blocks_seen % self.n_blocks)  # the block in progress
         return {
-            "ise_blocks": self.ise_blocks.copy(), "exc_blocks": self.exc_blocks.copy(),
+            "ise_blocks": self.ise_blocks.copy(),
+            "exc_blocks": self.exc_blocks.copy(),
             "sat_blocks": self.sat_blocks.copy(),
             "counters": np.array([self.blocks_seen, self.samples_in_block, self.total_blocks], dtype=np.int64),
             "strikes": np.array(self.strikes, dtype=np.int64),

@@ -52,7 +52,9 @@ def wood_berry_loops(out_limit: float = 2.0) -> list[LoopSpec]:
     ]
 
 
-def build_controller(loops: Sequence[LoopSpec], dt: float, neural: NeuralController | None = None) -> MultiLoopController:
+def build_controller(
+    loops: Sequence[LoopSpec], dt: float, neural: NeuralController | None = None
+) -> MultiLoopController:
     """PI loops (+ optional network) as the runtime would build them."""
     pids = [PID(s.tunings, dt, out_min=s.out_min, out_max=s.out_max) for s in loops]
     return MultiLoopController(pids, [FailSafe() for _ in loops], neural)
@@ -77,8 +79,13 @@ def _names(plant: FOPDTMatrix, n_loops: int) -> tuple[list[str], list[str]]:
     return sp, list(d)
 
 
-def pi_baseline(plant: PlantOptions | FOPDTMatrix, loops: Sequence[LoopSpec], *, dt: float | None = None,
-                duration: float = 300 * MIN) -> list[list[float]]:
+def pi_baseline(
+    plant: PlantOptions | FOPDTMatrix,
+    loops: Sequence[LoopSpec],
+    *,
+    dt: float | None = None,
+    duration: float = 300 * MIN,
+) -> list[list[float]]:
     """PI-only ISE per unit step^2: rows loops, columns setpoints then disturbances."""
     proto = _plant(plant, dt)
     n = len(loops)
@@ -187,8 +194,13 @@ def train(
                 settled = True
             last_pi = ise_pi
         cr = CycleResult(
-            cycle=c + 1, ise=traj.ise[:n], ise_pi=ise_pi, state=net.state.value, rollbacks=net.rollbacks,
-            u_max=float(np.abs(traj.u).max()), y_max=float(np.abs(traj.y).max()),
+            cycle=c + 1,
+            ise=traj.ise[:n],
+            ise_pi=ise_pi,
+            state=net.state.value,
+            rollbacks=net.rollbacks,
+            u_max=float(np.abs(traj.u).max()),
+            y_max=float(np.abs(traj.y).max()),
             seconds=time.perf_counter() - t_cycle,
         )
         result.cycles.append(cr)
