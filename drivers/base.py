@@ -1,10 +1,34 @@
-"""The driver interface: hardware only reads and writes named values (ros2_control style).
+"""The driver contract: hardware only reads and writes named values (ros2_control style).
 
-A driver is built with its own options and the tags bound to it; the runtime then calls
-``connect`` once, ``read`` and ``write`` once per sample, and ``close`` at the end.
-Every value read carries a quality and a timestamp, so a failed poll (Modbus), a bad
-status code (OPC UA) or a frame that stopped arriving (CAN last-value cache) all reach
-the controller the same way: as a quality, never as an exception in the loop.
+One contract serves every protocol, polled (Modbus) or pushed (OPC UA subscriptions,
+CAN frames). The runtime never asks a driver's class; it reads ``capabilities``.
+
+Lifecycle, in this order (``close`` may come at any point and twice):
+
+1. ``__init__(name, options, tags, clock, sample_period)``: no I/O.
+2. ``configure()``: validate and resolve what can be resolved without I/O (address
+   layout, database lookups); raise ``ConfigError`` naming the tag. ``edge validate``
+   runs this step too, so a configuration that validates gets past it at run time.
+3. ``await activate()``: connect, subscribe, start periodic transmission. A device that
+   is not there yet is not fatal (the controller must start beside a DCS that is still
+   booting): reads are BAD and the driver keeps trying. Raise ``DriverError`` only if
+   the driver can never work (bad credentials, an untrusted certificate).
+4. ``await read(tags)`` / ``await write(values)`` once per sample.
+5. ``await deactivate(safe_outputs)``: write the safe outputs, stop transmission,
+   unsubscribe. Returns the write results of the safe outputs.
+6. ``await close()``: release everything; idempotent.
+
+Promises every driver keeps (``tests/test_driver_contract.py`` checks them):
+
+* ``read`` never raises for a device problem and never blocks much longer than the
+  driver's timeout: a dead peer is a BAD reading with a status detail.
+* every reading carries a quality, the runtime-clock time of receipt and a short
+  status detail (an OPC UA status name, a Modbus exception name, ``rx timeout``);
+  a device's own time (OPC UA SourceTimestamp, UTC epoch seconds) travels separately
+  in ``source_time`` and is never compared with the runtime clock.
+* ``write`` returns one ``WriteResult`` per tag it was given (accepted, or refused with
+  the reason) and raises only for a programming error (a tag that is not writable).
+* ``close`` is idempotent; after a lost connection the driver reconnects by itself.
 
 Driver-specific settings are validated by the driver's own pydantic models
 (``options_model`` for the driver block, ``address_model`` for each tag's address), so
@@ -16,58 +40,129 @@ from __future__ import annotations
 import math
 from abc import ABC, abstractmethod
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from enum import Enum
 from typing import Any, ClassVar
 
-from pydantic import BaseModel, ConfigDict
+from pydantic import BaseModel
 
 from edge.clock import Clock
+from edge.schema import NoOptions, StrictModel
+
+__all__ = [
+    "ACCEPTED",
+    "Capabilities",
+    "Driver",
+    "DriverHealth",
+    "NoOptions",
+    "PushedDriver",
+    "Quality",
+    "Reading",
+    "StrictModel",
+    "TagBinding",
+    "WriteResult",
+    "bad",
+    "refused",
+]
 
 
 class Quality(str, Enum):
-    """Per-value quality, as OPC and DCS systems know it."""
+    """Per-value quality, as OPC and DCS systems know it.
+
+    GOOD: use it. UNCERTAIN: the device doubts it (an OPC UA Uncertain* status, a CAN
+    alive counter that repeated); each tag says whether a loop uses, holds or fails safe
+    on it. BAD: not usable (comms lost, a device error, a value out of range). STALE: it
+    was good but is older than the tag's ``max_age``.
+    """
 
     GOOD = "good"
+    UNCERTAIN = "uncertain"
     BAD = "bad"
     STALE = "stale"
 
 
 @dataclass(frozen=True, slots=True)
 class Reading:
-    """One value as read: engineering value (driver units), quality, and when it was taken."""
+    """One value as read.
+
+    ``value`` in driver units; ``timestamp`` the runtime clock at receipt (monotonic or
+    simulated seconds); ``status`` a short native detail ('' when there is nothing to
+    say); ``source_time`` the device's own time, UTC epoch seconds, when it sends one.
+    """
 
     value: float
     quality: Quality
     timestamp: float
+    status: str = ""
+    source_time: float | None = None
 
     @property
     def usable(self) -> bool:
         return self.quality is Quality.GOOD and math.isfinite(self.value)
 
 
-def bad(timestamp: float, value: float = math.nan) -> Reading:
+def bad(timestamp: float, value: float = math.nan, status: str = "") -> Reading:
     """A bad reading (kept with its last value for display, never for control)."""
-    return Reading(value, Quality.BAD, timestamp)
+    return Reading(value, Quality.BAD, timestamp, status)
 
 
-class StrictModel(BaseModel):
-    """Base for config models: unknown keys are errors, not silently ignored."""
+@dataclass(frozen=True, slots=True)
+class WriteResult:
+    """What became of one tag's write: accepted by the device, or refused and why."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    accepted: bool
+    reason: str = ""
 
 
-class NoOptions(StrictModel):
-    """A driver without driver-level options."""
+ACCEPTED = WriteResult(True)
+
+
+def refused(reason: str) -> WriteResult:
+    return WriteResult(False, reason)
 
 
 @dataclass(frozen=True)
 class TagBinding:
-    """A tag as a driver sees it: its name, its validated address and whether it is written."""
+    """A tag as a driver sees it.
+
+    ``readable``: the driver is asked to read it (every input; an output only with
+    ``readback``). ``max_age``: a pushed value older than this is STALE (None: never).
+    """
 
     name: str
     address: Any
-    writable: bool
+    writable: bool = False
+    readable: bool = True
+    max_age: float | None = None
+
+
+@dataclass(frozen=True)
+class Capabilities:
+    """What the runtime may know about a driver, instead of asking for its class.
+
+    ``in_process``: no wire at all (a simulator); a run whose drivers are all in-process
+    may use the simulated clock. ``advances_with_clock``: the process behind it moves
+    with the runtime clock and has a natural length (a simulated scenario), reported by
+    ``run_length()``. ``pushes``: input arrives by itself (a subscription, a bus);
+    ``read`` answers from a cache without I/O.
+    """
+
+    in_process: bool = False
+    advances_with_clock: bool = False
+    pushes: bool = False
+
+
+@dataclass
+class DriverHealth:
+    """A driver's connection state and counters, for the snapshot, metrics and summary."""
+
+    state: str = "inactive"  # inactive | connecting | connected | disconnected | closed
+    last_error: str | None = None
+    counters: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def connected(self) -> bool:
+        return self.state == "connected"
 
 
 class Driver(ABC):
@@ -75,15 +170,23 @@ class Driver(ABC):
 
     options_model: ClassVar[type[BaseModel]] = NoOptions
     address_model: ClassVar[type[BaseModel] | None] = None  # None: the address is a plain string
+    capabilities: ClassVar[Capabilities] = Capabilities()
 
-    def __init__(self, name: str, options: BaseModel, tags: Sequence[TagBinding], clock: Clock) -> None:
+    def __init__(
+        self, name: str, options: BaseModel, tags: Sequence[TagBinding], clock: Clock, sample_period: float
+    ) -> None:
+        if not sample_period > 0:
+            raise ValueError("sample_period must be > 0")
         self.name = name
         self.options = options
         self.tags = {t.name: t for t in tags}
         self.clock = clock
-        #: the controller's sample period in seconds, set by the runtime before connect()
-        #: (a simulator steps its plant with it; a poller may size its timeouts by it)
-        self.sample_period: float | None = None
+        #: the controller's sample period in seconds (a simulator steps its plant with it,
+        #: a subscription derives its sampling interval from it)
+        self.sample_period = float(sample_period)
+        self._health = DriverHealth()
+
+    # ------------------------------------------------------------ config time (no I/O)
 
     @classmethod
     def validate_address(cls, raw: Any) -> Any:
@@ -95,21 +198,92 @@ class Driver(ABC):
         return cls.address_model.model_validate(raw)
 
     @classmethod
-    def check_bindings(cls, options: BaseModel, tags: Sequence[TagBinding]) -> None:
+    def check_bindings(cls, options: BaseModel, tags: Sequence[TagBinding]) -> None:  # noqa: B027 - optional hook
         """Cross-tag checks at config time (overlaps, unknown names); raise ValueError."""
 
+    def configure(self) -> None:  # noqa: B027 - optional hook
+        """Resolve what can be resolved without I/O; raise ConfigError naming the tag."""
+
+    # ------------------------------------------------------------ run time
+
     @abstractmethod
-    async def connect(self) -> None:
-        """Open the connection. Raise DriverError only if the driver can never work."""
+    async def activate(self) -> None:
+        """Connect, subscribe, start transmission. Raise DriverError only if it can never work."""
 
     @abstractmethod
     async def read(self, tags: Sequence[str]) -> dict[str, Reading]:
-        """Read the named tags. Never raises for a device problem: returns bad quality."""
+        """Read the named tags. Never raises for a device problem: returns a quality."""
 
     @abstractmethod
-    async def write(self, values: Mapping[str, float]) -> None:
-        """Write the named outputs (finite, within limits). Raise DriverError on failure."""
+    async def write(self, values: Mapping[str, float]) -> dict[str, WriteResult]:
+        """Write the named outputs (finite, within limits); one result per tag."""
+
+    async def deactivate(self, safe_outputs: Mapping[str, float]) -> dict[str, WriteResult]:
+        """Write the safe outputs, then stop whatever runs in the background."""
+        return await self.write(safe_outputs) if safe_outputs else {}
 
     @abstractmethod
     async def close(self) -> None:
         """Release the connection; safe to call twice."""
+
+    # ------------------------------------------------------------ what the runtime may ask
+
+    def health(self) -> DriverHealth:
+        """Connection state, last error and counters (connects, timeouts, refused writes...)."""
+        return self._health
+
+    def run_length(self) -> float | None:
+        """Seconds the process behind this driver naturally runs (a scenario), else None."""
+        return None
+
+
+class PushedDriver(Driver):
+    """A driver whose input arrives by itself: a background receiver task (a subscription
+    callback, a bus notifier) calls ``publish``; ``read`` answers from the last-value
+    cache without I/O, marking a value older than its tag's ``max_age`` STALE and a tag
+    that never received anything BAD ('no data yet')."""
+
+    capabilities: ClassVar[Capabilities] = Capabilities(pushes=True)
+
+    def __init__(
+        self, name: str, options: BaseModel, tags: Sequence[TagBinding], clock: Clock, sample_period: float
+    ) -> None:
+        super().__init__(name, options, tags, clock, sample_period)
+        self._cache: dict[str, Reading] = {}
+
+    def publish(
+        self,
+        tag: str,
+        value: float,
+        quality: Quality = Quality.GOOD,
+        status: str = "",
+        source_time: float | None = None,
+    ) -> None:
+        """Store a received value with the runtime clock's time of receipt."""
+        self._cache[tag] = Reading(float(value), quality, self.clock.now(), status, source_time)
+
+    def invalidate(self, tags: Sequence[str] | None, status: str) -> None:
+        """Mark cached values BAD (connection lost): last value kept for display."""
+        now = self.clock.now()
+        for name in self.tags if tags is None else tags:
+            last = self._cache.get(name)
+            self._cache[name] = Reading(math.nan if last is None else last.value, Quality.BAD, now, status)
+
+    def cached(self, tag: str) -> Reading | None:
+        return self._cache.get(tag)
+
+    async def read(self, tags: Sequence[str]) -> dict[str, Reading]:
+        now = self.clock.now()
+        out: dict[str, Reading] = {}
+        for name in tags:
+            reading = self._cache.get(name)
+            if reading is None:
+                out[name] = bad(now, status="no data yet")
+                continue
+            max_age = self.tags[name].max_age if name in self.tags else None
+            age = now - reading.timestamp
+            if reading.quality in (Quality.GOOD, Quality.UNCERTAIN) and max_age is not None and age > max_age:
+                reading = Reading(reading.value, Quality.STALE, reading.timestamp, f"no update for {age:.3g} s",
+                                  reading.source_time)
+            out[name] = reading
+        return out

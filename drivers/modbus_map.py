@@ -27,7 +27,7 @@ from typing import Literal
 from pydantic import Field, model_validator
 from pymodbus.client.mixin import ModbusClientMixin
 
-from drivers.base import StrictModel
+from edge.schema import StrictModel
 
 Table = Literal["holding", "input", "coil", "discrete"]
 DataTypeName = Literal["int16", "uint16", "int32", "uint32", "float32", "float64", "bool"]

@@ -12,7 +12,7 @@ from typing import Literal
 
 from pydantic import Field, model_validator
 
-from drivers.base import StrictModel
+from edge.schema import StrictModel
 from edge.units import Duration
 from sim.plant import FOPDT, PRESETS, FOPDTMatrix, apply_overrides
 

@@ -25,7 +25,7 @@ from typing import Any, Literal
 
 from pydantic import Field, model_validator
 
-from drivers.base import StrictModel
+from edge.schema import StrictModel
 from edge.units import Duration
 
 SignalGroup = Literal["y", "u", "r", "r_next", "d", "dr"]

@@ -1,0 +1,106 @@
+"""The per-sample Snapshot: everything an observer may want to know about one sample.
+
+The runtime builds one Snapshot at the end of every sample (after the outputs were
+written) and hands it to each registered observer: the trend, the metrics, the
+progress bar, an OPC UA server face. Observers only read it; adding one needs no change
+in the runtime. Snapshots are immutable and hold plain values, so an observer may keep
+one (a server face publishing it from its own task) without copying.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Protocol
+
+from drivers.base import DriverHealth, Quality
+
+
+@dataclass(frozen=True, slots=True)
+class TagState:
+    """One tag as read this sample, in engineering units, with its quality."""
+
+    value: float
+    quality: Quality
+    status: str
+    timestamp: float  # runtime clock at receipt
+    source_time: float | None = None  # the device's UTC time, when it sends one
+
+
+@dataclass(frozen=True, slots=True)
+class Alarm:
+    """An active alarm: a stable key (to clear it by), its text and when it was raised."""
+
+    key: str
+    text: str
+    since: float  # run time, seconds
+
+
+@dataclass(frozen=True, slots=True)
+class LoopSnapshot:
+    name: str
+    mode: str  # AUTO | MAN | FAILSAFE
+    failsafe_reason: str  # '' unless FAILSAFE
+    requested_mode: str  # AUTO | MAN: what the operator asked for (FAILSAFE overrides it)
+    sp: float
+    pv: float
+    out: float
+    up: float
+    ui: float
+    ud: float
+    un: float
+    pv_tag: str
+    sp_tag: str | None
+    out_tag: str
+    pv_quality: Quality
+    sp_quality: Quality
+    out_limits: tuple[float, float]
+    kc: float
+    ti: float  # seconds
+    td: float  # seconds
+    write_failures: int  # consecutive refused writes of OUT
+
+
+@dataclass(frozen=True, slots=True)
+class NetworkSnapshot:
+    state: str  # NONE (not configured) | OFF | FROZEN | LEARNING
+    reason: str
+    share: tuple[float, ...]  # Un per loop as applied
+    updates: int
+    rollbacks: int
+    last_checkpoint: float | None  # run time of the last save, seconds
+
+
+@dataclass(frozen=True, slots=True)
+class Health:
+    sample: int  # k
+    cycle_time: float  # seconds the sample's work took (read to write)
+    lateness: float  # sample start minus its deadline, seconds
+    overruns: int
+    skipped: int
+    drivers: Mapping[str, DriverHealth]
+    alarms: tuple[Alarm, ...]
+
+
+@dataclass(frozen=True, slots=True)
+class Snapshot:
+    k: int
+    t: float  # run time of the sample's deadline, seconds from the start of the run
+    period: float  # sample period, seconds
+    tags: Mapping[str, TagState]
+    loops: tuple[LoopSnapshot, ...]
+    disturbances: tuple[str, ...]
+    network: NetworkSnapshot
+    health: Health
+    wall_time: float = field(default=0.0)  # UTC epoch seconds when the snapshot was made
+
+
+class Observer(Protocol):
+    """Receives every Snapshot. ``on_snapshot`` runs in the control task: keep it short
+    and never raise (the runtime logs and drops an observer that raises)."""
+
+    def on_snapshot(self, snap: Snapshot) -> None: ...
+
+    def close(self) -> None:
+        """The run ended (flush files, stop servers)."""
+        ...
