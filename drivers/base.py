@@ -201,6 +201,12 @@ class Driver(ABC):
     def check_bindings(cls, options: BaseModel, tags: Sequence[TagBinding]) -> None:  # noqa: B027 - optional hook
         """Cross-tag checks at config time (overlaps, unknown names); raise ValueError."""
 
+    @classmethod
+    def cycle_budget(cls, options: BaseModel) -> float | None:
+        """The longest (real seconds) one read plus one write may block, from the options
+        (its timeouts); the runtime checks it against the sample period. None: no wire."""
+        return None
+
     def configure(self) -> None:  # noqa: B027 - optional hook
         """Resolve what can be resolved without I/O; raise ConfigError naming the tag."""
 

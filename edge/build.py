@@ -1,0 +1,57 @@
+"""Objects built from a validated configuration, the same way for every command.
+
+``edge run``, ``edge train`` and ``edge validate`` build their PI loops, fail-safes and
+drivers here, so one configuration gives the same controller in all three.
+"""
+
+from __future__ import annotations
+
+from drivers import load_driver_class
+from drivers.base import Driver
+from edge.clock import Clock
+from edge.config import AppConfig, driver_options, tag_bindings
+from edge.controller import FailSafe, FailSafeAction
+from edge.pid import PID, Mode, Tunings
+
+
+def build_pids(cfg: AppConfig) -> list[PID]:
+    """One ISA PID per loop with every tuning, limit and option of the configuration."""
+    pids = []
+    for loop in cfg.loops:
+        lo, hi = cfg.loop_out_limits(loop)
+        pids.append(
+            PID(
+                Tunings(loop.kc, loop.ti, loop.td),
+                cfg.sample_period,
+                out_min=lo,
+                out_max=hi,
+                rate_limit=loop.rate_limit,
+                setpoint_weight=loop.setpoint_weight,
+                derivative_filter=loop.derivative_filter,
+                tracking_time=loop.tracking_time,
+                anti_windup=loop.anti_windup,
+                initial_output=loop.initial_output,
+                mode=Mode.MAN if loop.mode == "MAN" else Mode.AUTO,
+            )
+        )
+    return pids
+
+
+def build_failsafes(cfg: AppConfig) -> list[FailSafe]:
+    return [FailSafe(FailSafeAction(loop.failsafe.action), loop.failsafe.value or 0.0) for loop in cfg.loops]
+
+
+def build_drivers(cfg: AppConfig, clock: Clock, scenario: str | None = None) -> dict[str, Driver]:
+    """Instantiate and configure every driver (no I/O); ``scenario`` overrides the
+    scenario of drivers whose process advances with the clock (simulators)."""
+    options = driver_options(cfg)
+    drivers: dict[str, Driver] = {}
+    for name, dcfg in cfg.drivers.items():
+        cls = load_driver_class(dcfg.type)
+        opts = options[name]
+        if scenario is not None and cls.capabilities.advances_with_clock and "scenario" in type(opts).model_fields:
+            opts = opts.model_copy(update={"scenario": scenario})
+        driver = cls(name, opts, tag_bindings(cfg, name), clock, cfg.sample_period)
+        driver.configure()
+        drivers[name] = driver
+    return drivers
