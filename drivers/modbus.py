@@ -6,10 +6,14 @@ What the control loop can rely on:
   ``timeout`` (real seconds; the wire is real even in a simulated-time run): the
   whole cycle, including a reconnection attempt, shares one budget. A tag whose
   request timed out, got a Modbus exception response, or could not be sent is
-  ``BAD`` with its last value kept for display; a decoded float that is NaN or
-  infinite is ``BAD``.
-* ``write`` refuses non-finite or unrepresentable values before anything is sent,
-  and raises ``DriverError`` naming the tags that were not written.
+  ``BAD`` with its last value kept for display and a status detail saying why
+  (the exception's pymodbus name such as ``ILLEGAL_ADDRESS``, ``timeout 1 s``,
+  ``not connected: ...``); a decoded float that is NaN or infinite is ``BAD``.
+* ``write`` returns one ``WriteResult`` per tag: accepted, or refused with the same
+  kind of reason. A value that cannot be encoded (non-finite, out of the type's
+  range) is refused before anything is sent; the other tags are still written.
+  ``write`` raises ``DriverError`` only for a programming error (a tag that is not a
+  writable tag of this driver), before any I/O.
 * Reconnection: after a lost connection (or ``MAX_TIMEOUTS`` consecutive timeouts,
   which mean the peer is hung) the client is closed and a new connection is tried
   at the start of a later cycle, after an exponential backoff with jitter measured
@@ -17,6 +21,9 @@ What the control loop can rely on:
   delay shortened by a random fraction up to ``reconnect_jitter`` so a fleet of
   controllers does not reconnect in lockstep after a switch reboots). The control
   loop is never held up by the backoff: cycles in between return ``BAD`` at once.
+* A host name that does not resolve is reported as a DNS failure (the driver looks
+  the name up itself, within the cycle budget, before pymodbus connects), not as a
+  refused connection.
 
 pymodbus's own reconnect task and retries are switched off (``reconnect_delay=0``,
 ``retries=0``) so that these rules are the only ones in play.
@@ -25,24 +32,38 @@ pymodbus's own reconnect task and retries are switched off (``reconnect_delay=0`
 from __future__ import annotations
 
 import asyncio
+import ipaddress
 import logging
 import math
 import random
+import socket
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from typing import Any
 
 from pydantic import Field, model_validator
 from pymodbus.client import AsyncModbusTcpClient
+from pymodbus.constants import ExcCodes
 from pymodbus.exceptions import ModbusException
 
-from drivers.base import Driver, Quality, Reading, StrictModel, TagBinding, bad
+from drivers.base import (
+    ACCEPTED,
+    Driver,
+    DriverHealth,
+    Quality,
+    Reading,
+    StrictModel,
+    TagBinding,
+    WriteResult,
+    bad,
+    refused,
+)
 from drivers.modbus_map import (
     Block,
     EncodeError,
     ModbusAddress,
     check_layout,
-    decode,
+    decode_block,
     encode,
     encode_bit,
     plan_reads,
@@ -50,13 +71,21 @@ from drivers.modbus_map import (
     split_at_gaps,
 )
 from edge.clock import Clock
-from edge.errors import DriverError
+from edge.errors import ConfigError, DriverError
 from edge.units import Duration
 
 log = logging.getLogger("edge.drivers.modbus")
 
 MAX_TIMEOUTS = 3  # consecutive request timeouts before the connection is dropped and rebuilt
-ILLEGAL_ADDRESS = 2  # Modbus exception code
+COUNTERS = ("connects", "failed_connects", "requests", "timeouts", "exceptions", "refused_writes")
+
+
+def exception_name(code: int | None) -> str:
+    """A Modbus exception code as pymodbus names it (``ILLEGAL_ADDRESS``); unknown codes by number."""
+    try:
+        return ExcCodes(code).name
+    except ValueError:
+        return f"exception code {code}"
 
 
 class ModbusOptions(StrictModel):
@@ -84,26 +113,11 @@ class ModbusOptions(StrictModel):
         return self
 
 
-@dataclass
-class ModbusStatus:
-    """Counters and state for diagnostics, benchmarks and tests."""
-
-    connected: bool = False
-    connects: int = 0
-    failed_connects: int = 0
-    requests: int = 0
-    failed_requests: int = 0
-    timeouts: int = 0
-    exceptions: int = 0
-    last_error: str | None = None
-    next_attempt: float = field(default=-math.inf)
-
-
 class _Lost(Exception):
     """Internal: the connection is gone; stop this cycle's remaining requests."""
 
 
-async def _cancel(task: asyncio.Future) -> None:  # type: ignore[type-arg]
+async def _cancel(task: asyncio.Future[Any]) -> None:
     """Cancel a request task and wait for it, so no orphan is left holding the client's lock."""
     task.cancel()
     try:
@@ -112,8 +126,16 @@ async def _cancel(task: asyncio.Future) -> None:  # type: ignore[type-arg]
         pass
 
 
+def _is_ip_literal(host: str) -> bool:
+    try:
+        ipaddress.ip_address(host)
+    except ValueError:
+        return False
+    return True
+
+
 class ModbusDriver(Driver):
-    """Polls all input tags and writes all output tags in as few requests as the map allows."""
+    """Polls the input tags and writes the output tags in as few requests as the map allows."""
 
     options_model = ModbusOptions
     address_model = ModbusAddress
@@ -125,21 +147,39 @@ class ModbusDriver(Driver):
         assert isinstance(options, ModbusOptions)
         check_layout([(t.name, t.address, t.writable) for t in tags], options.device_id)
 
-    def __init__(self, name: str, options: ModbusOptions, tags: Sequence[TagBinding], clock: Clock) -> None:
-        super().__init__(name, options, tags, clock)
-        self.status = ModbusStatus()
+    @classmethod
+    def cycle_budget(cls, options: StrictModel) -> float:
+        """A read cycle and a write cycle, each bounded by ``timeout`` (connect attempt included)."""
+        assert isinstance(options, ModbusOptions)
+        return 2.0 * options.timeout
+
+    def __init__(
+        self, name: str, options: ModbusOptions, tags: Sequence[TagBinding], clock: Clock, sample_period: float
+    ) -> None:
+        super().__init__(name, options, tags, clock, sample_period)
+        self._health = DriverHealth(counters=dict.fromkeys(COUNTERS, 0))
+        self._counters = self._health.counters
         self._client: AsyncModbusTcpClient | None = None
+        self._lost: asyncio.Future[bool] | None = None  # resolved by pymodbus when the peer goes away
         self._rng = random.Random(options.seed)
         self._backoff_step = 0
         self._consecutive_timeouts = 0
-        self._last: dict[str, float] = {n: math.nan for n in self.tags}
+        #: runtime-clock time before which no new connection is attempted
+        self.next_attempt = -math.inf
+        self._last: dict[str, float] = dict.fromkeys(self.tags, math.nan)
         self._plans: dict[frozenset[str], list[Block]] = {}
+        self._write_plans: dict[frozenset[str], list[Block]] = {}
         self._failing_blocks: set[str] = set()
-        self._lost: asyncio.Future[bool] | None = None  # resolved by pymodbus when the peer goes away
+
+    def configure(self) -> None:
+        try:
+            self.check_bindings(self.options, list(self.tags.values()))
+        except ValueError as exc:
+            raise ConfigError(f"driver {self.name!r}: {exc}") from exc
 
     # ------------------------------------------------------------ connection
 
-    async def connect(self) -> None:
+    async def activate(self) -> None:
         """First connection attempt. A device that is not there yet is not fatal: reads are BAD
         and later cycles retry (the controller must start beside a DCS that is still booting)."""
         if not await self._ensure_connected(time.monotonic() + self.options.timeout):
@@ -148,7 +188,7 @@ class ModbusDriver(Driver):
                 self.name,
                 self.options.host,
                 self.options.port,
-                self.status.last_error,
+                self._health.last_error,
             )
 
     def _backoff_delay(self) -> float:
@@ -158,112 +198,140 @@ class ModbusDriver(Driver):
     def _drop(self, reason: str) -> None:
         """Close the connection. The first new attempt is made at the next cycle (a restarted
         device is back at once); only failed attempts back off."""
-        was = self.status.connected
+        was = self._health.state == "connected"
         if self._client is not None:
             self._client.close()
         self._client = None
-        self.status.connected = False
-        self.status.last_error = reason
+        self._health.state = "disconnected"
+        self._health.last_error = reason
         self._consecutive_timeouts = 0
         self._backoff_step = 0
-        self.status.next_attempt = -math.inf
+        self.next_attempt = -math.inf
         if was:
             log.warning(
                 "modbus %s: connection to %s:%d lost: %s", self.name, self.options.host, self.options.port, reason
             )
 
+    def _connected(self) -> bool:
+        client, lost = self._client, self._lost
+        return client is not None and client.connected and lost is not None and not lost.done()
+
+    async def _resolve(self, budget: float) -> str | None:
+        """Look a host name up (an address literal needs none); the reason if it fails."""
+        host = self.options.host
+        if _is_ip_literal(host):
+            return None
+        loop = asyncio.get_running_loop()
+        try:
+            await asyncio.wait_for(loop.getaddrinfo(host, self.options.port, type=socket.SOCK_STREAM), budget)
+        except socket.gaierror as exc:
+            return f"DNS lookup of {host!r} failed: {exc.strerror or exc}"
+        except TimeoutError:
+            return f"DNS lookup of {host!r} timed out after {budget:.3g} s"
+        return None
+
     async def _ensure_connected(self, deadline: float) -> bool:
-        if self._client is not None and self._client.connected and self._lost is not None and not self._lost.done():
+        if self._connected():
             return True
         if self._client is not None:  # closed under us (peer went away): rebuild now
             self._drop("connection closed by peer")
-        if self.clock.now() < self.status.next_attempt:
+        if self.clock.now() < self.next_attempt:
             return False
         budget = deadline - time.monotonic()
         if budget <= 0:
             return False
+        where = f"{self.options.host}:{self.options.port}"
+        err = await self._resolve(budget)
+        client = None
         lost: asyncio.Future[bool] = asyncio.get_running_loop().create_future()
+        if err is None:
 
-        def on_connection(up: bool) -> None:
-            if not up and not lost.done():
-                lost.set_result(True)
+            def on_connection(up: bool) -> None:
+                if not up and not lost.done():
+                    lost.set_result(True)
 
-        client = AsyncModbusTcpClient(
-            self.options.host,
-            port=self.options.port,
-            timeout=max(min(budget, self.options.timeout), 1e-3),
-            retries=0,
-            reconnect_delay=0,
-            name=f"edge-{self.name}",
-            trace_connect=on_connection,
-        )
-        try:
-            ok = await asyncio.wait_for(client.connect(), timeout=budget)
-        except (TimeoutError, OSError, ModbusException) as exc:
-            ok, err = False, f"connect failed: {exc or type(exc).__name__}"
-        else:
-            err = "connect failed (refused or unreachable)"
-        if not ok or not client.connected:
-            client.close()
-            self.status.failed_connects += 1
+            budget = max(deadline - time.monotonic(), 1e-3)
+            client = AsyncModbusTcpClient(
+                self.options.host,
+                port=self.options.port,
+                timeout=min(budget, self.options.timeout),
+                retries=0,
+                reconnect_delay=0,
+                name=f"edge-{self.name}",
+                trace_connect=on_connection,
+            )
+            try:
+                if not await asyncio.wait_for(client.connect(), timeout=budget) or not client.connected:
+                    err = f"connect to {where} failed (refused or unreachable)"
+            except TimeoutError:
+                err = f"connect to {where} timed out after {budget:.3g} s"
+            except (OSError, ModbusException) as exc:
+                err = f"connect to {where} failed: {exc or type(exc).__name__}"
+        if err is not None:
+            if client is not None:
+                client.close()
+            self._counters["failed_connects"] += 1
             self._client = None
-            self.status.last_error = err
-            self.status.next_attempt = self.clock.now() + self._backoff_delay()
+            if err != self._health.last_error:  # log changes, not every attempt
+                log.warning("modbus %s: %s", self.name, err)
+            self._health.state = "disconnected"
+            self._health.last_error = err
+            self.next_attempt = self.clock.now() + self._backoff_delay()
             self._backoff_step += 1
             return False
+        assert client is not None
         # pymodbus's own request timeout must never fire before our cycle budget does
         client.ctx.comm_params.timeout_connect = 2.0 * self.options.timeout + 1.0
         self._client = client
         self._lost = lost
-        self.status.connected = True
-        self.status.connects += 1
+        self._health.state = "connected"
+        self._counters["connects"] += 1
         self._backoff_step = 0
         self._consecutive_timeouts = 0
-        log.info("modbus %s: connected to %s:%d", self.name, self.options.host, self.options.port)
+        log.info("modbus %s: connected to %s", self.name, where)
         return True
 
     async def close(self) -> None:
         if self._client is not None:
             self._client.close()
         self._client = None
-        self.status.connected = False
+        self._health.state = "closed"
 
     # ------------------------------------------------------------ requests
 
-    async def _request(self, block: Block, deadline: float, values: list[int] | list[bool] | None = None):  # type: ignore[no-untyped-def]
-        """One request within the cycle budget. Returns the response, or None on a Modbus
-        exception / timeout (recorded); raises _Lost when the connection is gone."""
-        client = self._client
-        if client is None or not client.connected or self._lost is None or self._lost.done():
-            self._drop("connection closed by peer")
-            raise _Lost("not connected")
-        budget = deadline - time.monotonic()
-        if budget <= 0:
-            self._note_failure(block, "cycle timeout budget used up")
-            return None
-        kw = {"device_id": block.device_id}
+    def _call(self, client: AsyncModbusTcpClient, block: Block, values: list[int] | list[bool] | None) -> Any:
+        """The pymodbus coroutine for one block: a read, or a write of ``values``."""
+        device = block.device_id
         if values is None:
-            call = {
+            reader = {
                 "holding": client.read_holding_registers,
                 "input": client.read_input_registers,
                 "coil": client.read_coils,
                 "discrete": client.read_discrete_inputs,
-            }[block.table](block.start, count=block.count, **kw)
-        elif block.is_bits:
-            call = (
-                client.write_coil(block.start, bool(values[0]), **kw)
-                if block.count == 1
-                else client.write_coils(block.start, [bool(v) for v in values], **kw)
-            )
-        else:
-            call = (
-                client.write_register(block.start, int(values[0]), **kw)
-                if block.count == 1
-                else client.write_registers(block.start, [int(v) for v in values], **kw)
-            )
-        self.status.requests += 1
-        task = asyncio.ensure_future(call)
-        lost = self._lost
+            }[block.table]
+            return reader(block.start, count=block.count, device_id=device)
+        if block.is_bits:
+            if block.count == 1:
+                return client.write_coil(block.start, bool(values[0]), device_id=device)
+            return client.write_coils(block.start, [bool(v) for v in values], device_id=device)
+        if block.count == 1:
+            return client.write_register(block.start, int(values[0]), device_id=device)
+        return client.write_registers(block.start, [int(v) for v in values], device_id=device)
+
+    async def _request(
+        self, block: Block, deadline: float, values: list[int] | list[bool] | None = None
+    ) -> tuple[Any, str]:
+        """One request within the cycle budget: (response, '') or (None, why not); a Modbus
+        exception response is returned as it is. Raises _Lost when the connection is gone."""
+        client, lost = self._client, self._lost
+        if client is None or lost is None or not self._connected():
+            self._drop("connection closed by peer")
+            raise _Lost("connection closed by peer")
+        budget = deadline - time.monotonic()
+        if budget <= 0:
+            return None, self._note_failure(block, f"timeout {self.options.timeout:g} s")
+        self._counters["requests"] += 1
+        task = asyncio.ensure_future(self._call(client, block, values))
         try:
             done, _ = await asyncio.wait({task, lost}, timeout=budget, return_when=asyncio.FIRST_COMPLETED)
         except asyncio.CancelledError:
@@ -273,39 +341,41 @@ class ModbusDriver(Driver):
             await _cancel(task)
             if lost in done or not client.connected:
                 self._drop("connection lost during a request")
-                raise _Lost("connection lost")
-            self.status.timeouts += 1
+                raise _Lost("connection lost during a request")
+            self._counters["timeouts"] += 1
             self._consecutive_timeouts += 1
-            self._note_failure(block, f"no answer within {self.options.timeout:g} s")
+            status = self._note_failure(block, f"timeout {self.options.timeout:g} s")
             if self._consecutive_timeouts >= MAX_TIMEOUTS:
                 self._drop(f"{MAX_TIMEOUTS} consecutive timeouts")
-                raise _Lost("timeouts")
-            return None
+            return None, status
         try:
             response = task.result()
         except Exception as exc:
-            if self._client is None or not self._client.connected:
+            if not self._connected():
                 self._drop(f"{type(exc).__name__}: {exc}")
                 raise _Lost(str(exc)) from exc
-            self._note_failure(block, f"{type(exc).__name__}: {exc}")
-            return None
+            return None, self._note_failure(block, f"{type(exc).__name__}: {exc}")
         self._consecutive_timeouts = 0
         if response.isError():
-            self.status.exceptions += 1
-            self._note_failure(block, f"Modbus exception code {getattr(response, 'exception_code', '?')}")
-            return response
-        if block.describe() in self._failing_blocks:
+            self._counters["exceptions"] += 1
+            self._note_failure(block, exception_name(getattr(response, "exception_code", None)))
+            return response, ""
+        if self._failing_blocks and block.describe() in self._failing_blocks:
             self._failing_blocks.discard(block.describe())
             log.info("modbus %s: %s answers again", self.name, block.describe())
-        return response
+        return response, ""
 
-    def _note_failure(self, block: Block, reason: str) -> None:
-        self.status.failed_requests += 1
-        self.status.last_error = f"{block.describe()}: {reason}"
+    def _note_failure(self, block: Block, status: str) -> str:
+        """Record a failed request (logged on change, not every cycle); returns the status."""
         key = block.describe()
-        if key not in self._failing_blocks:  # log transitions, not every cycle
+        self._health.last_error = f"{key}: {status}"
+        if key not in self._failing_blocks:
             self._failing_blocks.add(key)
-            log.warning("modbus %s: %s failed: %s", self.name, key, reason)
+            log.warning("modbus %s: %s failed: %s", self.name, key, status)
+        return status
+
+    def _not_connected(self) -> str:
+        return f"not connected: {self._health.last_error or 'no connection yet'}"
 
     # ------------------------------------------------------------ read
 
@@ -320,106 +390,129 @@ class ModbusDriver(Driver):
             self._plans[names] = plan
         return plan
 
-    def _decode_block(self, block: Block, response, started: float, out: dict[str, Reading]) -> None:  # type: ignore[no-untyped-def]
+    def _decode(self, block: Block, response: Any, started_wall: float, out: dict[str, Reading]) -> None:
         now = self.clock.now()
-        stale = self.options.max_age is not None and now - started > self.options.max_age
-        quality = Quality.STALE if stale else Quality.GOOD
+        slow = self.options.max_age is not None and time.monotonic() - started_wall > self.options.max_age
+        quality = Quality.STALE if slow else Quality.GOOD
+        status = f"answer took over {self.options.max_age:g} s" if slow else ""
         data = response.bits if block.is_bits else response.registers
         if len(data) < block.count:
+            reason = self._note_failure(block, f"short answer: {len(data)} of {block.count}")
             for slot in block.slots:
-                out[slot.name] = bad(started, self._last[slot.name])
-            self._note_failure(block, f"short answer: {len(data)} of {block.count}")
+                out[slot.name] = bad(now, self._last[slot.name], reason)
             return
-        for slot in block.slots:
-            if block.is_bits:
-                value = 1.0 if data[slot.offset] else 0.0
-            else:
-                value = decode(data[slot.offset : slot.offset + slot.addr.width], slot.addr)
+        last = self._last
+        for name, value in decode_block(block, data):
             if math.isfinite(value):
-                self._last[slot.name] = value
-                out[slot.name] = Reading(value, quality, started)
+                last[name] = value
+                out[name] = Reading(value, quality, now, status)
             else:
-                out[slot.name] = bad(started, self._last[slot.name])
+                out[name] = bad(now, last[name], f"non-finite value {value!r}")
 
     async def read(self, tags: Sequence[str]) -> dict[str, Reading]:
         unknown = [n for n in tags if n not in self.tags]
         if unknown:
             raise DriverError(f"modbus {self.name!r}: tags {unknown} are not bound to this driver")
-        started = self.clock.now()
-        deadline = time.monotonic() + self.options.timeout
+        started_wall = time.monotonic()
+        deadline = started_wall + self.options.timeout
         out: dict[str, Reading] = {}
-        names = frozenset(tags)
-        if await self._ensure_connected(deadline):
-            plan = self._plan(names)
+        status = ""
+        if not await self._ensure_connected(deadline):
+            status = self._not_connected()
+        else:
+            plan = self._plan(frozenset(tags))
             try:
                 i = 0
                 while i < len(plan):  # bounded: a block is split at most once (split blocks have no gaps)
                     block = plan[i]
-                    response = await self._request(block, deadline)
-                    if (
-                        response is not None
-                        and response.isError()
-                        and block.has_gaps
-                        and getattr(response, "exception_code", None) == ILLEGAL_ADDRESS
-                    ):
-                        # the device refuses the unmapped registers we spanned: read the tags without gaps
-                        parts = split_at_gaps(block)
-                        log.info(
-                            "modbus %s: %s refused (illegal address); splitting into %d gap-free reads",
-                            self.name,
-                            block.describe(),
-                            len(parts),
-                        )
-                        plan[i : i + 1] = parts
-                        continue
-                    if response is not None and not response.isError():
-                        self._decode_block(block, response, started, out)
+                    response, why = await self._request(block, deadline)
+                    if response is None:
+                        self._mark(block, why, out)
+                    elif response.isError():
+                        code = getattr(response, "exception_code", None)
+                        if block.has_gaps and code == ExcCodes.ILLEGAL_ADDRESS:
+                            # the device refuses the unmapped registers we spanned: read the tags without gaps
+                            parts = split_at_gaps(block)
+                            log.info(
+                                "modbus %s: %s refused (ILLEGAL_ADDRESS); splitting into %d gap-free reads",
+                                self.name,
+                                block.describe(),
+                                len(parts),
+                            )
+                            plan[i : i + 1] = parts
+                            continue
+                        self._mark(block, exception_name(code), out)
+                    else:
+                        self._decode(block, response, started_wall, out)
                     i += 1
             except _Lost:
-                pass
-        return {n: out.get(n) or bad(started, self._last[n]) for n in tags}
+                status = self._not_connected()
+        if len(out) == len(tags):
+            return out
+        now = self.clock.now()
+        return {n: out.get(n) or bad(now, self._last[n], status) for n in tags}
+
+    def _mark(self, block: Block, status: str, out: dict[str, Reading]) -> None:
+        now = self.clock.now()
+        for slot in block.slots:
+            out[slot.name] = bad(now, self._last[slot.name], status)
 
     # ------------------------------------------------------------ write
 
-    async def write(self, values: Mapping[str, float]) -> None:
-        encoded: dict[str, list[int] | list[bool]] = {}
-        problems: list[str] = []
-        for name, value in values.items():
+    def _write_plan(self, names: frozenset[str]) -> list[Block]:
+        plan = self._write_plans.get(names)
+        if plan is None:
+            if len(self._write_plans) >= 16:
+                self._write_plans.clear()
+            plan = plan_writes(((n, self.tags[n].address) for n in sorted(names)), self.options.device_id)
+            self._write_plans[names] = plan
+        return plan
+
+    async def write(self, values: Mapping[str, float]) -> dict[str, WriteResult]:
+        for name in values:
             tag = self.tags.get(name)
             if tag is None or not tag.writable:
-                problems.append(f"{name!r} is not a writable tag of this driver")
-                continue
+                raise DriverError(f"modbus {self.name!r}: {name!r} is not a writable tag of this driver")
+        results: dict[str, WriteResult] = {}
+        encoded: dict[str, list[int] | list[bool]] = {}
+        for name, value in values.items():
+            addr = self.tags[name].address
             try:
-                encoded[name] = [encode_bit(value)] if tag.address.is_bits else encode(float(value), tag.address)
+                encoded[name] = [encode_bit(value)] if addr.is_bits else encode(float(value), addr)
             except (EncodeError, TypeError, ValueError) as exc:
-                problems.append(f"{name!r}: {exc}")
-        if problems:  # nothing is sent when any value is unusable
-            raise DriverError(f"modbus {self.name!r}: write refused: " + "; ".join(problems))
-        if not encoded:
-            return
+                results[name] = refused(str(exc))
+        if encoded:
+            await self._send(encoded, results)
+        n_refused = sum(not r.accepted for r in results.values())
+        if n_refused:
+            self._counters["refused_writes"] += n_refused
+        return {n: results[n] for n in values}
+
+    async def _send(self, encoded: dict[str, list[int] | list[bool]], results: dict[str, WriteResult]) -> None:
+        """Write the encoded values in as few requests as the map allows; fill ``results``."""
         deadline = time.monotonic() + self.options.timeout
         if not await self._ensure_connected(deadline):
-            raise DriverError(
-                f"modbus {self.name!r}: not connected ({self.status.last_error}); not written: {', '.join(encoded)}"
-            )
-        failed: list[str] = []
-        blocks = plan_writes(((n, self.tags[n].address) for n in sorted(encoded)), self.options.device_id)
-        lost = False
-        for block in blocks:
-            names = [s.name for s in block.slots]
-            if lost:
-                failed += names
+            reason = refused(self._not_connected())
+            results.update(dict.fromkeys(encoded, reason))
+            return
+        lost: WriteResult | None = None
+        for block in self._write_plan(frozenset(encoded)):
+            if lost is not None:
+                results.update((s.name, lost) for s in block.slots)
                 continue
-            payload: list = []
+            payload: list[Any] = []
             for slot in block.slots:
                 payload += encoded[slot.name]
             try:
-                response = await self._request(block, deadline, payload)
+                response, why = await self._request(block, deadline, payload)
             except _Lost:
-                lost = True
-                failed += names
+                lost = refused(self._not_connected())
+                results.update((s.name, lost) for s in block.slots)
                 continue
-            if response is None or response.isError():
-                failed += names
-        if failed:
-            raise DriverError(f"modbus {self.name!r}: not written: {', '.join(failed)} ({self.status.last_error})")
+            if response is None:
+                result = refused(why)
+            elif response.isError():
+                result = refused(exception_name(getattr(response, "exception_code", None)))
+            else:
+                result = ACCEPTED
+            results.update((s.name, result) for s in block.slots)

@@ -131,6 +131,49 @@ def decode(registers: Sequence[int], addr: ModbusAddress) -> float:
     return float(value)  # type: ignore[arg-type]
 
 
+def decode_block(block: Block, data: Sequence[int] | Sequence[bool]) -> list[tuple[str, float]]:
+    """Every tag of a read block as (name, raw value), from the registers or bits received.
+
+    Neighbouring tags of one data type and layout are decoded by one
+    ``convert_from_registers`` call (pymodbus converts a list of values at once).
+    """
+    if block.is_bits:
+        return [(slot.name, 1.0 if data[slot.offset] else 0.0) for slot in block.slots]
+    regs: Sequence[int] = data  # type: ignore[assignment]
+    out: list[tuple[str, float]] = []
+    for run in _runs(block.slots):
+        first = run[0]
+        chunk = list(regs[first.offset : first.offset + first.addr.width * len(run)])
+        if len(run) == 1:
+            out.append((first.name, decode(chunk, first.addr)))
+            continue
+        if first.addr.byte_order == "little":
+            chunk = _swap_bytes(chunk)
+        values = ModbusClientMixin.convert_from_registers(
+            chunk, DATATYPES[first.addr.type or ""], word_order=first.addr.word_order
+        )
+        out.extend((slot.name, float(v)) for slot, v in zip(run, values))  # type: ignore[arg-type]
+    return out
+
+
+def _runs(slots: Sequence[Slot]) -> list[list[Slot]]:
+    """Slots split into runs of back-to-back tags with the same type, word and byte order."""
+    runs: list[list[Slot]] = []
+    for slot in slots:
+        if runs:
+            prev = runs[-1][-1]
+            a, b = prev.addr, slot.addr
+            if slot.offset == prev.offset + a.width and (a.type, a.word_order, a.byte_order) == (
+                b.type,
+                b.word_order,
+                b.byte_order,
+            ):
+                runs[-1].append(slot)
+                continue
+        runs.append([slot])
+    return runs
+
+
 class EncodeError(ValueError):
     """A value that cannot be represented in the tag's data type."""
 

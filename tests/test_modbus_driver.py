@@ -9,6 +9,7 @@ from __future__ import annotations
 import asyncio
 import itertools
 import math
+import socket
 import struct
 import time
 from collections.abc import AsyncIterator
@@ -16,7 +17,7 @@ from contextlib import asynccontextmanager
 
 import pytest
 
-from drivers.base import Quality, TagBinding
+from drivers.base import ACCEPTED, Quality, TagBinding
 from drivers.modbus import MAX_TIMEOUTS, ModbusDriver, ModbusOptions
 from drivers.modbus_map import ModbusAddress
 from edge.clock import SimClock
@@ -63,9 +64,10 @@ async def bank_and_driver(
     port = await bank.start()
     opts = ModbusOptions.model_validate({"host": "127.0.0.1", "port": port, "timeout": "2 s", "seed": 1, **options})
     ModbusDriver.check_bindings(opts, tags)
-    driver = ModbusDriver("dev", opts, tags, clock or SimClock())
+    driver = ModbusDriver("dev", opts, tags, clock or SimClock(), 1.0)
+    driver.configure()
     try:
-        await driver.connect()
+        await driver.activate()
         yield bank, driver
     finally:
         await driver.close()
@@ -89,7 +91,8 @@ async def test_every_type_and_order_round_trips_through_holding_registers_to_the
     layout = _layout("holding", writable=True)
     tags = [t for t, *_ in layout]
     async with bank_and_driver(tags) as (bank, driver):
-        await driver.write({t.name: v for t, v, *_ in layout})
+        results = await driver.write({t.name: v for t, v, *_ in layout})
+        assert results == {t.name: ACCEPTED for t in tags}
         for tag, value, kind, word, byte in layout:  # what the device holds is the documented layout
             assert bank.registers("holding", tag.address.address, tag.address.width) == oracle(
                 value, kind, word, byte
@@ -99,7 +102,8 @@ async def test_every_type_and_order_round_trips_through_holding_registers_to_the
         r = readings[tag.name]
         assert r.quality is Quality.GOOD, tag.name
         assert bits_of(r.value) == bits_of(float(value)), (tag.name, r.value, value)
-    assert driver.status.failed_requests == 0
+    counters = driver.health().counters
+    assert counters["exceptions"] == counters["timeouts"] == counters["refused_writes"] == 0
 
 
 @pytest.mark.asyncio
@@ -110,7 +114,7 @@ async def test_every_type_and_order_decodes_input_registers_to_the_bit() -> None
         for tag, value, kind, word, byte in layout:
             bank.set_registers("input", tag.address.address, oracle(value, kind, word, byte))
         readings = await driver.read([t.name for t in tags])
-        requests = driver.status.requests
+        requests = driver.health().counters["requests"]
     for tag, value, *_ in layout:
         assert readings[tag.name].quality is Quality.GOOD
         assert bits_of(readings[tag.name].value) == bits_of(float(value)), tag.name
@@ -124,14 +128,14 @@ async def test_coils_and_discrete_inputs() -> None:
     disc = [TagBinding(f"d{i}", ModbusAddress(table="discrete", address=100 + i), False) for i in range(20)]
     async with bank_and_driver(coils + disc) as (bank, driver):
         pattern = {f"c{i}": float(i % 3 == 0) for i in range(20)}
-        await driver.write(pattern)
+        assert set((await driver.write(pattern)).values()) == {ACCEPTED}
         assert bank.bits("coil", 0, 60)[::3] == [i % 3 == 0 for i in range(20)]
         bank.set_bits("discrete", 100, [i % 2 == 1 for i in range(20)])
-        before = driver.status.requests
+        before = driver.health().counters["requests"]
         r = await driver.read([t.name for t in coils + disc])
-        assert driver.status.requests - before == 2  # one request per table
-        with pytest.raises(DriverError, match="0 or 1"):
-            await driver.write({"c0": 2.0})
+        assert driver.health().counters["requests"] - before == 2  # one request per table
+        result = (await driver.write({"c0": 2.0}))["c0"]
+        assert not result.accepted and "0 or 1" in result.reason
     assert {n: r[n].value for n in pattern} == pattern
     assert [r[f"d{i}"].value for i in range(20)] == [float(i % 2 == 1) for i in range(20)]
 
@@ -143,12 +147,12 @@ async def test_one_read_and_one_write_request_for_contiguous_tags() -> None:
     async with bank_and_driver(ins + outs) as (bank, driver):
         before = bank.requests
         await driver.read([t.name for t in ins])
-        await driver.write({t.name: 0.5 for t in outs})
+        assert set((await driver.write({t.name: 0.5 for t in outs})).values()) == {ACCEPTED}
         assert bank.requests - before == 2
 
 
 @pytest.mark.asyncio
-async def test_modbus_exception_marks_only_that_request_bad() -> None:
+async def test_modbus_exception_marks_only_that_request_bad_with_the_exception_name() -> None:
     tags = [
         TagBinding("ok", ModbusAddress(table="input", address=0, type="float32"), False),
         TagBinding("missing", ModbusAddress(table="input", address=5000, type="float32"), False),
@@ -156,14 +160,22 @@ async def test_modbus_exception_marks_only_that_request_bad() -> None:
     async with bank_and_driver(tags, size=1000) as (bank, driver):
         bank.set_registers("input", 0, oracle(1.25, "float32", "big", "big"))
         r = await driver.read(["ok", "missing"])
-        assert r["ok"].quality is Quality.GOOD and r["ok"].value == 1.25
+        assert r["ok"].quality is Quality.GOOD and r["ok"].value == 1.25 and r["ok"].status == ""
         assert r["missing"].quality is Quality.BAD and math.isnan(r["missing"].value)
-        assert driver.status.exceptions == 1 and driver.status.connected
-        assert "exception code 2" in (driver.status.last_error or "")
-        out = TagBinding("w", ModbusAddress(table="holding", address=999, type="float32"), True)  # 999..1000: past end
-    async with bank_and_driver([out], size=1000) as (bank, driver):
-        with pytest.raises(DriverError, match="not written: w"):
-            await driver.write({"w": 1.0})
+        assert r["missing"].status == "ILLEGAL_ADDRESS"  # pymodbus's ExcCodes name, not "code 2"
+        health = driver.health()
+        assert health.counters["exceptions"] == 1 and health.state == "connected"
+        assert "ILLEGAL_ADDRESS" in (health.last_error or "")
+    outs = [
+        TagBinding("w", ModbusAddress(table="holding", address=999, type="float32"), True),  # 999..1000: past end
+        TagBinding("v", ModbusAddress(table="holding", address=10, type="float32"), True),
+    ]
+    async with bank_and_driver(outs, size=1000) as (bank, driver):
+        results = await driver.write({"w": 1.0, "v": 2.0})
+        assert not results["w"].accepted and results["w"].reason == "ILLEGAL_ADDRESS"
+        assert results["v"] == ACCEPTED  # another request, written
+        assert bank.registers("holding", 10, 2) == oracle(2.0, "float32", "big", "big")
+        assert driver.health().counters["refused_writes"] == 1
 
 
 @pytest.mark.asyncio
@@ -179,9 +191,9 @@ async def test_merged_read_over_an_unmapped_gap_falls_back_to_gap_free_reads() -
         r = await driver.read(["a", "b"])
         assert (r["a"].value, r["b"].value) == (1.5, -2.5)
         assert r["a"].quality is Quality.GOOD and r["b"].quality is Quality.GOOD
-        before = driver.status.requests
+        before = driver.health().counters["requests"]
         await driver.read(["a", "b"])
-        assert driver.status.requests - before == 2  # the split is remembered
+        assert driver.health().counters["requests"] - before == 2  # the split is remembered
 
 
 @pytest.mark.asyncio
@@ -197,7 +209,7 @@ async def test_non_finite_decoded_float_is_bad_and_keeps_the_last_value() -> Non
 
 
 @pytest.mark.asyncio
-async def test_writes_are_refused_before_anything_is_sent() -> None:
+async def test_unencodable_values_are_refused_per_tag_before_being_sent() -> None:
     tags = [
         TagBinding("u", ModbusAddress(table="holding", address=0, type="int16"), True),
         TagBinding("v", ModbusAddress(table="holding", address=1, type="float32"), True),
@@ -205,16 +217,20 @@ async def test_writes_are_refused_before_anything_is_sent() -> None:
     ]
     async with bank_and_driver(tags) as (bank, driver):
         before = bank.requests
-        for values, message in (
-            ({"u": 1, "v": math.nan}, "non-finite"),
-            ({"u": 70000, "v": 1.0}, "does not fit int16"),
-            ({"y": 1.0}, "not a writable tag"),
-            ({"zz": 1.0}, "not a writable tag"),
-        ):
-            with pytest.raises(DriverError, match=message):
+        results = await driver.write({"u": 70000, "v": math.nan})
+        assert not results["u"].accepted and "does not fit int16" in results["u"].reason
+        assert not results["v"].accepted and "non-finite" in results["v"].reason
+        assert bank.requests == before and bank.registers("holding", 0, 3) == [0, 0, 0]  # nothing sent
+        results = await driver.write({"u": 7, "v": math.inf})
+        assert results["u"] == ACCEPTED and "non-finite" in results["v"].reason  # the good tag is written
+        assert bank.registers("holding", 0, 3) == [7, 0, 0]
+        assert driver.health().counters["refused_writes"] == 3
+        # programming errors raise, before any I/O
+        before = bank.requests
+        for values in ({"y": 1.0}, {"zz": 1.0}, {"u": 1.0, "y": 1.0}):
+            with pytest.raises(DriverError, match="not a writable tag"):
                 await driver.write(values)
-        assert bank.requests == before
-        assert bank.registers("holding", 0, 3) == [0, 0, 0]
+        assert bank.requests == before and bank.registers("holding", 0, 1) == [7]
         with pytest.raises(DriverError, match="not bound"):
             await driver.read(["nope"])
 
@@ -232,11 +248,11 @@ async def test_slow_answers_time_out_within_the_budget_then_recover() -> None:
         t0 = time.monotonic()
         r = (await driver.read(["x"]))["x"]
         elapsed = time.monotonic() - t0
-        assert r.quality is Quality.BAD and r.value == 2.0
+        assert r.quality is Quality.BAD and r.value == 2.0 and r.status == "timeout 0.3 s"
         assert 0.25 <= elapsed < 1.2  # the 0.3 s cycle budget (plus scheduling noise), not the 2 s delay
-        assert driver.status.timeouts == 1
-        with pytest.raises(DriverError, match="not written: u"):
-            await driver.write({"u": 1.0})
+        assert driver.health().counters["timeouts"] == 1
+        result = (await driver.write({"u": 1.0}))["u"]
+        assert not result.accepted and result.reason == "timeout 0.3 s"
         bank.delay = 0.0
         await asyncio.sleep(2.3)  # let the late answers arrive: they must be discarded, not mistaken
         bank.set_registers("input", 0, oracle(3.0, "float32", "big", "big"))
@@ -252,11 +268,13 @@ async def test_a_hung_peer_is_dropped_after_consecutive_timeouts_and_reconnected
         bank.delay = 5.0
         for _ in range(MAX_TIMEOUTS):
             assert (await driver.read(["x"]))["x"].quality is Quality.BAD
-        assert not driver.status.connected and driver.status.connects == 1
+        health = driver.health()
+        assert health.state == "disconnected" and health.counters["connects"] == 1
+        assert health.last_error == f"{MAX_TIMEOUTS} consecutive timeouts"
         bank.delay = 0.0
         clock._now += 60.0
         assert (await driver.read(["x"]))["x"].quality is Quality.GOOD
-        assert driver.status.connects == 2
+        assert driver.health().counters["connects"] == 2 and driver.health().connected
 
 
 @pytest.mark.asyncio
@@ -277,16 +295,19 @@ async def test_unreachable_device_backs_off_exponentially_with_jitter() -> None:
         }
     )
     tags = [TagBinding("x", ModbusAddress(table="input", address=0, type="float32"), False)]
-    driver = ModbusDriver("dev", opts, tags, clock)
-    await driver.connect()  # not fatal
+    driver = ModbusDriver("dev", opts, tags, clock, 60.0)
+    await driver.activate()  # not fatal
+    assert driver.health().state == "disconnected"
     delays, attempts = [], 0
     t0 = time.monotonic()
     for _ in range(200):  # 20 s of simulated time in 0.1 s steps
-        before = driver.status.failed_connects
-        assert (await driver.read(["x"]))["x"].quality is Quality.BAD
-        if driver.status.failed_connects > before:
+        before = driver.health().counters["failed_connects"]
+        r = (await driver.read(["x"]))["x"]
+        assert r.quality is Quality.BAD
+        assert r.status == f"not connected: connect to 127.0.0.1:{port} failed (refused or unreachable)"
+        if driver.health().counters["failed_connects"] > before:
             attempts += 1
-            delays.append(driver.status.next_attempt - clock.now())
+            delays.append(driver.next_attempt - clock.now())
         clock._now += 0.1
     assert time.monotonic() - t0 < 10  # BAD at once between attempts: the loop is never held up
     for i, d in enumerate(delays[:5]):
@@ -296,6 +317,40 @@ async def test_unreachable_device_backs_off_exponentially_with_jitter() -> None:
     assert attempts <= 8  # 20 s with delays 1, 2, 4, 8, 8 (shortened by jitter): a handful, not 200
     await driver.close()
     await driver.close()  # twice is safe
+    assert driver.health().state == "closed"
+
+
+@pytest.mark.asyncio
+async def test_a_name_that_does_not_resolve_is_reported_as_a_dns_failure(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The resolver is the operating system's, not Modbus: it is answered locally here so that
+    no DNS server (a non-loopback address) is ever asked. pymodbus is never reached."""
+    real = socket.getaddrinfo
+
+    def resolver(host, *args, **kwargs):  # type: ignore[no-untyped-def]
+        if host == "plc.invalid":
+            raise socket.gaierror(socket.EAI_NONAME, "Name or service not known")
+        return real(host, *args, **kwargs)
+
+    monkeypatch.setattr(socket, "getaddrinfo", resolver)
+    tags = [
+        TagBinding("x", ModbusAddress(table="input", address=0, type="float32"), False),
+        TagBinding("u", ModbusAddress(table="holding", address=0, type="float32"), True),
+    ]
+    opts = ModbusOptions.model_validate({"host": "plc.invalid", "port": 502, "timeout": "1 s", "seed": 1})
+    driver = ModbusDriver("dev", opts, tags, SimClock(), 60.0)
+    await driver.activate()
+    reason = "DNS lookup of 'plc.invalid' failed: Name or service not known"
+    health = driver.health()
+    assert health.state == "disconnected" and health.last_error == reason
+    assert health.counters["failed_connects"] == 1 and health.counters["connects"] == 0
+    driver.next_attempt = -math.inf  # skip the backoff: the next cycle tries (and fails) again
+    r = (await driver.read(["x"]))["x"]
+    assert r.quality is Quality.BAD and r.status == f"not connected: {reason}"
+    driver.next_attempt = -math.inf
+    result = (await driver.write({"u": 1.0}))["u"]
+    assert not result.accepted and result.reason == f"not connected: {reason}"
+    assert "refused or unreachable" not in result.reason
+    await driver.close()
 
 
 @pytest.mark.asyncio
@@ -311,15 +366,16 @@ async def test_server_stop_is_bad_at_once_and_reconnects_when_it_returns() -> No
         await bank.stop()
         t0 = time.monotonic()
         r = (await driver.read(["x"]))["x"]
-        assert r.quality is Quality.BAD and r.value == 4.0
+        assert r.quality is Quality.BAD and r.value == 4.0 and r.status.startswith("not connected: ")
         assert time.monotonic() - t0 < 1.0  # a closed connection is noticed, not waited out
-        with pytest.raises(DriverError):
-            await driver.write({"u": 1.0})
+        assert driver.health().state == "disconnected"
+        result = (await driver.write({"u": 1.0}))["u"]
+        assert not result.accepted and result.reason.startswith("not connected: ")
         await bank.start()  # same port
         clock._now += 60.0
         r = (await driver.read(["x"]))["x"]
         assert r.quality is Quality.GOOD and r.value == 4.0
-        await driver.write({"u": 1.0})
+        assert (await driver.write({"u": 1.0})) == {"u": ACCEPTED}
         assert bank.registers("holding", 0, 2) == oracle(1.0, "float32", "big", "big")
         # the server goes away while a request is in flight: not waited out either
         bank.delay = 1.5
@@ -328,6 +384,39 @@ async def test_server_stop_is_bad_at_once_and_reconnects_when_it_returns() -> No
         t0 = time.monotonic()
         await bank.stop()
         r = (await asyncio.wait_for(pending, 5.0))["x"]
-        assert r.quality is Quality.BAD
+        assert r.quality is Quality.BAD and r.status.startswith("not connected: ")
         assert time.monotonic() - t0 < 1.0 < driver.options.timeout
-        assert driver.status.timeouts == 0
+        assert driver.health().counters["timeouts"] == 0
+
+
+@pytest.mark.asyncio
+async def test_deactivate_writes_the_safe_outputs_and_returns_their_results() -> None:
+    tags = [
+        TagBinding("u", ModbusAddress(table="holding", address=0, type="float32"), True),
+        TagBinding("v", ModbusAddress(table="holding", address=2, type="float32"), True),
+    ]
+    async with bank_and_driver(tags) as (bank, driver):
+        assert await driver.write({"u": 1.5, "v": 1.5}) == {"u": ACCEPTED, "v": ACCEPTED}
+        assert await driver.deactivate({"u": 0.25, "v": -0.5}) == {"u": ACCEPTED, "v": ACCEPTED}
+        assert bank.registers("holding", 0, 4) == oracle(0.25, "float32", "big", "big") + oracle(
+            -0.5, "float32", "big", "big"
+        )
+
+
+def test_the_sample_period_is_a_constructor_argument_and_the_cycle_budget_two_timeouts() -> None:
+    opts = ModbusOptions.model_validate({"host": "127.0.0.1", "timeout": "250 ms"})
+    tags = [TagBinding("x", ModbusAddress(table="input", address=0, type="float32"), False)]
+    driver = ModbusDriver("dev", opts, tags, SimClock(), 0.5)
+    assert driver.sample_period == 0.5
+    assert driver.health().state == "inactive"
+    assert set(driver.health().counters) == {
+        "connects",
+        "failed_connects",
+        "requests",
+        "timeouts",
+        "exceptions",
+        "refused_writes",
+    }
+    assert ModbusDriver.cycle_budget(opts) == 0.5  # a read and a write, each at most one timeout
+    with pytest.raises(ValueError, match="sample_period"):
+        ModbusDriver("dev", opts, tags, SimClock(), 0.0)

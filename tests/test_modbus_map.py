@@ -17,6 +17,8 @@ from drivers.modbus_map import (
     EncodeError,
     ModbusAddress,
     check_layout,
+    decode,
+    decode_block,
     encode,
     encode_bit,
     plan_reads,
@@ -139,6 +141,34 @@ def test_split_at_gaps_keeps_every_tag() -> None:
     assert not any(p.has_gaps for p in parts)
 
 
+def test_decode_block_batches_runs_and_equals_decoding_each_tag() -> None:
+    """Runs of one type and layout are decoded in one pymodbus call; a change of type, of
+    word or byte order, or a gap starts a new run. The result is the per-tag decode."""
+    items = [
+        ("a", A(table="input", address=0, type="float32")),
+        ("b", A(table="input", address=2, type="float32")),
+        ("c", A(table="input", address=4, type="float32", word_order="little")),
+        ("d", A(table="input", address=6, type="float32", byte_order="little")),
+        ("e", A(table="input", address=8, type="int16")),
+        ("f", A(table="input", address=9, type="int16")),
+        ("g", A(table="input", address=12, type="float32")),  # after a gap of 2
+        ("h", A(table="input", address=14, type="float64")),
+        ("i", A(table="input", address=18, type="uint32")),
+        ("j", A(table="input", address=20, type="uint32")),
+    ]
+    values = {"a": 1.5, "b": -2.25, "c": 3.0, "d": -0.125, "e": -7, "f": 300, "g": 9.5, "h": 1 / 3, "i": 4e9, "j": 5}
+    regs = [0xFFFF] * 22
+    for name, addr in items:
+        regs[addr.address : addr.end + 1] = encode(values[name], addr)
+    (block,) = plan_reads(items, 1, max_gap=8)
+    decoded = decode_block(block, regs)
+    assert [n for n, _ in decoded] == [n for n, _ in items]
+    for (name, value), (_, addr) in zip(decoded, items):
+        assert value == decode(regs[addr.address : addr.end + 1], addr) == values[name], name
+    bits = plan_reads([("x", A(table="coil", address=0)), ("y", A(table="coil", address=3))], 1, max_gap=8)[0]
+    assert decode_block(bits, [True, False, False, False]) == [("x", 1.0), ("y", 0.0)]
+
+
 def test_encode_refuses_unrepresentable_values() -> None:
     with pytest.raises(EncodeError, match="does not fit int16"):
         encode(40000, A(table="holding", address=0, type="int16"))
@@ -226,8 +256,16 @@ def test_config_errors_are_located(write_config) -> None:  # type: ignore[no-unt
 
 def test_driver_check_bindings_is_the_config_hook() -> None:
     from drivers.base import TagBinding
+    from edge.clock import SimClock
 
     opts = ModbusOptions(host="127.0.0.1")
+    overlapping = [
+        TagBinding("a", A(table="holding", address=0, type="float64"), True),
+        TagBinding("b", A(table="holding", address=3, type="int16"), True),
+    ]
+    driver = ModbusDriver("plc", opts, overlapping, SimClock(), 60.0)
+    with pytest.raises(ConfigError, match="driver 'plc': tags 'a' and 'b' overlap"):
+        driver.configure()  # no I/O: edge validate runs this step too
     with pytest.raises(ValueError, match="overlap"):
         ModbusDriver.check_bindings(
             opts,
