@@ -41,7 +41,7 @@ import time
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-from pydantic import Field, model_validator
+from pydantic import BaseModel, Field, model_validator
 from pymodbus.client import AsyncModbusTcpClient
 from pymodbus.constants import ExcCodes
 from pymodbus.exceptions import ModbusException
@@ -83,7 +83,7 @@ COUNTERS = ("connects", "failed_connects", "requests", "timeouts", "exceptions",
 def exception_name(code: int | None) -> str:
     """A Modbus exception code as pymodbus names it (``ILLEGAL_ADDRESS``); unknown codes by number."""
     try:
-        return ExcCodes(code).name
+        return ExcCodes(code).name  # type: ignore[arg-type]
     except ValueError:
         return f"exception code {code}"
 
@@ -143,12 +143,12 @@ class ModbusDriver(Driver):
     options: ModbusOptions
 
     @classmethod
-    def check_bindings(cls, options: StrictModel, tags: Sequence[TagBinding]) -> None:
+    def check_bindings(cls, options: BaseModel, tags: Sequence[TagBinding]) -> None:
         assert isinstance(options, ModbusOptions)
         check_layout([(t.name, t.address, t.writable) for t in tags], options.device_id)
 
     @classmethod
-    def cycle_budget(cls, options: StrictModel) -> float:
+    def cycle_budget(cls, options: BaseModel) -> float:
         """A read cycle and a write cycle, each bounded by ``timeout`` (connect attempt included)."""
         assert isinstance(options, ModbusOptions)
         return 2.0 * options.timeout

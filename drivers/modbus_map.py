@@ -139,7 +139,7 @@ def decode_block(block: Block, data: Sequence[int] | Sequence[bool]) -> list[tup
     """
     if block.is_bits:
         return [(slot.name, 1.0 if data[slot.offset] else 0.0) for slot in block.slots]
-    regs: Sequence[int] = data  # type: ignore[assignment]
+    regs: Sequence[int] = data
     out: list[tuple[str, float]] = []
     for run in _runs(block.slots):
         first = run[0]
@@ -152,7 +152,8 @@ def decode_block(block: Block, data: Sequence[int] | Sequence[bool]) -> list[tup
         values = ModbusClientMixin.convert_from_registers(
             chunk, DATATYPES[first.addr.type or ""], word_order=first.addr.word_order
         )
-        out.extend((slot.name, float(v)) for slot, v in zip(run, values))  # type: ignore[arg-type]
+        assert isinstance(values, list)  # more than one value: pymodbus returns a list
+        out.extend((slot.name, float(v)) for slot, v in zip(run, values))
     return out
 
 
