@@ -54,6 +54,11 @@ def add_sim_commands(subparsers: Any) -> None:
     serve.add_argument("--device-id", type=_device_id, default=1, help="Modbus unit id served (default 1)")
     serve.add_argument("--dtype", choices=("float32", "float64"), default="float32", help="register data type")
     serve.add_argument("--driver", help="which simulator driver of the config to serve (if it has several)")
+    serve.add_argument(
+        "--writer",
+        metavar="HOST[:PORT]",
+        help="modbus: the one client address allowed to write the outputs (default in lockstep: the first writer)",
+    )
     serve.add_argument("--duration", type=_duration, help="simulated time to serve (default: the config's)")
     serve.add_argument(
         "--linger",
@@ -111,6 +116,7 @@ def build_server(args: argparse.Namespace):  # type: ignore[no-untyped-def]
         speed=args.speed,
         dtype=args.dtype,
         max_samples=max_samples,
+        writer=args.writer,
     )
 
 

@@ -1,21 +1,42 @@
 """The simulated plant served over Modbus TCP, plus a plain register bank for tests.
 
-``PlantModbusServer`` serves the same plant model as the in-process simulator driver
-(``sim.plant_config.PlantOptions`` + a scenario spec), so a closed loop through
-Modbus can be compared with the in-process one. Register map (docs/MODBUS.md), with
-``w`` = 2 registers for float32 (default) or 4 for float64, big-endian words and bytes:
+``PlantModbusServer`` serves the shared plant host (``sim.plant_host.PlantHost``: the
+plant model and scenario the in-process simulator driver also runs), so a closed loop
+through Modbus can be compared with the in-process one. Register map (docs/MODBUS.md),
+with ``w`` = 2 registers for float32 (default) or 4 for float64, big-endian words and
+bytes:
 
 * input registers from 0: the plant outputs Y, then the disturbances D, then the
   setpoints R, then the next setpoints R.next (name ``r1.next``), each ``w`` wide in
-  that order, then the sample counter ``k`` (uint32, 2 registers);
+  that order, then the sample counter ``k`` (uint32, 2 registers: samples advanced; a
+  hardware-in-the-loop config watches it to catch a stalled plant);
 * holding registers from 0: the manipulated inputs U, each ``w`` wide.
 
 The plant advances either in scaled real time (one sample every ``period / speed``
-wall seconds, the inputs held as last written) or in **lockstep**: one sample each
-time the client has written every U register since the previous advance. The
+wall seconds, the inputs held as last written) or in **lockstep** (``sim.plant_host.
+Lockstep``): one sample each time every U was written since the previous advance. The
 advance happens before the write is acknowledged, so a client that reads after its
 write is answered sees the next sample: closed-loop runs through Modbus are then
 deterministic and independent of network timing.
+
+What the server accepts (each refusal is a Modbus exception, logged, counted in
+``refusals``; nothing of a refused request is applied):
+
+* one writer: in lockstep (or whenever ``writer`` is given) only one client connection
+  may write U: the one named by ``writer`` (``HOST`` or ``HOST:PORT``), else the first
+  connection that writes; a write from any other connection answers ILLEGAL_FUNCTION
+  (the server is "in the wrong state" for it). The first writer's claim ends when its
+  connection closes (a controller that reconnects keeps working). Reads are open to all.
+* a multi-register value only whole: a request that writes part of a value (one
+  register of a float32) answers ILLEGAL_ADDRESS;
+* U finite and within the plant's declared ``input_limits``, else ILLEGAL_VALUE;
+* a request for another unit id answers GATEWAY_NO_RESPONSE (logged once per id),
+  never a traceback.
+
+pymodbus's ``action`` callback is not told which client sent a request, so the server
+installs its own connection handler (a ``ServerRequestHandler`` subclass): it answers
+unknown unit ids itself and runs each request with the client's address in a context
+variable that the action reads.
 
 ``stop()`` closes the network side only; the plant and its registers are kept, so a
 test can take the server away mid-run and bring it back on the same port.
@@ -29,32 +50,37 @@ Both bind loopback addresses only: this is a simulator, never a network service.
 from __future__ import annotations
 
 import asyncio
+import contextvars
 import ipaddress
 import logging
 import math
 import time
-from collections import deque
-from collections.abc import Sequence
+from collections import Counter, deque
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
-import numpy as np
 from pymodbus.client.mixin import ModbusClientMixin
 from pymodbus.constants import ExcCodes
+from pymodbus.pdu import ExceptionResponse
 from pymodbus.server import ModbusTcpServer
+from pymodbus.server.requesthandler import ServerRequestHandler
 from pymodbus.simulator import DataType, SimData, SimDevice
 
 from edge.errors import ConfigError
-from sim.plant import FOPDTMatrix
 from sim.plant_config import PlantOptions
-from sim.scenarios import Scenario, parse_scenario_spec
+from sim.plant_host import Lockstep, PlantHost
 
 log = logging.getLogger("edge.sim.modbus")
 
 FC_READ_HOLDING, FC_READ_INPUT = 3, 4
 FC_WRITE_REGISTER, FC_WRITE_REGISTERS, FC_READ_WRITE = 6, 16, 23
 RegisterType = Literal["float32", "float64"]
+Peer = tuple[str, int]
 _DT = ModbusClientMixin.DATATYPE
+
+#: the client connection whose request is being served (set by ``_Connection``)
+_PEER: contextvars.ContextVar[Peer | None] = contextvars.ContextVar("modbus_peer", default=None)
 
 
 def check_loopback(host: str) -> str:
@@ -70,6 +96,36 @@ def check_loopback(host: str) -> str:
 
 
 @dataclass(frozen=True)
+class WriterRule:
+    """The one client allowed to write U: an address, and a source port if one is given."""
+
+    host: str
+    port: int | None = None
+
+    @classmethod
+    def parse(cls, text: str) -> WriterRule:
+        """``127.0.0.2``, ``127.0.0.1:40001``, ``::1`` or ``[::1]:40001``."""
+        text = text.strip()
+        host, port = text, None
+        if text.startswith("["):
+            host, sep, rest = text[1:].partition("]")
+            if not sep or (rest and not rest.startswith(":")):
+                raise ConfigError(f"writer {text!r}: use HOST, HOST:PORT or [IPV6]:PORT")
+            port = rest[1:] or None
+        elif text.count(":") == 1:
+            host, port = text.split(":")
+        if port is not None and not (port.isdigit() and 1 <= int(port) <= 65535):
+            raise ConfigError(f"writer {text!r}: port must be 1..65535")
+        return cls(check_loopback(host), None if port is None else int(port))
+
+    def matches(self, peer: Peer | None) -> bool:
+        return peer is not None and peer[0] == self.host and (self.port is None or peer[1] == self.port)
+
+    def __str__(self) -> str:
+        return self.host if self.port is None else f"{self.host}:{self.port}"
+
+
+@dataclass(frozen=True)
 class MapEntry:
     """One served signal: name, table ('input' or 'holding'), first register, type."""
 
@@ -81,6 +137,11 @@ class MapEntry:
     @property
     def width(self) -> int:
         return {"float32": 2, "float64": 4, "uint32": 2}[self.type]
+
+    @property
+    def end(self) -> int:
+        """Last register (inclusive)."""
+        return self.address + self.width - 1
 
 
 @dataclass(frozen=True)
@@ -134,9 +195,67 @@ def _to_regs(value: float | int, dtype: str) -> list[int]:
 
 
 def _from_regs(regs: Sequence[int], dtype: str) -> float:
-    return float(
-        ModbusClientMixin.convert_from_registers(list(regs), {"float32": _DT.FLOAT32, "float64": _DT.FLOAT64}[dtype])
-    )  # type: ignore[arg-type]
+    value = ModbusClientMixin.convert_from_registers(
+        list(regs), {"float32": _DT.FLOAT32, "float64": _DT.FLOAT64}[dtype]
+    )
+    assert isinstance(value, float)
+    return value
+
+
+class _Connection(ServerRequestHandler):
+    """One client connection: answers requests for unit ids the server does not serve
+    (GATEWAY_NO_RESPONSE instead of pymodbus's traceback), and serves every other request
+    with the client's address in ``_PEER`` so the device's action can tell clients apart."""
+
+    server: _TcpServer
+
+    def __init__(self, owner: _TcpServer) -> None:
+        super().__init__(owner, owner.trace_packet, owner.trace_pdu, owner.trace_connect)
+        self.peer: Peer | None = None
+
+    def callback_connected(self) -> None:
+        super().callback_connected()
+        name = self.transport.get_extra_info("peername") if self.transport else None
+        self.peer = (str(name[0]), int(name[1])) if name else None
+
+    def callback_disconnected(self, exc: Exception | None) -> None:
+        super().callback_disconnected(exc)
+        if self.peer is not None:
+            self.server.on_closed(self.peer)
+
+    async def handle_request(self) -> None:
+        pdu = self.last_pdu
+        if pdu is not None and pdu.dev_id not in self.server.unit_ids:
+            self.server.unknown_unit(pdu.dev_id, self.peer)
+            response = ExceptionResponse(pdu.function_code, ExcCodes.GATEWAY_NO_RESPONSE)
+            response.transaction_id = pdu.transaction_id
+            response.dev_id = pdu.dev_id
+            self.server_send(response, self.last_addr)
+            return
+        token = _PEER.set(self.peer)
+        try:
+            await super().handle_request()
+        finally:
+            _PEER.reset(token)
+
+
+class _TcpServer(ModbusTcpServer):
+    """pymodbus's TCP server with ``_Connection`` as the per-client handler."""
+
+    def __init__(
+        self,
+        device: SimDevice,
+        address: tuple[str, int],
+        unknown_unit: Callable[[int, Peer | None], None],
+        on_closed: Callable[[Peer], None],
+    ) -> None:
+        super().__init__(device, address=address)
+        self.unit_ids = frozenset({device.id})
+        self.unknown_unit = unknown_unit
+        self.on_closed = on_closed
+
+    def callback_new_connection(self) -> _Connection:
+        return _Connection(self)
 
 
 class _LoopbackServer:
@@ -150,10 +269,24 @@ class _LoopbackServer:
             raise ConfigError(f"device id {device_id} is out of range 0..255")
         self.port = port
         self.device_id = device_id
-        self._server: ModbusTcpServer | None = None
+        self._server: _TcpServer | None = None
+        self._unknown_units: set[int] = set()
 
     def _device(self) -> SimDevice:
         raise NotImplementedError
+
+    def _unknown_unit(self, unit: int, peer: Peer | None) -> None:
+        if unit not in self._unknown_units:  # once per id: a misconfigured client asks every sample
+            self._unknown_units.add(unit)
+            log.warning(
+                "request for unit id %d from %s answered GATEWAY_NO_RESPONSE (this server is unit %d)",
+                unit,
+                _peer_text(peer),
+                self.device_id,
+            )
+
+    def _connection_closed(self, peer: Peer) -> None:
+        """A client connection closed (hook for subclasses)."""
 
     @property
     def running(self) -> bool:
@@ -163,13 +296,13 @@ class _LoopbackServer:
         """Listen (port 0: an ephemeral port, reused by later restarts). Returns the port."""
         if self._server is not None:
             return self.port
-        server = ModbusTcpServer(self._device(), address=(self.host, self.port))
+        server = _TcpServer(self._device(), (self.host, self.port), self._unknown_unit, self._connection_closed)
         try:
             await server.serve_forever(background=True)
         except RuntimeError as exc:
             await server.shutdown()
             raise ConfigError(f"cannot listen on {self.host}:{self.port}: {exc}") from exc
-        self.port = server.transport.sockets[0].getsockname()[1]  # type: ignore[union-attr]
+        self.port = server.transport.sockets[0].getsockname()[1]  # type: ignore[attr-defined]
         self._server = server
         return self.port
 
@@ -180,8 +313,12 @@ class _LoopbackServer:
             await server.shutdown()
 
 
+def _peer_text(peer: Peer | None) -> str:
+    return "an unknown client" if peer is None else f"{peer[0]}:{peer[1]}"
+
+
 class PlantModbusServer(_LoopbackServer):
-    """A plant + scenario served as input/holding registers (see the module docstring)."""
+    """A plant host served as input/holding registers (see the module docstring)."""
 
     def __init__(
         self,
@@ -198,38 +335,32 @@ class PlantModbusServer(_LoopbackServer):
         speed: float = 1.0,
         dtype: RegisterType = "float32",
         max_samples: int | None = None,
+        writer: str | None = None,
     ) -> None:
         super().__init__(host, port, device_id)
-        if not sample_period > 0:
-            raise ConfigError("sample period must be > 0")
         if not lockstep and not (math.isfinite(speed) and speed > 0):
             raise ConfigError(f"speed must be a finite number > 0, got {speed!r}")
-        self.period = float(sample_period)
-        step = float(step or sample_period)
-        ratio = self.period / step
-        if not (step > 0 and abs(ratio - round(ratio)) < 1e-9 and round(ratio) >= 1):
-            raise ConfigError(f"plant step {step:g} s must divide the sample period {self.period:g} s")
-        self.steps_per_sample = int(round(ratio))
+        self.plant_host = PlantHost(
+            plant, scenario, sample_period, setpoints=setpoints, step=step, max_samples=max_samples
+        )
+        self.period = self.plant_host.period
         self.lockstep = lockstep
+        self._lockstep = Lockstep(self.plant_host) if lockstep else None
         self.speed = speed
         self.dtype: RegisterType = dtype
         self.max_samples = max_samples
-        outs, mvs, dists = plant.signal_names()
-        sps = list(setpoints or [f"r{i + 1}" for i in range(len(outs))])
-        self.names = (outs, mvs, dists, sps)
-        self.map = RegisterMap.build(outs, mvs, dists, sps, dtype)
-        try:
-            self.plant: FOPDTMatrix = plant.build(step)
-        except ValueError as exc:
-            raise ConfigError(f"cannot build plant: {exc}") from exc
-        self.scenario: Scenario = parse_scenario_spec(scenario, sps, dists, dt=self.period)
-        self.k = 0  # samples advanced
-        self.u = np.zeros(len(mvs))
+        ph = self.plant_host
+        self.map = RegisterMap.build(ph.outputs, ph.manipulated, ph.disturbances, ph.setpoints, dtype)
+        self._holding_entries = self.map.table("holding")
+        #: the one client allowed to write U, if ``writer`` was given
+        self.writer_rule = None if writer is None else WriterRule.parse(writer)
+        #: the connection that holds the right to write U (the rule's, or the first writer's)
+        self.writer: Peer | None = None
         self._inputs = [0] * self.map.size("input")
         self._holding = [0] * self.map.size("holding")
-        self._pending: set[int] = set()  # holding registers written since the last advance
         self.writes: deque[tuple[int, str, float]] = deque(maxlen=100_000)  # (k, name, value) as written
-        self.rejected_writes = 0
+        self.refusals: Counter[str] = Counter()  # refused write requests by exception name
+        self._refused_peers: set[tuple[Peer | None, ExcCodes]] = set()
         self.advanced = asyncio.Event()  # set on every advance (for waiting clients in tests / CLI)
         self._ticker: asyncio.Task[None] | None = None
         self.last_request = time.monotonic()  # of the last client request (idle detection)
@@ -238,39 +369,39 @@ class PlantModbusServer(_LoopbackServer):
     # -------------------------------------------------------------- plant side
 
     @property
+    def k(self) -> int:
+        """Samples advanced (also served as input register ``k``)."""
+        return self.plant_host.k
+
+    @property
+    def u(self) -> Any:
+        """The manipulated inputs as held by the plant."""
+        return self.plant_host.u
+
+    @property
     def time(self) -> float:
-        return self.k * self.period
+        return self.plant_host.time
 
     @property
     def finished(self) -> bool:
-        return self.max_samples is not None and self.k >= self.max_samples
+        return self.plant_host.finished
+
+    @property
+    def rejected_writes(self) -> int:
+        """Write requests refused (any reason)."""
+        return sum(self.refusals.values())
 
     def _publish(self) -> None:
-        outs, _, dists, sps = self.names
-        t = self.time
-        y = self.plant.outputs
-        d = self.scenario.disturbances(t)
-        r = self.scenario.setpoints(t)
-        r_next = self.scenario.setpoints(t + self.period)
-        values = {
-            **dict(zip(outs, y)),
-            **dict(zip(dists, d)),
-            **dict(zip(sps, r)),
-            **{f"{s}.next": v for s, v in zip(sps, r_next)},
-        }
         for e in self.map.table("input"):
-            regs = _to_regs(self.k, "uint32") if e.name == "k" else _to_regs(float(values[e.name]), e.type)
-            self._inputs[e.address : e.address + e.width] = regs
+            value: float | int = self.k if e.name == "k" else self.plant_host.value(e.name)
+            self._inputs[e.address : e.end + 1] = _to_regs(value, e.type)
 
     def advance(self) -> None:
-        """One sample: hold the last written U and the scenario's D over the period."""
-        if self.finished:
-            return
-        for _ in range(self.steps_per_sample):
-            d = self.scenario.disturbances(self.plant.time)
-            self.plant.step(np.concatenate([self.u, d]))
-        self.k += 1
-        self._pending.clear()
+        """One sample: the inputs as last written and the scenario's D held over it."""
+        self.plant_host.advance()
+        self._advanced()
+
+    def _advanced(self) -> None:
         self._publish()
         self.advanced.set()
         self.advanced = asyncio.Event()
@@ -310,31 +441,73 @@ class PlantModbusServer(_LoopbackServer):
         elif fc == FC_READ_HOLDING and values is None:
             registers[0 : len(self._holding)] = self._holding
         elif fc in (FC_WRITE_REGISTER, FC_WRITE_REGISTERS, FC_READ_WRITE) and values is not None:
-            return self._take_write(address, [int(v) for v in values])
+            return self._take_write(address, [int(v) for v in values], _PEER.get())
         return None
 
-    def _take_write(self, address: int, values: list[int]) -> ExcCodes | None:
-        shadow = list(self._holding)
-        shadow[address : address + len(values)] = values
-        _, mvs, _, _ = self.names
-        new_u = self.u.copy()
-        touched: list[tuple[str, float]] = []
-        for e in self.map.table("holding"):
-            if address <= e.address + e.width - 1 and e.address <= address + len(values) - 1:
-                value = _from_regs(shadow[e.address : e.address + e.width], e.type)
-                if not math.isfinite(value):
-                    self.rejected_writes += 1
-                    log.error("refused non-finite write %s = %r", e.name, value)
-                    return ExcCodes.ILLEGAL_VALUE
-                new_u[mvs.index(e.name)] = value
-                touched.append((e.name, value))
-        self._holding = shadow
-        self.u = new_u
-        self._pending.update(range(address, address + len(values)))
-        for name, value in touched:
+    def _refuse(self, code: ExcCodes, peer: Peer | None, why: str) -> ExcCodes:
+        """Count and log a refused write (a client refused for the first time: WARNING, then DEBUG)."""
+        self.refusals[code.name] += 1
+        first = (peer, code) not in self._refused_peers
+        self._refused_peers.add((peer, code))
+        log.log(
+            logging.WARNING if first else logging.DEBUG,
+            "write from %s refused with %s: %s",
+            _peer_text(peer),
+            code.name,
+            why,
+        )
+        return code
+
+    def _may_write(self, peer: Peer | None) -> str | None:
+        """None if this connection may write U, else why not."""
+        if self.writer_rule is not None:
+            if self.writer_rule.matches(peer):
+                return None
+            return f"only {self.writer_rule} may write the outputs"
+        if not self.lockstep:
+            return None
+        if self.writer is None:
+            self.writer = peer
+            log.info("writer of the outputs: %s (first client to write)", _peer_text(peer))
+            return None
+        if peer == self.writer:
+            return None
+        return f"the outputs are written by {_peer_text(self.writer)}"
+
+    def _connection_closed(self, peer: Peer) -> None:
+        if self.writer_rule is None and peer == self.writer:
+            self.writer = None
+            log.info("writer %s disconnected; the next client to write becomes the writer", _peer_text(peer))
+
+    def _take_write(self, address: int, values: list[int], peer: Peer | None) -> ExcCodes | None:
+        """Apply one write request to U whole, or refuse all of it with an exception."""
+        last = address + len(values) - 1
+        touched = [e for e in self._holding_entries if e.address <= last and address <= e.end]
+        for e in touched:
+            if e.address < address or e.end > last:
+                return self._refuse(
+                    ExcCodes.ILLEGAL_ADDRESS,
+                    peer,
+                    f"registers {address}..{last} write part of {e.name} ({e.type} at {e.address}..{e.end}); "
+                    "write all of its registers in one request",
+                )
+        why_not = self._may_write(peer)
+        if why_not is not None:
+            return self._refuse(ExcCodes.ILLEGAL_FUNCTION, peer, why_not)
+        new: list[tuple[str, float]] = []
+        for e in touched:
+            value = _from_regs(values[e.address - address : e.end - address + 1], e.type)
+            try:
+                self.plant_host.check_input(e.name, value)
+            except ValueError as exc:
+                return self._refuse(ExcCodes.ILLEGAL_VALUE, peer, str(exc))
+            new.append((e.name, value))
+        self._holding[address : last + 1] = values
+        for name, value in new:
+            self.plant_host.set_input(name, value)
             self.writes.append((self.k, name, value))
-        if self.lockstep and self._pending.issuperset(range(len(self._holding))):
-            self.advance()
+        if self._lockstep is not None and self._lockstep.written(name for name, _ in new):
+            self._advanced()
         return None
 
     async def start(self) -> int:
@@ -342,6 +515,11 @@ class PlantModbusServer(_LoopbackServer):
         if not self.lockstep and self._ticker is None:
             self._ticker = asyncio.create_task(self._tick(), name="plant-modbus-ticker")
         return port
+
+    async def stop(self) -> None:
+        await super().stop()
+        if self.writer_rule is None:
+            self.writer = None  # every connection is gone
 
     async def close(self) -> None:
         """Stop the network side and the real-time ticker."""

@@ -17,6 +17,10 @@ from edge.units import Duration
 from sim.plant import FOPDT, PRESETS, FOPDTMatrix, apply_overrides
 
 PRESET_NAMES = {"wood-berry": (("y1", "y2"), ("u1", "u2"), ("d",))}
+#: Declared range of each manipulated input of a preset, in the plant's deviation units, by
+#: position. Wood-Berry: reflux and steam deviations from their nominal 1.95 and 1.71 lb/min
+#: (a flow cannot go below zero; the same span upward).
+PRESET_INPUT_LIMITS: dict[str, tuple[tuple[float, float], ...]] = {"wood-berry": ((-1.95, 1.95), (-1.71, 1.71))}
 
 
 class ChannelSpec(StrictModel):
@@ -57,6 +61,10 @@ class PlantOptions(StrictModel):
     delay_scale: float = Field(default=1.0, gt=0)
     noise_std: float | list[float] = 0.0
     seed: int | None = 0
+    input_limits: dict[str, tuple[float, float]] | None = Field(
+        default=None,
+        description="per manipulated input [low, high]; default: the preset's (none for channels); {}: unbounded",
+    )
 
     @model_validator(mode="after")
     def _consistent(self) -> PlantOptions:
@@ -81,7 +89,21 @@ class PlantOptions(StrictModel):
         noise = self.noise_std if isinstance(self.noise_std, list) else [self.noise_std]
         if any(n < 0 for n in noise) or (isinstance(self.noise_std, list) and len(noise) != len(outs)):
             raise ValueError("noise_std must be >= 0, one number or one per output")
+        for name, (lo, hi) in (self.input_limits or {}).items():
+            if name not in mvs:
+                raise ValueError(f"input_limits key {name!r} is not a manipulated input ({', '.join(mvs)})")
+            if not lo < hi:
+                raise ValueError(f"input_limits.{name}: need low < high, got [{lo:g}, {hi:g}]")
         return self
+
+    def limits(self) -> dict[str, tuple[float, float]]:
+        """The declared range of each bounded manipulated input (plant servers refuse writes
+        outside it): ``input_limits`` if given, else the preset's, else none."""
+        if self.input_limits is not None:
+            return dict(self.input_limits)
+        if self.channels is None and self.model is not None:
+            return dict(zip(self.signal_names()[1], PRESET_INPUT_LIMITS.get(self.model, ())))
+        return {}
 
     def signal_names(self) -> tuple[list[str], list[str], list[str]]:
         """(outputs, manipulated inputs, disturbance inputs)."""

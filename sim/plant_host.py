@@ -57,6 +57,8 @@ class PlantHost:
             raise ConfigError(f"cannot build plant: {exc}") from exc
         self.scenario: Scenario = parse_scenario_spec(scenario, self.setpoints, self.disturbances, dt=self.period)
         self.u = np.zeros(len(mvs))
+        #: declared range of each bounded manipulated input (``PlantOptions.limits``)
+        self.input_limits = plant.limits()
 
     # ------------------------------------------------------------ names
 
@@ -114,6 +116,18 @@ class PlantHost:
         if not math.isfinite(value):
             raise ValueError(f"non-finite value for {name!r}")
         self.u[self.manipulated.index(name)] = float(value)
+
+    def check_input(self, name: str, value: float) -> None:
+        """ValueError (with the reason) for a value the plant must not take: an unknown
+        input, a non-finite value, or one outside the input's declared limits. Plant
+        servers call it before accepting a client's write."""
+        if name not in self.manipulated:
+            raise ValueError(f"{name!r} is not a manipulated input ({', '.join(self.manipulated)})")
+        if not math.isfinite(value):
+            raise ValueError(f"non-finite value {value!r} for {name!r}")
+        limits = self.input_limits.get(name)
+        if limits is not None and not limits[0] <= value <= limits[1]:
+            raise ValueError(f"{name} = {value:g} is outside its limits [{limits[0]:g}, {limits[1]:g}]")
 
     def value(self, name: str, t: float | None = None) -> float:
         """A signal's value now (the scenario's at time ``t`` when given)."""

@@ -278,9 +278,9 @@ async def test_real_time_mode_advances_by_the_scaled_clock() -> None:
         TagBinding(n, ModbusAddress(table="input", address=a, type=t), False)
         for n, a, t in (("y1", 0, "float32"), ("y2", 2, "float32"), ("k", 14, "uint32"))
     ]
-    driver = ModbusDriver("p", ModbusOptions(host="127.0.0.1", port=port), tags, SimClock())
+    driver = ModbusDriver("p", ModbusOptions(host="127.0.0.1", port=port), tags, SimClock(), 60.0)
     try:
-        await driver.connect()
+        await driver.activate()
         r: dict = {}
         for _ in range(200):  # bounded: at most 200 x 50 ms
             r = await driver.read(["y1", "y2", "k"])
@@ -298,3 +298,13 @@ async def test_real_time_mode_advances_by_the_scaled_clock() -> None:
     f32 = [struct.unpack(">f", struct.pack(">f", v))[0] for v in ref.outputs]
     assert [r["y1"].value, r["y2"].value] == f32
     assert r["y1"].value > 0 and r["y2"].value > 0  # the feed step moved the plant (after its 8.1 / 3.4 min delays)
+
+
+@pytest.mark.parametrize(("writer", "message"), [("10.0.0.1", "not a loopback address"), ("127.0.0.1:x", "port")])
+def test_sim_serve_refuses_a_bad_writer(writer: str, message: str, capsys: pytest.CaptureFixture[str]) -> None:
+    from edge.cli import main
+
+    argv = ["sim", "serve", "--protocol", "modbus", "--port", "0", "--config", str(SIM_CFG), "--writer", writer]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err
