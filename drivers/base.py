@@ -198,7 +198,7 @@ class Driver(ABC):
         return cls.address_model.model_validate(raw)
 
     @classmethod
-    def check_bindings(cls, options: BaseModel, tags: Sequence[TagBinding]) -> None:  # noqa: B027 - optional hook
+    def check_bindings(cls, options: BaseModel, tags: Sequence[TagBinding]) -> None:
         """Cross-tag checks at config time (overlaps, unknown names); raise ValueError."""
 
     @classmethod
@@ -207,7 +207,7 @@ class Driver(ABC):
         (its timeouts); the runtime checks it against the sample period. None: no wire."""
         return None
 
-    def configure(self) -> None:  # noqa: B027 - optional hook
+    def configure(self) -> None:
         """Resolve what can be resolved without I/O; raise ConfigError naming the tag."""
 
     # ------------------------------------------------------------ run time
@@ -289,7 +289,8 @@ class PushedDriver(Driver):
             max_age = self.tags[name].max_age if name in self.tags else None
             age = now - reading.timestamp
             if reading.quality in (Quality.GOOD, Quality.UNCERTAIN) and max_age is not None and age > max_age:
-                reading = Reading(reading.value, Quality.STALE, reading.timestamp, f"no update for {age:.3g} s",
-                                  reading.source_time)
+                reading = Reading(
+                    reading.value, Quality.STALE, reading.timestamp, f"no update for {age:.3g} s", reading.source_time
+                )
             out[name] = reading
         return out

@@ -9,9 +9,10 @@ answers reads and writes like a field device would:
 * a setpoint name (``r1``): the scenario's setpoint, read-only (the operator's SP);
 * ``r1.next``: the setpoint one sample ahead (what a DCS with a recipe knows).
 
-The plant advances by the injected clock: on every read it is stepped up to the
-current time with the inputs written last held over each step, so with the
-simulated clock a run is deterministic and with the wall clock it runs in real time.
+The plant (``sim.plant_host.PlantHost``, shared with the plant servers) advances by the
+injected clock: on every read it is stepped up to the current time with the inputs
+written last held over each step, so with the simulated clock a run is deterministic and
+with the wall clock it runs in real time.
 Faults can be injected per tag and time window (bad, stale, nan, frozen) to exercise
 the controller's fail-safe behaviour.
 """
@@ -22,15 +23,15 @@ import math
 from collections.abc import Mapping, Sequence
 from typing import Literal
 
-import numpy as np
-from pydantic import Field, model_validator
+from pydantic import BaseModel, Field, model_validator
 
-from drivers.base import Driver, Quality, Reading, StrictModel, TagBinding
-from edge.errors import DriverError
+from drivers.base import ACCEPTED, Capabilities, Driver, Quality, Reading, TagBinding, WriteResult, refused
+from edge.clock import Clock
+from edge.errors import ConfigError, DriverError, ScenarioError
+from edge.schema import StrictModel
 from edge.units import Duration
-from sim.plant import FOPDTMatrix
 from sim.plant_config import PlantOptions
-from sim.scenarios import Scenario, parse_scenario_spec
+from sim.plant_host import PlantHost
 
 
 class FaultSpec(StrictModel):
@@ -58,6 +59,7 @@ class SimulatorOptions(StrictModel):
 
 class SimulatorDriver(Driver):
     options_model = SimulatorOptions
+    capabilities = Capabilities(in_process=True, advances_with_clock=True)
 
     options: SimulatorOptions
 
@@ -69,7 +71,7 @@ class SimulatorDriver(Driver):
         return outs, mvs, dists, sps
 
     @classmethod
-    def check_bindings(cls, options: StrictModel, tags: Sequence[TagBinding]) -> None:
+    def check_bindings(cls, options: BaseModel, tags: Sequence[TagBinding]) -> None:
         assert isinstance(options, SimulatorOptions)
         outs, mvs, dists, sps = cls.signal_names(options)
         readable = set(outs) | set(mvs) | set(dists) | set(sps) | {f"{s}.next" for s in sps}
@@ -86,47 +88,46 @@ class SimulatorDriver(Driver):
             if fault.tag not in names:
                 raise ValueError(f"fault on unknown tag {fault.tag!r}")
 
-    def __init__(self, name: str, options: SimulatorOptions, tags: Sequence[TagBinding], clock) -> None:  # type: ignore[no-untyped-def]
-        super().__init__(name, options, tags, clock)
-        self.plant: FOPDTMatrix | None = None
-        self.scenario: Scenario | None = None
+    def __init__(
+        self, name: str, options: SimulatorOptions, tags: Sequence[TagBinding], clock: Clock, sample_period: float
+    ) -> None:
+        super().__init__(name, options, tags, clock, sample_period)
+        self.host: PlantHost | None = None
         self._frozen: dict[str, Reading] = {}
         self._last: dict[str, Reading] = {}
+        self._t0 = 0.0
 
-    async def connect(self) -> None:
-        period = self.sample_period or 60.0
-        step = self.options.step or period
+    def configure(self) -> None:
+        """Build the plant and the scenario now, so a bad plant or scenario is a config error."""
         try:
-            self.plant = self.options.plant.build(step)
-        except ValueError as exc:
-            raise DriverError(f"simulator {self.name!r}: cannot build plant: {exc}") from exc
-        outs, mvs, dists, sps = self.signal_names(self.options)
-        self._outs, self._mvs, self._dists, self._sps = outs, mvs, dists, sps
-        self.scenario = parse_scenario_spec(self.options.scenario, sps, dists, dt=period)
-        self._u = np.zeros(len(mvs))
+            self.host = PlantHost(
+                self.options.plant,
+                self.options.scenario,
+                self.sample_period,
+                setpoints=self.options.setpoints,
+                step=self.options.step,
+            )
+        except ConfigError as exc:
+            raise ConfigError(f"simulator {self.name!r}: {exc}") from exc
+        except ScenarioError:
+            raise
+
+    async def activate(self) -> None:
+        if self.host is None:
+            self.configure()
         self._t0 = self.clock.now()
+        self._health.state = "connected"
+
+    def run_length(self) -> float | None:
+        if self.host is None or self.host.scenario.name == "none":
+            return None
+        return self.host.scenario.duration
 
     def _advance(self) -> float:
-        assert self.plant is not None and self.scenario is not None
+        assert self.host is not None
         t = self.clock.now() - self._t0
-        target = int(math.floor(t / self.plant.dt + 1e-9))
-        # bounded: never more steps than the elapsed time asks for
-        while self.plant.k < target:
-            d = self.scenario.disturbances(self.plant.time)
-            self.plant.step(np.concatenate([self._u, d]))
+        self.host.advance_to(t)
         return t
-
-    def _value(self, address: str, t: float) -> float:
-        assert self.plant is not None and self.scenario is not None
-        if address in self._outs:
-            return float(self.plant.outputs[self._outs.index(address)])
-        if address in self._mvs:
-            return float(self._u[self._mvs.index(address)])
-        if address in self._dists:
-            return float(self.scenario.disturbances(t)[self._dists.index(address)])
-        if address.endswith(".next"):
-            return float(self.scenario.setpoints(t + (self.sample_period or 60.0))[self._sps.index(address[:-5])])
-        return float(self.scenario.setpoints(t)[self._sps.index(address)])
 
     def _fault(self, tag: str, t: float) -> str | None:
         for fault in self.options.faults:
@@ -135,16 +136,16 @@ class SimulatorDriver(Driver):
         return None
 
     async def read(self, tags: Sequence[str]) -> dict[str, Reading]:
-        if self.plant is None:
-            raise DriverError(f"simulator {self.name!r}: read before connect")
+        if self.host is None or self._health.state != "connected":
+            raise DriverError(f"simulator {self.name!r}: read before activate")
         t = self._advance()
         now = self.clock.now()
         out: dict[str, Reading] = {}
         for name in tags:
-            reading = Reading(self._value(self.tags[name].address, t), Quality.GOOD, now)
+            reading = Reading(self.host.value(self.tags[name].address, t), Quality.GOOD, now)
             kind = self._fault(name, t)
             if kind == "bad":
-                reading = Reading(reading.value, Quality.BAD, now)
+                reading = Reading(reading.value, Quality.BAD, now, "injected fault")
             elif kind == "nan":
                 reading = Reading(math.nan, Quality.GOOD, now)
             elif kind in ("stale", "freeze"):
@@ -157,17 +158,23 @@ class SimulatorDriver(Driver):
             out[name] = reading
         return out
 
-    async def write(self, values: Mapping[str, float]) -> None:
-        if self.plant is None:
-            raise DriverError(f"simulator {self.name!r}: write before connect")
+    async def write(self, values: Mapping[str, float]) -> dict[str, WriteResult]:
+        if self.host is None or self._health.state != "connected":
+            return {name: refused("not active") for name in values}
         self._advance()
+        results: dict[str, WriteResult] = {}
         for name, value in values.items():
             tag = self.tags.get(name)
             if tag is None or not tag.writable:
                 raise DriverError(f"simulator {self.name!r}: tag {name!r} is not writable")
-            if not math.isfinite(value):
-                raise DriverError(f"simulator {self.name!r}: refusing non-finite value for {name!r}")
-            self._u[self._mvs.index(tag.address)] = float(value)
+            try:
+                self.host.set_input(tag.address, float(value))
+            except ValueError as exc:
+                results[name] = refused(str(exc))
+            else:
+                results[name] = ACCEPTED
+        return results
 
     async def close(self) -> None:
         """Nothing to release; the plant is kept so a test can inspect it after the run."""
+        self._health.state = "closed"

@@ -55,3 +55,28 @@ def build_drivers(cfg: AppConfig, clock: Clock, scenario: str | None = None) -> 
         driver.configure()
         drivers[name] = driver
     return drivers
+
+
+def check_buildable(cfg: AppConfig) -> None:
+    """Build everything that can be built without I/O, as ``edge run`` will: every
+    driver's configure step, the PI loops, the neural controller. Raises ConfigError."""
+    from edge.clock import SimClock
+    from edge.errors import ConfigError, EdgeError
+
+    try:
+        build_drivers(cfg, SimClock())
+    except ConfigError:
+        raise
+    except (EdgeError, ValueError) as exc:
+        raise ConfigError(f"{cfg.source}: drivers: {exc}") from exc
+    try:
+        build_pids(cfg)
+    except ValueError as exc:
+        raise ConfigError(f"{cfg.source}: loops: {exc}") from exc
+    if cfg.neural is not None:
+        from edge.neural.augment import NeuralController
+
+        try:
+            NeuralController(cfg.neural_network(), len(cfg.loops), len(cfg.disturbances), cfg.sample_period)
+        except (ValueError, EdgeError) as exc:
+            raise ConfigError(f"{cfg.source}: neural: {exc}") from exc

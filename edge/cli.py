@@ -78,12 +78,15 @@ def _extra_command_hooks():  # type: ignore[no-untyped-def]
 
 
 def cmd_validate(args: argparse.Namespace) -> int:
+    from edge.build import check_buildable
     from edge.config import load_config
+    from edge.units import format_duration
 
     cfg = load_config(args.config)
+    check_buildable(cfg)
     print(
         f"{args.config}: OK ({len(cfg.loops)} loops, {len(cfg.tags)} tags, {len(cfg.drivers)} driver(s), "
-        f"sample period {cfg.sample_period:g} s)"
+        f"sample period {format_duration(cfg.sample_period)})"
     )
     return EXIT_OK
 
@@ -91,6 +94,7 @@ def cmd_validate(args: argparse.Namespace) -> int:
 def cmd_run(args: argparse.Namespace) -> int:
     from edge.config import load_config
     from edge.runtime import run_app
+    from edge.units import format_duration
 
     cfg = load_config(args.config)
     out_dir = args.out or cfg.run.out_dir
@@ -108,11 +112,16 @@ def cmd_run(args: argparse.Namespace) -> int:
         network=args.network,
     )
     print(
-        f"{result.samples} samples at {cfg.sample_period / 60:g} min; overruns {result.stats.overruns}; "
+        f"{result.samples} samples at {format_duration(cfg.sample_period)}; overruns {result.stats.overruns}; "
         f"max lateness {result.stats.max_lateness * 1000:.1f} ms"
     )
     for name, value in result.ise.items():
-        print(f"ISE {name}: {value:.4f}  ({cfg.tags[name].unit or 'EU'}^2 min)")
+        good = result.good_samples.get(name, 0)
+        if good == 0:
+            print(f"ISE {name}: n/a (no sample with a good {name} and setpoint)")
+        else:
+            partial = "" if good == result.samples else f" over {good} of {result.samples} samples"
+            print(f"ISE {name}: {value:.4f}  ({cfg.tags[name].unit or 'EU'}^2 min){partial}")
     if result.network is not None:
         net = result.network
         print(
@@ -124,6 +133,11 @@ def cmd_run(args: argparse.Namespace) -> int:
     if fs:
         print("fail-safe samples: " + ", ".join(f"{k}={v}" for k, v in fs.items()))
     print(f"trend: {out_dir}/trend.csv, {out_dir}/trend.png, {out_dir}/summary.json")
+    if result.never_connected:
+        for name in result.never_connected:
+            reason = result.drivers[name].get("last_error") or "no connection"
+            print(f"edge: driver {name!r} never reached its device: {reason}", file=sys.stderr)
+        return EXIT_RUNTIME
     return EXIT_OK
 
 

@@ -18,8 +18,9 @@ from typing import Any, Literal
 from pydantic import Field, PrivateAttr, ValidationError, field_validator, model_validator
 
 from drivers import available_drivers, load_driver_class
-from drivers.base import StrictModel, TagBinding
+from drivers.base import TagBinding
 from edge.errors import ConfigError
+from edge.schema import StrictModel
 from edge.units import Duration, Rate
 from edge.yaml_lines import KeyPath, format_path, line_of, load_yaml_with_lines
 
@@ -77,9 +78,45 @@ class TagConfig(StrictModel):
     scale: ScaleConfig | None = None
     unit: str | None = None
     max_age: Duration | None = Field(default=None, description="a good value older than this is stale")
+    max_age_by: Literal["receipt", "source"] = Field(
+        default="receipt",
+        description="age from the time of receipt, or from the device's own timestamp (needs run.clocks_in_sync)",
+    )
+    uncertain: Literal["use", "hold", "failsafe"] = Field(
+        default="failsafe",
+        description="an UNCERTAIN value: use it, hold the last good value (up to max_age), or fail safe",
+    )
+    readback: bool = Field(default=False, description="outputs: read the value the device holds each sample")
+    readback_tolerance: float | None = Field(
+        default=None, gt=0, description="outputs: |held - written| above this is an alarm; default 1e-4 of the limits"
+    )
+    max_failed_writes: int = Field(
+        default=3,
+        ge=1,
+        le=1_000_000,
+        description="outputs: this many refused writes in a row put the loop in fail-safe",
+    )
     description: str | None = None
 
     _limits = field_validator("limits")(_check_limits)
+
+    @model_validator(mode="after")
+    def _output_keys(self) -> TagConfig:
+        if self.readback and not self.writable:
+            raise ValueError("readback applies to outputs (writable: true) only")
+        return self
+
+    @property
+    def is_read(self) -> bool:
+        """Read each sample: every input, and an output with readback."""
+        return not self.writable or self.readback
+
+    def tolerance(self) -> float:
+        if self.readback_tolerance is not None:
+            return self.readback_tolerance
+        if self.limits is not None:
+            return 1e-4 * (self.limits[1] - self.limits[0])
+        return 1e-6
 
 
 class DriverConfig(StrictModel):
@@ -152,6 +189,13 @@ class RunConfig(StrictModel):
     progress: bool = True
     metrics_port: int | None = Field(default=None, ge=0, le=65535, description="Prometheus endpoint; off by default")
     metrics_host: str = Field(default="127.0.0.1", description="address the metrics endpoint binds to")
+    metrics_allow_remote: bool = Field(
+        default=False, description="allow a non-loopback metrics_host (no authentication: put a proxy in front)"
+    )
+    clocks_in_sync: bool = Field(
+        default=False, description="the devices' clocks and this PC's are synchronised (allows max_age_by: source)"
+    )
+    audit_file: str | None = Field(default=None, description="append every operator command as a JSON line here")
 
 
 class NeuralRuntimeConfig(StrictModel):
@@ -305,7 +349,7 @@ def _cross_check(cfg: AppConfig, p: _Problems) -> dict[str, Any]:
         except ValueError as exc:
             p.add(("tags", tname, "address"), str(exc))
             continue
-        bindings.setdefault(tag.driver, []).append(TagBinding(tname, address, tag.writable))
+        bindings.setdefault(tag.driver, []).append(TagBinding(tname, address, tag.writable, tag.is_read, tag.max_age))
     for dname, binds in bindings.items():
         cls = load_driver_class(cfg.drivers[dname].type)
         try:
@@ -320,6 +364,12 @@ def _cross_check(cfg: AppConfig, p: _Problems) -> dict[str, Any]:
             p.add(path, f"tag {name!r} is used but not defined under 'tags'")
         elif writable and not tags[name].writable:
             p.add(path, f"tag {name!r} is written by the controller but not declared 'writable: true'")
+        elif not writable and not tags[name].is_read:
+            p.add(
+                path,
+                f"tag {name!r} is read here but is an output (writable: true) that is never read; "
+                "use an input tag, or set 'readback: true' on it",
+            )
 
     seen_outputs: dict[str, int] = {}
     seen_names: set[str] = set()
@@ -363,7 +413,45 @@ def _cross_check(cfg: AppConfig, p: _Problems) -> dict[str, Any]:
                 )
     for j, dname in enumerate(cfg.disturbances):
         need_tag(("disturbances", j), dname)
+    for tname, tag in tags.items():
+        if tag.max_age_by == "source" and not cfg.run.clocks_in_sync:
+            p.add(
+                ("tags", tname, "max_age_by"),
+                "age by the device's timestamp needs 'run.clocks_in_sync: true' (the clocks must be synchronised)",
+            )
+        if tag.max_age_by == "source" and tag.max_age is None:
+            p.add(("tags", tname, "max_age_by"), "max_age_by has no effect without max_age")
+    _check_io_budget(cfg, driver_options, p)
+    if not _is_loopback(cfg.run.metrics_host) and not cfg.run.metrics_allow_remote:
+        p.add(
+            ("run", "metrics_host"),
+            f"{cfg.run.metrics_host!r} is not a loopback address: the metrics endpoint has no authentication; "
+            "set 'metrics_allow_remote: true' to serve it anyway (better: a reverse proxy with authentication)",
+        )
     return driver_options
+
+
+def _is_loopback(host: str) -> bool:
+    import ipaddress
+
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def _check_io_budget(cfg: AppConfig, driver_options: dict[str, Any], p: _Problems) -> None:
+    """A sample's I/O must fit its period: drivers run concurrently, each a read then a write."""
+    for name, opts in driver_options.items():
+        budget = load_driver_class(cfg.drivers[name].type).cycle_budget(opts)
+        if budget is not None and budget >= cfg.sample_period:
+            p.add(
+                ("drivers", name, "options"),
+                f"one read plus one write may take {budget:g} s (its timeouts), not less than the sample "
+                f"period {cfg.sample_period:g} s: shorten the timeout or lengthen the period",
+            )
 
 
 def parse_config(data: Any, lines: dict[KeyPath, int] | None = None, source: str = "<memory>") -> AppConfig:
@@ -427,7 +515,7 @@ def tag_bindings(cfg: AppConfig, driver: str) -> list[TagBinding]:
     """The tags bound to one driver, with validated addresses."""
     cls = load_driver_class(cfg.drivers[driver].type)
     return [
-        TagBinding(name, cls.validate_address(tag.address), tag.writable)
+        TagBinding(name, cls.validate_address(tag.address), tag.writable, tag.is_read, tag.max_age)
         for name, tag in cfg.tags.items()
         if tag.driver == driver
     ]

@@ -34,12 +34,6 @@ class LoopState(str, Enum):
     FAILSAFE = "FAILSAFE"
 
 
-# enum members bound once: attribute access on an Enum class costs ~70 ns, and the
-# update below would pay it a dozen times per sample
-_AUTO, _MAN, _FAILSAFE = LoopState.AUTO, LoopState.MAN, LoopState.FAILSAFE
-_MODE_AUTO, _MODE_MAN = Mode.AUTO, Mode.MAN
-
-
 class FailSafeAction(str, Enum):
     HOLD = "hold"
     VALUE = "value"
@@ -63,6 +57,7 @@ class Frame:
     ``y_good[i]`` / ``r_good[i]`` say whether loop i's measurement and setpoint are usable;
     ``d_good`` whether every disturbance is. ``manual[i]`` is the operator's requested
     mode for loop i (True: MAN) and ``manual_output[i]`` the MAN output (NaN: hold).
+    ``out_ok[i]`` False: the plant keeps refusing loop i's output, so it fails safe.
     """
 
     y: np.ndarray
@@ -74,6 +69,7 @@ class Frame:
     d_good: bool = True
     manual: np.ndarray | None = None
     manual_output: np.ndarray | None = None
+    out_ok: np.ndarray | None = None
 
 
 @dataclass
@@ -139,13 +135,6 @@ class MultiLoopController:
         self._ud_prev = np.zeros(n)
         self._un_prev = np.zeros(n)
 
-    @property
-    def n_loops(self) -> int:
-        return len(self.pids)
-
-    def outputs(self) -> np.ndarray:
-        return np.array([p.output for p in self.pids])
-
     def update(self, frame: Frame) -> ControllerOutput:
         # The hot path of training (10^5 samples): per-loop scalars stay Python floats
         # and arrays are built once, at the boundaries.
@@ -155,8 +144,16 @@ class MultiLoopController:
         manual = [False] * n if frame.manual is None else np.asarray(frame.manual).tolist()
         y_good = np.asarray(frame.y_good).tolist()
         r_good = np.asarray(frame.r_good).tolist()
-        new_states = [_FAILSAFE if not (y_good[i] and r_good[i]) else _MAN if manual[i] else _AUTO for i in range(n)]
-        all_auto = all(s is _AUTO for s in new_states)
+        out_ok = [True] * n if frame.out_ok is None else np.asarray(frame.out_ok).tolist()
+        new_states = [
+            LoopState.FAILSAFE
+            if not (y_good[i] and r_good[i] and out_ok[i])
+            else LoopState.MAN
+            if manual[i]
+            else LoopState.AUTO
+            for i in range(n)
+        ]
+        all_auto = all(s is LoopState.AUTO for s in new_states)
         un = [0.0] * n
         network_on = False
         if self.neural is not None:
@@ -174,7 +171,7 @@ class MultiLoopController:
                 up_prev=self._up_prev,
                 ud_prev=self._ud_prev,
                 un_prev=self._un_prev,
-                inputs_good=bool(all(s is not _FAILSAFE for s in new_states) and frame.d_good),
+                inputs_good=bool(all(s is not LoopState.FAILSAFE for s in new_states) and frame.d_good),
                 all_auto=all_auto and self._was_all_auto,
             )
             result = self.neural.step(inputs)
@@ -194,32 +191,36 @@ class MultiLoopController:
         u = [0.0] * n
         for i, pid in enumerate(pids):
             state = new_states[i]
-            if state is _FAILSAFE:
+            if state is LoopState.FAILSAFE:
                 ui = pid.track(self.failsafes[i].output(pid.output))
-            elif state is _MAN:
-                if pid.mode is not _MODE_MAN:
+            elif state is LoopState.MAN:
+                if pid.mode is not Mode.MAN:
                     pid.set_manual()
                 requested = None if frame.manual_output is None else frame.manual_output[i]
                 if requested is not None and math.isfinite(requested):
                     pid.set_manual(float(requested))
                 ui = pid.update(r[i], y[i], un[i])
             else:
-                if pid.mode is not _MODE_AUTO:
+                if pid.mode is not Mode.AUTO:
                     pid.set_auto()
                 ui = pid.update(r[i], y[i], un[i])
             if not (math.isfinite(ui) and pid.out_min <= ui <= pid.out_max):
                 # last line of defence: never let a non-finite or out-of-limit value out
                 ui = pid.track(self.failsafes[i].output(u_prev[i]))
-                new_states[i] = _FAILSAFE
+                new_states[i] = LoopState.FAILSAFE
             u[i] = ui
         self.states = new_states
         self._was_all_auto = all_auto
         self._network_on = network_on
         if not network_on:
             un = [0.0] * n
-        # one array for all parts (rows are views): fewer allocations per sample
-        parts = np.array([u, [p.up for p in pids], [p.ui for p in pids], [p.ud for p in pids], un])
-        self._un = parts[4].copy()
+        self._un = np.array(un)
         return ControllerOutput(
-            u=parts[0], up=parts[1], ui=parts[2], ud=parts[3], un=parts[4], states=new_states, network_on=network_on
+            u=np.array(u),
+            up=np.array([p.up for p in pids]),
+            ui=np.array([p.ui for p in pids]),
+            ud=np.array([p.ud for p in pids]),
+            un=self._un.copy(),
+            states=new_states,
+            network_on=network_on,
         )

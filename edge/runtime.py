@@ -1,11 +1,13 @@
 """Builds a running controller from a validated configuration and runs it.
 
-One sample (see docs/ARCHITECTURE.md): the scheduler wakes at the deadline, TagIO
-reads every input tag from every driver (scaled, with quality), the runtime builds a
-Frame (Y, R, next R, D and the operator's mode requests), the MultiLoopController
-updates every loop (PID + optional network, fail-safe on bad inputs), TagIO writes
-the outputs, and the trend gets a row. At the end (duration reached, or SIGINT /
-SIGTERM) the configured safe outputs are written and the drivers closed.
+One sample (docs/ARCHITECTURE.md): the scheduler wakes at the deadline; TagIO reads
+every read tag from every driver (scaled, qualified); operator tags become commands and
+the command inbox is applied; the FrameBuilder turns readings and the operator state
+into a Frame; the MultiLoopController updates every loop (PID + optional network,
+fail-safe on bad inputs or refused writes); TagIO writes the outputs and returns one
+result per tag; alarms are updated; one Snapshot goes to every observer (trend, metrics,
+progress bar, ...). At the end (duration reached, or SIGINT / SIGTERM) every driver
+writes the configured safe outputs and is deactivated and closed.
 """
 
 from __future__ import annotations
@@ -15,29 +17,40 @@ import json
 import logging
 import math
 import signal
-from collections.abc import Callable
+import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from drivers import load_driver_class
-from drivers.base import Driver, Reading
-from drivers.simulator import SimulatorDriver
+from drivers.base import Driver, Quality, Reading, WriteResult
+from edge.alarms import AlarmSet
+from edge.build import build_drivers, build_failsafes, build_pids
 from edge.clock import Clock, SimClock, WallClock
-from edge.config import AppConfig, driver_options, tag_bindings
-from edge.controller import FailSafe, FailSafeAction, Frame, LoopState, MultiLoopController, NeuralAugment
+from edge.commands import (
+    Command,
+    CommandInbox,
+    Kind,
+    LoopLimits,
+    NetworkControl,
+    OperatorState,
+    TagCommandSource,
+)
+from edge.config import AppConfig
+from edge.controller import ControllerOutput, LoopState, MultiLoopController, NeuralAugment
 from edge.errors import DriverError, EdgeError
+from edge.frame import FrameBuilder, LoopSignals, TagPolicy
 from edge.io import TagIO
 from edge.metrics import Metrics
-from edge.pid import PID, Mode, Tunings
 from edge.scheduler import Scheduler, SchedulerStats
+from edge.snapshot import Health, LoopSnapshot, NetworkSnapshot, Observer, Snapshot, TagState
 from edge.trend import TrendRecorder
 
 log = logging.getLogger("edge.runtime")
 
-IN_PROCESS_DRIVERS = ("simulator",)
+__all__ = ["ControlApp", "RunResult", "build_drivers", "choose_clock", "run_app", "run_async"]
 
 
 @dataclass
@@ -49,66 +62,37 @@ class RunResult:
     out_dir: Path | None
     io_errors: dict[str, Any] = field(default_factory=dict)
     failsafe_samples: dict[str, int] = field(default_factory=dict)
+    good_samples: dict[str, int] = field(default_factory=dict)  # per controlled variable: samples in the ISE
     network: dict[str, Any] | None = None
-
-
-def build_pids(cfg: AppConfig) -> list[PID]:
-    pids = []
-    for loop in cfg.loops:
-        lo, hi = cfg.loop_out_limits(loop)
-        pids.append(
-            PID(
-                Tunings(loop.kc, loop.ti, loop.td),
-                cfg.sample_period,
-                out_min=lo,
-                out_max=hi,
-                rate_limit=loop.rate_limit,
-                setpoint_weight=loop.setpoint_weight,
-                derivative_filter=loop.derivative_filter,
-                tracking_time=loop.tracking_time,
-                anti_windup=loop.anti_windup,
-                initial_output=loop.initial_output,
-                mode=Mode.MAN if loop.mode == "MAN" else Mode.AUTO,
-            )
-        )
-    return pids
-
-
-def build_failsafes(cfg: AppConfig) -> list[FailSafe]:
-    return [FailSafe(FailSafeAction(loop.failsafe.action), loop.failsafe.value or 0.0) for loop in cfg.loops]
-
-
-def build_drivers(cfg: AppConfig, clock: Clock, scenario: str | None = None) -> dict[str, Driver]:
-    """Instantiate every driver; ``scenario`` overrides the simulator drivers' scenario."""
-    options = driver_options(cfg)
-    drivers: dict[str, Driver] = {}
-    for name, dcfg in cfg.drivers.items():
-        cls = load_driver_class(dcfg.type)
-        opts = options[name]
-        if scenario is not None and "scenario" in type(opts).model_fields:
-            opts = opts.model_copy(update={"scenario": scenario})
-        driver = cls(name, opts, tag_bindings(cfg, name), clock)
-        driver.sample_period = cfg.sample_period
-        drivers[name] = driver
-    return drivers
+    drivers: dict[str, dict[str, Any]] = field(default_factory=dict)
+    never_connected: list[str] = field(default_factory=list)  # drivers that never reached their device
 
 
 def choose_clock(cfg: AppConfig, speed: float | None) -> Clock:
+    """``auto``: simulated when every driver is in-process (no wire), else the wall clock."""
+    from drivers import load_driver_class
+
     mode = cfg.run.clock
     if mode == "auto":
-        in_process = all(d.type in IN_PROCESS_DRIVERS for d in cfg.drivers.values())
+        in_process = all(load_driver_class(d.type).capabilities.in_process for d in cfg.drivers.values())
         mode = "simulated" if in_process else "wall"
     if mode == "simulated":
         return SimClock(speed=speed if speed is not None else cfg.run.speed)
     return WallClock()
 
 
-class NeuralWiring:
-    """The neural controller's connections to the outside: operator tags, CLI switch,
-    checkpoints. Operator tags act on *changes* (edge-triggered), so an automatic
-    switch-off on a fault is not undone by a tag that merely stays at 1."""
+def format_time(t: float, period: float) -> str:
+    """A run time in the sample period's unit (seconds below a 1-min period)."""
+    if period < 60.0:
+        return f"t={t:.4g} s"
+    return f"t={t / 60.0:.4g} min"
 
-    def __init__(self, cfg: AppConfig, network: str | None = None) -> None:
+
+class NeuralWiring(NetworkControl):
+    """The neural controller's connections to the outside: the commands that switch it,
+    and its checkpoints."""
+
+    def __init__(self, cfg: AppConfig) -> None:
         from edge.neural.augment import NeuralController
         from edge.neural.checkpoint import load_checkpoint
 
@@ -122,6 +106,7 @@ class NeuralWiring:
         self.controller.eta_sample *= rt.learning_rate_scale
         self.fingerprint = self.controller.fingerprint
         self.loaded = False
+        self.last_save: float | None = None
         if rt.checkpoint is not None and Path(rt.checkpoint).exists():
             self.loaded = load_checkpoint(rt.checkpoint, self.controller, self.fingerprint)
             if self.loaded:
@@ -135,33 +120,23 @@ class NeuralWiring:
                 )
         elif rt.checkpoint is not None:
             log.info("no checkpoint at %s yet: starting from fresh weights", rt.checkpoint)
-        if network == "off":
-            self.controller.disable("command line")
-        elif network == "frozen":
-            self.controller.enable(learning=False, reason="command line")
-        elif network == "on":
-            self.controller.enable(learning=True, reason="command line")
-        self._enable_last: bool | None = None
-        self._learn_last: bool | None = None
         self._next_save: float | None = None
 
-    def operator(self, readings: dict[str, Reading]) -> None:
-        if self.rt.enable_tag is not None and readings[self.rt.enable_tag].usable:
-            on = readings[self.rt.enable_tag].value >= 0.5
-            if self._enable_last is not None and on != self._enable_last:
-                if on:
-                    self.controller.enable(learning=True, reason=f"tag {self.rt.enable_tag}")
-                else:
-                    self.controller.disable(reason=f"tag {self.rt.enable_tag}")
-            self._enable_last = on
-        if self.rt.learn_tag is not None and readings[self.rt.learn_tag].usable:
-            learn = readings[self.rt.learn_tag].value >= 0.5
-            if self._learn_last is not None and learn != self._learn_last:
-                if learn:
-                    self.controller.unfreeze(reason=f"tag {self.rt.learn_tag}")
-                else:
-                    self.controller.freeze(reason=f"tag {self.rt.learn_tag}")
-            self._learn_last = learn
+    # NetworkControl: what the command inbox may do
+    def state(self) -> str:
+        return self.controller.status.state.value
+
+    def set_network(self, value: str, reason: str) -> None:
+        if value == "off":
+            self.controller.disable(reason)
+        else:
+            self.controller.enable(learning=value == "on", reason=reason)
+
+    def set_learning(self, learning: bool, reason: str) -> None:
+        if learning:
+            self.controller.unfreeze(reason=reason)
+        else:
+            self.controller.freeze(reason=reason)
 
     def maybe_save(self, t: float, final: bool = False) -> None:
         if self.rt.checkpoint is None:
@@ -178,15 +153,39 @@ class NeuralWiring:
             log.error("could not save checkpoint %s: %s", self.rt.checkpoint, exc)
         else:
             log.info("checkpoint saved to %s", self.rt.checkpoint)
+            self.last_save = t
         self._next_save = t + self.rt.checkpoint_interval
 
-    @property
-    def state(self) -> str:
-        return self.controller.status.state.value
+
+class ObserverSet:
+    """Hands each Snapshot to every observer; one that raises is logged and dropped, so an
+    observer can never stop the control loop."""
+
+    def __init__(self, observers: Sequence[Observer] = ()) -> None:
+        self.observers: list[Observer] = list(observers)
+
+    def add(self, observer: Observer) -> None:
+        self.observers.append(observer)
+
+    def on_snapshot(self, snap: Snapshot) -> None:
+        for obs in list(self.observers):
+            try:
+                obs.on_snapshot(snap)
+            except Exception:
+                log.exception("observer %s failed; it is dropped for the rest of the run", type(obs).__name__)
+                self.observers.remove(obs)
+
+    def close(self) -> None:
+        for obs in self.observers:
+            try:
+                obs.close()
+            except Exception:
+                log.exception("observer %s failed to close", type(obs).__name__)
 
 
 class ControlApp:
-    """The wiring of one run: drivers, tag I/O, controller, trend, and one sample's logic."""
+    """The wiring of one run: drivers, tag I/O, commands, controller, alarms, observers,
+    and one sample's logic."""
 
     def __init__(
         self,
@@ -198,158 +197,239 @@ class ControlApp:
     ) -> None:
         self.wiring: NeuralWiring | None = None
         if neural is None and cfg.neural is not None:
-            self.wiring = NeuralWiring(cfg, network)
+            self.wiring = NeuralWiring(cfg)
             neural = self.wiring.controller
         self.cfg = cfg
         self.clock = clock
+        self.drivers = drivers
         self.io = TagIO(cfg, drivers, clock)
         self.controller = MultiLoopController(build_pids(cfg), build_failsafes(cfg), neural)
         self.loops = cfg.loops
         n = len(self.loops)
         self.pv_names = [loop.pv for loop in self.loops]
-        self.trend = TrendRecorder(
-            [lp.name for lp in self.loops], self.pv_names, [lp.out for lp in self.loops], cfg.disturbances
+        self.frames = FrameBuilder(
+            [LoopSignals(lp.name, lp.pv, lp.sp, lp.sp_next, lp.out) for lp in self.loops],
+            cfg.disturbances,
+            {name: TagPolicy(tag.uncertain, tag.max_age) for name, tag in cfg.tags.items()},
         )
-        self._manual = np.array([loop.mode == "MAN" for loop in self.loops])
-        self._manual_out = np.full(n, math.nan)
-        self._r_last = np.array([loop.sp if isinstance(loop.sp, float) else 0.0 for loop in self.loops])
+        self.inbox = CommandInbox()
+        self.operator = OperatorState(
+            [
+                LoopLimits(lp.name, cfg.loop_out_limits(lp), lp.sp if isinstance(lp.sp, str) else None)
+                for lp in self.loops
+            ],
+            [lp.mode == "MAN" for lp in self.loops],
+            [None] * n,
+            network=self.wiring,
+            audit_file=cfg.run.audit_file,
+        )
+        rt = cfg.neural_runtime()
+        self.tag_commands = TagCommandSource(
+            self.inbox.submit,
+            {lp.name: lp.mode_tag for lp in self.loops if lp.mode_tag is not None},
+            {lp.name: lp.manual_tag for lp in self.loops if lp.manual_tag is not None},
+            rt.enable_tag if rt is not None else None,
+            rt.learn_tag if rt is not None else None,
+        )
+        if network is not None:
+            if self.wiring is None:
+                raise EdgeError("--network given but the configuration has no 'neural' block")
+            self.inbox.submit(Command(Kind.NETWORK, "network", network, "command line"))
+        self.alarms = AlarmSet()
+        self.observers = ObserverSet()
         self._states: list[LoopState] = list(self.controller.states)
+        self._reasons = [""] * n
         self._sq = np.zeros(n)
+        self._good = np.zeros(n, dtype=int)
         self._failsafe_samples = np.zeros(n, dtype=int)
         self._t0: float | None = None
-        self.on_sample: Callable[[int], None] | None = None
-        self.metrics: Metrics | None = None
-        self.overruns = lambda: 0
+        self.stats: SchedulerStats | None = None
+        self.last_snapshot: Snapshot | None = None
 
-    def _frame(self, readings: dict[str, Reading]) -> Frame:
-        n = len(self.loops)
-        y = np.zeros(n)
-        y_good = np.zeros(n, dtype=bool)
-        r = np.zeros(n)
-        r_good = np.zeros(n, dtype=bool)
-        r_next = np.zeros(n)
-        for i, loop in enumerate(self.loops):
-            pv = readings[loop.pv]
-            y[i], y_good[i] = (pv.value, True) if pv.usable else (0.0, False)
-            if isinstance(loop.sp, str):
-                sp = readings[loop.sp]
-                if sp.usable:
-                    r[i], r_good[i] = sp.value, True
-                    self._r_last[i] = sp.value
-                else:
-                    r[i] = self._r_last[i]
-            else:
-                r[i], r_good[i] = loop.sp, True
-            r_next[i] = r[i]
-            if loop.sp_next is not None and readings[loop.sp_next].usable:
-                r_next[i] = readings[loop.sp_next].value
-            if loop.mode_tag is not None:
-                mode = readings[loop.mode_tag]
-                if mode.usable:
-                    self._manual[i] = mode.value < 0.5
-            if loop.manual_tag is not None:
-                man = readings[loop.manual_tag]
-                self._manual_out[i] = man.value if man.usable else math.nan
-        d_read = [readings[name] for name in self.cfg.disturbances]
-        d = np.array([x.value if x.usable else 0.0 for x in d_read])
-        d_good = all(x.usable for x in d_read)
-        return Frame(
-            y=y,
-            r=r,
-            r_next=r_next,
-            d=d,
-            y_good=y_good,
-            r_good=r_good,
-            d_good=d_good,
-            manual=self._manual.copy(),
-            manual_output=self._manual_out.copy(),
-        )
+    # ------------------------------------------------------------ one sample
+
+    def _writes_failing(self) -> list[str]:
+        out = []
+        for loop in self.loops:
+            count = self.io.consecutive_refusals.get(loop.out, 0)
+            limit = self.cfg.tags[loop.out].max_failed_writes
+            reason = self.io.last_refusal.get(loop.out, "")
+            out.append(f"writes of {loop.out} refused {count} times: {reason}" if count >= limit else "")
+        return out
 
     async def sample(self, k: int, deadline: float) -> None:
         if self._t0 is None:
             self._t0 = deadline
+        t = deadline - self._t0
+        when = format_time(t, self.cfg.sample_period)
+        started = self.clock.now()
         readings = await self.io.read_inputs()
-        frame = self._frame(readings)
-        if self.wiring is not None:
-            self.wiring.operator(readings)
+        self.tag_commands.poll(readings)
+        self.operator.apply(self.inbox.drain(), t)
+        writes_failing = self._writes_failing()
+        frame, extras = self.frames.build(
+            readings,
+            self.clock.now(),
+            manual=self.operator.manual,
+            manual_output=self.operator.manual_output,
+            local_sp=self.operator.local_sp,
+            writes_failing=writes_failing,
+        )
         out = self.controller.update(frame)
         if self.wiring is not None:
-            self.wiring.maybe_save(deadline)
-        await self.io.write_outputs({loop.out: float(out.u[i]) for i, loop in enumerate(self.loops)})
-        t_min = (deadline - self._t0) / 60.0
-        for i, loop in enumerate(self.loops):
-            if out.states[i] is not self._states[i]:
-                level = logging.WARNING if out.states[i] is LoopState.FAILSAFE else logging.INFO
-                log.log(
-                    level,
-                    "t=%.1f min loop %s: %s -> %s (pv %s %s)",
-                    t_min,
-                    loop.name,
-                    self._states[i].value,
-                    out.states[i].value,
-                    loop.pv,
-                    readings[loop.pv].quality.value,
-                )
-        self._states = list(out.states)
+            self.wiring.maybe_save(t)
+        results = await self.io.write_outputs({loop.out: float(out.u[i]) for i, loop in enumerate(self.loops)})
+        reasons = [
+            (extras.reasons[i] or "output not finite or outside limits") if s is LoopState.FAILSAFE else ""
+            for i, s in enumerate(out.states)
+        ]
+        self._log_states(out, reasons, when)
+        self._update_alarms(readings, results, reasons, t, when)
         good = frame.y_good & frame.r_good
         self._sq += np.where(good, (frame.r - frame.y) ** 2, 0.0)
+        self._good += good
         self._failsafe_samples += np.array([s is LoopState.FAILSAFE for s in out.states])
-        row: list[object] = [t_min]
-        for i, loop in enumerate(self.loops):
-            pv = readings[loop.pv]
-            row += [
-                float(frame.r[i]),
-                float(pv.value),
-                float(out.u[i]),
-                float(out.up[i]),
-                float(out.ui[i]),
-                float(out.ud[i]),
-                float(out.un[i]),
-                out.states[i].value,
-                pv.quality.value,
-            ]
-        for name in self.cfg.disturbances:
-            row += [float(readings[name].value), readings[name].quality.value]
-        row.append(self.network_state(out.network_on))
-        self.trend.add(row)
-        if self.metrics is not None:
-            self.metrics.record(
-                readings,
-                [
-                    (
-                        float(frame.r[i]),
-                        float(readings[lp.pv].value),
-                        float(out.u[i]),
-                        float(out.un[i]),
-                        out.states[i].value,
-                    )
-                    for i, lp in enumerate(self.loops)
-                ],
-                out.network_on,
-                self.clock.now() - deadline,
-                self.overruns(),
-                self.io.stats.write_errors,
-            )
-        if self.on_sample is not None:
-            self.on_sample(k)
+        snap = self._snapshot(k, t, readings, frame.r, out, reasons, extras.pv_quality, extras.sp_quality, started)
+        self.last_snapshot = snap
+        self.observers.on_snapshot(snap)
 
-    async def write_safe_outputs(self) -> None:
-        """Shutdown: each loop writes its fail-safe output (hold: the last output)."""
-        values = {}
-        for pid, fs, loop in zip(self.controller.pids, self.controller.failsafes, self.loops):
-            values[loop.out] = fs.output(pid.output)
-        if not await self.io.write_outputs(values):
-            log.error("could not write the safe outputs at shutdown")
+    def _log_states(self, out: ControllerOutput, reasons: list[str], when: str) -> None:
+        for i, loop in enumerate(self.loops):
+            state = out.states[i]
+            if state is not self._states[i] or (state is LoopState.FAILSAFE and reasons[i] != self._reasons[i]):
+                level = logging.WARNING if state is LoopState.FAILSAFE else logging.INFO
+                why = f" ({reasons[i]})" if reasons[i] else ""
+                log.log(level, "%s loop %s: %s -> %s%s", when, loop.name, self._states[i].value, state.value, why)
+        self._states = list(out.states)
+        self._reasons = reasons
+
+    def _update_alarms(
+        self, readings: dict[str, Reading], results: dict[str, WriteResult], reasons: list[str], t: float, when: str
+    ) -> None:
+        for i, loop in enumerate(self.loops):
+            self.alarms.update(
+                f"failsafe.{loop.name}", bool(reasons[i]), f"loop {loop.name} in FAILSAFE: {reasons[i]}", t, when
+            )
+        for name, count in self.io.consecutive_refusals.items():
+            limit = self.cfg.tags[name].max_failed_writes
+            self.alarms.update(
+                f"write.{name}",
+                count >= limit,
+                f"writes of {name} refused {count}+ times in a row: {self.io.last_refusal.get(name, '')}",
+                t,
+                when,
+            )
+        mismatches = self.io.readback_mismatches(readings)
+        for name, tag in self.cfg.tags.items():
+            if tag.readback:
+                held = mismatches.get(name)
+                text = f"readback of {name}: device holds {held[0]:.6g}, written {held[1]:.6g}" if held else ""
+                self.alarms.update(f"readback.{name}", held is not None, text, t, when)
+        for name, driver in self.drivers.items():
+            health = driver.health()
+            lost = health.state == "disconnected"
+            self.alarms.update(
+                f"driver.{name}", lost, f"driver {name} disconnected: {health.last_error or '?'}", t, when
+            )
+
+    def _snapshot(
+        self,
+        k: int,
+        t: float,
+        readings: dict[str, Reading],
+        r: np.ndarray,
+        out: ControllerOutput,
+        reasons: list[str],
+        pv_q: list[Quality],
+        sp_q: list[Quality],
+        started: float,
+    ) -> Snapshot:
+        tags = {
+            name: TagState(rd.value, rd.quality, rd.status, rd.timestamp, rd.source_time)
+            for name, rd in readings.items()
+        }
+        loops = []
+        for i, (loop, pid) in enumerate(zip(self.loops, self.controller.pids)):
+            lo, hi = pid.out_min, pid.out_max
+            loops.append(
+                LoopSnapshot(
+                    name=loop.name,
+                    mode=out.states[i].value,
+                    failsafe_reason=reasons[i],
+                    requested_mode="MAN" if self.operator.manual[i] else "AUTO",
+                    sp=float(r[i]),
+                    pv=float(readings[loop.pv].value),
+                    out=float(out.u[i]),
+                    up=float(out.up[i]),
+                    ui=float(out.ui[i]),
+                    ud=float(out.ud[i]),
+                    un=float(out.un[i]),
+                    pv_tag=loop.pv,
+                    sp_tag=loop.sp if isinstance(loop.sp, str) else None,
+                    out_tag=loop.out,
+                    pv_quality=pv_q[i],
+                    sp_quality=sp_q[i],
+                    out_limits=(lo, hi),
+                    kc=pid.tunings.kc,
+                    ti=pid.tunings.ti,
+                    td=pid.tunings.td,
+                    write_failures=self.io.consecutive_refusals.get(loop.out, 0),
+                )
+            )
+        stats = self.stats
+        now = self.clock.now()
+        return Snapshot(
+            k=k,
+            t=t,
+            period=self.cfg.sample_period,
+            tags=tags,
+            loops=tuple(loops),
+            disturbances=tuple(self.cfg.disturbances),
+            network=self.network_snapshot(out),
+            health=Health(
+                sample=k,
+                cycle_time=now - started,
+                lateness=started - (self._t0 or 0.0) - t,
+                overruns=stats.overruns if stats else 0,
+                skipped=stats.skipped if stats else 0,
+                drivers={name: d.health() for name, d in self.drivers.items()},
+                alarms=self.alarms.active,
+            ),
+            wall_time=time.time(),
+        )
+
+    def network_snapshot(self, out: ControllerOutput) -> NetworkSnapshot:
+        share = tuple(float(v) for v in out.un)
+        if self.wiring is not None:
+            st = self.wiring.controller.status
+            return NetworkSnapshot(st.state.value, st.reason, share, st.updates, st.rollbacks, self.wiring.last_save)
+        if self.controller.neural is None:
+            return NetworkSnapshot("NONE", "not configured", share, 0, 0, None)
+        return NetworkSnapshot("LEARNING" if out.network_on else "OFF", "", share, 0, 0, None)
+
+    # ------------------------------------------------------------ start and end
+
+    def safe_outputs(self) -> dict[str, float]:
+        """Each loop's fail-safe output (hold: the last output)."""
+        return {
+            loop.out: fs.output(pid.output)
+            for pid, fs, loop in zip(self.controller.pids, self.controller.failsafes, self.loops)
+        }
+
+    async def shutdown(self) -> None:
+        """Write the safe outputs through each driver's deactivate, then close every driver."""
+        values = self.safe_outputs()
+        try:
+            results = await self.io.deactivate(values)
+        finally:
+            await self.io.close()
+        failed = {n: r.reason for n, r in results.items() if not r.accepted}
+        if failed:
+            log.error(
+                "could not write the safe outputs at shutdown: %s", "; ".join(f"{n}: {r}" for n, r in failed.items())
+            )
         else:
             log.info("safe outputs written: %s", ", ".join(f"{k}={v:.4g}" for k, v in values.items()))
-
-    def network_state(self, applied: bool) -> str:
-        """NONE (no network configured), OFF, FROZEN or LEARNING, as the trend shows it."""
-        if self.wiring is not None:
-            return self.wiring.state
-        if self.controller.neural is None:
-            return "NONE"
-        return "ON" if applied else "OFF"
 
     def ise(self) -> dict[str, float]:
         """ISE per controlled variable over good samples: sum e^2 * period, time in minutes."""
@@ -357,27 +437,88 @@ class ControlApp:
         return {pv: float(s * dt_min) for pv, s in zip(self.pv_names, self._sq)}
 
 
+# ---------------------------------------------------------------------------------------
+# Observers kept in this module until the streaming trend / metrics observers land.
+
+
+class _TrendObserver:
+    """Trend rows from snapshots (in memory, written as CSV and PNG at the end)."""
+
+    def __init__(self, app: ControlApp) -> None:
+        self.recorder = TrendRecorder(
+            [lp.name for lp in app.loops], app.pv_names, [lp.out for lp in app.loops], app.cfg.disturbances
+        )
+
+    def on_snapshot(self, snap: Snapshot) -> None:
+        row: list[object] = [snap.t / 60.0]
+        for lp in snap.loops:
+            row += [lp.sp, lp.pv, lp.out, lp.up, lp.ui, lp.ud, lp.un, lp.mode, lp.pv_quality.value]
+        for name in snap.disturbances:
+            tag = snap.tags[name]
+            row += [tag.value, tag.quality.value]
+        row.append(snap.network.state)
+        self.recorder.add(row)
+
+    def close(self) -> None:
+        """Nothing to flush: written by the runtime at the end."""
+
+
+class _MetricsObserver:
+    def __init__(self, metrics: Metrics) -> None:
+        self.metrics = metrics
+
+    def on_snapshot(self, snap: Snapshot) -> None:
+        readings = {n: Reading(s.value, s.quality, s.timestamp, s.status) for n, s in snap.tags.items()}
+        write_errors = sum(d.counters.get("refused_writes", 0) for d in snap.health.drivers.values())
+        self.metrics.record(
+            readings,
+            [(lp.sp, lp.pv, lp.out, lp.un, lp.mode) for lp in snap.loops],
+            snap.network.state in ("LEARNING", "FROZEN", "ON"),
+            snap.health.lateness,
+            snap.health.overruns,
+            write_errors,
+        )
+
+    def close(self) -> None:
+        self.metrics.stop()
+
+
+class _ProgressObserver:
+    def __init__(self, total: int | None, app: ControlApp) -> None:
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+        self.app = app
+        self.bar = Progress(
+            TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), transient=True
+        )
+        self.task = self.bar.add_task("control", total=total)
+        self.bar.start()
+
+    def on_snapshot(self, snap: Snapshot) -> None:
+        ise = self.app.ise()
+        self.bar.update(self.task, advance=1, description="ISE " + " ".join(f"{k}={v:.3g}" for k, v in ise.items()))
+
+    def close(self) -> None:
+        self.bar.stop()
+
+
+# ---------------------------------------------------------------------------------------
+
+
 def resolve_duration(
     cfg: AppConfig, drivers: dict[str, Driver], duration: float | None, scenario: str | None = None
 ) -> float | None:
     """The run length: the CLI's duration; else, when a scenario was chosen on the command
-    line, its length; else the config's duration; else the simulator scenario's length;
-    else None (run until stopped)."""
+    line, its length; else the config's duration; else the length of the process a
+    driver simulates; else None (run until stopped)."""
     if duration is not None:
         return duration
-    sim_length = next(
-        (
-            d.scenario.duration
-            for d in drivers.values()
-            if isinstance(d, SimulatorDriver) and d.scenario is not None and d.scenario.name != "none"
-        ),
-        None,
-    )
-    if scenario is not None and sim_length is not None:
-        return sim_length
+    natural = next((d.run_length() for d in drivers.values() if d.run_length() is not None), None)
+    if scenario is not None and natural is not None:
+        return natural
     if cfg.run.duration is not None:
         return cfg.run.duration
-    return sim_length
+    return natural
 
 
 async def run_async(
@@ -393,9 +534,13 @@ async def run_async(
     stop: asyncio.Event | None = None,
     handle_signals: bool = False,
     network: str | None = None,
+    observers: Sequence[Observer] = (),
+    on_ready: Callable[[ControlApp], None] | None = None,
 ) -> RunResult:
     """Run until the duration is reached or ``stop`` is set. ``network`` ('on', 'frozen',
-    'off') overrides the configured initial state of the neural controller."""
+    'off') overrides the configured initial state of the neural controller; ``observers``
+    receive every Snapshot; ``on_ready`` is called once the drivers are active and the
+    signal handlers installed (tests wait for it instead of guessing a time)."""
     clock = clock or choose_clock(cfg, speed)
     drivers = build_drivers(cfg, clock, scenario)
     app = ControlApp(cfg, clock, drivers, neural, network)
@@ -404,41 +549,49 @@ async def run_async(
     if handle_signals:
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, stop.set)
+    trend = _TrendObserver(app)
+    app.observers.add(trend)
+    for obs in observers:
+        app.observers.add(obs)
     try:
         try:
-            await app.io.connect()
+            await app.io.activate()
         except DriverError:
             await app.io.close()
             raise
         total = resolve_duration(cfg, drivers, duration, scenario)
         max_samples = None if total is None else max(1, int(math.ceil(total / cfg.sample_period - 1e-9)))
         scheduler = Scheduler(clock, cfg.sample_period, app.sample, max_samples=max_samples, stop=stop)
-        app.overruns = lambda: scheduler.stats.overruns
+        app.stats = scheduler.stats
         if cfg.run.metrics_port is not None:
-            app.metrics = Metrics([lp.name for lp in cfg.loops])
-            app.metrics_port = app.metrics.serve(cfg.run.metrics_host, cfg.run.metrics_port)
-        bar = _progress(max_samples) if progress else None
-        if bar is not None:
-            task = bar.add_task("control", total=max_samples)
-            app.on_sample = lambda k: bar.update(task, advance=1, description=_describe(app))
-            bar.start()
+            metrics = Metrics([lp.name for lp in cfg.loops])
+            app.metrics_port = metrics.serve(cfg.run.metrics_host, cfg.run.metrics_port)  # type: ignore[attr-defined]
+            app.observers.add(_MetricsObserver(metrics))
+        if progress:
+            app.observers.add(_ProgressObserver(max_samples, app))
+        log.info(
+            "running: %d driver(s) active, %s samples of %s%s",
+            len(drivers),
+            max_samples or "unlimited",
+            f"{cfg.sample_period:g} s",
+            "; SIGINT/SIGTERM stop cleanly" if handle_signals else "",
+        )
+        if on_ready is not None:
+            on_ready(app)
         try:
             stats = await scheduler.run()
         finally:
-            if bar is not None:
-                bar.stop()
-            await app.write_safe_outputs()
-            await app.io.close()
+            await app.shutdown()
             if app.wiring is not None:
-                app.wiring.maybe_save(clock.now(), final=True)
-            if app.metrics is not None:
-                app.metrics.stop()
+                app.wiring.maybe_save(clock.now() - (app._t0 or 0.0), final=True)
+            app.observers.close()
     finally:
         if handle_signals:
             for sig in (signal.SIGINT, signal.SIGTERM):
                 loop.remove_signal_handler(sig)
+    health = {name: d.health() for name, d in drivers.items()}
     result = RunResult(
-        trend=app.trend.as_arrays(),
+        trend=trend.recorder.as_arrays(),
         ise=app.ise(),
         stats=stats,
         samples=stats.samples,
@@ -447,13 +600,17 @@ async def run_async(
             "read_errors": app.io.stats.read_errors,
             "write_errors": app.io.stats.write_errors,
             "refused_writes": app.io.stats.refused_writes,
+            "refused_by_tag": dict(app.io.stats.refused_by_tag),
             "bad_reads": dict(app.io.stats.bad_reads),
         },
         failsafe_samples={lp.name: int(n) for lp, n in zip(cfg.loops, app._failsafe_samples)},
+        good_samples={pv: int(n) for pv, n in zip(app.pv_names, app._good)},
         network=_network_summary(app),
+        drivers={name: {"state": h.state, "last_error": h.last_error, **h.counters} for name, h in health.items()},
+        never_connected=[name for name, h in health.items() if h.counters.get("connects", 1) == 0],
     )
     if out_dir is not None:
-        _write_outputs(app, result, Path(out_dir))
+        _write_outputs(app, trend.recorder, result, Path(out_dir))
     return result
 
 
@@ -471,40 +628,30 @@ def _network_summary(app: ControlApp) -> dict[str, Any] | None:
     }
 
 
-def _describe(app: ControlApp) -> str:
-    ise = app.ise()
-    return "ISE " + " ".join(f"{k}={v:.3g}" for k, v in ise.items())
-
-
-def _progress(total: int | None):  # type: ignore[no-untyped-def]
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
-    return Progress(
-        TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), transient=True
-    )
-
-
-def _write_outputs(app: ControlApp, result: RunResult, out_dir: Path) -> None:
+def _write_outputs(app: ControlApp, recorder: TrendRecorder, result: RunResult, out_dir: Path) -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
-    app.trend.write_csv(out_dir / "trend.csv")
+    recorder.write_csv(out_dir / "trend.csv")
     summary = {
         "source": app.cfg.source,
         "samples": result.samples,
         "sample_period_s": app.cfg.sample_period,
         "ise": result.ise,
         "ise_units": "EU^2 min",
+        "good_samples": result.good_samples,
         "overruns": result.stats.overruns,
         "skipped_samples": result.stats.skipped,
         "max_lateness_s": result.stats.max_lateness,
         "median_lateness_s": result.stats.median_lateness,
         "failsafe_samples": result.failsafe_samples,
         "io": result.io_errors,
+        "drivers": result.drivers,
+        "alarms_raised": app.alarms.raised_total,
         "network": result.network,
     }
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
     try:
-        app.trend.plot(out_dir / "trend.png", title=f"{app.cfg.source}")
-    except Exception as exc:  # a plot is a convenience; never lose the run over it
+        recorder.plot(out_dir / "trend.png", title=f"{app.cfg.source}")
+    except Exception as exc:
         log.warning("could not draw trend.png: %s", exc)
 
 

@@ -102,14 +102,14 @@ def test_tag_io_refuses_non_finite_and_out_of_limit_writes() -> None:
 
     async def go() -> tuple[bool, float]:
         io = TagIO(cfg, build_drivers(cfg, clock), clock)
-        await io.connect()
+        await io.activate()
         await io.write_outputs({"u1": 0.5})
         await io.write_outputs({"u1": math.nan})
         await io.write_outputs({"u1": 7.0})
         readback = await io.read_inputs()
         assert "u1" not in readback  # outputs are not read as inputs
         await io.close()
-        return io.stats.refused_writes, io.drivers["plant"]._u[0]  # type: ignore[attr-defined]
+        return io.stats.refused_writes, io.drivers["plant"].host.u[0]  # type: ignore[attr-defined]
 
     refused, applied = asyncio.run(go())
     assert refused == 2 and applied == 0.5
@@ -163,21 +163,63 @@ def test_cli_run_prints_ise_and_writes_trend(tmp_path) -> None:  # type: ignore[
     assert (out / "trend.png").stat().st_size > 10_000
 
 
+def _wait_for_line(proc: subprocess.Popen, text: str, timeout: float) -> bool:  # type: ignore[type-arg]
+    """Read the process's stderr (in a thread) until a line contains ``text``, at most
+    ``timeout`` seconds; the lines read are kept for the caller's later checks."""
+    import queue
+    import threading
+
+    lines: queue.Queue[str] = queue.Queue()
+    assert proc.stderr is not None
+    stream = proc.stderr
+
+    def pump() -> None:
+        for line in stream:
+            lines.put(line)
+        lines.put("")
+
+    threading.Thread(target=pump, daemon=True).start()
+    proc.stderr_lines = []  # type: ignore[attr-defined]
+    deadline = time.monotonic() + timeout
+    found = False
+    while time.monotonic() < deadline and not found:
+        try:
+            line = lines.get(timeout=max(0.01, deadline - time.monotonic()))
+        except queue.Empty:
+            break
+        if not line:
+            break
+        proc.stderr_lines.append(line)  # type: ignore[attr-defined]
+        found = text in line
+    proc.stderr_queue = lines  # type: ignore[attr-defined]
+    return found
+
+
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_signal_stops_cleanly_writing_safe_outputs(tmp_path, sig) -> None:  # type: ignore[no-untyped-def]
     out = tmp_path / "run"
     proc = subprocess.Popen(
         [sys.executable, "-m", "edge.cli", "--log-level", "INFO", "run", str(CFG), "--speed", "300", "--out", str(out)],
         cwd=ROOT,
-        stdout=subprocess.PIPE,
+        stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
         text=True,
     )
     try:
-        time.sleep(2.0)  # ~10 simulated samples at --speed 300; the full run would take 180 s
+        # wait for the runtime to say it runs with its handlers installed (the full run takes 180 s)
+        seen = _wait_for_line(proc, "SIGINT/SIGTERM stop cleanly", timeout=60.0)
+        assert seen, "the run never said it was running"
         assert proc.poll() is None, "the run ended before the signal"
         proc.send_signal(sig)
-        _stdout, stderr = proc.communicate(timeout=30)
+        proc.wait(timeout=30)
+        rest = proc.stderr_queue  # type: ignore[attr-defined]
+        tail = []
+        while True:  # bounded: the pump thread ends with "" at EOF
+            line = rest.get(timeout=30)
+            if not line:
+                break
+            tail.append(line)
+        stderr = "".join(proc.stderr_lines + tail)  # type: ignore[attr-defined]
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -201,9 +243,9 @@ def test_engineering_unit_scaling_both_ways() -> None:
     async def applied() -> float:
         drivers = build_drivers(cfg, clock)
         io = TagIO(cfg, drivers, clock)
-        await io.connect()
+        await io.activate()
         await io.write_outputs({"u1": 0.5})
-        return drivers["plant"]._u[0]  # type: ignore[attr-defined]
+        return drivers["plant"].host.u[0]  # type: ignore[attr-defined]
 
     assert asyncio.run(applied()) == pytest.approx((0.5 - 0.1) / 2.0)
 

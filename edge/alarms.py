@@ -1,0 +1,45 @@
+"""Active alarms: raised and cleared by key, logged on each transition (never every sample).
+
+The runtime raises an alarm when a loop enters fail-safe, when a tag's writes keep
+being refused, when a read-back output differs from what was written, and when a
+driver loses its device; it clears it when the condition goes. The active list is in
+every Snapshot, so the face, the metrics and the log all show the same alarms.
+"""
+
+from __future__ import annotations
+
+import logging
+
+from edge.snapshot import Alarm
+
+log = logging.getLogger("edge.alarms")
+
+
+class AlarmSet:
+    def __init__(self) -> None:
+        self._active: dict[str, Alarm] = {}
+        self.raised_total = 0
+
+    def set(self, key: str, text: str, t: float, when: str = "") -> None:
+        """Raise (or keep) the alarm ``key``; a changed text is logged as a new raise."""
+        current = self._active.get(key)
+        if current is not None and current.text == text:
+            return
+        self._active[key] = Alarm(key, text, t if current is None else current.since)
+        self.raised_total += current is None
+        log.warning("ALARM %s%s", f"{when} " if when else "", text)
+
+    def clear(self, key: str, when: str = "") -> None:
+        alarm = self._active.pop(key, None)
+        if alarm is not None:
+            log.info("alarm cleared %s%s", f"{when} " if when else "", alarm.text)
+
+    def update(self, key: str, condition: bool, text: str, t: float, when: str = "") -> None:
+        if condition:
+            self.set(key, text, t, when)
+        else:
+            self.clear(key, when)
+
+    @property
+    def active(self) -> tuple[Alarm, ...]:
+        return tuple(self._active.values())

@@ -1,0 +1,294 @@
+"""The command inbox: the one way an operator's request reaches the controller.
+
+Set-points, MAN/AUTO, manual outputs, the network on / frozen / off and learning on /
+off arrive from several sources (a DCS tag, the command line, a server face with a
+user name). Each is a ``Command``; the inbox queues them and the runtime applies them
+at the start of the next sample, in arrival order, through ``OperatorState.apply``:
+each is validated (known loop, value finite and within limits, allowed in this state),
+applied or refused, and logged as one audit line (source, user, what, old, new,
+accepted or why not) on the ``edge.audit`` logger and, when configured, as a JSON line
+in the audit file.
+
+Operator tags are turned into commands by ``TagCommandSource``: on a *change* of the
+tag's value (and once at the first good reading for MAN/AUTO and the manual output, so
+the DCS's state is taken at start). The network tags act on changes only, so an
+automatic switch-off on a fault is not undone by a tag that merely stays at 1.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from collections import deque
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from enum import Enum
+from pathlib import Path
+from typing import Any
+
+from drivers.base import Reading
+
+log = logging.getLogger("edge.commands")
+audit_log = logging.getLogger("edge.audit")
+
+MAX_PENDING = 1000  # commands queued between two samples; more are refused (a runaway source)
+
+
+class Kind(str, Enum):
+    SETPOINT = "setpoint"  # value: float
+    MODE = "mode"  # value: "AUTO" | "MAN"
+    OUTPUT = "output"  # value: float, the MAN output
+    NETWORK = "network"  # value: "on" | "frozen" | "off"
+    LEARNING = "learning"  # value: True | False
+
+
+@dataclass(frozen=True)
+class Command:
+    kind: Kind
+    target: str  # a loop name; "network" for NETWORK and LEARNING
+    value: Any
+    source: str  # "tag mode_top", "command line", "face"
+    user: str | None = None
+
+
+@dataclass(frozen=True)
+class Outcome:
+    command: Command
+    accepted: bool
+    old: Any
+    new: Any
+    reason: str = ""
+
+
+@dataclass(frozen=True)
+class LoopLimits:
+    name: str
+    out_limits: tuple[float, float]
+    sp_tag: str | None  # the loop's setpoint comes from this tag (remote); None: a local constant
+
+
+class NetworkControl:
+    """What the inbox may do to the neural controller (implemented by the runtime's wiring)."""
+
+    def state(self) -> str:  # OFF | FROZEN | LEARNING
+        raise NotImplementedError
+
+    def set_network(self, value: str, reason: str) -> None:
+        raise NotImplementedError
+
+    def set_learning(self, learning: bool, reason: str) -> None:
+        raise NotImplementedError
+
+
+class CommandInbox:
+    """A bounded queue of commands, drained once per sample by the runtime."""
+
+    def __init__(self) -> None:
+        self._queue: deque[Command] = deque()
+        self.dropped = 0
+
+    def submit(self, command: Command) -> bool:
+        """Queue a command for the next sample; False (and logged) when the queue is full."""
+        if len(self._queue) >= MAX_PENDING:
+            self.dropped += 1
+            log.error("command inbox full: %s from %s dropped", command.kind.value, command.source)
+            return False
+        self._queue.append(command)
+        return True
+
+    def drain(self) -> list[Command]:
+        out = list(self._queue)
+        self._queue.clear()
+        return out
+
+
+class OperatorState:
+    """Per-loop operator state (requested mode, manual output, local setpoint) and the
+    rules commands are checked against."""
+
+    def __init__(
+        self,
+        loops: Sequence[LoopLimits],
+        initial_manual: Sequence[bool],
+        initial_sp: Sequence[float | None],
+        network: NetworkControl | None = None,
+        audit_file: str | Path | None = None,
+    ) -> None:
+        self.loops = list(loops)
+        self.index = {lp.name: i for i, lp in enumerate(self.loops)}
+        self.manual = list(initial_manual)
+        self.manual_output = [math.nan] * len(self.loops)
+        self.local_sp: list[float | None] = list(initial_sp)
+        self.network = network
+        self.audit_file = Path(audit_file) if audit_file is not None else None
+        self.history: deque[Outcome] = deque(maxlen=100)  # the last outcomes, for a face or a test
+
+    def apply(self, commands: Sequence[Command], t: float) -> list[Outcome]:
+        outcomes = [self._apply(c) for c in commands]
+        for outcome in outcomes:
+            self._audit(outcome, t)
+            self.history.append(outcome)
+        return outcomes
+
+    def _apply(self, c: Command) -> Outcome:
+        if c.kind in (Kind.NETWORK, Kind.LEARNING):
+            return self._apply_network(c)
+        i = self.index.get(c.target)
+        if i is None:
+            return Outcome(c, False, None, c.value, f"no loop named {c.target!r}")
+        loop = self.loops[i]
+        if c.kind is Kind.MODE:
+            old = "MAN" if self.manual[i] else "AUTO"
+            if c.value not in ("AUTO", "MAN"):
+                return Outcome(c, False, old, c.value, "mode must be AUTO or MAN")
+            self.manual[i] = c.value == "MAN"
+            if not self.manual[i]:
+                self.manual_output[i] = math.nan  # the next MAN starts by holding the output (bumpless)
+            return Outcome(c, True, old, c.value)
+        value = _number(c.value)
+        if c.kind is Kind.OUTPUT:
+            old = self.manual_output[i]
+            lo, hi = loop.out_limits
+            if value is None:
+                return Outcome(c, False, old, c.value, "not a finite number")
+            if not lo <= value <= hi:
+                return Outcome(c, False, old, value, f"outside the output limits [{lo:g}, {hi:g}]")
+            self.manual_output[i] = value
+            return Outcome(c, True, old, value, "" if self.manual[i] else "stored: applies in MAN")
+        if c.kind is Kind.SETPOINT:
+            old_sp = self.local_sp[i]
+            if loop.sp_tag is not None:
+                return Outcome(c, False, None, c.value, f"the setpoint comes from tag {loop.sp_tag!r} (remote)")
+            if value is None:
+                return Outcome(c, False, old_sp, c.value, "not a finite number")
+            self.local_sp[i] = value
+            return Outcome(c, True, old_sp, value)
+        return Outcome(c, False, None, c.value, f"unknown command {c.kind!r}")
+
+    def _apply_network(self, c: Command) -> Outcome:
+        if self.network is None:
+            return Outcome(c, False, None, c.value, "no neural controller is configured")
+        old = self.network.state()
+        reason = c.source if c.user is None else f"{c.source} ({c.user})"
+        if c.kind is Kind.NETWORK:
+            if c.value not in ("on", "frozen", "off"):
+                return Outcome(c, False, old, c.value, "network must be on, frozen or off")
+            self.network.set_network(c.value, reason)
+        else:
+            if not isinstance(c.value, bool):
+                return Outcome(c, False, old, c.value, "learning must be true or false")
+            self.network.set_learning(c.value, reason)
+        new = self.network.state()
+        return Outcome(c, True, old, new)
+
+    def _audit(self, o: Outcome, t: float) -> None:
+        c = o.command
+        result = "accepted" if o.accepted else f"refused: {o.reason}"
+        if o.accepted and o.reason:
+            result += f" ({o.reason})"
+        audit_log.info(
+            "source=%s user=%s %s %s: %s -> %s %s",
+            c.source,
+            c.user or "-",
+            c.target,
+            c.kind.value,
+            _show(o.old),
+            _show(o.new),
+            result,
+        )
+        if self.audit_file is None:
+            return
+        record = {
+            "time": time.time(),
+            "run_time_s": t,
+            "source": c.source,
+            "user": c.user,
+            "target": c.target,
+            "what": c.kind.value,
+            "old": _plain(o.old),
+            "new": _plain(o.new),
+            "accepted": o.accepted,
+            "reason": o.reason,
+        }
+        try:
+            with self.audit_file.open("a", encoding="utf-8") as fh:
+                fh.write(json.dumps(record) + "\n")
+        except OSError as exc:  # the audit file must not stop the control loop; the log line stands
+            log.error("cannot append to audit file %s: %s", self.audit_file, exc)
+
+
+class TagCommandSource:
+    """Operator tags on the DCS, turned into commands on change."""
+
+    def __init__(
+        self,
+        submit: Callable[[Command], bool],
+        mode_tags: Mapping[str, str],
+        manual_tags: Mapping[str, str],
+        enable_tag: str | None = None,
+        learn_tag: str | None = None,
+    ) -> None:
+        """``mode_tags`` / ``manual_tags``: loop name -> tag."""
+        self.submit = submit
+        self.mode_tags = dict(mode_tags)
+        self.manual_tags = dict(manual_tags)
+        self.enable_tag = enable_tag
+        self.learn_tag = learn_tag
+        self._last: dict[str, Any] = {}
+
+    @property
+    def tags(self) -> list[str]:
+        names = [*self.mode_tags.values(), *self.manual_tags.values()]
+        return names + [t for t in (self.enable_tag, self.learn_tag) if t is not None]
+
+    def _changed(self, tag: str, value: Any, first_counts: bool) -> bool:
+        first = tag not in self._last
+        changed = first or self._last[tag] != value
+        self._last[tag] = value
+        return changed and (first_counts or not first)
+
+    def poll(self, readings: Mapping[str, Reading]) -> None:
+        for loop, tag in self.mode_tags.items():
+            r = readings[tag]
+            if r.usable:
+                mode = "AUTO" if r.value >= 0.5 else "MAN"
+                if self._changed(tag, mode, True):
+                    self.submit(Command(Kind.MODE, loop, mode, f"tag {tag}"))
+        for loop, tag in self.manual_tags.items():
+            r = readings[tag]
+            if r.usable and self._changed(tag, r.value, True):
+                self.submit(Command(Kind.OUTPUT, loop, r.value, f"tag {tag}"))
+        if self.enable_tag is not None and readings[self.enable_tag].usable:
+            on = readings[self.enable_tag].value >= 0.5
+            if self._changed(self.enable_tag, on, False):
+                self.submit(Command(Kind.NETWORK, "network", "on" if on else "off", f"tag {self.enable_tag}"))
+        if self.learn_tag is not None and readings[self.learn_tag].usable:
+            learn = readings[self.learn_tag].value >= 0.5
+            if self._changed(self.learn_tag, learn, False):
+                self.submit(Command(Kind.LEARNING, "network", learn, f"tag {self.learn_tag}"))
+
+
+def _number(value: Any) -> float | None:
+    if isinstance(value, bool):
+        return None
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        return None
+    return number if math.isfinite(number) else None
+
+
+def _show(value: Any) -> str:
+    if value is None:
+        return "-"
+    if isinstance(value, float):
+        return "-" if math.isnan(value) else f"{value:.6g}"
+    return str(value)
+
+
+def _plain(value: Any) -> Any:
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
