@@ -13,8 +13,11 @@ The plant (``sim.plant_host.PlantHost``, shared with the plant servers) advances
 injected clock: on every read it is stepped up to the current time with the inputs
 written last held over each step, so with the simulated clock a run is deterministic and
 with the wall clock it runs in real time.
-Faults can be injected per tag and time window (bad, stale, nan, frozen) to exercise
-the controller's fail-safe behaviour.
+Faults can be injected per tag and time window to exercise the controller's fail-safe
+behaviour: on reads ``bad``, ``stale``, ``nan``, ``freeze`` (the value stops changing)
+and ``uncertain`` (the device doubts the value); on writes ``refuse`` (the device
+refuses the write) and ``ignore`` (it acknowledges but keeps the old value, which a
+``readback`` tag shows).
 """
 
 from __future__ import annotations
@@ -40,7 +43,7 @@ class FaultSpec(StrictModel):
     tag: str
     start: Duration
     end: Duration
-    kind: Literal["bad", "stale", "nan", "freeze"] = "bad"
+    kind: Literal["bad", "stale", "nan", "freeze", "uncertain", "refuse", "ignore"] = "bad"
 
     @model_validator(mode="after")
     def _window(self) -> FaultSpec:
@@ -148,6 +151,8 @@ class SimulatorDriver(Driver):
                 reading = Reading(reading.value, Quality.BAD, now, "injected fault")
             elif kind == "nan":
                 reading = Reading(math.nan, Quality.GOOD, now)
+            elif kind == "uncertain":
+                reading = Reading(reading.value, Quality.UNCERTAIN, now, "injected: uncertain")
             elif kind in ("stale", "freeze"):
                 # a value that stopped updating: last value and its old timestamp
                 held = self._frozen.setdefault(name, self._last.get(name, reading))
@@ -161,12 +166,19 @@ class SimulatorDriver(Driver):
     async def write(self, values: Mapping[str, float]) -> dict[str, WriteResult]:
         if self.host is None or self._health.state != "connected":
             return {name: refused("not active") for name in values}
-        self._advance()
+        t = self._advance()
         results: dict[str, WriteResult] = {}
         for name, value in values.items():
             tag = self.tags.get(name)
             if tag is None or not tag.writable:
                 raise DriverError(f"simulator {self.name!r}: tag {name!r} is not writable")
+            kind = self._fault(name, t)
+            if kind == "refuse":
+                results[name] = refused("injected: device refused the write")
+                continue
+            if kind == "ignore":
+                results[name] = ACCEPTED  # acknowledged, not applied
+                continue
             try:
                 self.host.set_input(tag.address, float(value))
             except ValueError as exc:

@@ -21,12 +21,15 @@ class AlarmSet:
         self.raised_total = 0
 
     def set(self, key: str, text: str, t: float, when: str = "") -> None:
-        """Raise (or keep) the alarm ``key``; a changed text is logged as a new raise."""
+        """Raise the alarm ``key`` (logged), or keep it with its text brought up to date
+        (not logged again: one line per raise and one per clear)."""
         current = self._active.get(key)
-        if current is not None and current.text == text:
+        if current is not None:
+            if current.text != text:
+                self._active[key] = Alarm(key, text, current.since)
             return
-        self._active[key] = Alarm(key, text, t if current is None else current.since)
-        self.raised_total += current is None
+        self._active[key] = Alarm(key, text, t)
+        self.raised_total += 1
         log.warning("ALARM %s%s", f"{when} " if when else "", text)
 
     def clear(self, key: str, when: str = "") -> None:

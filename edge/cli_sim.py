@@ -158,14 +158,3 @@ def cmd_sim_serve(args: argparse.Namespace) -> int:
     """Handler of ``edge sim serve``; returns the exit code (errors raise EdgeError)."""
     server = build_server(args)
     return asyncio.run(_serve(server, args))
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m edge.cli_sim serve ...`` for use before the ``edge`` command wires it in."""
-    from edge.cli import main as edge_main
-
-    return edge_main(["sim", *(sys.argv[1:] if argv is None else argv)])
-
-
-if __name__ == "__main__":
-    sys.exit(main())

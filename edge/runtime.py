@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from drivers.base import Driver, Quality, Reading, WriteResult
+from drivers.base import Driver, DriverHealth, Quality, Reading
 from edge.alarms import AlarmSet
 from edge.build import build_drivers, build_failsafes, build_pids
 from edge.clock import Clock, SimClock, WallClock
@@ -264,6 +264,7 @@ class ControlApp:
         when = format_time(t, self.cfg.sample_period)
         started = self.clock.now()
         readings = await self.io.read_inputs()
+        mismatches = self.io.readback_mismatches(readings)  # the device's value vs the last write
         self.tag_commands.poll(readings)
         self.operator.apply(self.inbox.drain(), t)
         writes_failing = self._writes_failing()
@@ -278,13 +279,13 @@ class ControlApp:
         out = self.controller.update(frame)
         if self.wiring is not None:
             self.wiring.maybe_save(t)
-        results = await self.io.write_outputs({loop.out: float(out.u[i]) for i, loop in enumerate(self.loops)})
+        await self.io.write_outputs({loop.out: float(out.u[i]) for i, loop in enumerate(self.loops)})
         reasons = [
             (extras.reasons[i] or "output not finite or outside limits") if s is LoopState.FAILSAFE else ""
             for i, s in enumerate(out.states)
         ]
         self._log_states(out, reasons, when)
-        self._update_alarms(readings, results, reasons, t, when)
+        self._update_alarms(mismatches, reasons, t, when)
         good = frame.y_good & frame.r_good
         self._sq += np.where(good, (frame.r - frame.y) ** 2, 0.0)
         self._good += good
@@ -304,7 +305,7 @@ class ControlApp:
         self._reasons = reasons
 
     def _update_alarms(
-        self, readings: dict[str, Reading], results: dict[str, WriteResult], reasons: list[str], t: float, when: str
+        self, mismatches: dict[str, tuple[float, float]], reasons: list[str], t: float, when: str
     ) -> None:
         for i, loop in enumerate(self.loops):
             self.alarms.update(
@@ -319,7 +320,6 @@ class ControlApp:
                 t,
                 when,
             )
-        mismatches = self.io.readback_mismatches(readings)
         for name, tag in self.cfg.tags.items():
             if tag.readback:
                 held = mismatches.get(name)
@@ -392,7 +392,7 @@ class ControlApp:
                 lateness=started - (self._t0 or 0.0) - t,
                 overruns=stats.overruns if stats else 0,
                 skipped=stats.skipped if stats else 0,
-                drivers={name: d.health() for name, d in self.drivers.items()},
+                drivers={name: _frozen_health(d.health()) for name, d in self.drivers.items()},
                 alarms=self.alarms.active,
             ),
             wall_time=time.time(),
@@ -503,6 +503,11 @@ class _ProgressObserver:
 
 
 # ---------------------------------------------------------------------------------------
+
+
+def _frozen_health(h: DriverHealth) -> DriverHealth:
+    """A copy for the snapshot: the driver keeps updating its own object."""
+    return DriverHealth(h.state, h.last_error, dict(h.counters))
 
 
 def resolve_duration(
