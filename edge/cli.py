@@ -19,6 +19,9 @@ from edge.errors import ConfigError, EdgeError, ScenarioError
 
 EXIT_OK, EXIT_RUNTIME, EXIT_USAGE = 0, 1, 2
 
+#: top-level module -> the extra that installs it
+_EXTRAS = {"pymodbus": "modbus", "asyncua": "opcua", "can": "can", "cantools": "can", "matplotlib": "plots"}
+
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> None:  # argparse's default already exits 2; keep one line
@@ -161,6 +164,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     except EdgeError as exc:
         print(f"edge: {exc}", file=sys.stderr)
         return EXIT_RUNTIME
+    except ModuleNotFoundError as exc:  # an optional protocol stack or plotting library
+        extra = _EXTRAS.get((exc.name or "").split(".")[0], "all")
+        print(
+            f"edge: this needs {exc.name!r}, which is not installed: pip install 'edge-controller[{extra}]'",
+            file=sys.stderr,
+        )
+        return EXIT_USAGE
     except KeyboardInterrupt:
         print("edge: interrupted", file=sys.stderr)
         return 130
