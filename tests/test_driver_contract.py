@@ -4,6 +4,7 @@ real counterpart on 127.0.0.1 or in-process. A driver that lands adds its harnes
 from __future__ import annotations
 
 from collections.abc import AsyncIterator, Callable
+from typing import ClassVar
 
 import pytest
 
@@ -18,7 +19,7 @@ class SimulatorHarness:
 
     has_peer = False
     inputs = ("y1", "y2", "d", "r1")
-    outputs = {"u1": 0.1, "u2": -0.1}
+    outputs: ClassVar[dict[str, float]] = {"u1": 0.1, "u2": -0.1}
     read_budget = 0.5
     reconnect_within = 1.0
 
@@ -42,7 +43,7 @@ class ModbusHarness:
 
     has_peer = True
     inputs = ("y1", "y2")
-    outputs = {"u1": 0.25, "u2": -0.5}
+    outputs: ClassVar[dict[str, float]] = {"u1": 0.25, "u2": -0.5}
     read_budget = 0.3
     reconnect_within = 5.0
 
