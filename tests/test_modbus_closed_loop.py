@@ -118,19 +118,27 @@ async def test_server_outage_failsafe_reconnect_and_bumpless_return() -> None:
     # quality is bad from the first sample after the stop, good again from the first after the return
     assert set(tr["q_y1"][out]) == {"bad"} and set(tr["q_y2"][out]) == {"bad"} and set(tr["q_d"][out]) == {"bad"}
     assert set(tr["q_y1"][~out]) == {"good"}
-    assert set(tr["state_y1"][out]) == {"FAILSAFE"} and set(tr["state_y2"][out]) == {"FAILSAFE"}
-    assert set(tr["state_y1"][~out]) == {"AUTO"}
+    # fail-safe from the first sample of the outage; the refused writes keep it there until a
+    # write is accepted again (at 320, the first sample back), so AUTO returns at 321
+    failsafe = (t >= 300) & (t < 321)
+    assert set(tr["state_y1"][failsafe]) == {"FAILSAFE"} and set(tr["state_y2"][failsafe]) == {"FAILSAFE"}
+    assert set(tr["state_y1"][~failsafe]) == {"AUTO"} and set(tr["state_y2"][~failsafe]) == {"AUTO"}
+    assert result.failsafe_samples == {"top": 21, "bottom": 21}
     # outputs go to the configured fail-safe: hold the last output / the safe value
     k0 = int(np.argmax(out))
-    assert np.all(tr["u1"][out] == tr["u1"][k0 - 1])
-    assert np.all(tr["u2"][out] == 0.2)
+    assert np.all(tr["u1"][failsafe] == tr["u1"][k0 - 1])
+    assert np.all(tr["u2"][failsafe] == 0.2)
     # the driver reconnected when the server returned, and control resumed without a bump
-    k1 = int(np.argmax(t >= 320))
+    k1 = int(np.argmax(t >= 321))
     for u, y, r, kc, ti in (("u1", "y1", "r_y1", 0.2, 4.44), ("u2", "y2", "r_y2", -0.04, 2.67)):
         e = tr[r][k1] - tr[y][k1]
         assert abs(tr[u][k1] - tr[u][k1 - 1]) <= abs(kc / ti * e) + 1e-12, u  # integral step only, no P kick
     assert len(np.unique(tr["u1"][k1:])) > 10  # controlling again
-    assert result.io_errors["write_errors"] == 20  # one failed write per outage sample, none after
+    # one refused write per tag and outage sample, with the driver's reason; none after
+    assert result.io_errors["refused_by_tag"] == {"u1": 20, "u2": 20}
+    plant = result.drivers["plant"]
+    assert plant["state"] == "closed" and plant["connects"] == 2 and plant["refused_writes"] == 40
+    assert plant["timeouts"] == 0 and plant["exceptions"] == 0
     # nothing non-finite ever reached the plant; every sample outside the outage was written
     assert server.rejected_writes == 0
     assert all(math.isfinite(v) for _, _, v in server.writes)
