@@ -1,14 +1,28 @@
-"""Benchmark: one Modbus control cycle over loopback (read all inputs, write all outputs).
+"""Benchmark: one Modbus control cycle over loopback (read all inputs, write all outputs),
+the driver against a raw pymodbus client doing the same requests, in the same run.
 
-The driver (drivers/modbus.py, wall clock) talks to a pymodbus register bank served by
-another process on 127.0.0.1, so client and server do not share an event loop. For N
-tags: N/2 float32 inputs (input registers) and N/2 float32 outputs (holding registers),
-contiguous ("packed", as a sensible register map is) or spaced wider than ``max_gap``
-("scattered", one request per tag: the worst case). Per configuration: warm-up cycles,
-then ``--cycles`` timed cycles; median, p99 and max. Results:
-benchmarks/results/modbus_cycle.md.
+The server is a pymodbus register bank in another process on 127.0.0.1, so the clients'
+measurements do not share an event loop with it. For N tags: N/2 float32 inputs (input
+registers) and N/2 float32 outputs (holding registers), contiguous ("packed", as a
+sensible register map is) or spaced wider than ``max_gap`` ("scattered", one request
+per tag: the worst case).
 
-    python benchmarks/modbus_cycle.py [--cycles 2000]
+Three clients, each on its own connection to the same server, take turns cycle by cycle
+(driver, raw, raw+codec, driver, ...) so that load on the machine hits all three alike:
+
+* driver: ``ModbusDriver.read`` of the inputs + ``ModbusDriver.write`` of the outputs
+  (wall clock), i.e. everything the runtime pays for;
+* raw: ``AsyncModbusTcpClient`` sending the very same requests (the driver's own plan:
+  same start addresses and counts), registers in, registers out, nothing decoded;
+* raw+codec: the same, plus pymodbus's ``convert_from_registers`` / ``convert_to_registers``
+  on each request's floats (one call per request): the least a client that delivers floats
+  must do.
+
+Per configuration: warm-up cycles, then ``--cycles`` timed cycles per client; median and
+p99 of each, and the driver's ratio to each raw client (median / median, p99 / p99).
+Results: benchmarks/results/modbus_cycle.md.
+
+    python benchmarks/modbus_cycle.py [--cycles 2000] [--warmup 100]
 """
 
 from __future__ import annotations
@@ -21,15 +35,22 @@ import statistics
 import subprocess
 import sys
 import time
+from collections.abc import Awaitable, Callable
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from pymodbus.client import AsyncModbusTcpClient  # noqa: E402
+from pymodbus.client.mixin import ModbusClientMixin  # noqa: E402
+
 from drivers.base import Quality, TagBinding  # noqa: E402
 from drivers.modbus import ModbusDriver, ModbusOptions  # noqa: E402
-from drivers.modbus_map import ModbusAddress  # noqa: E402
+from drivers.modbus_map import ModbusAddress, plan_reads, plan_writes  # noqa: E402
 from edge.clock import WallClock  # noqa: E402
+
+F32 = ModbusClientMixin.DATATYPE.FLOAT32
+CONFIGS = [(10, "packed"), (100, "packed"), (1000, "packed"), (10, "scattered"), (100, "scattered")]
 
 
 def tags_for(n: int, layout: str) -> list[TagBinding]:
@@ -49,39 +70,84 @@ def percentile(sorted_values: list[float], q: float) -> float:
     return sorted_values[i]
 
 
-async def measure(port: int, n: int, layout: str, cycles: int, warmup: int) -> dict[str, float]:
+def raw_cycles(client: AsyncModbusTcpClient, tags: list[TagBinding], opts: ModbusOptions):  # type: ignore[no-untyped-def]
+    """The raw clients' cycles: the driver's own request plan, sent with plain pymodbus calls."""
+    reads = [
+        (b.start, b.count)
+        for b in plan_reads(((t.name, t.address) for t in tags if not t.writable), opts.device_id, opts.max_gap)
+    ]
+    writes = [(b.start, b.count) for b in plan_writes(((t.name, t.address) for t in tags if t.writable), 1)]
+    dev = opts.device_id
+    payloads = [ModbusClientMixin.convert_to_registers([0.25] * (count // 2), F32) for _, count in writes]
+
+    async def raw() -> int:
+        bad = 0
+        for start, count in reads:
+            bad += (await client.read_input_registers(start, count=count, device_id=dev)).isError()
+        for (start, _), regs in zip(writes, payloads):
+            bad += (await client.write_registers(start, regs, device_id=dev)).isError()
+        return bad
+
+    async def raw_codec() -> int:
+        bad = 0
+        for start, count in reads:
+            response = await client.read_input_registers(start, count=count, device_id=dev)
+            bad += response.isError()
+            ModbusClientMixin.convert_from_registers(response.registers, F32)
+        for start, count in writes:
+            regs = ModbusClientMixin.convert_to_registers([0.25] * (count // 2), F32)
+            bad += (await client.write_registers(start, regs, device_id=dev)).isError()
+        return bad
+
+    return raw, raw_codec
+
+
+async def measure(port: int, n: int, layout: str, cycles: int, warmup: int) -> dict[str, dict[str, float]]:
     tags = tags_for(n, layout)
     opts = ModbusOptions(host="127.0.0.1", port=port, timeout="2 s")
-    driver = ModbusDriver("bench", opts, tags, WallClock())
-    await driver.connect()
+    driver = ModbusDriver("bench", opts, tags, WallClock(), 1.0)
+    driver.configure()
+    await driver.activate()
+    client = AsyncModbusTcpClient("127.0.0.1", port=port, timeout=2, retries=0, reconnect_delay=0)
+    if not await client.connect():
+        raise SystemExit(f"raw client: no connection to 127.0.0.1:{port}")
     inputs = [t.name for t in tags if not t.writable]
     outputs = {t.name: 0.25 for t in tags if t.writable}
-    times: list[float] = []
-    bad = 0
+
+    async def driver_cycle() -> int:
+        readings = await driver.read(inputs)
+        results = await driver.write(outputs)
+        return sum(r.quality is not Quality.GOOD for r in readings.values()) + sum(
+            not r.accepted for r in results.values()
+        )
+
+    raw, raw_codec = raw_cycles(client, tags, opts)
+    clients: dict[str, Callable[[], Awaitable[int]]] = {"driver": driver_cycle, "raw": raw, "raw+codec": raw_codec}
+    times: dict[str, list[float]] = {name: [] for name in clients}
+    bad = dict.fromkeys(clients, 0)
     try:
-        for k in range(warmup + cycles):  # bounded by count; each cycle bounded by the driver's timeout
-            t0 = time.perf_counter_ns()
-            readings = await driver.read(inputs)
-            await driver.write(outputs)
-            dt = (time.perf_counter_ns() - t0) / 1e6
-            if k >= warmup:
-                times.append(dt)
-                bad += sum(r.quality is not Quality.GOOD for r in readings.values())
-        requests_per_cycle = driver.status.requests / (warmup + cycles)
+        for k in range(warmup + cycles):  # bounded by count; each cycle bounded by the timeouts
+            for name, cycle in clients.items():
+                t0 = time.perf_counter_ns()
+                failures = await cycle()
+                dt = (time.perf_counter_ns() - t0) / 1e6
+                if k >= warmup:
+                    times[name].append(dt)
+                    bad[name] += failures
+        requests = driver.health().counters["requests"] / (warmup + cycles)
     finally:
         await driver.close()
-    times.sort()
-    return {
-        "median": statistics.median(times),
-        "p99": percentile(times, 0.99),
-        "max": times[-1],
-        "requests": requests_per_cycle,
-        "bad": bad,
-    }
+        client.close()
+    out: dict[str, dict[str, float]] = {}
+    for name, values in times.items():
+        values.sort()
+        out[name] = {"median": statistics.median(values), "p99": percentile(values, 0.99), "bad": bad[name]}
+    out["driver"]["requests"] = requests
+    return out
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__)
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--cycles", type=int, default=2000)
     parser.add_argument("--warmup", type=int, default=100)
     args = parser.parse_args()
@@ -94,18 +160,20 @@ def main() -> None:
         text=True,
         env={**os.environ, "PYTHONPATH": str(ROOT)},
     )
+    rows = []
     try:
-        line = server.stdout.readline() if server.stdout else ""
+        line = server.stdout.readline() if server.stdout else ""  # the "ready" line, printed once listening
         if "127.0.0.1:" not in line:
             raise SystemExit(f"register bank did not start: {line!r}")
         port = int(line.rsplit(":", 1)[1])
-        rows = []
-        for n, layout in [(10, "packed"), (100, "packed"), (1000, "packed"), (10, "scattered"), (100, "scattered")]:
+        for n, layout in CONFIGS:
             r = asyncio.run(measure(port, n, layout, args.cycles, args.warmup))
             rows.append((n, layout, r))
+            d, raw, codec = r["driver"], r["raw"], r["raw+codec"]
             print(
-                f"{n:5d} tags {layout:9s}: median {r['median']:.3f} ms  p99 {r['p99']:.3f} ms  max {r['max']:.3f} ms  "
-                f"{r['requests']:.0f} requests/cycle  bad {r['bad']}",
+                f"{n:5d} tags {layout:9s} {d['requests']:.0f} req: driver {d['median']:.3f} ms (p99 {d['p99']:.3f}), "
+                f"raw {raw['median']:.3f} ms, raw+codec {codec['median']:.3f} ms; ratio {d['median'] / raw['median']:.2f}x"
+                f" / {d['median'] / codec['median']:.2f}x; bad {d['bad']:.0f}/{raw['bad']:.0f}/{codec['bad']:.0f}",
                 flush=True,
             )
     finally:
@@ -115,37 +183,44 @@ def main() -> None:
         except subprocess.TimeoutExpired:
             server.kill()
             server.wait(timeout=10)
+    write_results(rows, args)
+
+
+def write_results(rows: list, args: argparse.Namespace) -> None:  # type: ignore[type-arg]
     import pymodbus
 
     lines = [
-        "# Modbus TCP cycle over loopback: read all inputs + write all outputs",
+        "# Modbus TCP cycle over loopback: the driver against a raw pymodbus client, same run",
         "",
-        f"Command: `python benchmarks/modbus_cycle.py --cycles {args.cycles}` ({args.warmup} warm-up cycles not counted).",
-        f"Machine: {os.cpu_count()} CPUs, {platform.platform()}, Python {platform.python_version()}, "
+        f"Command: `python benchmarks/modbus_cycle.py --cycles {args.cycles} --warmup {args.warmup}`.",
+        f"Machine: {os.cpu_count()} CPUs (shared), {platform.platform()}, Python {platform.python_version()}, "
         f"pymodbus {pymodbus.__version__}. Server: pymodbus register bank in a separate process on 127.0.0.1.",
         "",
-        "N tags = N/2 float32 inputs (input registers) + N/2 float32 outputs (holding registers).",
-        "packed: contiguous registers (merged into requests of <= 124 / 122 registers);",
-        "scattered: 20 unused registers between tags (> max_gap 8), one request per tag.",
+        "One cycle = read all inputs + write all outputs. N tags = N/2 float32 inputs (input registers) +",
+        "N/2 float32 outputs (holding registers). packed: contiguous (merged into requests of <= 124 / 122",
+        "registers); scattered: 20 unused registers between tags (> max_gap 8), one request per tag.",
+        "The three clients take turns cycle by cycle on their own connections to the same server;",
+        "raw sends the driver's own request plan with plain pymodbus calls; raw+codec also converts the",
+        "floats with pymodbus's convert_from_registers / convert_to_registers (one call per request).",
         "",
-        "| tags | layout | requests / cycle | median | p99 | max | bad readings |",
-        "|---:|---|---:|---:|---:|---:|---:|",
+        "| tags | layout | requests | driver median | driver p99 | raw median | raw p99 | raw+codec median "
+        "| ratio to raw (median / p99) | ratio to raw+codec (median / p99) | bad |",
+        "|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for n, layout, r in rows:
+        d, raw, codec = r["driver"], r["raw"], r["raw+codec"]
         lines.append(
-            f"| {n} | {layout} | {r['requests']:.0f} | {r['median']:.3f} ms | {r['p99']:.3f} ms | "
-            f"{r['max']:.3f} ms | {r['bad']:.0f} |"
+            f"| {n} | {layout} | {d['requests']:.0f} | {d['median']:.3f} ms | {d['p99']:.3f} ms | "
+            f"{raw['median']:.3f} ms | {raw['p99']:.3f} ms | {codec['median']:.3f} ms | "
+            f"{d['median'] / raw['median']:.2f}x / {d['p99'] / raw['p99']:.2f}x | "
+            f"{d['median'] / codec['median']:.2f}x / {d['p99'] / codec['p99']:.2f}x | "
+            f"{d['bad'] + raw['bad'] + codec['bad']:.0f} |"
         )
     lines += [
         "",
-        "The cycle grows with the number of requests, not with the number of tags: each request is one",
-        "loopback round trip through pymodbus on both ends. With the 1-minute (or 3-minute) sample period",
-        "of the Wood-Berry column, even the worst row is a negligible share of the period; the",
-        "driver's 1 s cycle timeout is the bound that matters when the device misbehaves.",
-        "",
-        f"Load average when written: {', '.join(f'{x:.2f}' for x in os.getloadavg())}. On a shared 2-CPU machine the",
-        "p99 and max columns are dominated by other processes' scheduling (tens of ms stalls); the medians are",
-        "the stable figures (run-to-run variation here about 2x).",
+        f"Load average when written: {', '.join(f'{x:.2f}' for x in os.getloadavg())}. On this shared machine",
+        "the p99 column is dominated by other processes' scheduling; the medians (and their ratio, taken",
+        "from interleaved cycles) are the stable figures.",
     ]
     out = ROOT / "benchmarks" / "results" / "modbus_cycle.md"
     out.parent.mkdir(parents=True, exist_ok=True)

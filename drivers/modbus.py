@@ -44,7 +44,7 @@ from typing import Any
 from pydantic import BaseModel, Field, model_validator
 from pymodbus.client import AsyncModbusTcpClient
 from pymodbus.constants import ExcCodes
-from pymodbus.exceptions import ModbusException
+from pymodbus.exceptions import ConnectionException, ModbusException
 
 from drivers.base import (
     ACCEPTED,
@@ -64,11 +64,12 @@ from drivers.modbus_map import (
     ModbusAddress,
     check_layout,
     decode_block,
-    encode,
     encode_bit,
+    encode_block,
     plan_reads,
     plan_writes,
     split_at_gaps,
+    to_number,
 )
 from edge.clock import Clock
 from edge.errors import ConfigError, DriverError
@@ -117,15 +118,6 @@ class _Lost(Exception):
     """Internal: the connection is gone; stop this cycle's remaining requests."""
 
 
-async def _cancel(task: asyncio.Future[Any]) -> None:
-    """Cancel a request task and wait for it, so no orphan is left holding the client's lock."""
-    task.cancel()
-    try:
-        await task
-    except BaseException:
-        pass
-
-
 def _is_ip_literal(host: str) -> bool:
     try:
         ipaddress.ip_address(host)
@@ -161,12 +153,14 @@ class ModbusDriver(Driver):
         self._counters = self._health.counters
         self._client: AsyncModbusTcpClient | None = None
         self._lost: asyncio.Future[bool] | None = None  # resolved by pymodbus when the peer goes away
+        self._in_flight: AsyncModbusTcpClient | None = None  # the client while a request awaits its answer
         self._rng = random.Random(options.seed)
         self._backoff_step = 0
         self._consecutive_timeouts = 0
         #: runtime-clock time before which no new connection is attempted
         self.next_attempt = -math.inf
         self._last: dict[str, float] = dict.fromkeys(self.tags, math.nan)
+        self._outputs: dict[str, ModbusAddress] = {t.name: t.address for t in tags if t.writable}
         self._plans: dict[frozenset[str], list[Block]] = {}
         self._write_plans: dict[frozenset[str], list[Block]] = {}
         self._failing_blocks: set[str] = set()
@@ -247,8 +241,15 @@ class ModbusDriver(Driver):
         if err is None:
 
             def on_connection(up: bool) -> None:
-                if not up and not lost.done():
-                    lost.set_result(True)
+                """pymodbus: the connection went down. Note it, and fail the request in flight at
+                once (pymodbus itself would let it wait for its timeout)."""
+                if up or lost.done():
+                    return
+                lost.set_result(True)
+                if self._in_flight is not None and self._in_flight is client:
+                    pending = client.ctx.response_future
+                    if not pending.done():
+                        pending.set_exception(ConnectionException("connection lost"))
 
             budget = max(deadline - time.monotonic(), 1e-3)
             client = AsyncModbusTcpClient(
@@ -331,30 +332,27 @@ class ModbusDriver(Driver):
         if budget <= 0:
             return None, self._note_failure(block, f"timeout {self.options.timeout:g} s")
         self._counters["requests"] += 1
-        task = asyncio.ensure_future(self._call(client, block, values))
+        self._in_flight = client
         try:
-            done, _ = await asyncio.wait({task, lost}, timeout=budget, return_when=asyncio.FIRST_COMPLETED)
-        except asyncio.CancelledError:
-            await _cancel(task)
-            raise
-        if task not in done:
-            await _cancel(task)
-            if lost in done or not client.connected:
+            async with asyncio.timeout(budget):
+                response = await self._call(client, block, values)
+        except TimeoutError:
+            if not self._connected():
                 self._drop("connection lost during a request")
-                raise _Lost("connection lost during a request")
+                raise _Lost("connection lost during a request") from None
             self._counters["timeouts"] += 1
             self._consecutive_timeouts += 1
             status = self._note_failure(block, f"timeout {self.options.timeout:g} s")
             if self._consecutive_timeouts >= MAX_TIMEOUTS:
                 self._drop(f"{MAX_TIMEOUTS} consecutive timeouts")
             return None, status
-        try:
-            response = task.result()
-        except Exception as exc:
+        except Exception as exc:  # ConnectionException when the peer went away, ModbusIOException
             if not self._connected():
-                self._drop(f"{type(exc).__name__}: {exc}")
+                self._drop("connection lost during a request")
                 raise _Lost(str(exc)) from exc
             return None, self._note_failure(block, f"{type(exc).__name__}: {exc}")
+        finally:
+            self._in_flight = None
         self._consecutive_timeouts = 0
         if response.isError():
             self._counters["exceptions"] += 1
@@ -402,7 +400,7 @@ class ModbusDriver(Driver):
                 out[slot.name] = bad(now, self._last[slot.name], reason)
             return
         last = self._last
-        for name, value in decode_block(block, data):
+        for name, value in zip(block.names, decode_block(block, data)):
             if math.isfinite(value):
                 last[name] = value
                 out[name] = Reading(value, quality, now, status)
@@ -469,45 +467,42 @@ class ModbusDriver(Driver):
         return plan
 
     async def write(self, values: Mapping[str, float]) -> dict[str, WriteResult]:
-        for name in values:
-            tag = self.tags.get(name)
-            if tag is None or not tag.writable:
-                raise DriverError(f"modbus {self.name!r}: {name!r} is not a writable tag of this driver")
+        outputs = self._outputs
         results: dict[str, WriteResult] = {}
-        encoded: dict[str, list[int] | list[bool]] = {}
+        checked: dict[str, int | float | bool] = {}
         for name, value in values.items():
-            addr = self.tags[name].address
+            addr = outputs.get(name)
+            if addr is None:  # a programming error: raised before anything is sent
+                raise DriverError(f"modbus {self.name!r}: {name!r} is not a writable tag of this driver")
             try:
-                encoded[name] = [encode_bit(value)] if addr.is_bits else encode(float(value), addr)
+                checked[name] = encode_bit(value) if addr.table == "coil" else to_number(float(value), addr)
             except (EncodeError, TypeError, ValueError) as exc:
                 results[name] = refused(str(exc))
-        if encoded:
-            await self._send(encoded, results)
+        if checked:
+            await self._send(checked, results)
         n_refused = sum(not r.accepted for r in results.values())
         if n_refused:
             self._counters["refused_writes"] += n_refused
         return {n: results[n] for n in values}
 
-    async def _send(self, encoded: dict[str, list[int] | list[bool]], results: dict[str, WriteResult]) -> None:
-        """Write the encoded values in as few requests as the map allows; fill ``results``."""
+    async def _send(self, checked: dict[str, int | float | bool], results: dict[str, WriteResult]) -> None:
+        """Write the checked values in as few requests as the map allows; fill ``results``."""
         deadline = time.monotonic() + self.options.timeout
         if not await self._ensure_connected(deadline):
             reason = refused(self._not_connected())
-            results.update(dict.fromkeys(encoded, reason))
+            results.update(dict.fromkeys(checked, reason))
             return
         lost: WriteResult | None = None
-        for block in self._write_plan(frozenset(encoded)):
+        for block in self._write_plan(frozenset(checked)):
             if lost is not None:
-                results.update((s.name, lost) for s in block.slots)
+                results.update(dict.fromkeys(block.names, lost))
                 continue
-            payload: list[Any] = []
-            for slot in block.slots:
-                payload += encoded[slot.name]
+            payload = encode_block(block, checked)
             try:
                 response, why = await self._request(block, deadline, payload)
             except _Lost:
                 lost = refused(self._not_connected())
-                results.update((s.name, lost) for s in block.slots)
+                results.update(dict.fromkeys(block.names, lost))
                 continue
             if response is None:
                 result = refused(why)
@@ -515,4 +510,4 @@ class ModbusDriver(Driver):
                 result = refused(exception_name(getattr(response, "exception_code", None)))
             else:
                 result = ACCEPTED
-            results.update((s.name, result) for s in block.slots)
+            results.update(dict.fromkeys(block.names, result))

@@ -20,8 +20,9 @@ overwrite registers the controller does not own.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Literal
 
 from pydantic import Field, model_validator
@@ -131,73 +132,36 @@ def decode(registers: Sequence[int], addr: ModbusAddress) -> float:
     return float(value)  # type: ignore[arg-type]
 
 
-def decode_block(block: Block, data: Sequence[int] | Sequence[bool]) -> list[tuple[str, float]]:
-    """Every tag of a read block as (name, raw value), from the registers or bits received.
-
-    Neighbouring tags of one data type and layout are decoded by one
-    ``convert_from_registers`` call (pymodbus converts a list of values at once).
-    """
-    if block.is_bits:
-        return [(slot.name, 1.0 if data[slot.offset] else 0.0) for slot in block.slots]
-    regs: Sequence[int] = data
-    out: list[tuple[str, float]] = []
-    for run in _runs(block.slots):
-        first = run[0]
-        chunk = list(regs[first.offset : first.offset + first.addr.width * len(run)])
-        if len(run) == 1:
-            out.append((first.name, decode(chunk, first.addr)))
-            continue
-        if first.addr.byte_order == "little":
-            chunk = _swap_bytes(chunk)
-        values = ModbusClientMixin.convert_from_registers(
-            chunk, DATATYPES[first.addr.type or ""], word_order=first.addr.word_order
-        )
-        assert isinstance(values, list)  # more than one value: pymodbus returns a list
-        out.extend((slot.name, float(v)) for slot, v in zip(run, values))
-    return out
-
-
-def _runs(slots: Sequence[Slot]) -> list[list[Slot]]:
-    """Slots split into runs of back-to-back tags with the same type, word and byte order."""
-    runs: list[list[Slot]] = []
-    for slot in slots:
-        if runs:
-            prev = runs[-1][-1]
-            a, b = prev.addr, slot.addr
-            if slot.offset == prev.offset + a.width and (a.type, a.word_order, a.byte_order) == (
-                b.type,
-                b.word_order,
-                b.byte_order,
-            ):
-                runs[-1].append(slot)
-                continue
-        runs.append([slot])
-    return runs
-
-
 class EncodeError(ValueError):
     """A value that cannot be represented in the tag's data type."""
 
 
-def encode(value: float, addr: ModbusAddress) -> list[int]:
-    """A finite raw value -> registers to send. Integers are rounded to nearest, then range-checked."""
+def to_number(value: float, addr: ModbusAddress) -> int | float:
+    """A finite raw value as the tag's type holds it: integers rounded to nearest and
+    range-checked, floats checked for overflow. EncodeError if it cannot be represented."""
     if not math.isfinite(value):
         raise EncodeError(f"refusing to write non-finite value {value!r}")
     kind = addr.type or ""
-    number: int | float
     if kind in INT_RANGE:
         number = int(round(value))
         lo, hi = INT_RANGE[kind]
         if not lo <= number <= hi:
             raise EncodeError(f"{value:g} does not fit {kind} [{lo}, {hi}]")
-    else:
-        number = float(value)
-        if kind == "float32" and abs(number) > 3.4028234663852886e38:
-            raise EncodeError(f"{value:g} overflows float32")
-    regs = ModbusClientMixin.convert_to_registers(number, DATATYPES[kind], word_order=addr.word_order)
-    if addr.byte_order == "little":
-        regs = _swap_bytes(regs)
-    return regs
+        return number
+    if kind == "float32" and abs(value) > 3.4028234663852886e38:
+        raise EncodeError(f"{value:g} overflows float32")
+    return float(value)
+
+
+def _to_registers(numbers: list[int | float], addr: ModbusAddress) -> list[int]:
+    """Checked numbers of one type and layout -> registers, in one pymodbus call."""
+    regs = ModbusClientMixin.convert_to_registers(numbers, DATATYPES[addr.type or ""], word_order=addr.word_order)
+    return _swap_bytes(regs) if addr.byte_order == "little" else regs
+
+
+def encode(value: float, addr: ModbusAddress) -> list[int]:
+    """A finite raw value -> registers to send (see ``to_number``)."""
+    return _to_registers([to_number(value, addr)], addr)
 
 
 def encode_bit(value: float) -> bool:
@@ -243,6 +207,27 @@ class Block:
 
     def describe(self) -> str:
         return f"device {self.device_id} {self.table}[{self.start}..{self.start + self.count - 1}]"
+
+    @cached_property
+    def names(self) -> tuple[str, ...]:
+        """The tags it carries, in address order."""
+        return tuple(slot.name for slot in self.slots)
+
+    @cached_property
+    def runs(self) -> tuple[tuple[Slot, ...], ...]:
+        """The slots as runs of back-to-back tags of one type, word and byte order: each run
+        is converted by one pymodbus call (it converts a list of values at once)."""
+        runs: list[list[Slot]] = []
+        for slot in self.slots:
+            if runs:
+                prev = runs[-1][-1]
+                a, b = prev.addr, slot.addr
+                same = (a.type, a.word_order, a.byte_order) == (b.type, b.word_order, b.byte_order)
+                if same and slot.offset == prev.offset + a.width:
+                    runs[-1].append(slot)
+                    continue
+            runs.append([slot])
+        return tuple(tuple(run) for run in runs)
 
 
 def _group(
@@ -327,3 +312,37 @@ def check_layout(items: Sequence[tuple[str, ModbusAddress, bool]], default_devic
                 reach_name, reach_end = name, addr.end
     if problems:
         raise ValueError("; ".join(problems))
+
+
+# ---------------------------------------------------------------- block codec
+
+
+def decode_block(block: Block, data: Sequence[int] | Sequence[bool]) -> list[float]:
+    """The raw value of every tag of a read block, in ``block.names`` order, from the
+    registers or bits received."""
+    if block.is_bits:
+        return [1.0 if data[slot.offset] else 0.0 for slot in block.slots]
+    out: list[float] = []
+    for run in block.runs:
+        first = run[0]
+        regs = list(data[first.offset : first.offset + first.addr.width * len(run)])
+        if first.addr.byte_order == "little":
+            regs = _swap_bytes(regs)
+        values = ModbusClientMixin.convert_from_registers(
+            regs, DATATYPES[first.addr.type or ""], word_order=first.addr.word_order
+        )
+        if isinstance(values, list):  # several values
+            out += map(float, values)
+        else:
+            out.append(float(values))
+    return out
+
+
+def encode_block(block: Block, numbers: Mapping[str, int | float | bool]) -> list[int] | list[bool]:
+    """The payload of a write block from its tags' checked values (``to_number`` / ``encode_bit``)."""
+    if block.is_bits:
+        return [bool(numbers[name]) for name in block.names]
+    payload: list[int] = []
+    for run in block.runs:
+        payload += _to_registers([numbers[slot.name] for slot in run], run[0].addr)
+    return payload

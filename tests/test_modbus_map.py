@@ -21,9 +21,11 @@ from drivers.modbus_map import (
     decode_block,
     encode,
     encode_bit,
+    encode_block,
     plan_reads,
     plan_writes,
     split_at_gaps,
+    to_number,
 )
 from edge.config import parse_config
 from edge.errors import ConfigError
@@ -161,12 +163,23 @@ def test_decode_block_batches_runs_and_equals_decoding_each_tag() -> None:
     for name, addr in items:
         regs[addr.address : addr.end + 1] = encode(values[name], addr)
     (block,) = plan_reads(items, 1, max_gap=8)
-    decoded = decode_block(block, regs)
-    assert [n for n, _ in decoded] == [n for n, _ in items]
-    for (name, value), (_, addr) in zip(decoded, items):
+    assert block.names == tuple(n for n, _ in items)
+    assert [len(run) for run in block.runs] == [2, 1, 1, 2, 1, 1, 2]
+    for value, (name, addr) in zip(decode_block(block, regs), items, strict=True):
         assert value == decode(regs[addr.address : addr.end + 1], addr) == values[name], name
+    # and back: the payload of the contiguous tags a..f as one write block is the registers they came from
+    (write,) = plan_writes(
+        [
+            (n, A(table="holding", address=a.address, type=a.type, word_order=a.word_order, byte_order=a.byte_order))
+            for n, a in items[:6]
+        ],
+        1,
+    )
+    numbers = {n: to_number(values[n], a) for n, a in items[:6]}
+    assert write.names == ("a", "b", "c", "d", "e", "f")
+    assert encode_block(write, numbers) == regs[0:10]
     bits = plan_reads([("x", A(table="coil", address=0)), ("y", A(table="coil", address=3))], 1, max_gap=8)[0]
-    assert decode_block(bits, [True, False, False, False]) == [("x", 1.0), ("y", 0.0)]
+    assert decode_block(bits, [True, False, False, False]) == [1.0, 0.0]
 
 
 def test_encode_refuses_unrepresentable_values() -> None:
