@@ -59,24 +59,31 @@ def build_drivers(cfg: AppConfig, clock: Clock, scenario: str | None = None) -> 
 
 def check_buildable(cfg: AppConfig) -> None:
     """Build everything that can be built without I/O, as ``edge run`` will: every
-    driver's configure step, the PI loops, the neural controller. Raises ConfigError."""
+    driver's configure step, the PI loops, the neural controller. Raises ConfigError
+    with every problem located ``FILE:LINE: key.path: message``."""
     from edge.clock import SimClock
     from edge.errors import ConfigError, EdgeError
 
-    try:
-        build_drivers(cfg, SimClock())
-    except ConfigError:
-        raise
-    except (EdgeError, ValueError) as exc:
-        raise ConfigError(f"{cfg.source}: drivers: {exc}") from exc
+    problems: list[str] = []
+    clock = SimClock()
+    options = driver_options(cfg)
+    for name, dcfg in cfg.drivers.items():
+        cls = load_driver_class(dcfg.type)
+        try:
+            cls(name, options[name], tag_bindings(cfg, name), clock, cfg.sample_period).configure()
+        except (EdgeError, ValueError) as exc:
+            problems.append(cfg.locate(("drivers", name, "options"), str(exc)))
     try:
         build_pids(cfg)
     except ValueError as exc:
-        raise ConfigError(f"{cfg.source}: loops: {exc}") from exc
+        problems.append(cfg.locate(("loops",), str(exc)))
     if cfg.neural is not None:
         from edge.neural.augment import NeuralController
 
         try:
             NeuralController(cfg.neural_network(), len(cfg.loops), len(cfg.disturbances), cfg.sample_period)
         except (ValueError, EdgeError) as exc:
-            raise ConfigError(f"{cfg.source}: neural: {exc}") from exc
+            problems.append(cfg.locate(("neural",), str(exc)))
+    if problems:
+        head = "configuration error:" if len(problems) == 1 else f"{len(problems)} configuration error(s):"
+        raise ConfigError("\n".join([head, *problems]))

@@ -95,11 +95,13 @@ def cmd_validate(args: argparse.Namespace) -> int:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    from edge.build import check_buildable
     from edge.config import load_config
     from edge.runtime import run_app
     from edge.units import format_duration
 
     cfg = load_config(args.config)
+    check_buildable(cfg)  # the same located errors as `edge validate`, before anything starts
     out_dir = args.out or cfg.run.out_dir
     progress = cfg.run.progress and not args.no_progress and sys.stderr.isatty()
     if args.network is not None and cfg.neural is None:

@@ -260,10 +260,17 @@ class AppConfig(StrictModel):
     # filled by parse_config: where the file came from and the validated driver options
     _source: str = PrivateAttr(default="<memory>")
     _driver_options: dict[str, Any] = PrivateAttr(default_factory=dict)
+    _lines: dict[KeyPath, int] = PrivateAttr(default_factory=dict)
 
     @property
     def source(self) -> str:
         return self._source
+
+    def locate(self, path: KeyPath, message: str) -> str:
+        """``FILE:LINE: key.path: message`` for a problem found after parsing (build time)."""
+        line = line_of(path, self._lines)
+        where = f"{self._source}:{line}" if line is not None else self._source
+        return f"{where}: {format_path(path)}: {message}"
 
     def neural_runtime(self) -> NeuralRuntimeConfig | None:
         if self.neural is None:
@@ -472,6 +479,7 @@ def parse_config(data: Any, lines: dict[KeyPath, int] | None = None, source: str
     p.raise_if_any()
     cfg._driver_options = options
     cfg._source = source
+    cfg._lines = dict(lines or {})
     return cfg
 
 
