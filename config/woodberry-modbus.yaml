@@ -15,7 +15,8 @@ sample_period: 1 min
 run:
   duration: 900 min
   clock: simulated           # lockstep demo; a real plant needs `clock: wall`
-  speed: 60                  # 60x real time: 900 min in 15 s (0 = as fast as the server answers)
+  speed: 0                   # as fast as the lockstep server answers (900 samples in a few seconds);
+                             # `--speed 60` watches it at 60x real time (900 min in 15 min)
   out_dir: runs/modbus
 
 drivers:
