@@ -34,22 +34,38 @@ class WallClock:
 
 
 class SimClock:
-    """Simulated seconds from 0. speed 0 (or None): as fast as possible; else real time x speed."""
+    """Simulated seconds from ``start``.
+
+    speed 0 (or None): as fast as possible; time stands still between jumps, so the
+    work of a sample takes no simulated time. With a ``speed``, simulated time runs
+    continuously at ``speed`` x the monotonic wall clock from the first wait on: a
+    sample's I/O takes simulated time, deadlines are absolute on that scale (a slow
+    sample is late, an overrun, never a drift), and a run at speed 600 keeps pace with a
+    plant server running at 600 x real time.
+    """
 
     def __init__(self, start: float = 0.0, speed: float | None = None) -> None:
         if speed is not None and speed < 0:
             raise ValueError("speed must be >= 0")
         self._now = float(start)
         self.speed = speed or None
+        self._wall0: float | None = None  # wall time at which simulated time was _now (speed mode)
 
     def now(self) -> float:
+        if self.speed and self._wall0 is not None:
+            return self._now + (time.monotonic() - self._wall0) * self.speed
         return self._now
 
     async def sleep_until(self, deadline: float) -> None:
-        if deadline <= self._now:
-            return
         if self.speed:
-            await asyncio.sleep((deadline - self._now) / self.speed)
-        else:
+            if self._wall0 is None:
+                self._wall0 = time.monotonic()
+            delay = (deadline - self.now()) / self.speed
+            if delay > 0:
+                await asyncio.sleep(delay)
+            return
+        if deadline <= self._now:
             await asyncio.sleep(0)  # let other tasks (servers, drivers) run
+            return
+        await asyncio.sleep(0)
         self._now = deadline

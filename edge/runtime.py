@@ -40,13 +40,14 @@ from edge.commands import (
 )
 from edge.config import AppConfig
 from edge.controller import ControllerOutput, LoopState, MultiLoopController, NeuralAugment
-from edge.errors import DriverError, EdgeError
+from edge.errors import EdgeError
 from edge.frame import FrameBuilder, LoopSignals, TagPolicy
 from edge.io import TagIO
 from edge.metrics import Metrics
 from edge.scheduler import Scheduler, SchedulerStats
 from edge.snapshot import Health, LoopSnapshot, NetworkSnapshot, Observer, Snapshot, TagState
 from edge.trend import TrendRecorder
+from edge.units import format_duration
 
 log = logging.getLogger("edge.runtime")
 
@@ -245,6 +246,7 @@ class ControlApp:
         self._t0: float | None = None
         self.stats: SchedulerStats | None = None
         self.last_snapshot: Snapshot | None = None
+        self.metrics_port: int | None = None
 
     # ------------------------------------------------------------ one sample
 
@@ -559,26 +561,32 @@ async def run_async(
     for obs in observers:
         app.observers.add(obs)
     try:
+        if cfg.run.metrics_port is not None:
+            metrics = Metrics([lp.name for lp in cfg.loops])
+            try:
+                app.metrics_port = metrics.serve(cfg.run.metrics_host, cfg.run.metrics_port)
+            except OSError as exc:
+                raise EdgeError(
+                    f"cannot serve metrics on {cfg.run.metrics_host}:{cfg.run.metrics_port}: {exc.strerror or exc}"
+                ) from exc
+            app.observers.add(_MetricsObserver(metrics))
         try:
             await app.io.activate()
-        except DriverError:
+        except BaseException:
             await app.io.close()
+            app.observers.close()
             raise
         total = resolve_duration(cfg, drivers, duration, scenario)
         max_samples = None if total is None else max(1, int(math.ceil(total / cfg.sample_period - 1e-9)))
         scheduler = Scheduler(clock, cfg.sample_period, app.sample, max_samples=max_samples, stop=stop)
         app.stats = scheduler.stats
-        if cfg.run.metrics_port is not None:
-            metrics = Metrics([lp.name for lp in cfg.loops])
-            app.metrics_port = metrics.serve(cfg.run.metrics_host, cfg.run.metrics_port)  # type: ignore[attr-defined]
-            app.observers.add(_MetricsObserver(metrics))
         if progress:
             app.observers.add(_ProgressObserver(max_samples, app))
         log.info(
             "running: %d driver(s) active, %s samples of %s%s",
             len(drivers),
             max_samples or "unlimited",
-            f"{cfg.sample_period:g} s",
+            format_duration(cfg.sample_period),
             "; SIGINT/SIGTERM stop cleanly" if handle_signals else "",
         )
         if on_ready is not None:

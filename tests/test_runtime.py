@@ -265,3 +265,21 @@ def test_scheduler_on_wall_clock_waits_for_deadlines() -> None:
     assert stats.samples == 10 and len(starts) == 10
     assert elapsed >= 9 * 0.05 - 1e-3  # it really waited for the absolute deadlines
     assert elapsed < 5.0 and min(starts) >= 0.0  # never started before its deadline
+
+
+def test_simulated_clock_with_speed_keeps_absolute_deadlines() -> None:
+    """At speed 10, 20 one-second samples each costing 0.05 s of wall time (0.5 s
+    simulated): the samples start on their deadlines, not a period after the previous
+    one's I/O (which drifted 10 s in 20 samples before), and a slow one is an overrun."""
+    clock = SimClock(speed=10.0)
+    starts: list[float] = []
+
+    async def step(k: int, deadline: float) -> None:
+        starts.append(clock.now())
+        await asyncio.sleep(0.05 if k != 10 else 0.25)  # sample 10 takes 2.5 simulated periods
+
+    stats = asyncio.run(Scheduler(clock, 1.0, step, max_samples=20).run())
+    lateness = [s - round(s) for s in starts]
+    assert max(lateness) < 0.5 * 10, lateness  # under 0.5 s of wall lateness, even on a loaded machine
+    # deadlines 0..10, then 13..21 after the slow sample's two skipped deadlines
+    assert starts[-1] < 22.5 and stats.overruns >= 1 and stats.skipped >= 2

@@ -145,3 +145,18 @@ def test_a_readback_output_may_serve_as_a_loop_input() -> None:
     data["loops"][1]["sp"] = "u2"
     result = run_app(parse_config(data, source="test"), scenario="servo", duration=5 * 60)
     assert result.samples == 5 and np.all(np.isfinite(result.trend["u2"]))
+
+
+def test_metrics_port_in_use_is_one_clear_error() -> None:
+    import socket
+
+    from edge.errors import EdgeError
+
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        data = yaml.safe_load(CFG.read_text())
+        data["run"]["metrics_port"] = busy.getsockname()[1]
+        cfg = parse_config(data, source="test")
+        with pytest.raises(EdgeError, match=r"cannot serve metrics on 127\.0\.0\.1"):
+            run_app(cfg, duration=60.0)
