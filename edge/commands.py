@@ -149,14 +149,14 @@ class OperatorState:
             return Outcome(c, True, old, c.value)
         value = _number(c.value)
         if c.kind is Kind.OUTPUT:
-            old = self.manual_output[i]
+            old_out = self.manual_output[i]
             lo, hi = loop.out_limits
             if value is None:
-                return Outcome(c, False, old, c.value, "not a finite number")
+                return Outcome(c, False, old_out, c.value, "not a finite number")
             if not lo <= value <= hi:
-                return Outcome(c, False, old, value, f"outside the output limits [{lo:g}, {hi:g}]")
+                return Outcome(c, False, old_out, value, f"outside the output limits [{lo:g}, {hi:g}]")
             self.manual_output[i] = value
-            return Outcome(c, True, old, value, "" if self.manual[i] else "stored: applies in MAN")
+            return Outcome(c, True, old_out, value, "" if self.manual[i] else "stored: applies in MAN")
         if c.kind is Kind.SETPOINT:
             old_sp = self.local_sp[i]
             if loop.sp_tag is not None:

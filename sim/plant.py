@@ -172,7 +172,7 @@ class FOPDTMatrix:
         """Measured outputs y(k), with measurement noise when configured."""
         return self._measured.copy()
 
-    def step(self, inputs: Sequence[float]) -> np.ndarray:
+    def step(self, inputs: Sequence[float] | np.ndarray) -> np.ndarray:
         """Hold ``inputs`` over [k dt, (k+1) dt) and return the measured y(k+1)."""
         u = np.asarray(inputs, dtype=float)
         nin = self.n_inputs
