@@ -8,7 +8,7 @@ sensible register map is) or spaced wider than ``max_gap`` ("scattered", one req
 per tag: the worst case).
 
 Three clients, each on its own connection to the same server, take turns cycle by cycle
-(driver, raw, raw+codec, driver, ...) so that load on the machine hits all three alike:
+(the one that goes first rotating) so that load on the machine hits all three alike:
 
 * driver: ``ModbusDriver.read`` of the inputs + ``ModbusDriver.write`` of the outputs
   (wall clock), i.e. everything the runtime pays for;
@@ -126,10 +126,13 @@ async def measure(port: int, n: int, layout: str, cycles: int, warmup: int) -> d
     times: dict[str, list[float]] = {name: [] for name in clients}
     bad = dict.fromkeys(clients, 0)
     try:
+        names = list(clients)
         for k in range(warmup + cycles):  # bounded by count; each cycle bounded by the timeouts
-            for name, cycle in clients.items():
+            # each client goes first in every third round: whatever the server still does after
+            # the previous answer is paid by all three alike
+            for name in names[k % 3 :] + names[: k % 3]:
                 t0 = time.perf_counter_ns()
-                failures = await cycle()
+                failures = await clients[name]()
                 dt = (time.perf_counter_ns() - t0) / 1e6
                 if k >= warmup:
                     times[name].append(dt)

@@ -408,8 +408,8 @@ class ModbusDriver(Driver):
                 out[name] = bad(now, last[name], f"non-finite value {value!r}")
 
     async def read(self, tags: Sequence[str]) -> dict[str, Reading]:
-        unknown = [n for n in tags if n not in self.tags]
-        if unknown:
+        if not self.tags.keys() >= set(tags):
+            unknown = [n for n in tags if n not in self.tags]
             raise DriverError(f"modbus {self.name!r}: tags {unknown} are not bound to this driver")
         started_wall = time.monotonic()
         deadline = started_wall + self.options.timeout
@@ -468,7 +468,7 @@ class ModbusDriver(Driver):
 
     async def write(self, values: Mapping[str, float]) -> dict[str, WriteResult]:
         outputs = self._outputs
-        results: dict[str, WriteResult] = {}
+        results = dict.fromkeys(values, ACCEPTED)  # in the order given; refusals overwrite
         checked: dict[str, int | float | bool] = {}
         for name, value in values.items():
             addr = outputs.get(name)
@@ -478,36 +478,36 @@ class ModbusDriver(Driver):
                 checked[name] = encode_bit(value) if addr.table == "coil" else to_number(float(value), addr)
             except (EncodeError, TypeError, ValueError) as exc:
                 results[name] = refused(str(exc))
+        n_refused = len(values) - len(checked)
         if checked:
-            await self._send(checked, results)
-        n_refused = sum(not r.accepted for r in results.values())
+            n_refused += await self._send(checked, results)
         if n_refused:
             self._counters["refused_writes"] += n_refused
-        return {n: results[n] for n in values}
+        return results
 
-    async def _send(self, checked: dict[str, int | float | bool], results: dict[str, WriteResult]) -> None:
-        """Write the checked values in as few requests as the map allows; fill ``results``."""
+    async def _send(self, checked: dict[str, int | float | bool], results: dict[str, WriteResult]) -> int:
+        """Write the checked values in as few requests as the map allows; enter the refusals in
+        ``results`` and return how many there were."""
         deadline = time.monotonic() + self.options.timeout
         if not await self._ensure_connected(deadline):
-            reason = refused(self._not_connected())
-            results.update(dict.fromkeys(checked, reason))
-            return
+            results.update(dict.fromkeys(checked, refused(self._not_connected())))
+            return len(checked)
+        n_refused = 0
         lost: WriteResult | None = None
         for block in self._write_plan(frozenset(checked)):
+            if lost is None:
+                try:
+                    response, why = await self._request(block, deadline, encode_block(block, checked))
+                except _Lost:
+                    lost = refused(self._not_connected())
             if lost is not None:
-                results.update(dict.fromkeys(block.names, lost))
-                continue
-            payload = encode_block(block, checked)
-            try:
-                response, why = await self._request(block, deadline, payload)
-            except _Lost:
-                lost = refused(self._not_connected())
-                results.update(dict.fromkeys(block.names, lost))
-                continue
-            if response is None:
+                result = lost
+            elif response is None:
                 result = refused(why)
             elif response.isError():
                 result = refused(exception_name(getattr(response, "exception_code", None)))
             else:
-                result = ACCEPTED
+                continue  # accepted
             results.update(dict.fromkeys(block.names, result))
+            n_refused += len(block.names)
+        return n_refused
