@@ -325,7 +325,7 @@ def decode_block(block: Block, data: Sequence[int] | Sequence[bool]) -> list[flo
     out: list[float] = []
     for run in block.runs:
         first = run[0]
-        regs = list(data[first.offset : first.offset + first.addr.width * len(run)])
+        regs: Sequence[int] = data[first.offset : first.offset + first.addr.width * len(run)]
         if first.addr.byte_order == "little":
             regs = _swap_bytes(regs)
         values = ModbusClientMixin.convert_from_registers(
