@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+from collections import deque
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
 
@@ -19,20 +20,43 @@ from edge.clock import Clock
 
 @dataclass
 class SchedulerStats:
+    """Counts and lateness of a run, constant in size however long the run goes.
+
+    Lateness (start of a sample minus its deadline, seconds) keeps its maximum and count
+    over the whole run and the last ``window`` values for the median: a run of months at
+    100 ms holds the same few hundred kilobytes as a run of minutes.
+    """
+
     samples: int = 0
     overruns: int = 0
     skipped: int = 0
-    lateness: list[float] = field(default_factory=list)  # start of sample minus its deadline, s
+    window: int = 10_000
+    lateness_count: int = 0
+    _max_lateness: float = field(default=0.0, init=False, repr=False)
+    _recent: deque[float] = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        if self.window < 1:
+            raise ValueError("window must be >= 1")
+        self._recent = deque(maxlen=self.window)
+
+    def record_lateness(self, lateness: float) -> None:
+        if self.lateness_count == 0 or lateness > self._max_lateness:
+            self._max_lateness = lateness
+        self.lateness_count += 1
+        self._recent.append(lateness)
 
     @property
     def max_lateness(self) -> float:
-        return max(self.lateness, default=0.0)
+        """The largest lateness of the whole run (0 before the first sample)."""
+        return self._max_lateness
 
     @property
     def median_lateness(self) -> float:
-        if not self.lateness:
+        """The median over the last ``window`` samples (the upper median for an even count)."""
+        if not self._recent:
             return 0.0
-        ordered = sorted(self.lateness)
+        ordered = sorted(self._recent)
         return ordered[len(ordered) // 2]
 
 
@@ -50,7 +74,7 @@ class Scheduler:
         *,
         max_samples: int | None = None,
         stop: asyncio.Event | None = None,
-        keep_lateness: int = 100_000,
+        lateness_window: int = 10_000,
     ) -> None:
         if not period > 0:
             raise ValueError("period must be > 0")
@@ -59,8 +83,7 @@ class Scheduler:
         self.step = step
         self.max_samples = max_samples
         self.stop = stop or asyncio.Event()
-        self.stats = SchedulerStats()
-        self._keep = keep_lateness
+        self.stats = SchedulerStats(window=lateness_window)
 
     async def run(self) -> SchedulerStats:
         t0 = self.clock.now()
@@ -71,8 +94,7 @@ class Scheduler:
             if self.stop.is_set():
                 break
             start = self.clock.now()
-            if len(self.stats.lateness) < self._keep:
-                self.stats.lateness.append(start - deadline)
+            self.stats.record_lateness(start - deadline)
             await self.step(k, deadline)
             self.stats.samples += 1
             finished = self.clock.now()
