@@ -18,7 +18,7 @@ import logging
 import math
 import signal
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -43,10 +43,10 @@ from edge.controller import ControllerOutput, LoopState, MultiLoopController, Ne
 from edge.errors import DriverError, EdgeError
 from edge.frame import FrameBuilder, LoopSignals, TagPolicy
 from edge.io import TagIO
-from edge.metrics import Metrics
+from edge.observers import ObserverSet, build_observers
 from edge.scheduler import Scheduler, SchedulerStats
 from edge.snapshot import Health, LoopSnapshot, NetworkSnapshot, Observer, Snapshot, TagState
-from edge.trend import TrendRecorder
+from edge.trend import TrendWriter
 
 log = logging.getLogger("edge.runtime")
 
@@ -55,7 +55,7 @@ __all__ = ["ControlApp", "RunResult", "build_drivers", "choose_clock", "run_app"
 
 @dataclass
 class RunResult:
-    trend: dict[str, np.ndarray]
+    trend: Mapping[str, np.ndarray]  # columns, read back from the trend files on first access
     ise: dict[str, float]
     stats: SchedulerStats
     samples: int
@@ -155,32 +155,6 @@ class NeuralWiring(NetworkControl):
             log.info("checkpoint saved to %s", self.rt.checkpoint)
             self.last_save = t
         self._next_save = t + self.rt.checkpoint_interval
-
-
-class ObserverSet:
-    """Hands each Snapshot to every observer; one that raises is logged and dropped, so an
-    observer can never stop the control loop."""
-
-    def __init__(self, observers: Sequence[Observer] = ()) -> None:
-        self.observers: list[Observer] = list(observers)
-
-    def add(self, observer: Observer) -> None:
-        self.observers.append(observer)
-
-    def on_snapshot(self, snap: Snapshot) -> None:
-        for obs in list(self.observers):
-            try:
-                obs.on_snapshot(snap)
-            except Exception:
-                log.exception("observer %s failed; it is dropped for the rest of the run", type(obs).__name__)
-                self.observers.remove(obs)
-
-    def close(self) -> None:
-        for obs in self.observers:
-            try:
-                obs.close()
-            except Exception:
-                log.exception("observer %s failed to close", type(obs).__name__)
 
 
 class ControlApp:
@@ -437,74 +411,6 @@ class ControlApp:
         return {pv: float(s * dt_min) for pv, s in zip(self.pv_names, self._sq)}
 
 
-# ---------------------------------------------------------------------------------------
-# Observers kept in this module until the streaming trend / metrics observers land.
-
-
-class _TrendObserver:
-    """Trend rows from snapshots (in memory, written as CSV and PNG at the end)."""
-
-    def __init__(self, app: ControlApp) -> None:
-        self.recorder = TrendRecorder(
-            [lp.name for lp in app.loops], app.pv_names, [lp.out for lp in app.loops], app.cfg.disturbances
-        )
-
-    def on_snapshot(self, snap: Snapshot) -> None:
-        row: list[object] = [snap.t / 60.0]
-        for lp in snap.loops:
-            row += [lp.sp, lp.pv, lp.out, lp.up, lp.ui, lp.ud, lp.un, lp.mode, lp.pv_quality.value]
-        for name in snap.disturbances:
-            tag = snap.tags[name]
-            row += [tag.value, tag.quality.value]
-        row.append(snap.network.state)
-        self.recorder.add(row)
-
-    def close(self) -> None:
-        """Nothing to flush: written by the runtime at the end."""
-
-
-class _MetricsObserver:
-    def __init__(self, metrics: Metrics) -> None:
-        self.metrics = metrics
-
-    def on_snapshot(self, snap: Snapshot) -> None:
-        readings = {n: Reading(s.value, s.quality, s.timestamp, s.status) for n, s in snap.tags.items()}
-        write_errors = sum(d.counters.get("refused_writes", 0) for d in snap.health.drivers.values())
-        self.metrics.record(
-            readings,
-            [(lp.sp, lp.pv, lp.out, lp.un, lp.mode) for lp in snap.loops],
-            snap.network.state in ("LEARNING", "FROZEN", "ON"),
-            snap.health.lateness,
-            snap.health.overruns,
-            write_errors,
-        )
-
-    def close(self) -> None:
-        self.metrics.stop()
-
-
-class _ProgressObserver:
-    def __init__(self, total: int | None, app: ControlApp) -> None:
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
-        self.app = app
-        self.bar = Progress(
-            TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), transient=True
-        )
-        self.task = self.bar.add_task("control", total=total)
-        self.bar.start()
-
-    def on_snapshot(self, snap: Snapshot) -> None:
-        ise = self.app.ise()
-        self.bar.update(self.task, advance=1, description="ISE " + " ".join(f"{k}={v:.3g}" for k, v in ise.items()))
-
-    def close(self) -> None:
-        self.bar.stop()
-
-
-# ---------------------------------------------------------------------------------------
-
-
 def _frozen_health(h: DriverHealth) -> DriverHealth:
     """A copy for the snapshot: the driver keeps updating its own object."""
     return DriverHealth(h.state, h.last_error, dict(h.counters))
@@ -554,8 +460,6 @@ async def run_async(
     if handle_signals:
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, stop.set)
-    trend = _TrendObserver(app)
-    app.observers.add(trend)
     for obs in observers:
         app.observers.add(obs)
     try:
@@ -568,12 +472,18 @@ async def run_async(
         max_samples = None if total is None else max(1, int(math.ceil(total / cfg.sample_period - 1e-9)))
         scheduler = Scheduler(clock, cfg.sample_period, app.sample, max_samples=max_samples, stop=stop)
         app.stats = scheduler.stats
-        if cfg.run.metrics_port is not None:
-            metrics = Metrics([lp.name for lp in cfg.loops])
-            app.metrics_port = metrics.serve(cfg.run.metrics_host, cfg.run.metrics_port)  # type: ignore[attr-defined]
-            app.observers.add(_MetricsObserver(metrics))
-        if progress:
-            app.observers.add(_ProgressObserver(max_samples, app))
+        built = build_observers(
+            Path(out_dir) if out_dir is not None else None,
+            None,  # TrendOptions defaults until RunConfig has its 'trend' block
+            max_samples if progress else False,
+            (cfg.run.metrics_host, cfg.run.metrics_port) if cfg.run.metrics_port is not None else None,
+            samples=max_samples,
+        )
+        for obs in built:
+            app.observers.add(obs)
+        app.metrics_port = built.metrics_port  # type: ignore[attr-defined]
+        trend = built.trend
+        assert trend is not None
         log.info(
             "running: %d driver(s) active, %s samples of %s%s",
             len(drivers),
@@ -596,7 +506,7 @@ async def run_async(
                 loop.remove_signal_handler(sig)
     health = {name: d.health() for name, d in drivers.items()}
     result = RunResult(
-        trend=trend.recorder.as_arrays(),
+        trend=trend.view(),
         ise=app.ise(),
         stats=stats,
         samples=stats.samples,
@@ -615,7 +525,7 @@ async def run_async(
         never_connected=[name for name, h in health.items() if h.counters.get("connects", 1) == 0],
     )
     if out_dir is not None:
-        _write_outputs(app, trend.recorder, result, Path(out_dir))
+        _write_outputs(app, trend, result, Path(out_dir))
     return result
 
 
@@ -633,9 +543,9 @@ def _network_summary(app: ControlApp) -> dict[str, Any] | None:
     }
 
 
-def _write_outputs(app: ControlApp, recorder: TrendRecorder, result: RunResult, out_dir: Path) -> None:
+def _write_outputs(app: ControlApp, trend: TrendWriter, result: RunResult, out_dir: Path) -> None:
+    """summary.json and trend.png (trend.csv was streamed during the run)."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    recorder.write_csv(out_dir / "trend.csv")
     summary = {
         "source": app.cfg.source,
         "samples": result.samples,
@@ -655,7 +565,7 @@ def _write_outputs(app: ControlApp, recorder: TrendRecorder, result: RunResult, 
     }
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
     try:
-        recorder.plot(out_dir / "trend.png", title=f"{app.cfg.source}")
+        trend.plot(out_dir / "trend.png", title=f"{app.cfg.source}")
     except Exception as exc:
         log.warning("could not draw trend.png: %s", exc)
 

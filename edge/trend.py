@@ -38,7 +38,7 @@ import math
 import re
 import time
 from collections import deque
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from itertools import islice
 from operator import itemgetter
 from pathlib import Path
@@ -365,6 +365,11 @@ class TrendWriter:
         out.update({c: txt_all[:, i].copy() for i, c in enumerate(text)})
         return {c: out[c] for c in wanted}
 
+    def view(self) -> TrendView:
+        """The columns as a read-only mapping that reads each one back when first asked
+        for (``RunResult.trend``: a long run's trend is not loaded unless looked at)."""
+        return TrendView(self)
+
     # ------------------------------------------------------------------ picture
 
     def plot(self, path: Path, title: str = "") -> None:
@@ -421,6 +426,28 @@ class TrendWriter:
         fig.tight_layout()
         fig.savefig(path, dpi=110)
         plt.close(fig)
+
+
+class TrendView(Mapping[str, np.ndarray]):
+    """The trend's columns, each read back (``TrendWriter.as_arrays``) on first access and
+    then kept. Valid while the trend files stay on disk."""
+
+    def __init__(self, trend: TrendWriter) -> None:
+        self._trend = trend
+        self._loaded: dict[str, np.ndarray] = {}
+
+    def __getitem__(self, column: str) -> np.ndarray:
+        if column not in self._loaded:
+            if column not in self._trend.columns:
+                raise KeyError(column)
+            self._loaded[column] = self._trend.as_arrays([column])[column]
+        return self._loaded[column]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._trend.columns)
+
+    def __len__(self) -> int:
+        return len(self._trend.columns)
 
 
 def _decimate(blocks: Iterator[np.ndarray], stride: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -1,17 +1,31 @@
-"""The Prometheus endpoint, scraped over HTTP on 127.0.0.1 while a run is going."""
+"""The Prometheus metrics: fed by Snapshots, scraped over HTTP on 127.0.0.1."""
 
 from __future__ import annotations
 
 import asyncio
+import re
 import socket
 import urllib.request
 
+import pytest
 import yaml
 from conftest import ROOT
+from snapshots import make_snapshot
 
+from drivers.base import DriverHealth, Quality
 from edge.clock import SimClock
 from edge.config import parse_config
-from edge.runtime import run_async
+from edge.metrics import Metrics
+from edge.snapshot import Alarm
+
+G, U, S, B = Quality.GOOD, Quality.UNCERTAIN, Quality.STALE, Quality.BAD
+
+
+def _value(text: str, sample: str) -> float:
+    """The value of one exposition line, e.g. ``edge_tag_quality{tag="y1"}``."""
+    match = re.search(rf"^{re.escape(sample)} (\S+)$", text, re.MULTILINE)
+    assert match, f"{sample} not in the metrics"
+    return float(match.group(1))
 
 
 def _free_port() -> int:
@@ -20,12 +34,88 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
+def test_metrics_from_snapshots() -> None:
+    m = Metrics()
+    for k in range(10):
+        y1_quality = B if 2 <= k < 7 else G  # five bad reads of y1
+        m.on_snapshot(
+            make_snapshot(
+                k,
+                pv=(0.25 * k, -0.5),
+                pv_quality=(y1_quality, S if k == 9 else G),
+                mode=("FAILSAFE" if y1_quality is B else "AUTO", "MAN"),
+                d_quality=U,
+                network="FROZEN",
+                lateness=0.002 if k < 9 else -0.001,  # a sample early counts as on time
+                cycle_time=0.0003,
+                overruns=1,
+                drivers={
+                    "plant": DriverHealth("connected", None, {"connects": 2, "timeouts": 3, "frames_lost": 4}),
+                    "dcs": DriverHealth("disconnected", "refused", {}),
+                },
+                alarms=(Alarm("write:u1", "u1 refused", 60.0),),
+            )
+        )
+    text = m.text()
+    assert _value(text, 'edge_tag_value{tag="y1"}') == 2.25
+    assert _value(text, 'edge_tag_quality{tag="y1"}') == 0.0  # good again
+    assert _value(text, 'edge_tag_quality{tag="y2"}') == 2.0  # stale
+    assert _value(text, 'edge_tag_quality{tag="d"}') == 1.0  # uncertain
+    assert _value(text, 'edge_bad_reads_total{tag="y1"}') == 5.0
+    assert _value(text, 'edge_bad_reads_total{tag="d"}') == 10.0
+    assert _value(text, 'edge_bad_reads_total{tag="r1"}') == 0.0
+    assert _value(text, 'edge_loop_setpoint{loop="top"}') == 1.0
+    assert _value(text, 'edge_loop_pv{loop="top"}') == 2.25
+    assert _value(text, 'edge_loop_output{loop="bottom"}') == -0.2
+    assert _value(text, 'edge_loop_network_share{loop="top"}') == 0.025
+    assert _value(text, 'edge_loop_state{loop="top",state="AUTO"}') == 1.0
+    assert _value(text, 'edge_loop_state{loop="top",state="FAILSAFE"}') == 0.0
+    assert _value(text, 'edge_loop_state{loop="bottom",state="MAN"}') == 1.0
+    assert _value(text, 'edge_network_state{state="FROZEN"}') == 1.0
+    assert _value(text, 'edge_network_state{state="LEARNING"}') == 0.0
+    assert _value(text, "edge_network_on") == 1.0
+    assert _value(text, "edge_network_updates") == 9.0
+    assert _value(text, "edge_samples_total") == 10.0
+    assert _value(text, "edge_overruns") == 1.0
+    assert _value(text, "edge_sample_lateness_seconds_count") == 10.0
+    assert _value(text, 'edge_sample_lateness_seconds_bucket{le="0.001"}') == 1.0  # the early one, as 0
+    assert _value(text, 'edge_sample_lateness_seconds_bucket{le="0.005"}') == 10.0
+    assert _value(text, "edge_cycle_time_seconds_sum") == pytest.approx(0.003)
+    assert _value(text, 'edge_driver_connected{driver="plant"}') == 1.0
+    assert _value(text, 'edge_driver_connected{driver="dcs"}') == 0.0
+    assert _value(text, 'edge_driver_connects{driver="plant"}') == 2.0
+    assert _value(text, 'edge_driver_timeouts{driver="plant"}') == 3.0
+    assert _value(text, 'edge_driver_refused_writes{driver="dcs"}') == 0.0
+    assert _value(text, 'edge_driver_exceptions{driver="dcs"}') == 0.0
+    assert _value(text, 'edge_driver_counter{counter="frames_lost",driver="plant"}') == 4.0
+    assert _value(text, "edge_alarms_active") == 1.0
+
+
+def test_metrics_served_on_loopback_and_closed() -> None:
+    m = Metrics()
+    port = m.serve("127.0.0.1", 0)
+    try:
+        m.on_snapshot(make_snapshot(0, network="NONE"))
+        url = f"http://127.0.0.1:{port}/metrics"
+        text = urllib.request.urlopen(url, timeout=5).read().decode()
+        assert _value(text, 'edge_network_state{state="NONE"}') == 1.0
+        assert _value(text, "edge_network_on") == 0.0
+    finally:
+        m.close()
+    m.close()  # idempotent
+    with pytest.raises(OSError):
+        urllib.request.urlopen(url, timeout=5)
+    assert "edge_samples_total 1.0" in m.text()  # still readable after close
+
+
 def test_metrics_scraped_during_run() -> None:
+    """End to end, through the runtime (needs the runtime on the Snapshot contract)."""
     data = yaml.safe_load((ROOT / "config" / "woodberry-sim.yaml").read_text())
     port = _free_port()
     data["run"]["metrics_port"] = port
     data["drivers"]["plant"]["options"]["faults"] = [{"tag": "y1", "start": "0 min", "end": "5 min"}]
     cfg = parse_config(data, source="test")
+    from edge.runtime import run_async
 
     async def go() -> str:
         run = asyncio.create_task(run_async(cfg, duration=40 * 60, clock=SimClock(speed=20 * 60)))  # 20 samples/s
