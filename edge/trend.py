@@ -53,7 +53,7 @@ from edge.units import Duration
 
 CURRENT = "trend.csv"
 _ROTATED = re.compile(r"^trend-(\d{6,})\.csv$")
-_BLOCK = 20_000  # rows converted at a time when reading back: bounds the memory of plot and as_arrays
+_BLOCK = 4096  # rows converted at a time when reading back: bounds the memory of plot and as_arrays
 
 _SIZE_UNITS = {"b": 1, "kb": 1000, "mb": 1000**2, "gb": 1000**3, "kib": 1024, "mib": 1024**2, "gib": 1024**3}
 _SIZE = re.compile(r"^\s*(\d+(?:\.\d*)?|\.\d+)\s*([A-Za-z]+)\s*$")

@@ -10,6 +10,7 @@ import urllib.request
 import pytest
 import yaml
 from conftest import ROOT
+from prometheus_client.parser import text_string_to_metric_families
 from snapshots import make_snapshot
 
 from drivers.base import DriverHealth, Quality
@@ -100,6 +101,11 @@ def test_metrics_served_on_loopback_and_closed() -> None:
         text = urllib.request.urlopen(url, timeout=5).read().decode()
         assert _value(text, 'edge_network_state{state="NONE"}') == 1.0
         assert _value(text, "edge_network_on") == 0.0
+        # the scrape parses as the Prometheus text format (prometheus_client's own parser)
+        families = {f.name: f for f in text_string_to_metric_families(text)}
+        assert families["edge_tag_quality"].type == "gauge" and families["edge_samples"].type == "counter"
+        assert families["edge_sample_lateness_seconds"].type == "histogram"
+        assert {s.labels["tag"] for s in families["edge_tag_value"].samples} == {"y1", "y2", "r1", "r2", "d"}
     finally:
         m.close()
     m.close()  # idempotent
