@@ -94,9 +94,7 @@ def main() -> None:
     rss_start = rss_mb()
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
-        result = run_app(
-            cfg, duration=total * period, clock=SimClock(), out_dir=Path(tmp) / "run", observers=[probe]
-        )
+        result = run_app(cfg, duration=total * period, clock=SimClock(), out_dir=Path(tmp) / "run", observers=[probe])
         wall = time.perf_counter() - t0
         rss_after = rss_mb()
         files = sorted(p.name for p in (Path(tmp) / "run").iterdir())
