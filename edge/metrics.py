@@ -26,14 +26,22 @@ Exported (labels in braces):
   ``timeouts``, ``exceptions``, ``refused_writes``; 0 when a driver does not count
   one); any other counter as ``edge_driver_counter{driver,counter}``.
 * ``edge_alarms_active``: the number of active alarms.
+
+Cost: a sample stores its Snapshot (immutable) and counts the not-good reads; the
+gauges are made from the last Snapshot when Prometheus scrapes (a custom collector,
+prometheus_client's way to export another system's state), so the control loop pays a
+few microseconds per sample rather than one locked ``Gauge.set`` per value.
 """
 
 from __future__ import annotations
 
 import logging
+import threading
+from collections.abc import Iterator
 from typing import Any
 
-from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest, start_http_server
+from prometheus_client import CollectorRegistry, Histogram, generate_latest, start_http_server
+from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
 
 from drivers.base import Quality
 from edge.snapshot import Snapshot
@@ -49,73 +57,28 @@ _LATENESS_BUCKETS = (0.0005, 0.001, 0.005, 0.01, 0.05, 0.1, 0.5, 1.0, 5.0)
 _CYCLE_BUCKETS = (0.0001, 0.0005, 0.001, 0.005, 0.01, 0.05, 0.1, 0.5, 1.0)
 
 
-class _Tag:
-    """The labelled children of one tag, looked up once (labels() per sample is the cost)."""
-
-    __slots__ = ("bad", "quality", "value")
-
-    def __init__(self, m: Metrics, tag: str) -> None:
-        self.value = m.tag_value.labels(tag)
-        self.quality = m.tag_quality.labels(tag)
-        self.bad = m.bad_reads.labels(tag)
-
-
-class _Loop:
-    __slots__ = ("out", "pv", "sp", "state", "un", "write_failures")
-
-    def __init__(self, m: Metrics, loop: str) -> None:
-        self.sp = m.loop_sp.labels(loop)
-        self.pv = m.loop_pv.labels(loop)
-        self.out = m.loop_out.labels(loop)
-        self.un = m.loop_un.labels(loop)
-        self.write_failures = m.loop_write_failures.labels(loop)
-        self.state = {s: m.loop_state.labels(loop, s) for s in LOOP_STATES}
-
-
 class Metrics:
     """Observer of the Snapshot holding the run's Prometheus registry (see the module doc)."""
 
     def __init__(self) -> None:
-        self.registry = r = CollectorRegistry()
-        self.tag_value = Gauge("edge_tag_value", "Last value read, engineering units", ["tag"], registry=r)
-        self.tag_quality = Gauge(
-            "edge_tag_quality", "Quality of the last read: 0 good, 1 uncertain, 2 stale, 3 bad", ["tag"], registry=r
-        )
-        self.bad_reads = Counter("edge_bad_reads", "Reads whose quality was not good", ["tag"], registry=r)
-        self.loop_sp = Gauge("edge_loop_setpoint", "Setpoint in use", ["loop"], registry=r)
-        self.loop_pv = Gauge("edge_loop_pv", "Measurement", ["loop"], registry=r)
-        self.loop_out = Gauge("edge_loop_output", "Output written", ["loop"], registry=r)
-        self.loop_un = Gauge("edge_loop_network_share", "Neural share Un of the output", ["loop"], registry=r)
-        self.loop_state = Gauge("edge_loop_state", "1 for the loop's current state", ["loop", "state"], registry=r)
-        self.loop_write_failures = Gauge(
-            "edge_loop_write_failures", "Consecutive refused writes of the loop's output", ["loop"], registry=r
-        )
-        self.network_state = Gauge("edge_network_state", "1 for the network's current state", ["state"], registry=r)
-        self.network_on = Gauge("edge_network_on", "1 when the neural share is applied", registry=r)
-        self.network_updates = Gauge("edge_network_updates", "Learning steps of the network", registry=r)
-        self.network_rollbacks = Gauge("edge_network_rollbacks", "Rollbacks by the supervisor", registry=r)
-        self.samples = Counter("edge_samples", "Samples executed", registry=r)
-        self.overruns = Gauge("edge_overruns", "Samples that ended after the next deadline", registry=r)
-        self.skipped = Gauge("edge_skipped_samples", "Deadlines skipped after overruns", registry=r)
+        self.registry = CollectorRegistry()
         self.lateness = Histogram(
-            "edge_sample_lateness_seconds", "Sample start minus its deadline", registry=r, buckets=_LATENESS_BUCKETS
+            "edge_sample_lateness_seconds",
+            "Sample start minus its deadline",
+            registry=self.registry,
+            buckets=_LATENESS_BUCKETS,
         )
         self.cycle_time = Histogram(
-            "edge_cycle_time_seconds", "Work of one sample, read to write", registry=r, buckets=_CYCLE_BUCKETS
+            "edge_cycle_time_seconds",
+            "Work of one sample, read to write",
+            registry=self.registry,
+            buckets=_CYCLE_BUCKETS,
         )
-        self.driver_connected = Gauge(
-            "edge_driver_connected", "1 while the driver is connected", ["driver"], registry=r
-        )
-        self.driver_counters = {
-            name: Gauge(f"edge_driver_{name}", f"Driver counter {name!r} (from its health)", ["driver"], registry=r)
-            for name in DRIVER_COUNTERS
-        }
-        self.driver_other = Gauge(
-            "edge_driver_counter", "Other driver counters (from its health)", ["driver", "counter"], registry=r
-        )
-        self.alarms_active = Gauge("edge_alarms_active", "Active alarms", registry=r)
-        self._tags: dict[str, _Tag] = {}
-        self._loops: dict[str, _Loop] = {}
+        self._lock = threading.Lock()  # on_snapshot runs in the control task, collect in the HTTP thread
+        self._last: Snapshot | None = None
+        self._samples = 0
+        self._not_good: dict[str, int] = {}
+        self.registry.register(self)
         self._server: Any = None
         self._thread: Any = None
 
@@ -141,42 +104,80 @@ class Metrics:
         return generate_latest(self.registry).decode()
 
     def on_snapshot(self, snap: Snapshot) -> None:
+        with self._lock:
+            self._last = snap
+            self._samples += 1
+            for name, tag in snap.tags.items():
+                if tag.quality is not Quality.GOOD:
+                    self._not_good[name] = self._not_good.get(name, 0) + 1
+        self.lateness.observe(max(snap.health.lateness, 0.0))
+        self.cycle_time.observe(max(snap.health.cycle_time, 0.0))
+
+    def collect(self) -> Iterator[Metric]:
+        """The registry's collector: every metric but the histograms, from the last Snapshot."""
+        with self._lock:
+            snap, samples, not_good = self._last, self._samples, dict(self._not_good)
+        yield CounterMetricFamily("edge_samples", "Samples executed", value=samples)
+        if snap is None:
+            return
+        value = GaugeMetricFamily("edge_tag_value", "Last value read, engineering units", labels=["tag"])
+        quality = GaugeMetricFamily(
+            "edge_tag_quality", "Quality of the last read: 0 good, 1 uncertain, 2 stale, 3 bad", labels=["tag"]
+        )
+        bad = CounterMetricFamily("edge_bad_reads", "Reads whose quality was not good", labels=["tag"])
         for name, tag in snap.tags.items():
-            m = self._tags.get(name)
-            if m is None:
-                m = self._tags[name] = _Tag(self, name)
-            m.value.set(tag.value)
-            m.quality.set(QUALITY_CODE[tag.quality])
-            if tag.quality is not Quality.GOOD:
-                m.bad.inc()
+            value.add_metric([name], tag.value)
+            quality.add_metric([name], QUALITY_CODE[tag.quality])
+            bad.add_metric([name], not_good.get(name, 0))
+        yield from (value, quality, bad)
+
+        def per_loop(metric: str, doc: str) -> GaugeMetricFamily:
+            return GaugeMetricFamily(metric, doc, labels=["loop"])
+
+        sp = per_loop("edge_loop_setpoint", "Setpoint in use")
+        pv = per_loop("edge_loop_pv", "Measurement")
+        out = per_loop("edge_loop_output", "Output written")
+        un = per_loop("edge_loop_network_share", "Neural share Un of the output")
+        failures = per_loop("edge_loop_write_failures", "Consecutive refused writes of the loop's output")
+        state = GaugeMetricFamily("edge_loop_state", "1 for the loop's current state", labels=["loop", "state"])
         for lp in snap.loops:
-            ml = self._loops.get(lp.name)
-            if ml is None:
-                ml = self._loops[lp.name] = _Loop(self, lp.name)
-            ml.sp.set(lp.sp)
-            ml.pv.set(lp.pv)
-            ml.out.set(lp.out)
-            ml.un.set(lp.un)
-            ml.write_failures.set(lp.write_failures)
-            for state, gauge in ml.state.items():
-                gauge.set(1.0 if state == lp.mode else 0.0)
+            for family, v in ((sp, lp.sp), (pv, lp.pv), (out, lp.out), (un, lp.un), (failures, lp.write_failures)):
+                family.add_metric([lp.name], v)
+            for s in LOOP_STATES:
+                state.add_metric([lp.name, s], 1.0 if s == lp.mode else 0.0)
+        yield from (sp, pv, out, un, state, failures)
+
         net = snap.network
-        for state in NETWORK_STATES:
-            self.network_state.labels(state).set(1.0 if state == net.state else 0.0)
-        self.network_on.set(1.0 if net.state in ("FROZEN", "LEARNING") else 0.0)
-        self.network_updates.set(net.updates)
-        self.network_rollbacks.set(net.rollbacks)
+        net_state = GaugeMetricFamily("edge_network_state", "1 for the network's current state", labels=["state"])
+        for s in NETWORK_STATES:
+            net_state.add_metric([s], 1.0 if s == net.state else 0.0)
+        yield net_state
+        on = net.state in ("FROZEN", "LEARNING")
+        yield GaugeMetricFamily("edge_network_on", "1 when the neural share is applied", value=1.0 if on else 0.0)
+        yield GaugeMetricFamily("edge_network_updates", "Learning steps of the network", value=net.updates)
+        yield GaugeMetricFamily("edge_network_rollbacks", "Rollbacks by the supervisor", value=net.rollbacks)
+
         h = snap.health
-        self.samples.inc()
-        self.overruns.set(h.overruns)
-        self.skipped.set(h.skipped)
-        self.lateness.observe(max(h.lateness, 0.0))
-        self.cycle_time.observe(max(h.cycle_time, 0.0))
+        yield GaugeMetricFamily("edge_overruns", "Samples that ended after the next deadline", value=h.overruns)
+        yield GaugeMetricFamily("edge_skipped_samples", "Deadlines skipped after overruns", value=h.skipped)
+        connected = GaugeMetricFamily("edge_driver_connected", "1 while the driver is connected", labels=["driver"])
+        known = {
+            name: GaugeMetricFamily(
+                f"edge_driver_{name}", f"Driver counter {name!r} (from its health)", labels=["driver"]
+            )
+            for name in DRIVER_COUNTERS
+        }
+        other = GaugeMetricFamily(
+            "edge_driver_counter", "Other driver counters (from its health)", labels=["driver", "counter"]
+        )
         for driver, health in h.drivers.items():
-            self.driver_connected.labels(driver).set(1.0 if health.connected else 0.0)
-            for name, gauge in self.driver_counters.items():
-                gauge.labels(driver).set(health.counters.get(name, 0))
+            connected.add_metric([driver], 1.0 if health.connected else 0.0)
+            for name, family in known.items():
+                family.add_metric([driver], health.counters.get(name, 0))
             for name, count in health.counters.items():
-                if name not in self.driver_counters:
-                    self.driver_other.labels(driver, name).set(count)
-        self.alarms_active.set(len(h.alarms))
+                if name not in known:
+                    other.add_metric([driver, name], count)
+        yield connected
+        yield from known.values()
+        yield other
+        yield GaugeMetricFamily("edge_alarms_active", "Active alarms", value=len(h.alarms))
