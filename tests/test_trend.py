@@ -201,3 +201,23 @@ def test_options() -> None:
     ):
         with pytest.raises(ValidationError):
             TrendOptions.model_validate(bad)
+
+
+def test_runtime_streams_the_trend_to_the_out_dir(tmp_path: Path) -> None:
+    from conftest import ROOT
+
+    from edge.config import load_config
+    from edge.runtime import run_app
+
+    cfg = load_config(ROOT / "config" / "woodberry-sim.yaml")
+    result = run_app(cfg, scenario="servo", duration=60 * 60, out_dir=tmp_path)
+    rows = _read(tmp_path / "trend.csv")
+    assert len(rows) == 1 + result.samples == 61
+    assert (tmp_path / "trend.png").stat().st_size > 10_000
+    t = result.trend["t_min"]  # read back from the file on first access
+    assert np.array_equal(t, np.arange(60, dtype=float))
+    assert [float(v) for v in (r[rows[0].index("y1")] for r in rows[1:])] == pytest.approx(result.trend["y1"])
+    in_memory = run_app(cfg, scenario="servo", duration=60 * 60)  # no folder: the whole run in memory
+    assert len(in_memory.trend["y1"]) == 60
+    assert np.allclose(in_memory.trend["y1"], result.trend["y1"], rtol=1e-8, atol=1e-12)  # the file: 9 digits
+    assert float(np.max(np.abs(in_memory.trend["y1"]))) > 0.1  # the servo step moved the plant
