@@ -11,6 +11,7 @@ trend back and drawing it costs, not a one-off load.
 Results: benchmarks/results/memory.md.
 
     python benchmarks/memory.py [--samples 200000] [--warmup 10000] [--metrics] [--tracemalloc] [--append]
+    python benchmarks/memory.py --in-memory --append   # control: shows the measurement sees growth
 """
 
 from __future__ import annotations
@@ -64,6 +65,11 @@ def main() -> None:
     parser.add_argument("--tracemalloc", action="store_true", help="also trace Python allocations (slow)")
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "memory.md")
     parser.add_argument("--append", action="store_true", help="add to the results file instead of replacing it")
+    parser.add_argument(
+        "--in-memory",
+        action="store_true",
+        help="control run: no folder, so the trend is kept in memory (up to edge.observers.MEMORY_ROWS rows)",
+    )
     args = parser.parse_args()
 
     import matplotlib
@@ -94,11 +100,12 @@ def main() -> None:
     rss_start = rss_mb()
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
-        result = run_app(cfg, duration=total * period, clock=SimClock(), out_dir=Path(tmp) / "run", observers=[probe])
+        out_dir = None if args.in_memory else Path(tmp) / "run"
+        result = run_app(cfg, duration=total * period, clock=SimClock(), out_dir=out_dir, observers=[probe])
         wall = time.perf_counter() - t0
         rss_after = rss_mb()
-        files = sorted(p.name for p in (Path(tmp) / "run").iterdir())
-        csv_mb = sum(p.stat().st_size for p in (Path(tmp) / "run").glob("trend*.csv")) / 1e6
+        files = sorted(p.name for p in out_dir.iterdir()) if out_dir else []
+        csv_mb = sum(p.stat().st_size for p in out_dir.glob("trend*.csv")) / 1e6 if out_dir else 0.0
     assert result.samples == total, f"ran {result.samples} samples, wanted {total}"
     (_, rss_warm, traced_warm), (_, rss_end, traced_end) = probe.points[0], probe.points[-1]
     growth = rss_end - rss_warm
@@ -110,13 +117,15 @@ def main() -> None:
             (f"--every {args.every}", args.every != 20_000),
             ("--metrics", args.metrics),
             ("--tracemalloc", args.tracemalloc),
+            ("--in-memory", args.in_memory),
             ("--append", args.append),
         )
         if on
     )
     lines = [
         f"### {args.samples} samples at 100 ms after {args.warmup} of warm-up"
-        f" (trend streamed{', metrics served' if args.metrics else ''})",
+        f" ({'CONTROL: trend in memory, no folder' if args.in_memory else 'trend streamed'}"
+        f"{', metrics served' if args.metrics else ''})",
         "",
         f"Command: `{command}` (config/woodberry-sim.yaml, simulator driver, SimClock as fast as possible).",
         "",
@@ -133,8 +142,10 @@ def main() -> None:
         f"- RSS before the run {rss_start:.1f} MB; after the warm-up {rss_warm:.1f} MB; at the last sample"
         f" {rss_end:.1f} MB: growth **{growth:+.1f} MB** over {args.samples} samples"
         f" (target < {TARGET_MB:.0f} MB: {'met' if growth < TARGET_MB else 'NOT MET'}).",
-        f"- After the run (CSV closed, trend.png and summary.json written): {rss_after:.1f} MB.",
-        f"- Trend on disk: {', '.join(files)}; CSV {csv_mb:.1f} MB in total.",
+        f"- After the run (CSV closed, trend.png and summary.json written): {rss_after:.1f} MB."
+        if out_dir
+        else f"- After the run: {rss_after:.1f} MB.",
+        f"- Trend on disk: {', '.join(files)}; CSV {csv_mb:.1f} MB in total." if out_dir else "- No trend file.",
         f"- Wall time {wall:.1f} s ({wall / total * 1e6:.0f} us per sample including the probe).",
     ]
     if traced_warm is not None and traced_end is not None:

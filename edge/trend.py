@@ -2,8 +2,9 @@
 
 A run of months must hold constant memory, so rows are not kept: ``TrendWriter`` is an
 observer of the per-sample ``Snapshot`` that appends each row to a buffered CSV file,
-flushed at least every ``flush_every`` of wall time (a crash loses seconds, not the
-run) and at ``close``. The file rolls over by size or by run time and only the newest
+flushed when ``flush_every`` of wall time has passed since the last flush (a row waits
+at most that plus one sample period: a crash loses seconds, not the run) and at
+``close``. The file rolls over by size or by run time and only the newest
 ``keep`` files stay on disk. Use::
 
     trend = TrendWriter(out_dir, TrendOptions(rotate_size="50 MB", keep=5), keep_in_memory=0)
