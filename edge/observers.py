@@ -88,6 +88,16 @@ def _name(obs: Observer) -> str:
     return type(obs).__name__
 
 
+def serve_metrics(host: str, port: int) -> tuple[Metrics, int]:
+    """A Metrics observer with its endpoint started; returns it and the bound port. An
+    address that cannot be bound is one EdgeError line, not a traceback."""
+    metrics = Metrics()
+    try:
+        return metrics, metrics.serve(host, port)
+    except OSError as exc:
+        raise EdgeError(f"cannot serve metrics on {host}:{port}: {exc.strerror or exc}") from None
+
+
 def build_observers(
     out_dir: Path | None,
     options: TrendOptions | None,
@@ -121,12 +131,7 @@ def build_observers(
         observers.trend = TrendWriter(out_dir, options, keep_in_memory=keep_in_memory)
         observers.add(observers.trend)
     if metrics is not None:
-        host, port = metrics
-        observers.metrics = Metrics()
-        try:
-            observers.metrics_port = observers.metrics.serve(host, port)
-        except OSError as exc:
-            raise EdgeError(f"cannot serve metrics on {host}:{port}: {exc.strerror or exc}") from None
+        observers.metrics, observers.metrics_port = serve_metrics(*metrics)
         observers.add(observers.metrics)
     if progress_total is not False:
         observers.progress = ProgressBar(progress_total, console=console)

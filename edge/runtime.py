@@ -40,13 +40,14 @@ from edge.commands import (
 )
 from edge.config import AppConfig
 from edge.controller import ControllerOutput, LoopState, MultiLoopController, NeuralAugment
-from edge.errors import DriverError, EdgeError
+from edge.errors import EdgeError
 from edge.frame import FrameBuilder, LoopSignals, TagPolicy
 from edge.io import TagIO
-from edge.observers import ObserverSet, build_observers
+from edge.observers import ObserverSet, build_observers, serve_metrics
 from edge.scheduler import Scheduler, SchedulerStats
 from edge.snapshot import Health, LoopSnapshot, NetworkSnapshot, Observer, Snapshot, TagState
 from edge.trend import TrendWriter
+from edge.units import format_duration
 
 log = logging.getLogger("edge.runtime")
 
@@ -219,6 +220,7 @@ class ControlApp:
         self._t0: float | None = None
         self.stats: SchedulerStats | None = None
         self.last_snapshot: Snapshot | None = None
+        self.metrics_port: int | None = None
 
     # ------------------------------------------------------------ one sample
 
@@ -463,32 +465,35 @@ async def run_async(
     for obs in observers:
         app.observers.add(obs)
     try:
+        if cfg.run.metrics_port is not None:
+            metrics, app.metrics_port = serve_metrics(cfg.run.metrics_host, cfg.run.metrics_port)
+            app.observers.add(metrics)
         try:
             await app.io.activate()
-        except DriverError:
+        except BaseException:
             await app.io.close()
+            app.observers.close()
             raise
         total = resolve_duration(cfg, drivers, duration, scenario)
         max_samples = None if total is None else max(1, int(math.ceil(total / cfg.sample_period - 1e-9)))
         scheduler = Scheduler(clock, cfg.sample_period, app.sample, max_samples=max_samples, stop=stop)
         app.stats = scheduler.stats
-        built = build_observers(
+        built = build_observers(  # the metrics are served above, before the drivers start
             Path(out_dir) if out_dir is not None else None,
             None,  # TrendOptions defaults until RunConfig has its 'trend' block
             max_samples if progress else False,
-            (cfg.run.metrics_host, cfg.run.metrics_port) if cfg.run.metrics_port is not None else None,
+            None,
             samples=max_samples,
         )
         for obs in built:
             app.observers.add(obs)
-        app.metrics_port = built.metrics_port  # type: ignore[attr-defined]
         trend = built.trend
         assert trend is not None
         log.info(
             "running: %d driver(s) active, %s samples of %s%s",
             len(drivers),
             max_samples or "unlimited",
-            f"{cfg.sample_period:g} s",
+            format_duration(cfg.sample_period),
             "; SIGINT/SIGTERM stop cleanly" if handle_signals else "",
         )
         if on_ready is not None:
