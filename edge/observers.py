@@ -7,11 +7,15 @@ dropped: watching the process must never stop controlling it.
 
 The runtime's use (edge/runtime.py ``run_async``)::
 
-    built = build_observers(out_dir, cfg.run.trend, max_samples if progress else False,
-                            (host, port) or None, samples=max_samples)
-    for obs in built: app.observers.add(obs)     # every sample: app.observers.on_snapshot(snap)
-    ...                                          # at the end: app.observers.close(), then
-    built.trend.plot(out_dir / "trend.png", title)   # and RunResult.trend = built.trend.view()
+    metrics, port = serve_metrics(host, port)      # before the drivers start: a port in use
+    app.observers.add(metrics)                     # fails the run before any I/O
+    built = build_observers(out_dir, cfg.run.trend, max_samples if progress else False, None,
+                            samples=max_samples)
+    for obs in built: app.observers.add(obs)       # every sample: app.observers.on_snapshot(snap)
+    ...                                            # at the end: app.observers.close(), then
+    built.trend.plot(out_dir / "trend.png", title) # and RunResult.trend = built.trend.view()
+
+(``build_observers`` can serve the metrics itself, given ``(host, port)``.)
 """
 
 from __future__ import annotations
