@@ -7,7 +7,7 @@ at most that plus one sample period: a crash loses seconds, not the run) and at
 ``close``. The file rolls over by size or by run time and only the newest
 ``keep`` files stay on disk. Use::
 
-    trend = TrendWriter(out_dir, TrendOptions(rotate_size="50 MB", keep=5), keep_in_memory=0)
+    trend = TrendWriter(out_dir, TrendOptions.model_validate({"rotate_size": "50 MB", "keep": 5}))
     trend.on_snapshot(snap)            # once per sample (the runtime's ObserverSet does it)
     trend.close()                      # flush and close the CSV
     trend.plot(out_dir / "trend.png", title="woodberry-sim")   # read back, decimated

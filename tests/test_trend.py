@@ -68,7 +68,7 @@ def test_times_in_minutes_from_run_time(tmp_path: Path) -> None:
 
 
 def test_rotates_by_size_and_keeps_the_newest_files(tmp_path: Path) -> None:
-    trend = TrendWriter(tmp_path, TrendOptions(rotate_size="4 kB", keep=3))
+    trend = TrendWriter(tmp_path, TrendOptions.model_validate({"rotate_size": "4 kB", "keep": 3}))
     _feed(trend, 400)
     trend.close()
     files = trend.files()
@@ -87,7 +87,9 @@ def test_rotates_by_size_and_keeps_the_newest_files(tmp_path: Path) -> None:
 
 
 def test_rotates_by_run_time(tmp_path: Path) -> None:
-    trend = TrendWriter(tmp_path, TrendOptions(rotate_size=None, rotate_every="10 min", keep=100))
+    trend = TrendWriter(
+        tmp_path, TrendOptions.model_validate({"rotate_size": None, "rotate_every": "10 min", "keep": 100})
+    )
     _feed(trend, 35)  # one sample a minute
     trend.close()
     counts = [len(_read(p)) - 1 for p in trend.files()]
@@ -97,7 +99,7 @@ def test_rotates_by_run_time(tmp_path: Path) -> None:
 
 def test_buffered_and_flushed_by_wall_time(tmp_path: Path) -> None:
     wall = [0.0]
-    trend = TrendWriter(tmp_path, TrendOptions(flush_every="2 s"), wall=lambda: wall[0])
+    trend = TrendWriter(tmp_path, TrendOptions.model_validate({"flush_every": "2 s"}), wall=lambda: wall[0])
     _feed(trend, 5)
     on_disk = _read(tmp_path / "trend.csv")
     assert len(on_disk) <= 1  # buffered: not a write per row
@@ -152,7 +154,7 @@ def test_an_earlier_runs_files_are_replaced(tmp_path: Path) -> None:
 
 
 def test_plot_is_decimated_from_the_files(tmp_path: Path) -> None:
-    trend = TrendWriter(tmp_path, TrendOptions(rotate_size="200 kB", plot_points=500))
+    trend = TrendWriter(tmp_path, TrendOptions.model_validate({"rotate_size": "200 kB", "plot_points": 500}))
     _feed(trend, 30_000)
     trend.close()
     assert len(trend.files()) > 3
@@ -185,10 +187,10 @@ def test_decimate_across_block_boundaries() -> None:
 
 
 def test_options() -> None:
-    assert TrendOptions(rotate_size="50 MB").rotate_size == 50_000_000
-    assert TrendOptions(rotate_size="1.5 KiB").rotate_size == 1536
-    assert TrendOptions(rotate_size=2048).rotate_size == 2048
-    assert TrendOptions(rotate_every="1 h").rotate_every == 3600.0
+    assert TrendOptions.model_validate({"rotate_size": "50 MB"}).rotate_size == 50_000_000
+    assert TrendOptions.model_validate({"rotate_size": "1.5 KiB"}).rotate_size == 1536
+    assert TrendOptions.model_validate({"rotate_size": 2048}).rotate_size == 2048
+    assert TrendOptions.model_validate({"rotate_every": "1 h"}).rotate_every == 3600.0
     assert TrendOptions().keep == 10
     for bad in (
         {"rotate_size": "1000"},  # a string needs its unit
