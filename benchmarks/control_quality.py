@@ -29,9 +29,9 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
 from edge.controller import NeuralInputs
-from edge.neural import NeuralConfig, NeuralController, pi_baseline, train
+from edge.neural import NeuralConfig, NeuralController
 from edge.neural.config import SupervisorConfig
-from edge.neural.training import build_controller, wood_berry_loops
+from edge.training import pi_baseline, train, wood_berry_loops
 from sim.closed_loop import Trajectory, simulate
 from sim.plant import FOPDTMatrix, apply_overrides, wood_berry_channels
 from sim.plant_config import PlantOptions
@@ -112,7 +112,7 @@ def _recorded_inputs(cfg: NeuralConfig, dt: float) -> list[NeuralInputs]:
 
     rec = _Recorder(NeuralController(cfg, 2, 1, dt))
     sc = training_pattern(SP, DN, seed=0, dt=dt)
-    run(build_controller(wood_berry_loops(), dt, rec), plant(dt), sc)  # type: ignore[arg-type]
+    run(wood_berry_loops(dt).controller(rec), plant(dt), sc)  # type: ignore[arg-type]
     return rec.seen
 
 
@@ -138,13 +138,13 @@ def step_cost(dt: float, cfg: NeuralConfig, n: int = 10000) -> dict[str, float]:
     inputs = _recorded_inputs(cfg, dt)
     from edge.controller import Frame
 
-    ctl = build_controller(wood_berry_loops(), dt, NeuralController(cfg, 2, 1, dt))
+    ctl = wood_berry_loops(dt).controller(NeuralController(cfg, 2, 1, dt))
     frames = [
         Frame(y=i.y, r=i.r, r_next=i.r_next, d=i.d, y_good=np.ones(2, bool), r_good=np.ones(2, bool)) for i in inputs
     ]
     times = _step_times(aug.step, inputs, n)
     times_c = _step_times(ctl.update, frames, n)
-    times_p = _step_times(build_controller(wood_berry_loops(), dt).update, frames, n)
+    times_p = _step_times(wood_berry_loops(dt).controller().update, frames, n)
     return {
         "augment": float(np.median(times)) / 1e3,
         "controller": float(np.median(times_c)) / 1e3,
@@ -175,7 +175,7 @@ def main() -> None:
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
     seeds = list(range(1, args.seeds + 1))
-    loops = wood_berry_loops()
+    loops = wood_berry_loops(dt)
     md: list[str] = [
         "# Control quality of the Lee & Park neural controller\n",
         f"Command: `PYTHONPATH=. python benchmarks/control_quality.py --cycles {args.cycles} "
@@ -256,15 +256,15 @@ def main() -> None:
     )
     example: dict[str, dict[str, Trajectory]] = {}
     for kind, seed, sc in tests(seeds):
-        pi = run(build_controller(loops, dt), plant(dt), sc)
+        pi = run(loops.controller(), plant(dt), sc)
         res = {
-            "untrained": run(build_controller(loops, dt, fresh_copy(untrained, False)), plant(dt), sc),
-            "trained": run(build_controller(loops, dt, fresh_copy(safe.augment, False)), plant(dt), sc),
+            "untrained": run(loops.controller(fresh_copy(untrained, False)), plant(dt), sc),
+            "trained": run(loops.controller(fresh_copy(safe.augment, False)), plant(dt), sc),
             "trained_learning": run(
-                build_controller(loops, dt, fresh_copy(safe.augment, True, rate_scale)), plant(dt), sc
+                loops.controller(fresh_copy(safe.augment, True, rate_scale)), plant(dt), sc
             ),
-            "ff_trained": run(build_controller(loops, dt, fresh_copy(prev.augment, False)), plant(dt), sc),
-            "safe27_trained": run(build_controller(loops, dt, fresh_copy(ff.augment, False)), plant(dt), sc),
+            "ff_trained": run(loops.controller(fresh_copy(prev.augment, False)), plant(dt), sc),
+            "safe27_trained": run(loops.controller(fresh_copy(ff.augment, False)), plant(dt), sc),
         }
         if DMC is not None:
             res["dmc"] = run(DMC(wood_berry_channels(), dt, 2, u_min=-2.0, u_max=2.0), plant(dt), sc)
@@ -358,13 +358,13 @@ def mismatch(md, args, safe, safe_cfg, loops, dt, seeds, gain, delay) -> None:  
     )
     rows, acc = [], {"net_learning": [], "net_adapted": [], "dmc": []}
     for kind, seed, sc in tests(seeds):
-        pi = run(build_controller(loops, dt), plant(dt, gain, delay), sc)
+        pi = run(loops.controller(), plant(dt, gain, delay), sc)
         res = {
-            "net_learning": run(build_controller(loops, dt, fresh_copy(safe.augment, True)), plant(dt, gain, delay), sc)
+            "net_learning": run(loops.controller(fresh_copy(safe.augment, True)), plant(dt, gain, delay), sc)
         }
         if adapted is not None:
             res["net_adapted"] = run(
-                build_controller(loops, dt, fresh_copy(adapted.augment, True)), plant(dt, gain, delay), sc
+                loops.controller(fresh_copy(adapted.augment, True)), plant(dt, gain, delay), sc
             )
         if DMC is not None:
             res["dmc"] = run(DMC(wood_berry_channels(), dt, 2, u_min=-2.0, u_max=2.0), plant(dt, gain, delay), sc)

@@ -42,9 +42,9 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     from drivers.simulator import SimulatorOptions
     from edge.config import driver_options, load_config
+    from edge.neural.augment import NeuralController
     from edge.neural.checkpoint import load_checkpoint, save_checkpoint
-    from edge.neural.training import LoopSpec, build_neural, train
-    from edge.pid import Tunings
+    from edge.training import PILoops, train
 
     cfg = load_config(args.config)
     if cfg.neural is None:
@@ -58,12 +58,9 @@ def cmd_train(args: argparse.Namespace) -> int:
     checkpoint = args.checkpoint or rt.checkpoint
     if checkpoint is None:
         raise ConfigError(f"{args.config}: set neural.checkpoint or pass --checkpoint PATH to keep the weights")
-    loops = []
-    for loop in cfg.loops:
-        lo, hi = cfg.loop_out_limits(loop)
-        loops.append(LoopSpec(Tunings(loop.kc, loop.ti, loop.td), lo, hi))
+    loops = PILoops.from_config(cfg)  # the PI of `edge run`, every option included
     net_cfg = cfg.neural_network()
-    augment = build_neural(net_cfg, len(cfg.loops), len(cfg.disturbances), cfg.sample_period)
+    augment = NeuralController(net_cfg, len(cfg.loops), len(cfg.disturbances), cfg.sample_period)
     if not args.fresh and Path(checkpoint).exists() and load_checkpoint(checkpoint, augment, augment.fingerprint):
         print(f"continuing from {checkpoint}")
     out_dir = Path(args.out or cfg.run.out_dir)

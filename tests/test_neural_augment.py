@@ -9,7 +9,7 @@ import pytest
 
 from edge.controller import NeuralInputs
 from edge.neural import NeuralConfig, NeuralController, NeuralState
-from edge.neural.training import build_controller, wood_berry_loops
+from edge.training import wood_berry_loops
 from sim.closed_loop import Trajectory, simulate
 from sim.plant import FOPDTMatrix, wood_berry_channels
 from sim.scenarios import MIN, servo_test
@@ -146,9 +146,9 @@ def _concat(parts: list[Trajectory]) -> Trajectory:
 
 def test_near_zero_weights_give_plain_pi() -> None:
     scenario = servo_test(SP, DN, seed=4, duration=300 * MIN)
-    pi = simulate(_plant(), build_controller(wood_berry_loops(), DT), scenario, 300)
+    pi = simulate(_plant(), wood_berry_loops(DT).controller(), scenario, 300)
     aug = _aug(init_scale=1e-9, init_hidden_scale=1e-9, initial_state="frozen")
-    net = simulate(_plant(), build_controller(wood_berry_loops(), DT, aug), scenario, 300)
+    net = simulate(_plant(), wood_berry_loops(DT).controller(aug), scenario, 300)
     assert net.network_on.all()
     assert np.abs(net.u - pi.u).max() < 1e-6
     assert np.abs(net.y - pi.y).max() < 1e-6
@@ -166,7 +166,7 @@ def test_switching_network_moves_u_by_at_most_one_sample_of_pi_action(switch: st
     aug = _strong_network()
     if switch == "on":
         aug.disable()
-    ctl = build_controller(wood_berry_loops(), DT, aug)
+    ctl = wood_berry_loops(DT).controller(aug)
     plant = _plant()
     scenario = servo_test(SP, DN, seed=2, duration=200 * MIN)
     k0 = 70
@@ -182,7 +182,7 @@ def test_switching_network_moves_u_by_at_most_one_sample_of_pi_action(switch: st
     assert np.abs(share).min() > 0.01  # a real hand-over, not a trivial one
     bump = np.abs(traj.u[k0] - traj.u[k0 - 1])
     # one sample of PI action: the change in P and D plus one integral increment
-    kc_t_ti = np.array([abs(s.tunings.kc) * DT / s.tunings.ti for s in wood_berry_loops()])
+    kc_t_ti = np.array([abs(p.tunings.kc) * DT / p.tunings.ti for p in ctl.pids])
     e = traj.r[k0] - traj.y[k0, :2]
     pi_step = np.abs(traj.up[k0] - traj.up[k0 - 1]) + np.abs(traj.ud[k0] - traj.ud[k0 - 1]) + kc_t_ti * np.abs(e)
     assert np.all(bump <= pi_step + 1e-9)

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from edge.neural import NeuralConfig, NeuralState, pi_baseline, train
+from edge.neural import NeuralConfig, NeuralState
 from edge.neural.config import SupervisorConfig
 from edge.neural.supervisor import Supervisor, Verdict
-from edge.neural.training import build_controller, wood_berry_loops
+from edge.training import pi_baseline, train, wood_berry_loops
 from sim.closed_loop import simulate
 from sim.plant import FOPDTMatrix, wood_berry_channels
 from sim.plant_config import PlantOptions
@@ -24,7 +24,7 @@ DT = 180.0  # the paper's 3-minute period keeps the CI run short
 def test_short_training_beats_pi_on_held_out_scenarios() -> None:
     seen: list[int] = []
     result = train(
-        PlantOptions(), wood_berry_loops(), NeuralConfig(), 15, dt=DT, progress=lambda c, n: seen.append(c.cycle)
+        PlantOptions(), wood_berry_loops(DT), NeuralConfig(), 15, dt=DT, progress=lambda c, n: seen.append(c.cycle)
     )
     assert seen == list(range(1, 16))
     assert result.ise.shape == (15, 2) and np.all(np.isfinite(result.ise_pi))
@@ -35,18 +35,18 @@ def test_short_training_beats_pi_on_held_out_scenarios() -> None:
     sp, dn = ["r1", "r2"], ["d"]
     for scenario in (servo_test(sp, dn, seed=101), regulatory_test(sp, dn, seed=101)):
         steps = int(scenario.duration / DT)
-        pi = simulate(FOPDTMatrix(wood_berry_channels(), DT), build_controller(wood_berry_loops(), DT), scenario, steps)
+        pi = simulate(FOPDTMatrix(wood_berry_channels(), DT), wood_berry_loops(DT).controller(), scenario, steps)
         aug.mark_discontinuity()
         aug.bpp.reset()
         nn = simulate(
-            FOPDTMatrix(wood_berry_channels(), DT), build_controller(wood_berry_loops(), DT, aug), scenario, steps
+            FOPDTMatrix(wood_berry_channels(), DT), wood_berry_loops(DT).controller(aug), scenario, steps
         )
         ratio = nn.ise / pi.ise
         assert np.all(ratio < 0.9), (scenario.name, ratio)
 
 
 def test_pi_baseline_matches_the_reference_servo_ise() -> None:
-    base = np.array(pi_baseline(PlantOptions(), wood_berry_loops(), dt=60.0, duration=200 * MIN))
+    base = np.array(pi_baseline(PlantOptions(), wood_berry_loops(60.0), dt=60.0, duration=200 * MIN))
     assert base.shape == (2, 3)
     # the project's reference numbers for PI alone, unit step on r1, 200 min
     assert base[0, 0] == pytest.approx(4.4738, abs=1e-3) and base[1, 0] == pytest.approx(5.3056, abs=1e-3)
@@ -87,16 +87,16 @@ def test_supervisor_sees_saturation_without_baseline() -> None:
 
 def test_supervisor_rolls_back_corrupted_weights_in_closed_loop(caplog: pytest.LogCaptureFixture) -> None:
     """Weights blown up mid-run make control worse; the supervisor restores the last good set."""
-    base = pi_baseline(PlantOptions(), wood_berry_loops(), dt=DT)
+    base = pi_baseline(PlantOptions(), wood_berry_loops(DT), dt=DT)
     cfg = NeuralConfig(supervisor=SupervisorConfig(baseline=base, window="300 min", check_every="60 min"))
-    result = train(PlantOptions(), wood_berry_loops(), cfg, 6, dt=DT)
+    result = train(PlantOptions(), wood_berry_loops(DT), cfg, 6, dt=DT)
     aug = result.augment
     assert aug is not None
     good = aug.good_w2.copy()
     aug.net.w2 *= 40.0
     aug.net.w1 *= 3.0
     with caplog.at_level(logging.WARNING, logger="edge.neural"):
-        train(result.plant, wood_berry_loops(), cfg, 2, dt=DT, augment=aug, shadow=False)
+        train(result.plant, wood_berry_loops(DT), cfg, 2, dt=DT, augment=aug, shadow=False)
     assert aug.rollbacks >= 1
     assert any("rolled back" in r.getMessage() or "freezing" in r.getMessage() for r in caplog.records)
     assert np.abs(aug.net.w2).max() <= max(np.abs(good).max(), cfg.weight_max) + 1e-12
@@ -128,17 +128,19 @@ def test_config_presets_and_errors() -> None:
 
 def test_train_rejects_bad_arguments() -> None:
     with pytest.raises(ValueError, match="cycles"):
-        train(PlantOptions(), wood_berry_loops(), NeuralConfig(), -1, dt=DT)
+        train(PlantOptions(), wood_berry_loops(DT), NeuralConfig(), -1, dt=DT)
     with pytest.raises(ValueError, match="sample period"):
-        train(PlantOptions(), wood_berry_loops(), NeuralConfig(), 1)
+        train(PlantOptions(), wood_berry_loops(DT), NeuralConfig(), 1)
+    with pytest.raises(ValueError, match="PI loops run at 60 s but the plant at 180 s"):
+        train(PlantOptions(), wood_berry_loops(60.0), NeuralConfig(), 1, dt=DT)
     plant = FOPDTMatrix(wood_berry_channels(), DT)
     kept = copy.deepcopy(plant._x)
-    train(plant, wood_berry_loops(), NeuralConfig(), 1)
+    train(plant, wood_berry_loops(DT), NeuralConfig(), 1)
     assert np.array_equal(plant._x, kept)  # the caller's plant is not advanced
 
 
 def test_train_gives_the_supervisor_a_simulator_baseline_unless_configured() -> None:
-    loops = wood_berry_loops()
+    loops = wood_berry_loops(DT)
     result = train(PlantOptions(), loops, NeuralConfig(), 1, dt=DT, shadow=False)
     sup = result.augment.supervisor if result.augment is not None else None
     assert sup is not None and sup.baseline is not None and sup.baseline_source == "simulator"

@@ -101,7 +101,7 @@ class SupervisorConfig(StrictModel):
     ``baseline`` is the PI-only ISE per unit step squared, one row per loop, one column
     per setpoint then per disturbance (output units^2 * min per input unit^2), measured
     at commissioning with the network off (bump tests) or computed on the simulator by
-    ``edge.neural.training.pi_baseline``. Without a baseline the supervisor only
+    ``edge.training.pi_baseline``. Without a baseline the supervisor only
     watches for divergence (saturated output, runaway weights), not for performance.
     """
 

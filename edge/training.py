@@ -9,6 +9,15 @@ each cycle starts where the last one ended, as in continuous operation.
 of every setpoint and disturbance, with the network off) on the simulator, which is
 what a commissioning engineer's bump tests would give on a real unit.
 
+The PI loops come from a ``PILoops`` (a builder called once per controller the trainer
+runs: the learning one, the PI-only shadow, one per bump test, since a PID carries state).
+``PILoops.from_config`` builds them with ``edge.build``, exactly as ``edge run`` does, so
+a configuration trains the PI it will run with (rate limit, derivative, setpoint weight,
+tracking time, initial output and all).
+
+This module is application layer (it drives the simulator in ``sim/``); the control
+logic it trains (``edge.neural``) imports nothing from there.
+
 The PI-only shadow is deterministic and the pattern repeats, so once two consecutive
 shadow cycles give the same ISE (to 1e-12 relative, noise-free plant only) the shadow
 stops running and its last ISE is reused: this halves training time without changing
@@ -18,14 +27,15 @@ any reported number beyond that tolerance.
 from __future__ import annotations
 
 import copy
-import math
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from edge.controller import FailSafe, MultiLoopController
+from typing import TYPE_CHECKING
+
+from edge.controller import FailSafe, MultiLoopController, NeuralAugment
 from edge.neural.augment import NeuralController
 from edge.neural.config import NeuralConfig
 from edge.pid import PID, Tunings
@@ -34,35 +44,43 @@ from sim.plant import FOPDTMatrix
 from sim.plant_config import PlantOptions
 from sim.scenarios import MIN, Scenario, disturbance_step, servo_step, training_pattern
 
+if TYPE_CHECKING:
+    from edge.config import AppConfig
+
 
 @dataclass(frozen=True)
-class LoopSpec:
-    """One PI loop as the trainer builds it: tunings (seconds) and output limits."""
+class PILoops:
+    """Builds fresh PI loops (and their fail-safes) for each controller the trainer runs."""
 
-    tunings: Tunings
-    out_min: float = -math.inf
-    out_max: float = math.inf
+    pids: Callable[[], list[PID]]
+    failsafes: Callable[[], list[FailSafe]] | None = None  # default: FailSafe() per loop
+
+    @classmethod
+    def from_config(cls, cfg: AppConfig) -> PILoops:
+        """The loops of a configuration, built by ``edge.build`` as ``edge run`` builds them."""
+        from edge.build import build_failsafes, build_pids
+
+        return cls(lambda: build_pids(cfg), lambda: build_failsafes(cfg))
+
+    def controller(self, neural: NeuralAugment | None = None) -> MultiLoopController:
+        """New PI loops (+ optional network) in a controller, as the runtime builds it."""
+        pids = self.pids()
+        failsafes = self.failsafes() if self.failsafes is not None else [FailSafe() for _ in pids]
+        return MultiLoopController(pids, failsafes, neural)
 
 
-def wood_berry_loops(out_limit: float = 2.0) -> list[LoopSpec]:
+def wood_berry_loops(dt: float, out_limit: float = 2.0) -> PILoops:
     """Wood & Berry's PI tunings (Kc 0.2 / -0.04, tauI 4.44 / 2.67 min), outputs +/- out_limit."""
-    return [
-        LoopSpec(Tunings(0.2, 4.44 * MIN), -out_limit, out_limit),
-        LoopSpec(Tunings(-0.04, 2.67 * MIN), -out_limit, out_limit),
-    ]
+    tunings = [Tunings(0.2, 4.44 * MIN), Tunings(-0.04, 2.67 * MIN)]
+    return PILoops(lambda: [PID(t, dt, out_min=-out_limit, out_max=out_limit) for t in tunings])
 
 
-def build_controller(
-    loops: Sequence[LoopSpec], dt: float, neural: NeuralController | None = None
-) -> MultiLoopController:
-    """PI loops (+ optional network) as the runtime would build them."""
-    pids = [PID(s.tunings, dt, out_min=s.out_min, out_max=s.out_max) for s in loops]
-    return MultiLoopController(pids, [FailSafe() for _ in loops], neural)
-
-
-def build_neural(cfg: NeuralConfig, n_loops: int, n_disturbances: int, dt: float) -> NeuralController:
-    """The augment for a unit with ``n_loops`` loops and ``n_disturbances`` measured disturbances."""
-    return NeuralController(cfg, n_loops, n_disturbances, dt)
+def _loop_count(loops: PILoops, dt: float) -> int:
+    """Number of loops; their sample period must be the plant's."""
+    pids = loops.pids()
+    if any(p.dt != dt for p in pids):
+        raise ValueError(f"the PI loops run at {pids[0].dt:g} s but the plant at {dt:g} s")
+    return len(pids)
 
 
 def _plant(plant: PlantOptions | FOPDTMatrix, dt: float | None) -> FOPDTMatrix:
@@ -81,14 +99,14 @@ def _names(plant: FOPDTMatrix, n_loops: int) -> tuple[list[str], list[str]]:
 
 def pi_baseline(
     plant: PlantOptions | FOPDTMatrix,
-    loops: Sequence[LoopSpec],
+    loops: PILoops,
     *,
     dt: float | None = None,
     duration: float = 300 * MIN,
 ) -> list[list[float]]:
     """PI-only ISE per unit step^2: rows loops, columns setpoints then disturbances."""
     proto = _plant(plant, dt)
-    n = len(loops)
+    n = _loop_count(loops, proto.dt)
     sp, d = _names(proto, n)
     steps = int(round(duration / proto.dt))
     cols: list[np.ndarray] = []
@@ -97,7 +115,7 @@ def pi_baseline(
     for sc in scenarios:
         p = copy.deepcopy(proto)
         p.reset()
-        traj = simulate(p, build_controller(loops, p.dt), sc, steps)
+        traj = simulate(p, loops.controller(), sc, steps)
         cols.append(traj.ise)
     return np.column_stack(cols).tolist()
 
@@ -140,7 +158,7 @@ ProgressCallback = Callable[[CycleResult, int], None]
 
 def train(
     plant: PlantOptions | FOPDTMatrix,
-    loops: Sequence[LoopSpec],
+    loops: PILoops,
     cfg: NeuralConfig,
     cycles: int,
     *,
@@ -165,18 +183,18 @@ def train(
         raise ValueError("cycles must be >= 0")
     start = time.perf_counter()
     p = _plant(plant, dt)
-    n = len(loops)
+    n = _loop_count(loops, p.dt)
     if p.n_inputs - n < 0 or p.n_outputs < n:
         raise ValueError(f"the plant has {p.n_outputs} outputs and {p.n_inputs} inputs; {n} loops do not fit")
     sp, d = _names(p, n)
     scenario = pattern or training_pattern(sp, d, seed=seed, dt=p.dt)
     steps = int(round(scenario.duration / p.dt))
-    net = augment or build_neural(cfg, n, len(d), p.dt)
+    net = augment or NeuralController(cfg, n, len(d), p.dt)
     if baseline and net.supervisor is not None and net.supervisor.baseline is None:
         net.supervisor.set_baseline(pi_baseline(p, loops), "simulator")
-    ctl = build_controller(loops, p.dt, net)
+    ctl = loops.controller(net)
     ref_plant = copy.deepcopy(p)
-    ref_ctl = build_controller(loops, p.dt)
+    ref_ctl = loops.controller()
     periodic = not np.any(p._noise > 0)
     last_pi: np.ndarray | None = None
     settled = False
