@@ -260,9 +260,7 @@ def main() -> None:
         res = {
             "untrained": run(loops.controller(fresh_copy(untrained, False)), plant(dt), sc),
             "trained": run(loops.controller(fresh_copy(safe.augment, False)), plant(dt), sc),
-            "trained_learning": run(
-                loops.controller(fresh_copy(safe.augment, True, rate_scale)), plant(dt), sc
-            ),
+            "trained_learning": run(loops.controller(fresh_copy(safe.augment, True, rate_scale)), plant(dt), sc),
             "ff_trained": run(loops.controller(fresh_copy(prev.augment, False)), plant(dt), sc),
             "safe27_trained": run(loops.controller(fresh_copy(ff.augment, False)), plant(dt), sc),
         }
@@ -359,13 +357,9 @@ def mismatch(md, args, safe, safe_cfg, loops, dt, seeds, gain, delay) -> None:  
     rows, acc = [], {"net_learning": [], "net_adapted": [], "dmc": []}
     for kind, seed, sc in tests(seeds):
         pi = run(loops.controller(), plant(dt, gain, delay), sc)
-        res = {
-            "net_learning": run(loops.controller(fresh_copy(safe.augment, True)), plant(dt, gain, delay), sc)
-        }
+        res = {"net_learning": run(loops.controller(fresh_copy(safe.augment, True)), plant(dt, gain, delay), sc)}
         if adapted is not None:
-            res["net_adapted"] = run(
-                loops.controller(fresh_copy(adapted.augment, True)), plant(dt, gain, delay), sc
-            )
+            res["net_adapted"] = run(loops.controller(fresh_copy(adapted.augment, True)), plant(dt, gain, delay), sc)
         if DMC is not None:
             res["dmc"] = run(DMC(wood_berry_channels(), dt, 2, u_min=-2.0, u_max=2.0), plant(dt, gain, delay), sc)
         for k, traj in res.items():

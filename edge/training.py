@@ -30,10 +30,9 @@ import copy
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
-
-from typing import TYPE_CHECKING
 
 from edge.controller import FailSafe, MultiLoopController, NeuralAugment
 from edge.neural.augment import NeuralController

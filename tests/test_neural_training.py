@@ -38,9 +38,7 @@ def test_short_training_beats_pi_on_held_out_scenarios() -> None:
         pi = simulate(FOPDTMatrix(wood_berry_channels(), DT), wood_berry_loops(DT).controller(), scenario, steps)
         aug.mark_discontinuity()
         aug.bpp.reset()
-        nn = simulate(
-            FOPDTMatrix(wood_berry_channels(), DT), wood_berry_loops(DT).controller(aug), scenario, steps
-        )
+        nn = simulate(FOPDTMatrix(wood_berry_channels(), DT), wood_berry_loops(DT).controller(aug), scenario, steps)
         ratio = nn.ise / pi.ise
         assert np.all(ratio < 0.9), (scenario.name, ratio)
 
