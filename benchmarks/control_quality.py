@@ -57,6 +57,24 @@ def runtime_rate_scale(path: Path = CONFIG) -> float:
     return float(block.get("learning_rate_scale", 1.0))
 
 
+def wood_berry_overrides(path: Path = CONFIG) -> dict:
+    """What config/woodberry-neural.yaml sets beside its preset: the column's own numbers
+    (per-loop learn_delay), which the plant-independent presets do not hold."""
+    import yaml
+
+    from edge.config import split_neural
+
+    block = (yaml.safe_load(path.read_text(encoding="utf-8")) or {}).get("neural") or {}
+    network = split_neural(block)[1]
+    network.pop("preset", None)
+    return network
+
+
+def default_config(**overrides) -> NeuralConfig:  # type: ignore[no-untyped-def]
+    """The network of config/woodberry-neural.yaml (its preset and its own numbers)."""
+    return NeuralConfig.preset_config(DEFAULT_PRESET, **{**wood_berry_overrides(), **overrides})
+
+
 def plant(dt: float, gain: float = 1.0, delay: float = 1.0) -> FOPDTMatrix:
     return FOPDTMatrix(apply_overrides(wood_berry_channels(), gain_scale=gain, delay_scale=delay), dt)
 
@@ -190,7 +208,7 @@ def main() -> None:
     base = pi_baseline(PlantOptions(), loops, dt=dt)
     # "safe" below is the default preset of config/woodberry-neural.yaml (the feed-forward one);
     # "safe27" the 27-input safe preset it replaced, kept as the comparison
-    safe_cfg = NeuralConfig.preset_config(DEFAULT_PRESET, supervisor=SupervisorConfig(baseline=base))
+    safe_cfg = default_config(supervisor=SupervisorConfig(baseline=base))
     literal_cfg = NeuralConfig.preset_config("lee-park-2000")
     ff_cfg = NeuralConfig.preset_config("lee-park-2000-safe", supervisor=SupervisorConfig(baseline=base))
     prev_cfg = NeuralConfig.preset_config(PREVIOUS_PRESET, supervisor=SupervisorConfig(baseline=base))
@@ -471,7 +489,7 @@ def corruption_and_long_run(
 
     # -- cost ------------------------------------------------------------------------------
     cost = step_cost(dt, NeuralConfig())  # the 27-10-2 network the target is stated for
-    cost_ff = step_cost(dt, NeuralConfig.preset_config(DEFAULT_PRESET))
+    cost_ff = step_cost(dt, default_config())
     cost_prev = step_cost(dt, NeuralConfig.preset_config(PREVIOUS_PRESET))
     size = lambda c: f"{NeuralController(c, 2, 1, dt).bpp.n_inputs}-{c.hidden}-2"  # noqa: E731
     md.append("## Cost\n")

@@ -20,7 +20,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from control_quality import step_cost
+from control_quality import default_config, step_cost
 
 from edge.neural import NeuralConfig
 
@@ -35,7 +35,9 @@ def main() -> None:
     load = os.getloadavg()
     rows = []
     for name in ("lee-park-2000-safe", "lee-park-2000-ff", "lee-park-2000-ff2"):
-        c = step_cost(args.dt * 60.0, NeuralConfig.preset_config(name), n=args.steps)
+        # the default preset as config/woodberry-neural.yaml sets it (per-loop learn_delay)
+        cfg = default_config() if name == "lee-park-2000-ff2" else NeuralConfig.preset_config(name)
+        c = step_cost(args.dt * 60.0, cfg, n=args.steps)
         rows.append(
             f"| {name} | {c['augment']:.1f} us | {c['controller']:.1f} us | {c['pi_only']:.1f} us | {c['state']} |"
         )

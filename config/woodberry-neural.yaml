@@ -65,6 +65,10 @@ neural:
   # (a pure feed-forward beside the PI: it cannot close a second feedback loop), lags 1 min
   # apart for the first 6 min and 3 min apart up to 21 min; see docs/NEURAL.md
   preset: lee-park-2000-ff2
+  # this column's own number (presets hold none): each loop's error is credited to the inputs
+  # this long before; of the order of each loop's dead time (y1 <- u1 1 min, y2 <- u2 3 min),
+  # [1 min, 2 min] measured best (docs/NEURAL.md). Without it the preset uses one sample.
+  learn_delay: [1 min, 2 min]
   checkpoint: runs/woodberry-neural.npz   # loaded by `edge run`, written by `edge train`
   checkpoint_interval: 60 min
   # measured best for `edge run` (docs/NEURAL.md): learn on at a third of the training rate;

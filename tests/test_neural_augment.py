@@ -196,7 +196,7 @@ def _one_update(aug: NeuralController, x_used: np.ndarray, err: np.ndarray) -> t
     net = copy.deepcopy(aug.net)
     net.forward(x_used)
     e = np.clip(err, -aug._err_clip, aug._err_clip)
-    net.descend(aug.eta_sample, e, aug._err_weight, clip=aug.cfg.grad_clip)
+    net.descend(aug.eta_sample, e, clip=aug.cfg.grad_clip)
     w1, w2 = net.w1 * aug.decay_keep, net.w2 * aug.decay_keep
     wmax = aug.cfg.weight_max
     return np.clip(w1, -wmax, wmax), np.clip(w2, -wmax, wmax)
@@ -254,19 +254,6 @@ def test_learn_delay_per_loop_credits_each_error_to_its_own_older_inputs() -> No
         _aug(learn_delay=["1 min", "2 min", "3 min"])
 
 
-def test_error_matrix_mixes_the_loop_errors() -> None:
-    m = [[0.0, 1.0], [2.0, 0.0]]
-    aug = _aug(error_matrix=m, weight_decay=0.0)
-    un = aug.step(_inputs(0))
-    x0 = aug.bpp.x.copy()
-    inp = _inputs(1, un_prev=un)
-    w1, w2 = _one_update(aug, x0, np.array(m) @ (inp.up_prev + inp.ud_prev))
-    aug.step(inp)
-    assert np.allclose(aug.net.w1, w1, atol=1e-15) and np.allclose(aug.net.w2, w2, atol=1e-15)
-    with pytest.raises(ValueError, match="error_matrix"):
-        _aug(error_matrix=[[1.0, 0.0, 0.0]])
-
-
 def test_decay_by_signal_sets_the_leakage_per_input_group() -> None:
     aug = _aug(eta=0.0, weight_decay=0.1, decay_by_signal={"d": 0.0, "r": 0.5})
     groups = aug.bpp.column_groups()
@@ -294,7 +281,9 @@ def test_weight_bound_holds_every_sample_and_catches_outside_writes() -> None:
     _run(slow, 3)
     slow.net.w1[0, 0] = 0.5  # written from outside, e.g. a corrupted memory cell
     un = np.zeros(2)
-    for k in range(18):  # the periodic check (every 16 samples) sees it, the next update clips it
-        res = slow.step(_inputs(k, un_prev=un))
-        un = np.zeros(2) if res is None else res
-    assert slow.net.largest_weight() <= 0.05
+    res = slow.step(_inputs(0, un_prev=un))  # the next update clips it
+    assert res is not None and slow.net.largest_weight() <= 0.05
+    slow.net.w2[1, 0] = np.inf  # a non-finite weight, wherever it hides: off at the next sample
+    with np.errstate(invalid="ignore"):
+        assert slow.step(_inputs(1, un_prev=res)) is None
+    assert slow.state is NeuralState.OFF and slow.net.weights_finite()

@@ -95,16 +95,13 @@ def test_eta_is_per_period_so_one_minute_learns_a_third_per_sample() -> None:
     assert NeuralController(cfg, 2, 1, 180.0).eta_sample == pytest.approx(0.4)
 
 
-def test_sensitivity_is_squared_norm_of_output_gradient() -> None:
-    net = Network(6, 4, 2, alpha=0.2, beta=2.0, init_scale=0.4, seed=1)
-    net.forward(np.linspace(-1, 1, 6))
-    sens = net.sensitivity()
-    for j in range(2):
-        e = np.zeros(2)
-        e[j] = 1.0
-        # dL/dW for L = 0.5*(T-O)^2 with T-O = e_j is -dO_j/dW
-        g1, g2 = net.gradient(e * np.array([1.0, 1.0]), weight=e)
-        assert sens[j] == pytest.approx(float((g1**2).sum() + (g2**2).sum()), rel=1e-9)
+@pytest.mark.parametrize("layer", ["w1", "w2"])
+def test_largest_weight_sees_a_nan_in_either_layer(layer: str) -> None:
+    net = Network(4, 3, 2, alpha=0.2, beta=10.0, init_scale=0.05, seed=1)
+    assert 0 < net.largest_weight() <= 0.05
+    getattr(net, layer)[1, 2] = np.nan
+    assert np.isnan(net.largest_weight())
+    assert not net.weights_finite()
 
 
 def test_bpp_holds_lagged_scaled_signals_in_paper_order() -> None:
@@ -137,19 +134,17 @@ def test_bpp_rejects_bad_setup() -> None:
         BPP(2, 1, span={"y": np.array([1.0, 0.0])})
 
 
-def test_copies_keep_their_work_views_attached() -> None:
-    """deepcopy (used to branch a trained controller) must not leave the preallocated
-    views pointing at the original's arrays or at detached copies."""
+def test_a_copy_learns_on_its_own() -> None:
+    """deepcopy (used to branch a trained controller) gives an independent network."""
     import copy
 
-    from edge.neural.network import Network
-
     net = Network(5, 4, 2, alpha=0.2, beta=10.0, init_scale=0.05, seed=3)
+    w1, w2 = net.get_weights()
     twin = copy.deepcopy(net)
     x = np.linspace(-1, 1, 5)
-    twin.descend(0.1, np.array([0.1, -0.1]))
     twin.forward(x)
-    assert np.shares_memory(twin._w2h, twin.w2) and np.shares_memory(twin._th_in, twin.hb)
+    twin.descend(0.1, np.array([0.1, -0.1]))
+    assert np.array_equal(net.w1, w1) and np.array_equal(net.w2, w2)
     assert not np.array_equal(twin.w2, net.w2)
     fresh = Network(5, 4, 2, alpha=0.2, beta=10.0, init_scale=0.05, seed=3)
     fresh.set_weights(twin.w1, twin.w2)

@@ -109,7 +109,10 @@ def test_config_presets_and_errors() -> None:
     assert NeuralConfig().scheme == "safe"
     ff2 = NeuralConfig.preset_config("lee-park-2000-ff2")
     ff2_net = NeuralController(ff2, 2, 1, 60.0)
-    assert ff2_net.bpp.n_inputs == 12 * 5 and ff2_net._delay == 2  # [r1 r2 d dr1 dr2] x 12 lags
+    assert ff2_net.bpp.n_inputs == 12 * 5 and ff2_net._delay == 1  # [r1 r2 d dr1 dr2] x 12 lags; one sample
+    assert ff2.lag_offsets(60.0) == [0, 1, 2, 3, 4, 5, 6, 9, 12, 15, 18, 21]  # in eta_periods of 3 min
+    assert ff2.lag_offsets(180.0) == [0, 1, 2, 3, 4, 5, 6, 7]
+    assert ff2.model_copy(update={"eta_period": 30.0}).lag_offsets(10.0) == [0, 1, 2, 3, 4, 5, 6, 9, 12, 15, 18, 21]
     with pytest.raises(ValidationError, match="alpha"):
         NeuralConfig(alpha=[0.2, -0.1])
     with pytest.raises(ValidationError, match="Extra inputs"):

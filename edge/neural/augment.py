@@ -36,7 +36,7 @@ import numpy as np
 
 from edge.controller import NeuralInputs
 from edge.neural.bpp import BPP
-from edge.neural.config import NeuralConfig
+from edge.neural.config import NeuralConfig, NeuralSetupError
 from edge.neural.network import Network
 from edge.neural.supervisor import Supervisor, Verdict
 
@@ -47,12 +47,6 @@ class NeuralState(str, Enum):
     LEARNING = "LEARNING"
     FROZEN = "FROZEN"
     OFF = "OFF"
-
-
-# enum members bound once: attribute access on an Enum class costs ~70 ns and the
-# per-sample path tests the state several times
-_LEARNING, _FROZEN, _OFF = NeuralState.LEARNING, NeuralState.FROZEN, NeuralState.OFF
-_GOOD, _DEGRADED, _FREEZE = Verdict.GOOD, Verdict.DEGRADED, Verdict.FREEZE
 
 
 @dataclass(frozen=True)
@@ -72,7 +66,8 @@ def _vector(value: float | list[float], n: int, name: str) -> np.ndarray:
     if arr.ndim == 0:
         return np.full(n, float(arr))
     if arr.shape != (n,):
-        raise ValueError(f"{name} needs one value or {n} values (one per loop), got {arr.size}")
+        what = "disturbance" if name.endswith(".d") else "loop"
+        raise NeuralSetupError(name, f"{name} needs one value or {n} values (one per {what}), got {arr.size}")
     return arr.copy()
 
 
@@ -114,19 +109,7 @@ class NeuralController:
         if self.safe and cfg.decay_by_signal:
             rates = [cfg.decay_by_signal.get(g, cfg.weight_decay) for g in self.bpp.column_groups()]
             self._decay_w1 = (1.0 - np.array(rates + [cfg.weight_decay])) ** ratio
-        self._sens_floor = 1e-3
-        self._err_weight = _vector(cfg.error_weight, n_loops, "error_weight")
-        # unit weights skip a multiplication in the network's back-propagation
-        self._weight_arg: float | np.ndarray = 1.0 if np.all(self._err_weight == 1.0) else self._err_weight
         self._err_clip = cfg.error_clip * self.alpha  # |T - O| <= error_clip * alpha per output
-        self._neg_err_clip = -self._err_clip
-        self._err_matrix: np.ndarray | None = None
-        if cfg.error_matrix is not None and self.safe:
-            m = np.asarray(cfg.error_matrix, dtype=float)
-            if m.shape != (n_loops, n_loops) or not np.all(np.isfinite(m)):
-                raise ValueError(f"error_matrix must be {n_loops} x {n_loops} finite numbers, got shape {m.shape}")
-            self._err_matrix = m
-        self._err_mixed = np.zeros(n_loops)
         self.supervisor = Supervisor(cfg.supervisor, n_loops, n_disturbances, dt) if self.safe else None
         self.fingerprint = cfg.fingerprint(n_loops, n_disturbances, self.dt)
         self.good_w1, self.good_w2 = self.net.get_weights()
@@ -140,23 +123,17 @@ class NeuralController:
         self._resume_state = self.state
         self._good_run = 0
         self._held = False  # learning held because not all loops are in AUTO
-        self._err = np.zeros(n_loops)
-        self._since_check = 0
-        self._w_bound = self.net.largest_weight()
-        # inputs of the last learn_delay samples, for crediting the error to the inputs that caused it
-        delays = _vector(cfg.learn_delay, n_loops, "learn_delay") if self.safe else np.zeros(n_loops)
-        per_loop = np.rint(delays / self.dt).astype(int)
-        self._delay = int(per_loop.max())
-        # loops with different dead times: one (input age, error mask) pass per distinct delay
+        # each loop's error is credited to the inputs of its learning delay before (its dead time)
+        per_loop = cfg.learn_delay_samples(n_loops, self.dt)
+        self._delay = max(per_loop)
+        # loops with different delays: one (delay, error mask) row per distinct delay
         self._delay_groups: list[tuple[int, np.ndarray]] = []
-        if len(set(per_loop.tolist())) > 1:
-            self._delay_groups = [(int(d), (per_loop == d).astype(float)) for d in sorted(set(per_loop.tolist()))]
-        self._err_part = np.zeros(n_loops)
+        if len(set(per_loop)) > 1:
+            self._delay_groups = [(d, (np.array(per_loop) == d).astype(float)) for d in sorted(set(per_loop))]
         self._rows_x = np.ones((len(self._delay_groups), self.bpp.n_inputs + 1))  # [x, 1] per delay group
         self._rows_e = np.zeros((len(self._delay_groups), n_loops))
-        self._xring = np.zeros((self._delay + 1, self.bpp.n_inputs))
-        self._ring_pos = 0
-        self._ring_n = 0  # consecutive acted samples stored
+        # inputs of the last acted samples, newest last (cleared when the sequence breaks)
+        self._recent: deque[np.ndarray] = deque(maxlen=self._delay + 1)
         # weights at each supervisor block boundary over the last window (for "last good")
         self._window_start: deque[tuple[np.ndarray, np.ndarray]] = deque()
         if self.supervisor is not None:
@@ -178,8 +155,10 @@ class NeuralController:
             if not self._input_fault:
                 self._input_fault = True
                 self._resume_state = self.state
-                if self.state is not _OFF:
-                    self._set(_OFF, "inputs not good: network off until they are good again", logging.WARNING)
+                if self.state is not NeuralState.OFF:
+                    self._set(
+                        NeuralState.OFF, "inputs not good: network off until they are good again", logging.WARNING
+                    )
             self._good_run = 0
             self._have_prev = False
             self.bpp.reset()
@@ -190,14 +169,14 @@ class NeuralController:
             if self._good_run < self.bpp.lags:
                 return None
             self._input_fault = False
-            if self._resume_state is not _OFF:
+            if self._resume_state is not NeuralState.OFF:
                 self._set(self._resume_state, f"inputs good for {self._good_run} samples: resumed")
-            return self._act(pushed=True, inputs=inputs) if self.state is not _OFF else None
-        if self.state is _OFF:
+            return self._act(pushed=True, inputs=inputs) if self.state is not NeuralState.OFF else None
+        if self.state is NeuralState.OFF:
             self.bpp.push(inputs.y, inputs.u_prev, inputs.r, inputs.r_next, inputs.d)
             self._have_prev = False
             return None
-        if self.state is _LEARNING and self._have_prev:
+        if self.state is NeuralState.LEARNING and self._have_prev:
             if inputs.all_auto:
                 if self._held:
                     self._held = False
@@ -209,94 +188,57 @@ class NeuralController:
         return self._act(pushed=False, inputs=inputs)
 
     def _learn(self, inputs: NeuralInputs) -> None:
-        err = self._err
         # T(k) - O(k-1) = Un(k-1) + Up(k-1) + Ud(k-1) - O(k-1); = Up + Ud when Un was applied as computed
-        np.add(inputs.un_prev, inputs.up_prev, out=err)
-        err += inputs.ud_prev
-        err -= self.net.out
-        if self.safe:
-            if self._err_matrix is not None:
-                np.dot(self._err_matrix, err, out=self._err_mixed)
-                err[:] = self._err_mixed
-            np.minimum(err, self._err_clip, out=err)
-            np.maximum(err, self._neg_err_clip, out=err)
-            if self._delay and self._ring_n <= self._delay:
-                return  # not enough history yet to know which inputs caused this error
-            if self._delay_groups and self.cfg.rate_rule == "fixed":
-                # each loop's error is credited to the inputs of its own dead time before: one
-                # batched step over (inputs of k-1-d, error masked to the loops with delay d)
-                rows, errs = self._rows_x, self._rows_e
-                for j, (d, mask) in enumerate(self._delay_groups):
-                    rows[j, :-1] = self._xring[(self._ring_pos - 1 - d) % (self._delay + 1)]
-                    np.multiply(err, mask, out=errs[j])
-                norm = self.net.descend_rows(self.eta_sample, rows, errs, self._weight_arg, clip=self.cfg.grad_clip)
-            elif self._delay_groups:
-                norm = 0.0
-                for d, mask in self._delay_groups:
-                    self.net.forward(self._xring[(self._ring_pos - 1 - d) % (self._delay + 1)])
-                    np.multiply(err, mask, out=self._err_part)
-                    norm += self.net.descend(
-                        self.eta_sample, self._err_part, self._rate_weight(), clip=self.cfg.grad_clip
-                    )
-            else:
-                if self._delay:
-                    # gradient at the inputs of k-1-delay, with today's weights
-                    self.net.forward(self._xring[(self._ring_pos - 1 - self._delay) % (self._delay + 1)])
-                norm = self.net.descend(self.eta_sample, err, self._rate_weight(), clip=self.cfg.grad_clip)
-            if not math.isfinite(norm):
-                self._since_check = 16  # check the weights at once
-            if self.decay_keep != 1.0 or self.cfg.decay_by_signal:
-                self.net.w1 *= self._decay_w1
-                self.net.w2 *= self.decay_keep
-            # the hard bound |w| <= weight_max. _w_bound is an upper bound of max |w|: this step
-            # moved no weight by more than its Frobenius norm eta*min(norm, clip), decay only
-            # shrinks, so the bound passes over the matrices are skipped while it is below the limit
-            wmax = self.cfg.weight_max
-            self._w_bound += self.eta_sample * min(norm, self.cfg.grad_clip) if math.isfinite(norm) else math.inf
-            if not self._w_bound <= wmax:
-                # np.minimum / np.maximum: np.clip's Python wrapper costs more than the arithmetic
-                for w in (self.net.w1, self.net.w2):
-                    np.minimum(w, wmax, out=w)
-                    np.maximum(w, -wmax, out=w)
-                self._w_bound = self.net.largest_weight()
-        else:
+        err = inputs.un_prev + inputs.up_prev + inputs.ud_prev - self.net.out
+        if not self.safe:
             self.net.descend(self.eta_sample, err)
+            self.updates += 1
+            return
+        np.minimum(err, self._err_clip, out=err)  # |T - O| <= error_clip * alpha
+        np.maximum(err, -self._err_clip, out=err)
+        if len(self._recent) <= self._delay:
+            return  # not enough history yet to know which inputs caused this error
+        if self._delay_groups:
+            # each loop's error is credited to the inputs of its own delay before: one batched
+            # step over (inputs of k-1-d, error masked to the loops with delay d)
+            rows, errs = self._rows_x, self._rows_e
+            for j, (d, mask) in enumerate(self._delay_groups):
+                rows[j, :-1] = self._recent[-1 - d]
+                np.multiply(err, mask, out=errs[j])
+            self.net.descend_rows(self.eta_sample, rows, errs, clip=self.cfg.grad_clip)
+        else:
+            if self._delay:
+                # gradient at the inputs of k-1-delay, with today's weights
+                self.net.forward(self._recent[-1 - self._delay])
+            self.net.descend(self.eta_sample, err, clip=self.cfg.grad_clip)
+        if self.decay_keep != 1.0 or self.cfg.decay_by_signal:
+            self.net.w1 *= self._decay_w1
+            self.net.w2 *= self.decay_keep
+        wmax = self.cfg.weight_max  # the hard bound |w| <= weight_max, after every update
+        for w in (self.net.w1, self.net.w2):
+            np.minimum(w, wmax, out=w)  # np.clip's Python wrapper costs more than these two
+            np.maximum(w, -wmax, out=w)
         self.updates += 1
-
-    def _rate_weight(self) -> float | np.ndarray:
-        """Per-loop weight of the error: the configured one, NLMS-normalised when asked."""
-        if self.cfg.rate_rule == "normalised":
-            return self._err_weight / (self._sens_floor + self.net.sensitivity())
-        return self._weight_arg
 
     def _act(self, *, pushed: bool, inputs: NeuralInputs) -> np.ndarray | None:
         x = self.bpp.x if pushed else self.bpp.push(inputs.y, inputs.u_prev, inputs.r, inputs.r_next, inputs.d)
         un = self.net.forward(x)
-        # the output is checked every sample (NaN weights make it NaN); infinite weights can hide
-        # behind a saturated tanh, so the weights themselves are summed every 16th sample
-        self._since_check += 1
-        check_w = self._since_check >= 16
-        if check_w:
-            self._since_check = 0
-        if check_w:
-            self._w_bound = self.net.largest_weight()  # also catches weights written from outside
-        if not (math.isfinite(float(un.sum())) and (not check_w or math.isfinite(self._w_bound))):
+        # weights and output checked every sample: infinite weights can hide behind a saturated
+        # tanh, and weights may be written from outside (a corrupted memory cell, a bad load)
+        if not (math.isfinite(float(un.sum())) and self.net.weights_finite()):
             self._restore_good()
             self._have_prev = False
             self._set(
-                _OFF,
+                NeuralState.OFF,
                 "non-finite network weights or output: rolled back to last good weights, network off until enabled",
                 logging.ERROR,
             )
             return None
-        if self.supervisor is not None and self.state is _LEARNING and inputs.all_auto:
+        if self.supervisor is not None and self.state is NeuralState.LEARNING and inputs.all_auto:
             self._supervise(inputs, un)
-        if self._delay:
-            if not self._have_prev:
-                self._ring_n = 0  # the sequence of acted samples is broken
-            self._xring[self._ring_pos] = x
-            self._ring_pos = (self._ring_pos + 1) % (self._delay + 1)
-            self._ring_n += 1
+        if not self._have_prev:
+            self._recent.clear()  # the sequence of acted samples is broken
+        self._recent.append(x.copy())
         self._have_prev = True
         return un.copy()
 
@@ -305,24 +247,24 @@ class NeuralController:
         j = self.supervisor.observe(inputs.r, inputs.y, inputs.d, un, self.alpha)
         if j.ratio is not None:
             self.last_ratio = j.ratio
-        if j.verdict is _GOOD and len(self._window_start) > self.supervisor.n_blocks:
+        if j.verdict is Verdict.GOOD and len(self._window_start) > self.supervisor.n_blocks:
             # the weights that were in use over the whole judged window, not the newest ones:
             # weights changed an hour ago must not be vouched for by a window mostly older
             w1, w2 = self._window_start[0]
             self.good_w1[...] = w1
             self.good_w2[...] = w2
             log.info("supervisor: %s; weights from the start of the window kept as last good", j.reason)
-        elif j.verdict is _DEGRADED:
+        elif j.verdict is Verdict.DEGRADED:
             self._restore_good()
             self.rollbacks += 1
             log.warning("supervisor: %s; rolled back to last good weights", j.reason)
-        elif j.verdict is _FREEZE:
+        elif j.verdict is Verdict.FREEZE:
             self._restore_good()
             self.rollbacks += 1
-            self._set(_FROZEN, f"supervisor: {j.reason}", logging.WARNING)
+            self._set(NeuralState.FROZEN, f"supervisor: {j.reason}", logging.WARNING)
         elif j.reason:
             log.debug("supervisor: %s", j.reason)
-        if j.verdict in (_DEGRADED, _FREEZE):
+        if j.verdict in (Verdict.DEGRADED, Verdict.FREEZE):
             self._window_start.clear()
         if j.block_end:
             self._window_start.append((self.net.w1.copy(), self.net.w2.copy()))
@@ -331,12 +273,11 @@ class NeuralController:
 
     def _restore_good(self) -> None:
         self.net.set_weights(self.good_w1, self.good_w2)
-        self._w_bound = self.net.largest_weight()
 
     def _set(self, state: NeuralState, reason: str, level: int = logging.INFO) -> None:
         old = self.state
         self.state, self.reason = state, reason
-        if state is _LEARNING and old is not _LEARNING and self.supervisor is not None:
+        if state is NeuralState.LEARNING and old is not NeuralState.LEARNING and self.supervisor is not None:
             self.supervisor.restart()
             self._window_start.clear()
             self._window_start.append(self.net.get_weights())
@@ -350,60 +291,41 @@ class NeuralController:
             self._restore_good()
         self._input_fault = False
         self._have_prev = False
-        self._set(_LEARNING if learning else _FROZEN, f"enabled by {reason}")
+        self._set(NeuralState.LEARNING if learning else NeuralState.FROZEN, f"enabled by {reason}")
 
     def disable(self, reason: str = "operator") -> None:
         """Network off: Un is handed to the PI integrators by the controller, no bump."""
         self._input_fault = False
         self._have_prev = False
-        self._set(_OFF, f"disabled by {reason}")
+        self._set(NeuralState.OFF, f"disabled by {reason}")
 
     def freeze(self, reason: str = "operator") -> bool:
         """Stop learning, keep acting. Ignored (False) unless LEARNING."""
-        if self.state is not _LEARNING:
+        if self.state is not NeuralState.LEARNING:
             log.info("freeze by %s ignored: state is %s", reason, self.state.value)
             return False
-        self._set(_FROZEN, f"frozen by {reason}")
+        self._set(NeuralState.FROZEN, f"frozen by {reason}")
         return True
 
     def unfreeze(self, reason: str = "operator") -> bool:
         """Resume learning. Ignored (False) unless FROZEN."""
-        if self.state is not _FROZEN:
+        if self.state is not NeuralState.FROZEN:
             log.info("unfreeze by %s ignored: state is %s", reason, self.state.value)
             return False
         self._have_prev = False  # do not learn from a sample taken before the switch
-        self._set(_LEARNING, f"unfrozen by {reason}")
+        self._set(NeuralState.LEARNING, f"unfrozen by {reason}")
         return True
-
-    def reset_weights(self, reason: str = "operator") -> None:
-        """Start again from fresh small random weights (the PI-like untrained network)."""
-        fresh = Network(
-            self.bpp.n_inputs,
-            self.cfg.hidden,
-            self.n_loops,
-            alpha=self.alpha,
-            beta=self.cfg.beta,
-            init_scale=self.cfg.init_scale,
-            seed=self.cfg.seed,
-        )
-        self.net.set_weights(fresh.w1, fresh.w2)
-        self._w_bound = self.net.largest_weight()
-        self.good_w1[...] = fresh.w1
-        self.good_w2[...] = fresh.w2
-        self._have_prev = False
-        log.info("weights reset to initial values by %s", reason)
 
     def mark_discontinuity(self) -> None:
         """Do not learn from the next sample (weights or history were replaced), and let
         no supervisor window vouch for weights it did not see."""
         self._have_prev = False
-        self._w_bound = self.net.largest_weight()
         if self.supervisor is not None:
             self._window_start.clear()
             self._window_start.append(self.net.get_weights())
 
     @property
     def status(self) -> NeuralStatus:
-        learning_now = self.state is _LEARNING and not self._held and not self._input_fault
+        learning_now = self.state is NeuralState.LEARNING and not self._held and not self._input_fault
         ratio = None if self.last_ratio is None else tuple(float(v) for v in self.last_ratio)
         return NeuralStatus(self.state, self.reason, learning_now, self.updates, self.rollbacks, ratio)

@@ -23,6 +23,7 @@ import hashlib
 import json
 from typing import Any, Literal
 
+import numpy as np
 from pydantic import Field, model_validator
 
 from edge.schema import StrictModel
@@ -34,65 +35,75 @@ StateName = Literal["learning", "frozen", "off"]
 
 _NETWORK = {"hidden": 10, "lags": 3, "signals": ["y", "u", "r", "r_next", "d"], "alpha": 0.2, "beta": 10.0, "seed": 0}
 
+# The presets hold no plant data, so they fit any unit with n loops and m measured
+# disturbances. Time enters through one rule: lag ages are given in units of ``eta_period``
+# (default 3 min, the paper's sample period: set it to the order of the plant's fastest time
+# constant / dead time), the learning delay is one sample. A plant's own numbers (per-loop
+# dead times as ``learn_delay``, explicit ``lag_times``) go next to the preset in its YAML,
+# as config/woodberry-neural.yaml does.
 PRESETS: dict[str, dict[str, Any]] = {
-    # the paper's numbers and scheme, as written (eta 0.4 per 3-minute sample)
+    # the paper's numbers and scheme, as written (eta 0.4 per 3-minute sample, lags one sample apart)
     "lee-park-2000": {
         **_NETWORK,
         "scheme": "literal",
         "eta": 0.4,
-        "eta_period": "3 min",
-        "lag_spacing": None,
+        "lag_spacing": "1 sample",
         "init_scale": 0.01,
         "init_hidden_scale": None,
     },
-    # the same network made safe: the rate that stays stable (see docs/NEURAL.md), lags 3 min
-    # apart at any sample period, weight decay, bounds, clipping and the supervisor
+    # the same network made safe: the rate that stays stable (see docs/NEURAL.md), lags one
+    # eta_period apart at any sample period, weight decay, bounds, clipping and the supervisor
     "lee-park-2000-safe": {
         **_NETWORK,
         "scheme": "safe",
         "eta": 0.001,
-        "eta_period": "3 min",
-        "lag_spacing": "3 min",
         "init_scale": 0.001,
         "init_hidden_scale": 0.02,
     },
     # feedback-error learning of a pure feed-forward (docs/NEURAL.md, "Feed-forward only"):
-    # exogenous inputs only (R, R(k+1), D), 8 lags 3 min apart (40-10-2), a rate 3x the
-    # safe preset's, the error of k-1 credited to the inputs one sample older, and little
-    # leakage on the disturbance path (its learning does not drift) but more on the setpoint path
+    # exogenous inputs only (R, R(k+1), D), 8 lags one eta_period apart, a rate 3x the safe
+    # preset's, the error of k-1 credited to the inputs one sample older, and little leakage on
+    # the disturbance path (its learning does not drift) but more on the setpoint path
     "lee-park-2000-ff": {
         **_NETWORK,
         "signals": ["r", "r_next", "d"],
         "lags": 8,
         "scheme": "safe",
         "eta": 0.003,
-        "eta_period": "3 min",
-        "lag_spacing": "3 min",
         "init_scale": 0.001,
         "init_hidden_scale": 0.02,
-        "learn_delay": "1 min",
+        "learn_delay": "1 sample",
         "weight_decay": 2e-5,
         "decay_by_signal": {"r": 3e-4, "r_next": 3e-4},
     },
-    # lee-park-2000-ff refined for the first minutes after a setpoint change (docs/NEURAL.md):
-    # R(k+1) replaced by the announced change R(k+1) - R(k) (a step-onset marker), lags 1 min
-    # apart over the first 6 min and 3 min apart up to 21 min (60-10-2), each loop's error
-    # credited to the inputs of its own dead time (1 min for y1, 2 min for y2), eta 0.004
+    # lee-park-2000-ff refined for the first moments after a setpoint change (docs/NEURAL.md):
+    # R(k+1) replaced by the announced change R(k+1) - R(k) (a step-onset marker), lags a third
+    # of an eta_period apart over the first two and one apart up to seven (at 1 min with the
+    # default eta_period: 0-6 min every minute, then every 3 min up to 21 min), eta 0.004
     "lee-park-2000-ff2": {
         **_NETWORK,
         "signals": ["r", "d", "dr"],
         "scheme": "safe",
         "eta": 0.004,
-        "eta_period": "3 min",
-        "lag_spacing": "3 min",
-        "lag_times": [f"{m} min" for m in (0, 1, 2, 3, 4, 5, 6, 9, 12, 15, 18, 21)],
+        "lag_ages": [0, 1 / 3, 2 / 3, 1, 4 / 3, 5 / 3, 2, 3, 4, 5, 6, 7],
         "init_scale": 0.001,
         "init_hidden_scale": 0.02,
-        "learn_delay": ["1 min", "2 min"],
+        "learn_delay": "1 sample",
         "weight_decay": 2e-5,
         "decay_by_signal": {"r": 3e-4},
     },
 }
+
+ONE_SAMPLE = "1 sample"
+
+
+class NeuralSetupError(ValueError):
+    """A neural setting that does not fit the unit (loop or disturbance count, sample
+    period); ``key`` is its path in the ``neural`` block, for a located config error."""
+
+    def __init__(self, key: str, message: str) -> None:
+        super().__init__(message)
+        self.key = key
 
 
 class SupervisorConfig(StrictModel):
@@ -143,11 +154,18 @@ class NeuralConfig(StrictModel):
     initial_state: StateName = "learning"
     hidden: int = Field(default=10, ge=1, le=1000)
     lags: int = Field(default=3, ge=1, le=100)
-    lag_spacing: Duration | None = Field(default=180.0, description="time between lags (default: one sample)")
+    lag_spacing: Duration | Literal["1 sample", "eta_period"] = Field(
+        default="eta_period", description="time between lags: a duration, '1 sample' or 'eta_period' (default)"
+    )
+    lag_ages: list[float] | None = Field(
+        default=None,
+        description="ages of the lags in eta_periods, first 0 (the presets' plant-independent form of "
+        "lag_times); overrides lags and lag_spacing",
+    )
     lag_times: list[Duration] | None = Field(
         default=None,
         description="explicit ages of the lags, first 0 (e.g. dense 1-min lags after a change, sparse "
-        "ones further back); overrides lags and lag_spacing",
+        "ones further back); overrides lag_ages, lags and lag_spacing",
     )
     signals: list[SignalGroup] = Field(default_factory=lambda: ["y", "u", "r", "r_next", "d"], min_length=1)
     alpha: float | list[float] = Field(default=0.2, description="output bound per loop (actuator constraint)")
@@ -177,10 +195,11 @@ class NeuralConfig(StrictModel):
         "K^-1 diag(1/Kc) with K the plant's steady-state gains turns each loop's PI error into the move "
         "of every manipulated variable that removes it (see docs/NEURAL.md)",
     )
-    learn_delay: Duration | list[Duration] = Field(
+    learn_delay: Duration | list[Duration] | Literal["1 sample"] = Field(
         default=0.0,
         description="safe scheme: credit the error of k-1 to the inputs of this long before "
-        "(the loop's dead time: the error cannot have been caused by newer inputs); one or one per loop",
+        "(the loop's dead time: the error cannot have been caused by newer inputs); one, one per loop, "
+        "or '1 sample'",
     )
     decay_by_signal: dict[SignalGroup, float] = Field(
         default_factory=dict,
@@ -217,10 +236,9 @@ class NeuralConfig(StrictModel):
                 values = value if isinstance(value, list) else [value]
                 if name == "span" and any(not v > 0 for v in values):
                     raise ValueError(f"span.{key} must be > 0")
-        if self.lag_times is not None and (
-            not self.lag_times or min(self.lag_times) != 0 or any(t < 0 for t in self.lag_times)
-        ):
-            raise ValueError("lag_times must be non-empty, >= 0 and include 0 (the current sample)")
+        for name, ages in (("lag_times", self.lag_times), ("lag_ages", self.lag_ages)):
+            if ages is not None and (not ages or min(ages) != 0):
+                raise ValueError(f"{name} must be non-empty, >= 0 and include 0 (the current sample)")
         if self.supervisor.good_ratio > self.supervisor.degrade_ratio:
             raise ValueError("supervisor.good_ratio must not exceed supervisor.degrade_ratio")
         return self
@@ -232,19 +250,38 @@ class NeuralConfig(StrictModel):
 
     def spacing_samples(self, dt: float) -> int:
         """Lag spacing in samples at period dt (at least one)."""
-        if self.lag_spacing is None:
+        if self.lag_spacing == ONE_SAMPLE:
             return 1
-        return max(1, int(round(self.lag_spacing / dt)))
+        spacing = self.eta_period if self.lag_spacing == "eta_period" else float(self.lag_spacing)
+        return max(1, int(round(spacing / dt)))
 
     def lag_offsets(self, dt: float) -> list[int]:
-        """Age of every lag in samples at period dt: ``lag_times`` rounded (duplicates dropped), else n * spacing."""
-        if self.lag_times is None:
-            step = self.spacing_samples(dt)
-            return [n * step for n in range(self.lags)]
-        return sorted({int(round(t / dt)) for t in self.lag_times})
+        """Age of every lag in samples at period dt: ``lag_times`` or ``lag_ages`` rounded
+        (duplicates dropped), else n * spacing."""
+        if self.lag_times is not None:
+            return sorted({int(round(t / dt)) for t in self.lag_times})
+        if self.lag_ages is not None:
+            return sorted({int(round(a * self.eta_period / dt)) for a in self.lag_ages})
+        step = self.spacing_samples(dt)
+        return [n * step for n in range(self.lags)]
 
     def n_lags(self, dt: float) -> int:
         return len(self.lag_offsets(dt))
+
+    def learn_delay_samples(self, n_loops: int, dt: float) -> list[int]:
+        """Each loop's learning delay in samples (0 in the literal scheme: the paper has none)."""
+        if self.scheme != "safe":
+            return [0] * n_loops
+        if self.learn_delay == ONE_SAMPLE:
+            return [1] * n_loops
+        delays = self.learn_delay if isinstance(self.learn_delay, list) else [self.learn_delay] * n_loops
+        if len(delays) != n_loops:
+            raise NeuralSetupError(
+                "learn_delay", f"learn_delay needs one duration or {n_loops} (one per loop), got {len(delays)}"
+            )
+        if any(d < 0 for d in delays):
+            raise NeuralSetupError("learn_delay", "learn_delay must be >= 0")
+        return [int(np.rint(d / dt)) for d in delays]
 
     def fingerprint(self, n_loops: int, n_disturbances: int, dt: float) -> str:
         """Hash of everything that gives the weights their meaning.
@@ -268,7 +305,7 @@ class NeuralConfig(StrictModel):
             "n_disturbances": n_disturbances,
             "dt": dt,
         }
-        if self.lag_times is not None:  # only then: fingerprints of uniform-lag checkpoints stay as they were
+        if self.lag_times is not None or self.lag_ages is not None:  # only then: uniform-lag fingerprints stay
             meaning["lag_offsets"] = self.lag_offsets(dt)
         text = json.dumps(meaning, sort_keys=True, default=str)
         return hashlib.sha256(text.encode()).hexdigest()[:16]

@@ -78,10 +78,14 @@ class Supervisor:
         self.total_blocks = 0  # blocks since start, for the strike memory
         self.samples_in_block = 0
         self.strikes: list[int] = []  # total_blocks at which a rollback happened
-        self._last_list: list[float] | None = None  # last [r, d] seen, for step sizes
+        self._last: list[float] | None = None  # last [r, d] seen, for step sizes
+        # the block in progress, in plain floats (numpy on 2-3 numbers per sample costs ~10 % of a
+        # controller step, benchmarks/step_cost.py); the arrays above hold the finished blocks
+        self._ise: list[float] = [0.0] * n_loops
+        self._exc: list[float] = [0.0] * n_exc
+        self._sat = 0
         self.calibration: np.ndarray | None = None  # largest ratios of the first judged windows
         self.cal_count = 0  # judged windows in the calibration so far
-        self._lists_from_arrays()
 
     def check_baseline(self, baseline: object) -> np.ndarray:
         """The baseline as an array, or ValueError: one row per loop, one column per
@@ -117,54 +121,39 @@ class Supervisor:
         if not self.cfg.enabled:
             return _NOTHING
         n = self.n_loops
-        slot = self.blocks_seen % self.n_blocks
-        ise, exc = self._ise_rows[slot], self._exc_rows[slot]  # plain lists: the arrays are length 2-3
         if self.samples_in_block == 0:
-            for i in range(n):
-                ise[i] = 0.0
-            for j in range(len(exc)):
-                exc[j] = 0.0
-            self._sat_row[slot] = 0
+            self._ise = [0.0] * n
+            self._exc = [0.0] * len(self._exc)
+            self._sat = 0
         dtm = self.dt_min
         for i in range(n):
             e = float(r[i]) - float(y[i])
-            ise[i] += e * e * dtm
+            self._ise[i] += e * e * dtm
         sig = [float(v) for v in r[:n]] + [float(v) for v in d]
-        last = self._last_list
-        if last is not None:
-            for j, v in enumerate(sig):
-                s = v - last[j]
-                if s != 0.0:
-                    exc[j] += s * s
-                    last[j] = v
-        else:
-            self._last_list = sig
+        if self._last is not None:
+            for j, (v, before) in enumerate(zip(sig, self._last)):
+                self._exc[j] += (v - before) * (v - before)
+        self._last = sig
         if un is not None:
             lim = self.cfg.saturation_limit
-            for j in range(n):
-                if abs(float(un[j])) >= lim * float(alpha[j]):
-                    self._sat_row[slot] += 1
-                    break
+            if any(abs(float(un[j])) >= lim * float(alpha[j]) for j in range(n)):
+                self._sat += 1
         self.samples_in_block += 1
         if self.samples_in_block < self.block:
             return _NOTHING
-        self._sync(slot)
+        self._store_block()
         self.samples_in_block = 0
         self.blocks_seen += 1
         self.total_blocks += 1
         j = self._judge()
         return Judgement(j.verdict, j.reason, j.ratio, block_end=True)
 
-    def _sync(self, slot: int) -> None:
-        """Copy the per-sample accumulators (plain lists) of one block into the arrays."""
-        self.ise_blocks[slot] = self._ise_rows[slot]
-        self.exc_blocks[slot] = self._exc_rows[slot]
-        self.sat_blocks[slot] = self._sat_row[slot]
-
-    def _lists_from_arrays(self) -> None:
-        self._ise_rows = [list(map(float, row)) for row in self.ise_blocks]
-        self._exc_rows = [list(map(float, row)) for row in self.exc_blocks]
-        self._sat_row = [float(v) for v in self.sat_blocks]
+    def _store_block(self) -> None:
+        """The block in progress into its slot of the window."""
+        slot = self.blocks_seen % self.n_blocks
+        self.ise_blocks[slot] = self._ise
+        self.exc_blocks[slot] = self._exc
+        self.sat_blocks[slot] = self._sat
 
     def _judge(self) -> Judgement:
         n = min(self.blocks_seen, self.n_blocks)
@@ -221,18 +210,17 @@ class Supervisor:
         self.ise_blocks[:] = 0.0
         self.exc_blocks[:] = 0.0
         self.sat_blocks[:] = 0.0
-        self._lists_from_arrays()
         self.samples_in_block = 0
 
     def restart(self) -> None:
         """Start a fresh window (after the network was off, frozen or reloaded)."""
         self.blocks_seen = 0
         self._clear()
-        self._last_list = None
+        self._last = None
 
     # -- persistence -------------------------------------------------------------------
     def state(self) -> dict[str, np.ndarray]:
-        self._sync(self.blocks_seen % self.n_blocks)  # the block in progress
+        self._store_block()  # the block in progress is saved too
         return {
             "ise_blocks": self.ise_blocks.copy(),
             "exc_blocks": self.exc_blocks.copy(),
@@ -252,12 +240,15 @@ class Supervisor:
         self.sat_blocks[...] = state["sat_blocks"]
         self.blocks_seen, self.samples_in_block, self.total_blocks = (int(v) for v in state["counters"])
         self.strikes = [int(v) for v in state["strikes"]]
+        slot = self.blocks_seen % self.n_blocks  # the block in progress continues
+        self._ise = [float(v) for v in self.ise_blocks[slot]]
+        self._exc = [float(v) for v in self.exc_blocks[slot]]
+        self._sat = int(self.sat_blocks[slot])
         cal = np.asarray(state["calibration"], dtype=float)
         if cal.shape != (self.n_loops,):
             raise ValueError("supervisor calibration shape does not match")
-        self._lists_from_arrays()
         self.calibration = None if np.any(np.isnan(cal)) else cal.copy()
         # checkpoints from before the multi-window calibration hold a finished one
         default = 0 if self.calibration is None else self.cfg.calibrate_windows
         self.cal_count = int(state["cal_count"]) if "cal_count" in state else default
-        self._last_list = None
+        self._last = None
