@@ -388,8 +388,11 @@ def parse_config(data: Any, lines: dict[KeyPath, int] | None = None, source: str
 
 
 def _check_neural(cfg: AppConfig, p: _Problems) -> None:
-    """Validate the ``neural`` section: runtime keys here, the rest by the network's schema."""
-    from edge.neural.config import NeuralConfig
+    """Validate the ``neural`` section: runtime keys here, the rest by the network's schema,
+    then build the neural controller exactly as ``edge run`` does (sizes of this unit, its
+    sample period), so a setting that validates also runs; a failure is a located error."""
+    from edge.neural.augment import NeuralController
+    from edge.neural.config import NeuralConfig, NeuralSetupError
 
     assert cfg.neural is not None
     runtime, network = split_neural(cfg.neural)
@@ -407,9 +410,12 @@ def _check_neural(cfg: AppConfig, p: _Problems) -> None:
     except ValidationError as exc:
         p.add_validation(("neural",), exc)
         return
-    alphas = net.alpha if isinstance(net.alpha, list) else [net.alpha]
-    if len(alphas) not in (1, len(cfg.loops)):
-        p.add(("neural", "alpha"), f"alpha needs one value or one per loop ({len(cfg.loops)})")
+    try:
+        NeuralController(net, len(cfg.loops), len(cfg.disturbances), cfg.sample_period)
+    except NeuralSetupError as exc:
+        p.add(("neural", *exc.key.split(".")), str(exc))
+    except ValueError as exc:
+        p.add(("neural",), f"the neural controller cannot be built for this unit: {exc}")
 
 
 def load_config(path: str | Path) -> AppConfig:

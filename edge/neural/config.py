@@ -182,19 +182,6 @@ class NeuralConfig(StrictModel):
         default_factory=dict, description="engineering span per signal; dr (setpoint change) defaults to r's"
     )
     # safe scheme
-    rate_rule: Literal["fixed", "normalised"] = Field(
-        default="fixed", description="safe scheme: eta per sample, or eta / ||dO/dW||^2 (NLMS)"
-    )
-    error_weight: float | list[float] = Field(
-        default=1.0,
-        description="safe scheme: per-loop weight of the target-signal error (equalises loops with small Kc)",
-    )
-    error_matrix: list[list[float]] | None = Field(
-        default=None,
-        description="safe scheme: n x n matrix applied to the target error T - O (default: identity); "
-        "K^-1 diag(1/Kc) with K the plant's steady-state gains turns each loop's PI error into the move "
-        "of every manipulated variable that removes it (see docs/NEURAL.md)",
-    )
     learn_delay: Duration | list[Duration] | Literal["1 sample"] = Field(
         default=0.0,
         description="safe scheme: credit the error of k-1 to the inputs of this long before "
