@@ -25,7 +25,7 @@ log = logging.getLogger("edge.train")
 _positive_int = int_in_range(1, 100_000, "cycles")
 
 
-def add_train_commands(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def add_train_commands(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("train", help="train the neural controller on the simulator (Lee & Park pattern)")
     p.add_argument("config", help="YAML configuration with a simulator driver and a neural block")
     p.add_argument("--cycles", type=_positive_int, default=110, help="900-minute cycles (default 110, the paper's)")
@@ -76,14 +76,14 @@ def cmd_train(args: argparse.Namespace) -> int:
         task = bar.add_task("training", total=args.cycles)
         bar.start()
 
-    def progress(cycle, total) -> None:  # type: ignore[no-untyped-def]
+    def progress(cycle, total) -> None:
         ratio = " ".join(f"{r:.2f}" for r in cycle.ratio)
         text = (
             f"cycle {cycle.cycle}/{total}  ISE "
             + " ".join(f"{v:.2f}" for v in cycle.ise)
             + f"  vs PI x{ratio}  {cycle.state}"
         )
-        if bar is not None:
+        if bar is not None and task is not None:
             bar.update(task, advance=1, description=text)
         elif cycle.cycle == 1 or cycle.cycle == total or cycle.cycle % 10 == 0:
             print(text, flush=True)
@@ -119,7 +119,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
-def _write_curve(out_dir: Path, names: list[str], result) -> None:  # type: ignore[no-untyped-def]
+def _write_curve(out_dir: Path, names: list[str], result) -> None:
     with (out_dir / "learning_curve.csv").open("w", newline="", encoding="utf-8") as fh:
         w = csv.writer(fh)
         w.writerow(["cycle", *[f"ise_{n}" for n in names], *[f"ise_pi_{n}" for n in names], "state", "rollbacks"])

@@ -83,8 +83,12 @@ class NeuralController:
         self.n_loops, self.n_disturbances, self.dt = n_loops, n_disturbances, float(dt)
         self.safe = cfg.scheme == "safe"
         self.alpha = _vector(cfg.alpha, n_loops, "alpha")
-        center = {k: _vector(v, n_disturbances if k == "d" else n_loops, f"center.{k}") for k, v in cfg.center.items()}
-        span = {k: _vector(v, n_disturbances if k == "d" else n_loops, f"span.{k}") for k, v in cfg.span.items()}
+        center: dict[str, np.ndarray] = {
+            k: _vector(v, n_disturbances if k == "d" else n_loops, f"center.{k}") for k, v in cfg.center.items()
+        }
+        span: dict[str, np.ndarray] = {
+            k: _vector(v, n_disturbances if k == "d" else n_loops, f"span.{k}") for k, v in cfg.span.items()
+        }
         if not self.safe:
             center, span = {}, {}  # the paper feeds raw (deviation) values
         self.bpp = BPP(
@@ -107,7 +111,8 @@ class NeuralController:
         # hidden-layer decay per input column (+ bias column): groups may decay differently
         self._decay_w1: float | np.ndarray = self.decay_keep
         if self.safe and cfg.decay_by_signal:
-            rates = [cfg.decay_by_signal.get(g, cfg.weight_decay) for g in self.bpp.column_groups()]
+            by_group: dict[str, float] = {str(g): rate for g, rate in cfg.decay_by_signal.items()}
+            rates = [by_group.get(g, cfg.weight_decay) for g in self.bpp.column_groups()]
             self._decay_w1 = (1.0 - np.array(rates + [cfg.weight_decay])) ** ratio
         self._err_clip = cfg.error_clip * self.alpha  # |T - O| <= error_clip * alpha per output
         self.supervisor = Supervisor(cfg.supervisor, n_loops, n_disturbances, dt) if self.safe else None

@@ -70,7 +70,7 @@ def save_checkpoint(path: str | Path, augment: NeuralController, fingerprint: st
     path = Path(path)
     fingerprint = fingerprint or augment.fingerprint
     buffer = io.BytesIO()
-    np.savez(buffer, **_arrays(augment, fingerprint))
+    np.savez(buffer, **_arrays(augment, fingerprint))  # type: ignore[arg-type]  # numpy stub: **kwds vs allow_pickle
     directory = path.parent if str(path.parent) else Path(".")
     tmp_name = None
     try:

@@ -31,6 +31,7 @@ from edge.units import Duration
 
 SignalGroup = Literal["y", "u", "r", "r_next", "d", "dr"]
 Scheme = Literal["literal", "safe"]
+PAPER_SIGNALS: tuple[SignalGroup, ...] = ("y", "u", "r", "r_next", "d")
 StateName = Literal["learning", "frozen", "off"]
 
 _NETWORK = {"hidden": 10, "lags": 3, "signals": ["y", "u", "r", "r_next", "d"], "alpha": 0.2, "beta": 10.0, "seed": 0}
@@ -167,7 +168,7 @@ class NeuralConfig(StrictModel):
         description="explicit ages of the lags, first 0 (e.g. dense 1-min lags after a change, sparse "
         "ones further back); overrides lag_ages, lags and lag_spacing",
     )
-    signals: list[SignalGroup] = Field(default_factory=lambda: ["y", "u", "r", "r_next", "d"], min_length=1)
+    signals: list[SignalGroup] = Field(default_factory=lambda: list(PAPER_SIGNALS), min_length=1)
     alpha: float | list[float] = Field(default=0.2, description="output bound per loop (actuator constraint)")
     beta: float = Field(default=10.0, gt=0, description="activation slope: F(x) = alpha*tanh(beta*x)")
     eta: float = Field(default=0.001, ge=0, description="learning coefficient per eta_period")
@@ -259,9 +260,9 @@ class NeuralConfig(StrictModel):
         """Each loop's learning delay in samples (0 in the literal scheme: the paper has none)."""
         if self.scheme != "safe":
             return [0] * n_loops
-        if self.learn_delay == ONE_SAMPLE:
+        if isinstance(self.learn_delay, str):  # "1 sample"
             return [1] * n_loops
-        delays = self.learn_delay if isinstance(self.learn_delay, list) else [self.learn_delay] * n_loops
+        delays: list[float] = self.learn_delay if isinstance(self.learn_delay, list) else [self.learn_delay] * n_loops
         if len(delays) != n_loops:
             raise NeuralSetupError(
                 "learn_delay", f"learn_delay needs one duration or {n_loops} (one per loop), got {len(delays)}"

@@ -131,12 +131,12 @@ class Supervisor:
             self._ise[i] += e * e * dtm
         sig = [float(v) for v in r[:n]] + [float(v) for v in d]
         if self._last is not None:
-            for j, (v, before) in enumerate(zip(sig, self._last)):
-                self._exc[j] += (v - before) * (v - before)
+            for i, (v, before) in enumerate(zip(sig, self._last)):
+                self._exc[i] += (v - before) * (v - before)
         self._last = sig
         if un is not None:
             lim = self.cfg.saturation_limit
-            if any(abs(float(un[j])) >= lim * float(alpha[j]) for j in range(n)):
+            if any(abs(float(un[i])) >= lim * float(alpha[i]) for i in range(n)):
                 self._sat += 1
         self.samples_in_block += 1
         if self.samples_in_block < self.block:
