@@ -281,9 +281,27 @@ def test_weight_bound_holds_every_sample_and_catches_outside_writes() -> None:
     _run(slow, 3)
     slow.net.w1[0, 0] = 0.5  # written from outside, e.g. a corrupted memory cell
     un = np.zeros(2)
-    res = slow.step(_inputs(0, un_prev=un))  # the next update clips it
-    assert res is not None and slow.net.largest_weight() <= 0.05
-    slow.net.w2[1, 0] = np.inf  # a non-finite weight, wherever it hides: off at the next sample
-    with np.errstate(invalid="ignore"):
-        assert slow.step(_inputs(1, un_prev=res)) is None
-    assert slow.state is NeuralState.OFF and slow.net.weights_finite()
+    for k in range(18):  # the periodic check (every 16 samples) sees it, the next update clips it
+        res = slow.step(_inputs(k, un_prev=un))
+        un = np.zeros(2) if res is None else res
+    assert slow.net.largest_weight() <= 0.05
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf])
+def test_a_non_finite_weight_written_from_outside_switches_the_network_off(bad: float) -> None:
+    """NaN reaches the output at once; an infinite weight can hide behind a saturated tanh,
+    and is found by the periodic check of the weights (frozen: no update clips it)."""
+    aug = _aug(initial_state="frozen")
+    un = np.zeros(2)
+    for k in range(5):
+        un = aug.step(_inputs(k, un_prev=un))
+    good = aug.net.get_weights()
+    aug.net.w2[1, 3] = bad
+    off_after = None
+    for k in range(20):
+        if aug.step(_inputs(5 + k, un_prev=un)) is None:
+            off_after = k + 1
+            break
+    assert off_after is not None and off_after <= (1 if np.isnan(bad) else 16)
+    assert aug.state is NeuralState.OFF and "non-finite" in aug.status.reason
+    assert np.array_equal(aug.net.w2, good[1])  # rolled back to the last good weights

@@ -71,6 +71,47 @@ def _vector(value: float | list[float], n: int, name: str) -> np.ndarray:
     return arr.copy()
 
 
+class _WeightGuard:
+    """The hard bound |w| <= weight_max after every update, and non-finite weights caught,
+    without a pass over the weights every sample: each such pass costs ~2 us, 7-8 % of a
+    27-10-2 step (benchmarks/results/step_cost.md), and there would be two.
+
+    ``upper`` is an upper bound of max |w|. A learning step moves no weight by more than the
+    step's norm and decay only shrinks, so the clipping passes run only when ``upper`` plus
+    the steps since it was measured could exceed the limit. Weights replaced through the
+    controller (rollback, load) are measured at once (``measure``); weights written from
+    outside (a corrupted memory cell) are found by measuring again every ``RECHECK`` samples,
+    which also finds an infinite weight hidden behind a saturated tanh (a NaN weight always
+    reaches the output, which is checked every sample).
+    """
+
+    RECHECK = 16
+
+    def __init__(self, net: Network, limit: float) -> None:
+        self.net, self.limit = net, limit
+        self.measure()
+
+    def measure(self) -> None:
+        self.upper = self.net.largest_weight()  # NaN when a weight is NaN
+        self._age = 0
+
+    def after_step(self, size: float) -> None:
+        """A learning step of Frobenius norm ``size`` (inf when it was not finite) was taken."""
+        self.upper += size
+        if not self.upper <= self.limit:
+            for w in (self.net.w1, self.net.w2):
+                np.minimum(w, self.limit, out=w)  # np.clip's Python wrapper costs more than these two
+                np.maximum(w, -self.limit, out=w)
+            self.measure()
+
+    def finite(self) -> bool:
+        """Once per sample: False when the weights are found non-finite."""
+        self._age += 1
+        if self._age >= self.RECHECK:
+            self.measure()
+        return math.isfinite(self.upper)
+
+
 class NeuralController:
     """Network + BPP + supervisor + states for ``n_loops`` loops and ``n_disturbances`` measured disturbances."""
 
@@ -118,6 +159,8 @@ class NeuralController:
         self.supervisor = Supervisor(cfg.supervisor, n_loops, n_disturbances, dt) if self.safe else None
         self.fingerprint = cfg.fingerprint(n_loops, n_disturbances, self.dt)
         self.good_w1, self.good_w2 = self.net.get_weights()
+        self._err = np.zeros(n_loops)  # T - O of the last sample
+        self._guard = _WeightGuard(self.net, cfg.weight_max if self.safe else math.inf)
         self.state = NeuralState(cfg.initial_state.upper())
         self.reason = "initial state from configuration"
         self.updates = 0
@@ -194,14 +237,16 @@ class NeuralController:
 
     def _learn(self, inputs: NeuralInputs) -> None:
         # T(k) - O(k-1) = Un(k-1) + Up(k-1) + Ud(k-1) - O(k-1); = Up + Ud when Un was applied as computed
-        err = inputs.un_prev + inputs.up_prev + inputs.ud_prev - self.net.out
+        err = np.add(inputs.un_prev, inputs.up_prev, out=self._err)
+        err += inputs.ud_prev
+        err -= self.net.out
         if not self.safe:
             self.net.descend(self.eta_sample, err)
             self.updates += 1
             return
         np.minimum(err, self._err_clip, out=err)  # |T - O| <= error_clip * alpha
         np.maximum(err, -self._err_clip, out=err)
-        if len(self._recent) <= self._delay:
+        if self._delay and len(self._recent) <= self._delay:
             return  # not enough history yet to know which inputs caused this error
         if self._delay_groups:
             # each loop's error is credited to the inputs of its own delay before: one batched
@@ -210,27 +255,23 @@ class NeuralController:
             for j, (d, mask) in enumerate(self._delay_groups):
                 rows[j, :-1] = self._recent[-1 - d]
                 np.multiply(err, mask, out=errs[j])
-            self.net.descend_rows(self.eta_sample, rows, errs, clip=self.cfg.grad_clip)
+            norm = self.net.descend_rows(self.eta_sample, rows, errs, clip=self.cfg.grad_clip)
         else:
             if self._delay:
                 # gradient at the inputs of k-1-delay, with today's weights
                 self.net.forward(self._recent[-1 - self._delay])
-            self.net.descend(self.eta_sample, err, clip=self.cfg.grad_clip)
+            norm = self.net.descend(self.eta_sample, err, clip=self.cfg.grad_clip)
         if self.decay_keep != 1.0 or self.cfg.decay_by_signal:
             self.net.w1 *= self._decay_w1
             self.net.w2 *= self.decay_keep
-        wmax = self.cfg.weight_max  # the hard bound |w| <= weight_max, after every update
-        for w in (self.net.w1, self.net.w2):
-            np.minimum(w, wmax, out=w)  # np.clip's Python wrapper costs more than these two
-            np.maximum(w, -wmax, out=w)
+        # |w| <= weight_max after every update
+        self._guard.after_step(self.eta_sample * min(norm, self.cfg.grad_clip) if math.isfinite(norm) else math.inf)
         self.updates += 1
 
     def _act(self, *, pushed: bool, inputs: NeuralInputs) -> np.ndarray | None:
         x = self.bpp.x if pushed else self.bpp.push(inputs.y, inputs.u_prev, inputs.r, inputs.r_next, inputs.d)
         un = self.net.forward(x)
-        # weights and output checked every sample: infinite weights can hide behind a saturated
-        # tanh, and weights may be written from outside (a corrupted memory cell, a bad load)
-        if not (math.isfinite(float(un.sum())) and self.net.weights_finite()):
+        if not (math.isfinite(float(un.sum())) and self._guard.finite()):
             self._restore_good()
             self._have_prev = False
             self._set(
@@ -241,9 +282,10 @@ class NeuralController:
             return None
         if self.supervisor is not None and self.state is NeuralState.LEARNING and inputs.all_auto:
             self._supervise(inputs, un)
-        if not self._have_prev:
-            self._recent.clear()  # the sequence of acted samples is broken
-        self._recent.append(x.copy())
+        if self._delay:
+            if not self._have_prev:
+                self._recent.clear()  # the sequence of acted samples is broken
+            self._recent.append(x.copy())
         self._have_prev = True
         return un.copy()
 
@@ -278,6 +320,7 @@ class NeuralController:
 
     def _restore_good(self) -> None:
         self.net.set_weights(self.good_w1, self.good_w2)
+        self._guard.measure()
 
     def _set(self, state: NeuralState, reason: str, level: int = logging.INFO) -> None:
         old = self.state
@@ -325,6 +368,7 @@ class NeuralController:
         """Do not learn from the next sample (weights or history were replaced), and let
         no supervisor window vouch for weights it did not see."""
         self._have_prev = False
+        self._guard.measure()
         if self.supervisor is not None:
             self._window_start.clear()
             self._window_start.append(self.net.get_weights())
