@@ -19,6 +19,9 @@ from edge.errors import ConfigError, EdgeError, ScenarioError
 
 EXIT_OK, EXIT_RUNTIME, EXIT_USAGE = 0, 1, 2
 
+#: top-level module -> the extra that installs it
+_EXTRAS = {"pymodbus": "modbus", "asyncua": "opcua", "can": "can", "cantools": "can", "matplotlib": "plots"}
+
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> None:  # argparse's default already exits 2; keep one line
@@ -78,21 +81,27 @@ def _extra_command_hooks():  # type: ignore[no-untyped-def]
 
 
 def cmd_validate(args: argparse.Namespace) -> int:
+    from edge.build import check_buildable
     from edge.config import load_config
+    from edge.units import format_duration
 
     cfg = load_config(args.config)
+    check_buildable(cfg)
     print(
         f"{args.config}: OK ({len(cfg.loops)} loops, {len(cfg.tags)} tags, {len(cfg.drivers)} driver(s), "
-        f"sample period {cfg.sample_period:g} s)"
+        f"sample period {format_duration(cfg.sample_period)})"
     )
     return EXIT_OK
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    from edge.build import check_buildable
     from edge.config import load_config
     from edge.runtime import run_app
+    from edge.units import format_duration
 
     cfg = load_config(args.config)
+    check_buildable(cfg)  # the same located errors as `edge validate`, before anything starts
     out_dir = args.out or cfg.run.out_dir
     progress = cfg.run.progress and not args.no_progress and sys.stderr.isatty()
     if args.network is not None and cfg.neural is None:
@@ -108,11 +117,16 @@ def cmd_run(args: argparse.Namespace) -> int:
         network=args.network,
     )
     print(
-        f"{result.samples} samples at {cfg.sample_period / 60:g} min; overruns {result.stats.overruns}; "
+        f"{result.samples} samples at {format_duration(cfg.sample_period)}; overruns {result.stats.overruns}; "
         f"max lateness {result.stats.max_lateness * 1000:.1f} ms"
     )
     for name, value in result.ise.items():
-        print(f"ISE {name}: {value:.4f}  ({cfg.tags[name].unit or 'EU'}^2 min)")
+        good = result.good_samples.get(name, 0)
+        if good == 0:
+            print(f"ISE {name}: n/a (no sample with a good {name} and setpoint)")
+        else:
+            partial = "" if good == result.samples else f" over {good} of {result.samples} samples"
+            print(f"ISE {name}: {value:.4f}  ({cfg.tags[name].unit or 'EU'}^2 min){partial}")
     if result.network is not None:
         net = result.network
         print(
@@ -124,6 +138,11 @@ def cmd_run(args: argparse.Namespace) -> int:
     if fs:
         print("fail-safe samples: " + ", ".join(f"{k}={v}" for k, v in fs.items()))
     print(f"trend: {out_dir}/trend.csv, {out_dir}/trend.png, {out_dir}/summary.json")
+    if result.never_connected:
+        for name in result.never_connected:
+            reason = result.drivers[name].get("last_error") or "no connection"
+            print(f"edge: driver {name!r} never reached its device: {reason}", file=sys.stderr)
+        return EXIT_RUNTIME
     return EXIT_OK
 
 
@@ -147,6 +166,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     except EdgeError as exc:
         print(f"edge: {exc}", file=sys.stderr)
         return EXIT_RUNTIME
+    except ModuleNotFoundError as exc:  # an optional protocol stack or plotting library
+        extra = _EXTRAS.get((exc.name or "").split(".")[0], "all")
+        print(
+            f"edge: this needs {exc.name!r}, which is not installed: pip install 'edge-controller[{extra}]'",
+            file=sys.stderr,
+        )
+        return EXIT_USAGE
     except KeyboardInterrupt:
         print("edge: interrupted", file=sys.stderr)
         return 130
