@@ -105,14 +105,37 @@ def test_sizes_that_do_not_fit_the_unit_are_located_errors(neural: dict[str, Any
     assert where in _errors(2, 1, neural)
 
 
-def test_a_located_error_has_its_yaml_line(tmp_path) -> None:  # type: ignore[no-untyped-def]
+def _write(tmp_path, data: dict[str, Any]):  # type: ignore[no-untyped-def]
     import yaml
 
-    from edge.config import load_config
-
     path = tmp_path / "unit.yaml"
-    data = _unit(2, 1, {"preset": "lee-park-2000-ff2", "learn_delay": ["1 min", "2 min", "3 min"]})
     path.write_text(yaml.safe_dump(data, sort_keys=False), encoding="utf-8")
+    return path
+
+
+@pytest.mark.parametrize("preset", sorted(PRESETS))
+@pytest.mark.parametrize(("n", "m"), [(3, 3), (1, 1)])
+def test_edge_validate_then_edge_run_a_few_samples(tmp_path, capsys, preset: str, n: int, m: int) -> None:  # type: ignore[no-untyped-def]
+    import json
+
+    from edge.cli import main
+
+    path = _write(tmp_path, _unit(n, m, {"preset": preset}))
+    assert main(["validate", str(path)]) == 0
+    out = tmp_path / "run"
+    assert main(["run", str(path), "--duration", "12 min", "--no-progress", "--out", str(out)]) == 0
+    summary = json.loads((out / "summary.json").read_text(encoding="utf-8"))
+    assert summary["samples"] == 12, summary
+    assert "Traceback" not in capsys.readouterr().err
+
+
+def test_edge_validate_reports_the_learn_delay_mismatch_with_its_line(tmp_path, capsys) -> None:  # type: ignore[no-untyped-def]
+    from edge.cli import main
+
+    path = _write(tmp_path, _unit(2, 1, {"preset": "lee-park-2000-ff2", "learn_delay": ["1 min", "2 min", "3 min"]}))
     line = next(i for i, text in enumerate(path.read_text().splitlines(), 1) if text.strip().startswith("learn_delay"))
-    with pytest.raises(ConfigError, match=rf"unit.yaml:{line}: neural.learn_delay: "):
-        load_config(path)
+    assert main(["validate", str(path)]) == 2
+    assert main(["run", str(path), "--duration", "3 min", "--no-progress", "--out", str(tmp_path / "run")]) == 2
+    err = capsys.readouterr().err
+    assert f"unit.yaml:{line}: neural.learn_delay: learn_delay needs one duration or 2 (one per loop), got 3" in err
+    assert "Traceback" not in err and "ValueError" not in err
