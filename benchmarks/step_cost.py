@@ -7,7 +7,9 @@ Median wall time of one ``NeuralController.step`` (learn + forward + supervisor)
 ``lee-park-2000-safe`` preset (the size the cost target is stated for), the 40-10-2
 ``lee-park-2000-ff`` preset and the 60-10-2 ``lee-park-2000-ff2`` preset of
 config/woodberry-neural.yaml, plus 2 PI alone; one run each, the load average is quoted.
-The inputs replayed are recorded on the training pattern (see control_quality.step_cost). Writes benchmarks/results/step_cost.md.
+The inputs replayed are recorded on the training pattern (see control_quality.step_cost);
+``lee-park-2000-ff2`` as config/woodberry-neural.yaml sets it (its per-loop learn_delay).
+Writes benchmarks/results/step_cost.md (a "## Notes" section already there is kept).
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from control_quality import default_config, step_cost
 from edge.neural import NeuralConfig
 
 OUT = Path(__file__).resolve().parent / "results"
+NOTES = "## Notes"
 
 
 def main() -> None:
@@ -54,7 +57,11 @@ def main() -> None:
         ]
     )
     OUT.mkdir(parents=True, exist_ok=True)
-    (OUT / "step_cost.md").write_text(md, encoding="utf-8")
+    path = OUT / "step_cost.md"
+    # hand-written notes (before / after comparisons) below NOTES survive a re-run
+    old = path.read_text(encoding="utf-8") if path.exists() else ""
+    notes = old[old.index(NOTES) :] if NOTES in old else ""
+    path.write_text(md + ("\n" + notes if notes else ""), encoding="utf-8")
     print(md)
 
 
