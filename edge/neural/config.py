@@ -21,13 +21,13 @@ from __future__ import annotations
 
 import hashlib
 import json
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
-from pydantic import Field, model_validator
+from pydantic import BeforeValidator, Field, model_validator
 
 from edge.schema import StrictModel
-from edge.units import Duration
+from edge.units import Duration, parse_duration
 
 SignalGroup = Literal["y", "u", "r", "r_next", "d", "dr"]
 Scheme = Literal["literal", "safe"]
@@ -98,6 +98,30 @@ PRESETS: dict[str, dict[str, Any]] = {
 ONE_SAMPLE = "1 sample"
 
 
+def _spacing(value: object) -> object:
+    """A duration, or one of the rule names (one error message, not one per union member)."""
+    if value in ("1 sample", "eta_period"):
+        return value
+    try:
+        return parse_duration(value)
+    except ValueError as exc:
+        raise ValueError(f"{exc}; or '1 sample', or 'eta_period' (the default)") from None
+
+
+def _learn_delay(value: object) -> object:
+    """A duration, one duration per loop, or '1 sample'."""
+    if value == ONE_SAMPLE:
+        return value
+    try:
+        return [parse_duration(v) for v in value] if isinstance(value, list) else parse_duration(value)
+    except ValueError as exc:
+        raise ValueError(f"{exc}; or one duration per loop, or '1 sample'") from None
+
+
+LagSpacing = Annotated[float | Literal["1 sample", "eta_period"], BeforeValidator(_spacing)]
+LearnDelay = Annotated[float | list[float] | Literal["1 sample"], BeforeValidator(_learn_delay)]
+
+
 class NeuralSetupError(ValueError):
     """A neural setting that does not fit the unit (loop or disturbance count, sample
     period); ``key`` is its path in the ``neural`` block, for a located config error."""
@@ -155,7 +179,7 @@ class NeuralConfig(StrictModel):
     initial_state: StateName = "learning"
     hidden: int = Field(default=10, ge=1, le=1000)
     lags: int = Field(default=3, ge=1, le=100)
-    lag_spacing: Duration | Literal["1 sample", "eta_period"] = Field(
+    lag_spacing: LagSpacing = Field(
         default="eta_period", description="time between lags: a duration, '1 sample' or 'eta_period' (default)"
     )
     lag_ages: list[float] | None = Field(
@@ -183,7 +207,7 @@ class NeuralConfig(StrictModel):
         default_factory=dict, description="engineering span per signal; dr (setpoint change) defaults to r's"
     )
     # safe scheme
-    learn_delay: Duration | list[Duration] | Literal["1 sample"] = Field(
+    learn_delay: LearnDelay = Field(
         default=0.0,
         description="safe scheme: credit the error of k-1 to the inputs of this long before "
         "(the loop's dead time: the error cannot have been caused by newer inputs); one, one per loop, "
