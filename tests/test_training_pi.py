@@ -6,6 +6,7 @@ import copy
 from pathlib import Path
 
 import numpy as np
+import pytest
 import yaml
 
 from edge.clock import SimClock
@@ -96,3 +97,27 @@ def test_training_shadow_is_the_run_pi() -> None:
     run_ctl = _run_path_controller(cfg)
     ref = simulate(plant_opts.build(cfg.sample_period), run_ctl, pattern, 300)
     assert np.array_equal(result.cycles[0].ise_pi, ref.ise[:2])
+
+
+def test_edge_train_reports_the_pi_only_ise_of_the_run_pi(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """`edge train` itself (the CLI): its learning curve's PI-only column is the run PI's ISE."""
+    import csv
+
+    from edge.cli import main
+
+    data = yaml.safe_load((ROOT / "config" / "woodberry-neural.yaml").read_text(encoding="utf-8"))
+    for loop, extra in zip(data["loops"], OPTIONS):
+        loop.update(extra)
+    path = tmp_path / "options.yaml"
+    path.write_text(yaml.safe_dump(data, sort_keys=False), encoding="utf-8")
+    ckpt, out = tmp_path / "w.npz", tmp_path / "train"
+    args = ["train", str(path), "--cycles", "1", "--seed", "1", "--fresh", "--no-progress"]
+    assert main([*args, "--checkpoint", str(ckpt), "--out", str(out)]) == 0
+    with (out / "learning_curve.csv").open(encoding="utf-8") as fh:
+        row = next(csv.DictReader(fh))
+    cfg = _config()
+    plant = driver_options(cfg)["plant"].plant.build(cfg.sample_period)
+    pattern = training_pattern(["r_y1", "r_y2"], ["d"], seed=1, dt=cfg.sample_period)
+    ref = simulate(plant, _run_path_controller(cfg), pattern, int(round(pattern.duration / cfg.sample_period)))
+    assert float(row["ise_pi_y1"]) == pytest.approx(ref.ise[0], rel=1e-5)
+    assert float(row["ise_pi_y2"]) == pytest.approx(ref.ise[1], rel=1e-5)
