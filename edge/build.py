@@ -58,9 +58,9 @@ def build_drivers(cfg: AppConfig, clock: Clock, scenario: str | None = None) -> 
 
 
 def check_buildable(cfg: AppConfig) -> None:
-    """Build everything that can be built without I/O, as ``edge run`` will: every
-    driver's configure step, the PI loops, the neural controller. Raises ConfigError
-    with every problem located ``FILE:LINE: key.path: message``."""
+    """Build what parsing did not, as ``edge run`` will: every driver's configure step
+    and the PI loops (parsing already built the neural controller: ``_check_neural``).
+    Raises ConfigError with every problem located ``FILE:LINE: key.path: message``."""
     from edge.clock import SimClock
     from edge.errors import ConfigError, EdgeError
 
@@ -77,13 +77,6 @@ def check_buildable(cfg: AppConfig) -> None:
         build_pids(cfg)
     except ValueError as exc:
         problems.append(cfg.locate(("loops",), str(exc)))
-    if cfg.neural is not None:
-        from edge.neural.augment import NeuralController
-
-        try:
-            NeuralController(cfg.neural_network(), len(cfg.loops), len(cfg.disturbances), cfg.sample_period)
-        except (ValueError, EdgeError) as exc:
-            problems.append(cfg.locate(("neural",), str(exc)))
     if problems:
         head = "configuration error:" if len(problems) == 1 else f"{len(problems)} configuration error(s):"
         raise ConfigError("\n".join([head, *problems]))
