@@ -25,7 +25,7 @@ log = logging.getLogger("edge.train")
 _positive_int = int_in_range(1, 100_000, "cycles")
 
 
-def add_train_commands(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def add_train_commands(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("train", help="train the neural controller on the simulator (Lee & Park pattern)")
     p.add_argument("config", help="YAML configuration with a simulator driver and a neural block")
     p.add_argument("--cycles", type=_positive_int, default=110, help="900-minute cycles (default 110, the paper's)")
@@ -42,9 +42,9 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     from drivers.simulator import SimulatorOptions
     from edge.config import driver_options, load_config
+    from edge.neural.augment import NeuralController
     from edge.neural.checkpoint import load_checkpoint, save_checkpoint
-    from edge.neural.training import LoopSpec, build_neural, train
-    from edge.pid import Tunings
+    from edge.training import PILoops, train
 
     cfg = load_config(args.config)
     if cfg.neural is None:
@@ -58,12 +58,9 @@ def cmd_train(args: argparse.Namespace) -> int:
     checkpoint = args.checkpoint or rt.checkpoint
     if checkpoint is None:
         raise ConfigError(f"{args.config}: set neural.checkpoint or pass --checkpoint PATH to keep the weights")
-    loops = []
-    for loop in cfg.loops:
-        lo, hi = cfg.loop_out_limits(loop)
-        loops.append(LoopSpec(Tunings(loop.kc, loop.ti, loop.td), lo, hi))
+    loops = PILoops.from_config(cfg)  # the PI of `edge run`, every option included
     net_cfg = cfg.neural_network()
-    augment = build_neural(net_cfg, len(cfg.loops), len(cfg.disturbances), cfg.sample_period)
+    augment = NeuralController(net_cfg, len(cfg.loops), len(cfg.disturbances), cfg.sample_period)
     if not args.fresh and Path(checkpoint).exists() and load_checkpoint(checkpoint, augment, augment.fingerprint):
         print(f"continuing from {checkpoint}")
     out_dir = Path(args.out or cfg.run.out_dir)
@@ -79,14 +76,14 @@ def cmd_train(args: argparse.Namespace) -> int:
         task = bar.add_task("training", total=args.cycles)
         bar.start()
 
-    def progress(cycle, total) -> None:  # type: ignore[no-untyped-def]
+    def progress(cycle, total) -> None:
         ratio = " ".join(f"{r:.2f}" for r in cycle.ratio)
         text = (
             f"cycle {cycle.cycle}/{total}  ISE "
             + " ".join(f"{v:.2f}" for v in cycle.ise)
             + f"  vs PI x{ratio}  {cycle.state}"
         )
-        if bar is not None:
+        if bar is not None and task is not None:
             bar.update(task, advance=1, description=text)
         elif cycle.cycle == 1 or cycle.cycle == total or cycle.cycle % 10 == 0:
             print(text, flush=True)
@@ -122,7 +119,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
-def _write_curve(out_dir: Path, names: list[str], result) -> None:  # type: ignore[no-untyped-def]
+def _write_curve(out_dir: Path, names: list[str], result) -> None:
     with (out_dir / "learning_curve.csv").open("w", newline="", encoding="utf-8") as fh:
         w = csv.writer(fh)
         w.writerow(["cycle", *[f"ise_{n}" for n in names], *[f"ise_pi_{n}" for n in names], "state", "rollbacks"])

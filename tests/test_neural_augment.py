@@ -9,7 +9,7 @@ import pytest
 
 from edge.controller import NeuralInputs
 from edge.neural import NeuralConfig, NeuralController, NeuralState
-from edge.neural.training import build_controller, wood_berry_loops
+from edge.training import wood_berry_loops
 from sim.closed_loop import Trajectory, simulate
 from sim.plant import FOPDTMatrix, wood_berry_channels
 from sim.scenarios import MIN, servo_test
@@ -146,9 +146,9 @@ def _concat(parts: list[Trajectory]) -> Trajectory:
 
 def test_near_zero_weights_give_plain_pi() -> None:
     scenario = servo_test(SP, DN, seed=4, duration=300 * MIN)
-    pi = simulate(_plant(), build_controller(wood_berry_loops(), DT), scenario, 300)
+    pi = simulate(_plant(), wood_berry_loops(DT).controller(), scenario, 300)
     aug = _aug(init_scale=1e-9, init_hidden_scale=1e-9, initial_state="frozen")
-    net = simulate(_plant(), build_controller(wood_berry_loops(), DT, aug), scenario, 300)
+    net = simulate(_plant(), wood_berry_loops(DT).controller(aug), scenario, 300)
     assert net.network_on.all()
     assert np.abs(net.u - pi.u).max() < 1e-6
     assert np.abs(net.y - pi.y).max() < 1e-6
@@ -166,7 +166,7 @@ def test_switching_network_moves_u_by_at_most_one_sample_of_pi_action(switch: st
     aug = _strong_network()
     if switch == "on":
         aug.disable()
-    ctl = build_controller(wood_berry_loops(), DT, aug)
+    ctl = wood_berry_loops(DT).controller(aug)
     plant = _plant()
     scenario = servo_test(SP, DN, seed=2, duration=200 * MIN)
     k0 = 70
@@ -182,7 +182,7 @@ def test_switching_network_moves_u_by_at_most_one_sample_of_pi_action(switch: st
     assert np.abs(share).min() > 0.01  # a real hand-over, not a trivial one
     bump = np.abs(traj.u[k0] - traj.u[k0 - 1])
     # one sample of PI action: the change in P and D plus one integral increment
-    kc_t_ti = np.array([abs(s.tunings.kc) * DT / s.tunings.ti for s in wood_berry_loops()])
+    kc_t_ti = np.array([abs(p.tunings.kc) * DT / p.tunings.ti for p in ctl.pids])
     e = traj.r[k0] - traj.y[k0, :2]
     pi_step = np.abs(traj.up[k0] - traj.up[k0 - 1]) + np.abs(traj.ud[k0] - traj.ud[k0 - 1]) + kc_t_ti * np.abs(e)
     assert np.all(bump <= pi_step + 1e-9)
@@ -196,7 +196,7 @@ def _one_update(aug: NeuralController, x_used: np.ndarray, err: np.ndarray) -> t
     net = copy.deepcopy(aug.net)
     net.forward(x_used)
     e = np.clip(err, -aug._err_clip, aug._err_clip)
-    net.descend(aug.eta_sample, e, aug._err_weight, clip=aug.cfg.grad_clip)
+    net.descend(aug.eta_sample, e, clip=aug.cfg.grad_clip)
     w1, w2 = net.w1 * aug.decay_keep, net.w2 * aug.decay_keep
     wmax = aug.cfg.weight_max
     return np.clip(w1, -wmax, wmax), np.clip(w2, -wmax, wmax)
@@ -254,19 +254,6 @@ def test_learn_delay_per_loop_credits_each_error_to_its_own_older_inputs() -> No
         _aug(learn_delay=["1 min", "2 min", "3 min"])
 
 
-def test_error_matrix_mixes_the_loop_errors() -> None:
-    m = [[0.0, 1.0], [2.0, 0.0]]
-    aug = _aug(error_matrix=m, weight_decay=0.0)
-    un = aug.step(_inputs(0))
-    x0 = aug.bpp.x.copy()
-    inp = _inputs(1, un_prev=un)
-    w1, w2 = _one_update(aug, x0, np.array(m) @ (inp.up_prev + inp.ud_prev))
-    aug.step(inp)
-    assert np.allclose(aug.net.w1, w1, atol=1e-15) and np.allclose(aug.net.w2, w2, atol=1e-15)
-    with pytest.raises(ValueError, match="error_matrix"):
-        _aug(error_matrix=[[1.0, 0.0, 0.0]])
-
-
 def test_decay_by_signal_sets_the_leakage_per_input_group() -> None:
     aug = _aug(eta=0.0, weight_decay=0.1, decay_by_signal={"d": 0.0, "r": 0.5})
     groups = aug.bpp.column_groups()
@@ -298,3 +285,23 @@ def test_weight_bound_holds_every_sample_and_catches_outside_writes() -> None:
         res = slow.step(_inputs(k, un_prev=un))
         un = np.zeros(2) if res is None else res
     assert slow.net.largest_weight() <= 0.05
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf])
+def test_a_non_finite_weight_written_from_outside_switches_the_network_off(bad: float) -> None:
+    """NaN reaches the output at once; an infinite weight can hide behind a saturated tanh,
+    and is found by the periodic check of the weights (frozen: no update clips it)."""
+    aug = _aug(initial_state="frozen")
+    un = np.zeros(2)
+    for k in range(5):
+        un = aug.step(_inputs(k, un_prev=un))
+    good = aug.net.get_weights()
+    aug.net.w2[1, 3] = bad
+    off_after = None
+    for k in range(20):
+        if aug.step(_inputs(5 + k, un_prev=un)) is None:
+            off_after = k + 1
+            break
+    assert off_after is not None and off_after <= (1 if np.isnan(bad) else 16)
+    assert aug.state is NeuralState.OFF and "non-finite" in aug.status.reason
+    assert np.array_equal(aug.net.w2, good[1])  # rolled back to the last good weights
