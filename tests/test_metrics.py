@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import re
 import socket
+import time
 import urllib.request
 
 import pytest
@@ -115,32 +116,44 @@ def test_metrics_served_on_loopback_and_closed() -> None:
 
 
 def test_metrics_scraped_during_run() -> None:
-    """End to end, through the runtime (needs the runtime on the Snapshot contract)."""
+    """End to end through the runtime: the endpoint answers while the run goes and shows
+    the injected 5-minute fault of y1 (five bad reads); the run is stopped once seen."""
     data = yaml.safe_load((ROOT / "config" / "woodberry-sim.yaml").read_text())
-    port = _free_port()
-    data["run"]["metrics_port"] = port
+    data["run"]["metrics_port"] = 0  # any free port: the runtime tells which
     data["drivers"]["plant"]["options"]["faults"] = [{"tag": "y1", "start": "0 min", "end": "5 min"}]
     cfg = parse_config(data, source="test")
-    from edge.runtime import run_async
+    from edge.runtime import ControlApp, run_async
 
-    async def go() -> str:
-        run = asyncio.create_task(run_async(cfg, duration=40 * 60, clock=SimClock(speed=20 * 60)))  # 20 samples/s
+    async def go() -> tuple[str, int]:
+        ready = asyncio.Event()
+        stop = asyncio.Event()
+        apps: list[ControlApp] = []
+
+        def on_ready(app: ControlApp) -> None:
+            apps.append(app)
+            ready.set()
+
+        # 20 samples/s for at most 600 samples: long enough on a loaded machine, stopped early
+        run = asyncio.create_task(
+            run_async(cfg, duration=600 * 60, clock=SimClock(speed=20 * 60), stop=stop, on_ready=on_ready)
+        )
+        await asyncio.wait_for(ready.wait(), timeout=30)
+        url = f"http://127.0.0.1:{apps[0].metrics_port}/metrics"
         text = ""
-        for _ in range(50):  # bounded: at most ~5 s
-            await asyncio.sleep(0.1)
-            try:
-                text = await asyncio.to_thread(
-                    lambda: urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=2).read().decode()
-                )
-            except OSError:
-                continue
-            if 'edge_bad_reads_total{tag="y1"} 5.0' in text:
-                break
-        await run
-        return text
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and not run.done():
+            text = await asyncio.to_thread(lambda: urllib.request.urlopen(url, timeout=5).read().decode())
+            if 'edge_bad_reads_total{tag="y1"} 5.0' in text and _value(text, "edge_samples_total") >= 8:
+                break  # the fault (samples 0-4) is over and the loop back in AUTO
+            await asyncio.sleep(0.05)  # between two scrapes; the loop ends on the condition
+        stop.set()
+        result = await run
+        return text, result.samples
 
-    text = asyncio.run(go())
-    assert 'edge_loop_state{loop="top",state="AUTO"}' in text
-    assert 'edge_tag_quality{tag="y1"}' in text
+    text, samples = asyncio.run(go())
     assert 'edge_bad_reads_total{tag="y1"} 5.0' in text  # the injected 5-minute fault
+    assert _value(text, 'edge_loop_state{loop="top",state="AUTO"}') == 1.0  # back in AUTO after it
+    assert _value(text, 'edge_tag_quality{tag="y1"}') == 0.0
+    assert _value(text, "edge_samples_total") >= 8
     assert "edge_sample_lateness_seconds_bucket" in text
+    assert 8 <= samples < 600  # stopped early, by the test
