@@ -20,8 +20,9 @@ from edge.snapshot import Snapshot
 
 class RunningIse:
     """ISE per loop (keyed by its PV tag): the sum of (sp - pv)^2 over the samples whose
-    PV and SP are both GOOD (and finite), times the sample period in minutes (EU^2 min),
-    as the run summary reports it."""
+    PV and SP are both GOOD (and finite), times the sample period in minutes (EU^2 min).
+    The summary's ISE counts the samples the controller used, which also takes UNCERTAIN
+    values of a tag configured ``uncertain: use``; otherwise the two agree."""
 
     def __init__(self) -> None:
         self._sq: dict[str, float] = {}
