@@ -70,7 +70,9 @@ def percentile(sorted_values: list[float], q: float) -> float:
     return sorted_values[i]
 
 
-def raw_cycles(client: AsyncModbusTcpClient, tags: list[TagBinding], opts: ModbusOptions):  # type: ignore[no-untyped-def]
+def raw_cycles(
+    client: AsyncModbusTcpClient, tags: list[TagBinding], opts: ModbusOptions
+) -> tuple[Callable[[], Awaitable[int]], Callable[[], Awaitable[int]]]:
     """The raw clients' cycles: the driver's own request plan, sent with plain pymodbus calls."""
     reads = [
         (b.start, b.count)
@@ -104,7 +106,7 @@ def raw_cycles(client: AsyncModbusTcpClient, tags: list[TagBinding], opts: Modbu
 
 async def measure(port: int, n: int, layout: str, cycles: int, warmup: int) -> dict[str, dict[str, float]]:
     tags = tags_for(n, layout)
-    opts = ModbusOptions(host="127.0.0.1", port=port, timeout="2 s")
+    opts = ModbusOptions.model_validate({"host": "127.0.0.1", "port": port, "timeout": "2 s"})
     driver = ModbusDriver("bench", opts, tags, WallClock(), 1.0)
     driver.configure()
     await driver.activate()
@@ -189,7 +191,7 @@ def main() -> None:
     write_results(rows, args)
 
 
-def write_results(rows: list, args: argparse.Namespace) -> None:  # type: ignore[type-arg]
+def write_results(rows: list[tuple[int, str, dict[str, dict[str, float]]]], args: argparse.Namespace) -> None:
     import pymodbus
 
     lines = [
