@@ -549,6 +549,7 @@ class RegisterBank(_LoopbackServer):
         self.size = size
         self.delay = 0.0
         self.requests = 0
+        self.delayed_done = 0  # delayed requests whose delay is over (answered, or dropped with the server)
         self.holes: set[int] = set()
         self.tables: dict[str, list[int]] = {
             "holding": [0] * size,
@@ -604,7 +605,10 @@ class RegisterBank(_LoopbackServer):
     ) -> ExcCodes | None:
         self.requests += 1
         if self.delay > 0:
-            await asyncio.sleep(self.delay)
+            try:
+                await asyncio.sleep(self.delay)
+            finally:
+                self.delayed_done += 1
         table = self._fc_table.get(fc)
         if table is None:
             return ExcCodes.ILLEGAL_FUNCTION

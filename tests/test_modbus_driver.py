@@ -253,11 +253,19 @@ async def test_slow_answers_time_out_within_the_budget_then_recover() -> None:
         assert driver.health().counters["timeouts"] == 1
         result = (await driver.write({"u": 1.0}))["u"]
         assert not result.accepted and result.reason == "timeout 0.3 s"
+        delayed = bank.requests - 1  # every request since the first read waits out the 2 s delay
         bank.delay = 0.0
-        await asyncio.sleep(2.3)  # let the late answers arrive: they must be discarded, not mistaken
+        for _ in range(400):  # let the late answers arrive (bounded: 400 x 25 ms); they must be discarded
+            if bank.delayed_done >= delayed:
+                break
+            await asyncio.sleep(0.025)
+        assert bank.delayed_done >= delayed, "the server did not answer the delayed requests"
         bank.set_registers("input", 0, oracle(3.0, "float32", "big", "big"))
-        r = (await driver.read(["x"]))["x"]
-        assert r.quality is Quality.GOOD and r.value == 3.0
+        # a late answer (there are two: the read's and the write's) that lands while a new request
+        # waits has the wrong transaction id: that request is BAD, never GOOD with a stale value
+        readings = [(await driver.read(["x"]))["x"] for _ in range(3)]
+        assert all(r.value == 3.0 if r.quality is Quality.GOOD else r.value == 2.0 for r in readings)
+        assert readings[-1].quality is Quality.GOOD and readings[-1].value == 3.0
 
 
 @pytest.mark.asyncio
