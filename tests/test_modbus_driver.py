@@ -387,8 +387,13 @@ async def test_server_stop_is_bad_at_once_and_reconnects_when_it_returns() -> No
         assert bank.registers("holding", 0, 2) == oracle(1.0, "float32", "big", "big")
         # the server goes away while a request is in flight: not waited out either
         bank.delay = 1.5
+        before = bank.requests
         pending = asyncio.ensure_future(driver.read(["x"]))
-        await asyncio.sleep(0.2)
+        for _ in range(200):  # until the request is at the server (bounded: 200 x 10 ms)
+            if bank.requests > before:
+                break
+            await asyncio.sleep(0.01)
+        assert bank.requests > before, "the read never reached the server"
         t0 = time.monotonic()
         await bank.stop()
         r = (await asyncio.wait_for(pending, 5.0))["x"]
