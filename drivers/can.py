@@ -1,0 +1,518 @@
+"""CAN driver: python-can for the bus (any of its interfaces), cantools for the frames.
+
+Tags address database signals (``{message: WB_Measurements, signal: Y1}``); see
+``drivers.can_db`` for the configuration and docs/CAN.md for the user's view.
+
+Receive: a python-can ``Notifier`` thread reads the bus and hands each frame to the
+event loop (``call_soon_threadsafe``), where it is decoded into the last-value cache
+with the runtime clock's time of receipt. A value older than its ``max_age`` (default
+``stale_cycles`` x the message's ``GenMsgCycleTime``) is STALE, older than
+``bad_cycles`` / ``stale_cycles`` x ``max_age`` BAD ('rx timeout ...'). A frame that
+does not decode, a value outside its signal's range and a CRC mismatch make the
+message's values BAD with the reason; an alive counter that repeats or jumps makes
+them UNCERTAIN.
+
+Transmit: the output signals of one message go out together in one frame; signals no
+tag owns keep their database start values. ``tx: on_write`` sends a frame per write;
+``tx: periodic`` runs a python-can periodic task at the message's cycle time, started
+by the first write and re-encoded (alive counter, CRC, latest values) before every
+frame. A send error is a refused write for the message's tags; a lost bus is reopened
+in the background with backoff.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import random
+import threading
+import time
+from collections.abc import Mapping, Sequence
+from typing import Any, ClassVar
+
+from pydantic import BaseModel
+
+from drivers.base import ACCEPTED, Capabilities, PushedDriver, Quality, Reading, TagBinding, WriteResult, bad, refused
+from drivers.can_db import CanAddress, CanOptions, MessageCodec, Plan, resolve
+from drivers.can_e2e import AliveCheck, AliveVerdict
+from edge.clock import Clock
+from edge.errors import ConfigError, DriverError
+
+__all__ = ["CanAddress", "CanDriver", "CanOptions"]
+
+
+class _Listener:
+    """python-can listener that moves frames and errors to the event loop thread."""
+
+    def __init__(self, loop: asyncio.AbstractEventLoop, driver: CanDriver, generation: int) -> None:
+        self._loop = loop
+        self._driver = driver
+        self._generation = generation
+        self._failed = False
+
+    def __call__(self, msg: Any) -> None:  # Notifier calls listeners like functions
+        self.on_message_received(msg)
+
+    def on_message_received(self, msg: Any) -> None:
+        try:
+            self._loop.call_soon_threadsafe(self._driver._on_frame, msg, self._generation)
+        except RuntimeError:  # loop closed during shutdown
+            pass
+
+    def on_error(self, exc: Exception) -> None:
+        """Called in the Notifier thread, which keeps calling ``recv`` until the driver stops
+        it: report the first error, then throttle the thread until it is stopped."""
+        if self._failed:
+            time.sleep(0.05)
+            return
+        self._failed = True
+        try:
+            self._loop.call_soon_threadsafe(self._driver._on_bus_error, exc, self._generation)
+        except RuntimeError:
+            pass
+
+    def stop(self) -> None:
+        pass
+
+
+class _Tx:
+    """One transmitted message: its current signal values and its periodic task."""
+
+    def __init__(self, codec: MessageCodec) -> None:
+        self.codec = codec
+        self.values: dict[str, float] = dict(codec.start_values)
+        self.task: Any = None
+        self.lock = threading.Lock()
+
+    def frame(self, can: Any, advance: bool = True) -> Any:
+        with self.lock:
+            data = self.codec.encode(self.values, advance)
+        return can.Message(
+            arbitration_id=self.codec.frame_id, data=data, is_extended_id=self.codec.is_extended, is_fd=self.codec.is_fd
+        )
+
+    def refresh(self, msg: Any) -> None:
+        """Periodic task's modifier: the latest values, next counter, new CRC, each frame."""
+        with self.lock:
+            msg.data[:] = self.codec.encode(self.values)
+
+
+class CanDriver(PushedDriver):
+    """A CAN bus with a signal database (see the module docstring)."""
+
+    options_model: ClassVar[type[BaseModel]] = CanOptions
+    address_model: ClassVar[type[BaseModel] | None] = CanAddress
+    capabilities: ClassVar[Capabilities] = Capabilities(pushes=True)
+
+    def __init__(
+        self, name: str, options: BaseModel, tags: Sequence[TagBinding], clock: Clock, sample_period: float
+    ) -> None:
+        super().__init__(name, options, tags, clock, sample_period)
+        assert isinstance(options, CanOptions)
+        self.opts: CanOptions = options
+        self._plan: Plan | None = None
+        self._bus: Any = None
+        self._notifier: Any = None
+        self._writer: Any = None
+        self._generation = 0
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._supervisor: asyncio.Task[None] | None = None
+        self._bus_ok = asyncio.Event()
+        self._closing = False
+        self._tx: dict[str, _Tx] = {}
+        self._tx_tag: dict[str, str] = {}
+        self._alive: dict[int, AliveCheck] = {}
+        self._stale_after: dict[str, float | None] = {}
+        self._bad_after: dict[str, float | None] = {}
+        self._sync_value: float | None = None
+        self._sync_consumed: float | None = None
+        self._sync_event = asyncio.Event()
+        self._sent: dict[str, float] = {}
+        self._health.counters = {
+            "frames_rx": 0,
+            "frames_tx": 0,
+            "decode_errors": 0,
+            "crc_errors": 0,
+            "alive_errors": 0,
+            "send_errors": 0,
+            "bus_errors": 0,
+            "connects": 0,
+            "refused_writes": 0,
+        }
+
+    # ------------------------------------------------------------ config time
+
+    @classmethod
+    def check_bindings(cls, options: BaseModel, tags: Sequence[TagBinding]) -> None:
+        assert isinstance(options, CanOptions)
+        resolve(options, tags)
+
+    @classmethod
+    def cycle_budget(cls, options: BaseModel) -> float | None:
+        assert isinstance(options, CanOptions)
+        return options.send_timeout + (options.sync.timeout if options.sync else 0.0)
+
+    def configure(self) -> None:
+        try:
+            plan = resolve(self.opts, list(self.tags.values()))
+        except ValueError as exc:
+            raise ConfigError(f"driver {self.name!r}: {exc}") from exc
+        self._plan = plan
+        self._tx = {name: _Tx(codec) for name, codec in plan.tx.items()}
+        self._tx_tag = {tag: msg for msg, sigs in plan.tx_tags.items() for tag in sigs.values()}
+        self._alive = {fid: AliveCheck(c.modulus) for fid, c in plan.rx.items() if c.counter is not None}
+        ratio = self.opts.bad_cycles / self.opts.stale_cycles
+        for name, tag in self.tags.items():
+            addr = plan.address[name]
+            codec = plan.rx.get(plan.database.get_message_by_name(addr.message).frame_id)
+            stale = tag.max_age
+            if stale is None and codec is not None and codec.cycle_time:
+                stale = self.opts.stale_cycles * codec.cycle_time
+            self._stale_after[name] = stale
+            self._bad_after[name] = None if stale is None else stale * ratio
+
+    @property
+    def plan(self) -> Plan:
+        if self._plan is None:
+            self.configure()
+        assert self._plan is not None
+        return self._plan
+
+    # ------------------------------------------------------------ bus lifecycle
+
+    async def activate(self) -> None:
+        _ = self.plan
+        try:
+            import can  # noqa: F401 - fail early and clearly if python-can is missing
+        except ImportError as exc:
+            raise DriverError(f"driver {self.name!r}: python-can is not installed ({exc})") from exc
+        if self.opts.interface not in _interfaces():
+            raise DriverError(
+                f"driver {self.name!r}: unknown python-can interface {self.opts.interface!r} "
+                f"(installed: {', '.join(sorted(_interfaces()))})"
+            )
+        self._loop = asyncio.get_running_loop()
+        self._closing = False
+        self._health.state = "connecting"
+        await self._open()
+        self._supervisor = asyncio.create_task(self._supervise(), name=f"can-{self.name}-supervisor")
+
+    async def _open(self) -> bool:
+        """Open the bus, its filters, notifier and recorder. False (state disconnected) on failure."""
+        import can
+
+        assert self._loop is not None
+        kwargs = self.opts.bus_kwargs()
+        if self.opts.record:
+            kwargs["receive_own_messages"] = True  # the recording shows both directions
+        try:
+            bus = await asyncio.to_thread(can.Bus, **kwargs)
+        except Exception as exc:
+            self._lost(f"cannot open {self.opts.interface} bus: {exc}")
+            return False
+        if not self.opts.record:  # only the receive messages pass (a recording keeps everything)
+            mask_std, mask_ext = 0x7FF, 0x1FFFFFFF
+            bus.set_filters(
+                [
+                    {
+                        "can_id": c.frame_id,
+                        "can_mask": mask_ext if c.is_extended else mask_std,
+                        "extended": c.is_extended,
+                    }
+                    for c in self.plan.rx.values()
+                ]
+                or [{"can_id": 0, "can_mask": 0x1FFFFFFF, "extended": True}]
+            )
+        self._generation += 1
+        listeners: list[Any] = [_Listener(self._loop, self, self._generation)]
+        if self.opts.record and self._writer is None:
+            try:
+                self._writer = can.Logger(self.opts.record)
+            except Exception as exc:
+                await asyncio.to_thread(bus.shutdown)
+                raise DriverError(f"driver {self.name!r}: cannot record to {self.opts.record!r}: {exc}") from exc
+        if self._writer is not None:
+            listeners.append(self._writer)
+        self._bus = bus
+        self._notifier = can.Notifier(bus, listeners, timeout=0.2)  # thread based; the listener hops to the loop
+        for alive in self._alive.values():
+            alive.reset()
+        for tx in self._tx.values():
+            if tx.task is not None:  # restart periodic transmission after a reconnect
+                tx.task = None
+                self._start_periodic(tx)
+        self._health.state = "connected"
+        self._health.counters["connects"] += 1
+        self._bus_ok.set()
+        return True
+
+    def _lost(self, reason: str) -> None:
+        self._health.state = "disconnected"
+        self._health.last_error = reason
+        self._bus_ok.clear()
+        self.invalidate(None, reason)
+
+    async def _drop_bus(self) -> None:
+        notifier, bus = self._notifier, self._bus
+        self._notifier = self._bus = None
+        self._generation += 1  # frames still queued from the old bus are ignored
+        for tx in self._tx.values():
+            if tx.task is not None:
+                await _stop_task(tx.task)
+        if notifier is not None:
+            await asyncio.to_thread(notifier.stop, 1.0)
+        if bus is not None:
+            try:
+                await asyncio.wait_for(asyncio.to_thread(bus.shutdown), timeout=3.0)
+            except Exception:
+                pass
+
+    async def _supervise(self) -> None:
+        """Reopen a lost bus with doubling backoff and jitter, while active."""
+        delay = self.opts.reconnect_min
+        while not self._closing:
+            if self._bus is not None:
+                delay = self.opts.reconnect_min
+                await asyncio.sleep(0.05)
+                continue
+            await asyncio.sleep(delay * random.uniform(0.8, 1.2))
+            if self._closing:
+                break
+            if not await self._open():
+                delay = min(delay * 2, self.opts.reconnect_max)
+
+    def _on_bus_error(self, exc: Exception, generation: int) -> None:
+        if generation != self._generation or self._closing:
+            return
+        self._health.counters["bus_errors"] += 1
+        self._lost(f"bus lost: {exc or type(exc).__name__}")
+        asyncio.get_running_loop().create_task(self._drop_bus())
+
+    # ------------------------------------------------------------ receive
+
+    def _on_frame(self, msg: Any, generation: int) -> None:
+        if generation != self._generation or msg.is_error_frame or msg.is_remote_frame:
+            return
+        plan = self.plan
+        codec = plan.rx.get(msg.arbitration_id)
+        if codec is None or msg.is_extended_id != codec.is_extended or not msg.is_rx:
+            return  # not a receive message of ours (or our own frame, echoed for the recording)
+        self._health.counters["frames_rx"] += 1
+        tags = plan.rx_tags[msg.arbitration_id]
+        try:
+            values = codec.decode(msg.data)
+        except ValueError as exc:
+            key = "crc_errors" if "CRC" in str(exc) else "decode_errors"
+            self._health.counters[key] += 1
+            status = f"{codec.name}: {exc}"
+            now = self.clock.now()
+            for names in tags.values():
+                for name in names:
+                    last = self._cache.get(name)
+                    self._cache[name] = bad(now, math.nan if last is None else last.value, status)
+            return
+        quality, status = Quality.GOOD, ""
+        alive = self._alive.get(msg.arbitration_id)
+        if alive is not None and codec.counter is not None:
+            verdict, detail = alive.check(int(values[codec.counter]))
+            if verdict in (AliveVerdict.REPEAT, AliveVerdict.JUMP):
+                self._health.counters["alive_errors"] += 1
+                quality, status = Quality.UNCERTAIN, f"{codec.name}: {detail}"
+        for signal, names in tags.items():
+            if signal in values:  # a multiplexed frame carries only its mux group
+                for name in names:
+                    self.publish(name, values[signal], quality, status)
+        if plan.sync is not None and plan.sync[0] == msg.arbitration_id and plan.sync[1] in values:
+            self._sync_value = values[plan.sync[1]]
+            if self._sync_value != self._sync_consumed:
+                self._sync_event.set()
+
+    async def read(self, tags: Sequence[str]) -> dict[str, Reading]:
+        if self._plan is not None and self._plan.sync is not None and self._bus is not None:
+            await self._wait_sync()
+        now = self.clock.now()
+        out: dict[str, Reading] = {}
+        for name in tags:
+            reading = self._cache.get(name)
+            if name in self._tx_tag:
+                out[name] = self._as_sent(name, now)
+                continue
+            if reading is None:
+                out[name] = bad(now, status="no data yet")
+                continue
+            if reading.quality in (Quality.GOOD, Quality.UNCERTAIN):
+                age = now - reading.timestamp
+                bad_after, stale_after = self._bad_after.get(name), self._stale_after.get(name)
+                if bad_after is not None and age > bad_after:
+                    reading = bad(reading.timestamp, reading.value, f"rx timeout {_ms(age)}")
+                elif stale_after is not None and age > stale_after:
+                    reading = Reading(reading.value, Quality.STALE, reading.timestamp, f"no update for {_ms(age)}")
+            out[name] = reading
+        return out
+
+    async def _wait_sync(self) -> None:
+        if self._sync_value is None or self._sync_value == self._sync_consumed:
+            self._sync_event.clear()
+            try:
+                await asyncio.wait_for(self._sync_event.wait(), timeout=self.opts.sync.timeout if self.opts.sync else 0)
+            except TimeoutError:
+                pass
+        self._sync_consumed = self._sync_value
+
+    def _as_sent(self, name: str, now: float) -> Reading:
+        """An output read back: CAN has no read of a sent frame, so this is the value as sent."""
+        if name not in self._sent:
+            return bad(now, status="not sent yet")
+        return Reading(self._sent[name], Quality.GOOD, now, "as sent")
+
+    # ------------------------------------------------------------ transmit
+
+    async def write(self, values: Mapping[str, float]) -> dict[str, WriteResult]:
+        import can
+
+        plan = self.plan
+        results: dict[str, WriteResult] = {}
+        touched: dict[str, list[str]] = {}
+        for tag, value in values.items():
+            if tag not in self.tags or not self.tags[tag].writable:
+                raise KeyError(f"driver {self.name!r}: tag {tag!r} is not a writable tag of this driver")
+            addr = plan.address[tag]
+            tx = self._tx[addr.message]
+            sig = tx.codec.signals[addr.signal]
+            if not math.isfinite(value):
+                results[tag] = refused("not finite")
+                continue
+            if (sig.minimum is not None and value < sig.minimum) or (sig.maximum is not None and value > sig.maximum):
+                results[tag] = refused(f"{value:g} outside {addr.signal}'s range [{sig.minimum:g}, {sig.maximum:g}]")
+                continue
+            with tx.lock:
+                tx.values[addr.signal] = float(value)
+            touched.setdefault(addr.message, []).append(tag)
+        for message, tags in touched.items():
+            tx = self._tx[message]
+            reason = self._send(can, tx)
+            for tag in tags:
+                results[tag] = ACCEPTED if reason is None else refused(reason)
+                if reason is None:
+                    self._sent[tag] = tx.values[plan.address[tag].signal]
+        self._health.counters["refused_writes"] += sum(1 for r in results.values() if not r.accepted)
+        return results
+
+    def _send(self, can: Any, tx: _Tx) -> str | None:
+        """Send (or hand to the periodic task) one message; the refusal reason or None."""
+        if self._bus is None:
+            return f"bus down: {self._health.last_error or 'not connected'}"
+        if self.opts.tx == "periodic" and tx.codec.cycle_time:
+            if tx.task is None:
+                return self._start_periodic(tx)
+            if getattr(tx.task, "stopped", False):  # the task died on a send error
+                self._health.counters["send_errors"] += 1
+                tx.task = None
+                return self._start_periodic(tx) or "periodic task stopped; restarted"
+            return None  # the task's modifier picks up the new values before its next frame
+        try:
+            frame = tx.frame(can)
+            self._bus.send(frame, timeout=self.opts.send_timeout)
+        except Exception as exc:  # CanOperationError, bus off, a closed bridge socket
+            self._health.counters["send_errors"] += 1
+            self._health.last_error = f"send {tx.codec.name}: {exc}"
+            return f"send error: {exc}"
+        self._health.counters["frames_tx"] += 1
+        return None
+
+    def _start_periodic(self, tx: _Tx) -> str | None:
+        """A python-can periodic task at the message's cycle time (re-encoded every frame)."""
+        import can
+
+        if self._bus is None or not tx.codec.cycle_time:
+            return "bus down"
+        try:
+            frame = tx.frame(can, advance=False)  # the modifier encodes each frame before it goes out
+            if _is_remote(self._bus):
+                # python-can-remote's own periodic task runs on the server and cannot re-encode
+                # each frame (no modifier callback); python-can's thread-based task can.
+                tx.task = can.broadcastmanager.ThreadBasedCyclicSendTask(
+                    self._bus, threading.Lock(), frame, tx.codec.cycle_time, modifier_callback=tx.refresh
+                )
+            else:
+                tx.task = self._bus.send_periodic(frame, tx.codec.cycle_time, modifier_callback=tx.refresh)
+        except Exception as exc:
+            self._health.counters["send_errors"] += 1
+            return f"cannot start periodic {tx.codec.name}: {exc}"
+        return None
+
+    async def deactivate(self, safe_outputs: Mapping[str, float]) -> dict[str, WriteResult]:
+        """Send the safe outputs as one frame per message (also for periodic messages, whose
+        task carries them until it stops), then stop every periodic task."""
+        import can
+
+        results: dict[str, WriteResult] = {}
+        if safe_outputs:
+            results = await self.write(safe_outputs)
+            if self.opts.tx == "periodic":
+                for message in {self.plan.address[t].message for t in safe_outputs}:
+                    tx = self._tx[message]
+                    if tx.task is not None and self._bus is not None:
+                        await _stop_task(tx.task)
+                        tx.task = None
+                        reason = self._send_now(can, tx)
+                        if reason is not None:
+                            for t in safe_outputs:
+                                if self.plan.address[t].message == message:
+                                    results[t] = refused(reason)
+        for tx in self._tx.values():
+            if tx.task is not None:
+                await _stop_task(tx.task)
+                tx.task = None
+        return results
+
+    def _send_now(self, can: Any, tx: _Tx) -> str | None:
+        try:
+            self._bus.send(tx.frame(can), timeout=self.opts.send_timeout)
+        except Exception as exc:
+            self._health.counters["send_errors"] += 1
+            return f"send error: {exc}"
+        self._health.counters["frames_tx"] += 1
+        return None
+
+    async def close(self) -> None:
+        if self._closing and self._bus is None and self._supervisor is None:
+            return
+        self._closing = True
+        if self._supervisor is not None:
+            self._supervisor.cancel()
+            try:
+                await self._supervisor
+            except (asyncio.CancelledError, Exception):
+                pass
+            self._supervisor = None
+        await self._drop_bus()
+        if self._writer is not None:
+            writer, self._writer = self._writer, None
+            await asyncio.to_thread(writer.stop)
+        self._health.state = "closed"
+
+
+async def _stop_task(task: Any) -> None:
+    """Stop a periodic task and wait (bounded) for its thread, so no frame of it follows."""
+    try:
+        task.stop()
+    except Exception:
+        return
+    thread = getattr(task, "thread", None)
+    if thread is not None and thread is not threading.current_thread():
+        await asyncio.to_thread(thread.join, 2.0)
+
+
+def _ms(seconds: float) -> str:
+    return f"{seconds * 1000:.0f} ms" if seconds < 10 else f"{seconds:.3g} s"
+
+
+def _is_remote(bus: Any) -> bool:
+    return type(bus).__module__.startswith("can_remote")
+
+
+def _interfaces() -> set[str]:
+    import can
+
+    return set(can.VALID_INTERFACES)
