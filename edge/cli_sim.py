@@ -23,9 +23,10 @@ from typing import Any
 
 from edge.cli_args import duration as duration_arg
 from edge.cli_args import int_in_range, number
+from edge.cli_sim_can import add_can_arguments, cmd_serve_can
 from edge.errors import ConfigError
 
-PROTOCOLS = ("modbus",)
+PROTOCOLS = ("modbus", "can")
 
 
 _port = int_in_range(0, 65535, "port", " (0: any free port)")
@@ -67,6 +68,7 @@ def add_sim_commands(subparsers: Any) -> None:
         default=600.0,
         help="exit when no request arrived for this many seconds (default 600)",
     )
+    add_can_arguments(serve)
     serve.set_defaults(handler=cmd_sim_serve)
 
 
@@ -156,6 +158,8 @@ async def _serve(server, args: argparse.Namespace) -> int:  # type: ignore[no-un
 
 def cmd_sim_serve(args: argparse.Namespace) -> int:
     """Handler of ``edge sim serve``; returns the exit code (errors raise EdgeError)."""
+    if args.protocol == "can":
+        return cmd_serve_can(args)
     server = build_server(args)
     return asyncio.run(_serve(server, args))
 

@@ -74,7 +74,9 @@ async def test_every_signal_type_and_byte_order_round_trips(pick: int) -> None:
             for s in sigs:
                 assert got[f"r_{s}"].quality is Quality.GOOD, (s, got[f"r_{s}"])
                 assert got[f"r_{s}"].value == pytest.approx(float(expected[s]), rel=1e-12, abs=0), s
-                assert got[f"r_{s}"].value == pytest.approx(values[m][s], rel=1e-6, abs=abs(msg.get_signal_by_name(s).scale))
+                assert got[f"r_{s}"].value == pytest.approx(
+                    values[m][s], rel=1e-6, abs=abs(msg.get_signal_by_name(s).scale)
+                )
     finally:
         await a.close()
         await b.close()
@@ -83,7 +85,12 @@ async def test_every_signal_type_and_byte_order_round_trips(pick: int) -> None:
 
 async def test_multiplexed_message_updates_only_the_frame_s_mux_group() -> None:
     chan = channel()
-    tags = [tag("a0", "T_Mux", "A0"), tag("b0", "T_Mux", "B0"), tag("a1", "T_Mux", "A1"), tag("common", "T_Mux", "Common")]
+    tags = [
+        tag("a0", "T_Mux", "A0"),
+        tag("b0", "T_Mux", "B0"),
+        tag("a1", "T_Mux", "A1"),
+        tag("common", "T_Mux", "Common"),
+    ]
     clock = ManualClock(10.0)
     d = make_driver(tags, clock, interface="virtual", channel=chan)
     peer = Peer(chan)
@@ -224,7 +231,10 @@ async def test_alive_counter_repeat_and_jump_are_uncertain_crc_mismatch_is_bad()
 async def test_outputs_go_out_together_with_start_values_counter_and_crc() -> None:
     chan = channel()
     peer = Peer(chan, WB_DBC)
-    tags = [tag("u1", "WB_Command", "U1", writable=True, readable=False), tag("u2", "WB_Command", "U2", writable=True, readable=False)]
+    tags = [
+        tag("u1", "WB_Command", "U1", writable=True, readable=False),
+        tag("u2", "WB_Command", "U2", writable=True, readable=False),
+    ]
     d = make_driver(
         tags, database=str(WB_DBC), interface="virtual", channel=chan, node="Controller",
         e2e={"WB_Command": {"counter": "Alive", "crc": "CRC"}},
@@ -262,7 +272,10 @@ async def test_periodic_transmission_keeps_its_cycle_and_stops_after_the_safe_ou
     task stops: nothing follows the safe frame."""
     chan = channel()
     peer = Peer(chan, WB_DBC)
-    tags = [tag("u1", "WB_Command", "U1", writable=True, readable=False), tag("u2", "WB_Command", "U2", writable=True, readable=False)]
+    tags = [
+        tag("u1", "WB_Command", "U1", writable=True, readable=False),
+        tag("u2", "WB_Command", "U2", writable=True, readable=False),
+    ]
     d = make_driver(
         tags, WallClock(), database=str(WB_DBC), interface="virtual", channel=chan, tx="periodic",
         e2e={"WB_Command": {"counter": "Alive", "crc": "CRC"}},
@@ -281,9 +294,9 @@ async def test_periodic_transmission_keeps_its_cycle_and_stops_after_the_safe_ou
         assert frames[-1]["U1"] == pytest.approx(-1.0) and frames[0]["U1"] == pytest.approx(1.0)
         results = await d.deactivate({"u1": 0.0, "u2": 0.0})
         assert all(r.accepted for r in results.values())
+        await wait_for(lambda: peer.decoded("WB_Command")[-1]["U1"] == 0.0, what="the safe frame")
         n = len(peer.of("WB_Command"))
-        last = peer.decoded("WB_Command")[-1]
-        assert (last["U1"], last["U2"]) == (0.0, 0.0)
+        assert peer.decoded("WB_Command")[-1]["U2"] == 0.0
         await asyncio.sleep(0.35)  # three and a half cycles: a running task would have sent 3 frames
         assert len(peer.of("WB_Command")) == n
     finally:
@@ -306,7 +319,9 @@ def test_config_errors_name_the_tag() -> None:
     assert "tag 'b'" in msg and "both sent" in msg
     msg = _err([tag("u", "WB_Measurements", "Y1", writable=True)], database=str(WB_DBC), node="Controller")
     assert "tag 'u'" in msg and "sent by Plant" in msg
-    msg = _err([tag("a", "WB_Measurements", "Alive")], database=str(WB_DBC), e2e={"WB_Measurements": {"counter": "Alive"}})
+    msg = _err(
+        [tag("a", "WB_Measurements", "Alive")], database=str(WB_DBC), e2e={"WB_Measurements": {"counter": "Alive"}}
+    )
     assert "tag 'a'" in msg and "end-to-end" in msg
     msg = _err([tag("a", "T_Short", "V")], database="nowhere.dbc")
     assert "nowhere.dbc" in msg and "no such file" in msg
