@@ -75,6 +75,20 @@ class _Listener:
         pass
 
 
+class _KeepOpen:
+    """The recorder as a Notifier listener that outlives the Notifier: a reconnect makes a
+    new Notifier, and ``Notifier.stop`` would otherwise close the file."""
+
+    def __init__(self, writer: Any) -> None:
+        self._writer = writer
+
+    def __call__(self, msg: Any) -> None:
+        self._writer.on_message_received(msg)
+
+    def stop(self) -> None:
+        pass
+
+
 class _Tx:
     """One transmitted message: its current signal values and its periodic task."""
 
@@ -121,6 +135,8 @@ class CanDriver(PushedDriver):
         self._closing = False
         self._tx: dict[str, _Tx] = {}
         self._tx_tag: dict[str, str] = {}
+        self._tx_ids: set[int] = set()
+        self._echoed = 0  # own frames seen again (recording only)
         self._alive: dict[int, AliveCheck] = {}
         self._stale_after: dict[str, float | None] = {}
         self._bad_after: dict[str, float | None] = {}
@@ -160,6 +176,7 @@ class CanDriver(PushedDriver):
         self._plan = plan
         self._tx = {name: _Tx(codec) for name, codec in plan.tx.items()}
         self._tx_tag = {tag: msg for msg, sigs in plan.tx_tags.items() for tag in sigs.values()}
+        self._tx_ids = {codec.frame_id for codec in plan.tx.values()}
         self._alive = {fid: AliveCheck(c.modulus) for fid, c in plan.rx.items() if c.counter is not None}
         ratio = self.opts.bad_cycles / self.opts.stale_cycles
         for name, tag in self.tags.items():
@@ -232,7 +249,7 @@ class CanDriver(PushedDriver):
                 await asyncio.to_thread(bus.shutdown)
                 raise DriverError(f"driver {self.name!r}: cannot record to {self.opts.record!r}: {exc}") from exc
         if self._writer is not None:
-            listeners.append(self._writer)
+            listeners.append(_KeepOpen(self._writer))
         self._bus = bus
         self._notifier = can.Notifier(bus, listeners, timeout=0.2)  # thread based; the listener hops to the loop
         for alive in self._alive.values():
@@ -263,9 +280,9 @@ class CanDriver(PushedDriver):
             await asyncio.to_thread(notifier.stop, 1.0)
         if bus is not None:
             try:
-                await asyncio.wait_for(asyncio.to_thread(bus.shutdown), timeout=3.0)
-            except Exception:
-                pass
+                await asyncio.wait_for(asyncio.to_thread(_shutdown, bus), timeout=3.0)
+            except TimeoutError:
+                self._health.last_error = "bus shutdown did not finish in 3 s"
 
     async def _supervise(self) -> None:
         """Reopen a lost bus with doubling backoff and jitter, while active."""
@@ -294,9 +311,12 @@ class CanDriver(PushedDriver):
         if generation != self._generation or msg.is_error_frame or msg.is_remote_frame:
             return
         plan = self.plan
+        if msg.arbitration_id in self._tx_ids:  # our own frame, echoed for the recording
+            self._echoed += 1
+            return
         codec = plan.rx.get(msg.arbitration_id)
         if codec is None or msg.is_extended_id != codec.is_extended or not msg.is_rx:
-            return  # not a receive message of ours (or our own frame, echoed for the recording)
+            return  # not a receive message of ours
         self._health.counters["frames_rx"] += 1
         tags = plan.rx_tags[msg.arbitration_id]
         try:
@@ -478,6 +498,11 @@ class CanDriver(PushedDriver):
     async def close(self) -> None:
         if self._closing and self._bus is None and self._supervisor is None:
             return
+        if self._writer is not None and self._bus is not None and self.opts.tx == "on_write":
+            # let the echoes of the last frames reach the recording (bounded)
+            deadline = time.monotonic() + 1.0
+            while self._echoed < self._health.counters["frames_tx"] and time.monotonic() < deadline:
+                await asyncio.sleep(0.005)
         self._closing = True
         if self._supervisor is not None:
             self._supervisor.cancel()
@@ -491,6 +516,18 @@ class CanDriver(PushedDriver):
             writer, self._writer = self._writer, None
             await asyncio.to_thread(writer.stop)
         self._health.state = "closed"
+
+
+def _shutdown(bus: Any) -> None:
+    """Shut a bus down; one whose link is already gone (a closed bridge socket) raises in
+    its own shutdown, so the base class's bookkeeping is done anyway (no second try at
+    garbage collection)."""
+    import can
+
+    try:
+        bus.shutdown()
+    except Exception:
+        can.BusABC.shutdown(bus)
 
 
 async def _stop_task(task: Any) -> None:

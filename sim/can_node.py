@@ -305,9 +305,10 @@ class PlantCanNode:
                     client.close()
                 except Exception:
                     pass
-        if self._notifier is not None:
+        if self._notifier is not None:  # stops its listeners too: the recording is closed
             notifier, self._notifier = self._notifier, None
             await asyncio.to_thread(notifier.stop, 1.0)
+            self._writer = None
         if self._bus is not None:
             bus, self._bus = self._bus, None
             bus.shutdown()

@@ -1,0 +1,193 @@
+"""The plant as a CAN node in another process (``edge sim serve --protocol can``), joined
+over the python-can-remote bridge on 127.0.0.1: the closed loop through the runtime
+equals the in-process simulator run, the node killed and restarted, recordings."""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import can
+import cantools
+import numpy as np
+import pytest
+import yaml
+from can_helpers import WB_DBC, wait_for
+
+from drivers.base import Quality, TagBinding
+from drivers.can import CanDriver, CanOptions
+from edge.clock import SimClock, WallClock
+from edge.config import AppConfig, parse_config
+from edge.runtime import run_async
+
+ROOT = Path(__file__).resolve().parents[1]
+SIM_CFG = ROOT / "config" / "woodberry-sim.yaml"
+CAN_CFG = ROOT / "config" / "woodberry-can.yaml"
+MIN = 60.0
+COLUMNS = ["y1", "y2", "u1", "u2", "r_y1", "r_y2", "d", "u1_p", "u1_i", "u2_p", "u2_i"]
+
+
+class NodeProcess:
+    """``edge sim serve --protocol can`` in a subprocess: started, waited for by its
+    'ready' line, stopped by PID (terminate, wait, kill)."""
+
+    def __init__(self, *args: str, port: int = 0) -> None:
+        self.args = list(args)
+        self.port = port
+        self.proc: subprocess.Popen[str] | None = None
+        self.lines: list[str] = []
+        self.url = ""
+
+    def start(self, timeout: float = 30.0) -> NodeProcess:
+        cmd = [sys.executable, "-m", "edge.cli", "sim", "serve", "--protocol", "can", "--config", str(SIM_CFG)]
+        cmd += ["--port", str(self.port), "--idle-exit", "60", *self.args]
+        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        self.proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+        ready = threading.Event()
+
+        def pump() -> None:
+            assert self.proc is not None and self.proc.stdout is not None
+            for line in self.proc.stdout:
+                self.lines.append(line.rstrip())
+                if line.startswith("ready:"):
+                    ready.set()
+            ready.set()
+
+        threading.Thread(target=pump, daemon=True).start()
+        if not ready.wait(timeout) or self.proc.poll() is not None:
+            self.stop()
+            raise AssertionError("plant node did not get ready:\n" + "\n".join(self.lines))
+        found = re.search(r"ws://127\.0\.0\.1:(\d+)/", self.lines[-1])
+        assert found, self.lines[-1]
+        self.url, self.port = found.group(0), int(found.group(1))
+        return self
+
+    def kill(self) -> None:
+        assert self.proc is not None
+        self.proc.send_signal(signal.SIGKILL)
+        self.proc.wait(timeout=10)
+
+    def stop(self) -> int | None:
+        if self.proc is None:
+            return None
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout=10)
+        return self.proc.returncode
+
+
+def sim_config() -> AppConfig:
+    return parse_config(yaml.safe_load(SIM_CFG.read_text(encoding="utf-8")), source=str(SIM_CFG))
+
+
+def can_config(url: str, **options: object) -> AppConfig:
+    data = yaml.safe_load(CAN_CFG.read_text(encoding="utf-8"))
+    data["drivers"]["plant"]["options"].update(channel=url, database=str(WB_DBC), **options)
+    return parse_config(data, source=str(CAN_CFG))
+
+
+async def test_closed_loop_over_can_equals_the_in_process_simulator(tmp_path: Path) -> None:
+    """The runtime with config/woodberry-can.yaml against the lockstep node in another
+    process, and the same run on the in-process simulator: the same samples, every trend
+    within the signals' rounding (24 bits at 1e-5 per bit: 5e-6 half step; the loop
+    amplifies it a little, observed at most ~3e-5; tolerance 1e-4), the same ISE to 1e-4
+    relative; both ends record the bus with python-can's writers."""
+    node = NodeProcess("--lockstep", "--duration", "300 min", "--record", str(tmp_path / "node.blf")).start()
+    try:
+        ref = await run_async(sim_config(), clock=SimClock(), duration=300 * MIN)
+        via = await run_async(
+            can_config(node.url, record=str(tmp_path / "controller.asc")), clock=SimClock(), duration=300 * MIN
+        )
+    finally:
+        code = node.stop()
+    assert code == 0, node.lines
+    assert len(via.trend["t_min"]) == len(ref.trend["t_min"]) == 300
+    for c in COLUMNS:
+        diff = float(np.max(np.abs(np.asarray(ref.trend[c]) - np.asarray(via.trend[c]))))
+        assert diff < 1e-4, (c, diff)
+    assert list(via.trend["q_y1"]) == list(ref.trend["q_y1"])
+    for name, ise in ref.ise.items():
+        assert via.ise[name] == pytest.approx(ise, rel=1e-4), name
+    assert float(np.max(np.abs(via.trend["y1"]))) > 0.1 and float(np.max(np.abs(via.trend["d"]))) > 0.01
+    exit_line = next(line for line in node.lines if line.startswith("node exit"))
+    assert "0 refused" in exit_line and "301 commands" in exit_line, exit_line  # 300 samples + the safe outputs
+
+    db = cantools.database.load_file(str(WB_DBC))
+    for path in (tmp_path / "node.blf", tmp_path / "controller.asc"):
+        frames = [m for m in can.LogReader(str(path)) if not m.is_error_frame]
+        commands = [db.decode_message(m.arbitration_id, m.data) for m in frames if m.arbitration_id == 0x200]
+        status = [db.decode_message(m.arbitration_id, m.data, decode_choices=False) for m in frames if m.arbitration_id == 0x300]
+        assert len(commands) == 301, path
+        assert max(s["K"] for s in status) == 300, path  # type: ignore[index]
+        assert commands[-1]["U1"] == pytest.approx(via.trend["u1"][-1], abs=1e-5), path  # type: ignore[index]
+
+
+def _node_driver(url: str) -> CanDriver:
+    opts = CanOptions.model_validate(
+        {
+            "database": str(WB_DBC),
+            "interface": "remote",
+            "channel": url,
+            "reconnect_min": "0.1 s",
+            "reconnect_max": "0.5 s",
+            "e2e": {"WB_Measurements": {"counter": "Alive", "crc": "CRC"}, "WB_Command": {"counter": "Alive", "crc": "CRC"}},
+        }
+    )
+    tags = [
+        TagBinding("y1", {"message": "WB_Measurements", "signal": "Y1"}),
+        TagBinding("k", {"message": "WB_Status", "signal": "K"}),
+        TagBinding("u1", {"message": "WB_Command", "signal": "U1"}, writable=True, readable=False),
+        TagBinding("u2", {"message": "WB_Command", "signal": "U2"}, writable=True, readable=False),
+    ]
+    driver = CanDriver("plant", opts, tags, WallClock(), 1.0)
+    driver.configure()
+    return driver
+
+
+async def test_plant_node_killed_and_restarted_bad_at_once_then_good() -> None:
+    """Real-time node (x60: a 1 s sample) killed with SIGKILL: the bridge's socket closes,
+    so the very next read is BAD ('bus lost') and writes are refused, long before a
+    receive timeout would say so; the node back on the same port: GOOD again and the
+    command frames reach it."""
+    node = NodeProcess("--speed", "60").start()
+    driver = _node_driver(node.url)
+    try:
+        await driver.activate()
+        await wait_for(lambda: (driver.cached("y1") or driver.cached("k")) is not None and driver.cached("k") is not None)
+        assert (await driver.write({"u1": 0.5, "u2": 0.0}))["u1"].accepted
+        await wait_for(lambda: driver.cached("y1").value > 0.0, timeout=20, what="y1 answering u1")  # type: ignore[union-attr]
+        node.kill()
+        await wait_for(lambda: driver.health().state == "disconnected", timeout=5, what="the bus lost")
+        r = await driver.read(["y1", "k"])
+        assert all(x.quality is Quality.BAD and "bus lost" in x.status for x in r.values()), r
+        assert r["y1"].value > 0.0  # the last value is kept for display
+        res = await driver.write({"u1": 0.5, "u2": 0.0})
+        assert not res["u1"].accepted and "bus down" in res["u1"].reason
+        node = NodeProcess("--speed", "60", port=node.port).start()
+        await wait_for(lambda: driver.health().state == "connected", timeout=15, what="reconnected")
+        await wait_for(lambda: driver.cached("k").quality is Quality.GOOD, timeout=5, what="GOOD again")  # type: ignore[union-attr]
+        assert (await driver.read(["k"]))["k"].quality is Quality.GOOD
+        assert all(r.accepted for r in (await driver.write({"u1": 0.25, "u2": 0.0})).values())
+        assert driver.health().counters["connects"] == 2
+    finally:
+        await driver.close()
+        node.stop()
+
+
+def test_serve_refuses_a_non_loopback_host() -> None:
+    out = subprocess.run(
+        [sys.executable, "-m", "edge.cli", "sim", "serve", "--protocol", "can", "--config", str(SIM_CFG), "--host", "0.0.0.0"],
+        cwd=ROOT, capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert out.returncode != 0
+    assert "not a loopback address" in out.stderr + out.stdout and "Traceback" not in out.stderr
