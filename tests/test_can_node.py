@@ -10,7 +10,6 @@ import signal
 import subprocess
 import sys
 import threading
-import time
 from pathlib import Path
 
 import can
@@ -48,7 +47,9 @@ class NodeProcess:
         cmd = [sys.executable, "-m", "edge.cli", "sim", "serve", "--protocol", "can", "--config", str(SIM_CFG)]
         cmd += ["--port", str(self.port), "--idle-exit", "60", *self.args]
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-        self.proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+        self.proc = subprocess.Popen(
+            cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env
+        )
         ready = threading.Event()
 
         def pump() -> None:
@@ -126,7 +127,11 @@ async def test_closed_loop_over_can_equals_the_in_process_simulator(tmp_path: Pa
     for path in (tmp_path / "node.blf", tmp_path / "controller.asc"):
         frames = [m for m in can.LogReader(str(path)) if not m.is_error_frame]
         commands = [db.decode_message(m.arbitration_id, m.data) for m in frames if m.arbitration_id == 0x200]
-        status = [db.decode_message(m.arbitration_id, m.data, decode_choices=False) for m in frames if m.arbitration_id == 0x300]
+        status = [
+            db.decode_message(m.arbitration_id, m.data, decode_choices=False)
+            for m in frames
+            if m.arbitration_id == 0x300
+        ]
         assert len(commands) == 301, path
         assert max(s["K"] for s in status) == 300, path  # type: ignore[index]
         assert commands[-1]["U1"] == pytest.approx(via.trend["u1"][-1], abs=1e-5), path  # type: ignore[index]
@@ -140,7 +145,10 @@ def _node_driver(url: str) -> CanDriver:
             "channel": url,
             "reconnect_min": "0.1 s",
             "reconnect_max": "0.5 s",
-            "e2e": {"WB_Measurements": {"counter": "Alive", "crc": "CRC"}, "WB_Command": {"counter": "Alive", "crc": "CRC"}},
+            "e2e": {
+                "WB_Measurements": {"counter": "Alive", "crc": "CRC"},
+                "WB_Command": {"counter": "Alive", "crc": "CRC"},
+            },
         }
     )
     tags = [
@@ -163,7 +171,9 @@ async def test_plant_node_killed_and_restarted_bad_at_once_then_good() -> None:
     driver = _node_driver(node.url)
     try:
         await driver.activate()
-        await wait_for(lambda: (driver.cached("y1") or driver.cached("k")) is not None and driver.cached("k") is not None)
+        await wait_for(
+            lambda: (driver.cached("y1") or driver.cached("k")) is not None and driver.cached("k") is not None
+        )
         assert (await driver.write({"u1": 0.5, "u2": 0.0}))["u1"].accepted
         await wait_for(lambda: driver.cached("y1").value > 0.0, timeout=20, what="y1 answering u1")  # type: ignore[union-attr]
         node.kill()
