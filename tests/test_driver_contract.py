@@ -80,9 +80,65 @@ class ModbusHarness:
         return driver
 
 
+class CanHarness:
+    """The Wood-Berry plant node (sim/can_node.py) with its python-can-remote bridge on an
+    ephemeral loopback port; the driver joins with ``interface: remote``. Stopping the
+    peer closes the bridge, as unplugging a USB adapter would."""
+
+    has_peer = True
+    inputs = ("y1", "y2")
+    outputs: ClassVar[dict[str, float]] = {"u1": 0.25, "u2": -0.5}
+    read_budget = 0.3
+    reconnect_within = 5.0
+
+    def __init__(self) -> None:
+        self.node = None  # type: ignore[var-annotated]
+        self.port = 0
+
+    async def start_peer(self) -> None:
+        if self.node is not None:
+            return
+        from drivers.simulator import SimulatorOptions
+        from sim.can_node import PlantCanNode
+        from sim.plant_host import PlantHost
+
+        plant = SimulatorOptions.model_validate({"scenario": "servo"}).plant
+        host = PlantHost(plant, "servo", 60.0)
+        self.node = PlantCanNode(host, "config/woodberry.dbc", bridge=("127.0.0.1", self.port), speed=600.0)
+        await self.node.start()
+        self.port = self.node.port
+
+    async def stop_peer(self) -> None:
+        if self.node is not None:
+            node, self.node = self.node, None
+            await node.close()
+
+    def make_driver(self) -> Driver:
+        cls = load_driver_class("can")
+        opts = cls.options_model.model_validate(
+            {
+                "database": "config/woodberry.dbc",
+                "interface": "remote",
+                "channel": f"ws://127.0.0.1:{self.port}/",
+                "reconnect_min": "0.05 s",
+                "reconnect_max": "0.2 s",
+            }
+        )
+        tags = [
+            TagBinding("y1", cls.validate_address({"message": "WB_Measurements", "signal": "Y1"})),
+            TagBinding("y2", cls.validate_address({"message": "WB_Measurements", "signal": "Y2"})),
+            TagBinding("u1", cls.validate_address({"message": "WB_Command", "signal": "U1"}), True, False),
+            TagBinding("u2", cls.validate_address({"message": "WB_Command", "signal": "U2"}), True, False),
+        ]
+        driver = cls("bus", opts, tags, WallClock(), 1.0)
+        driver.configure()
+        return driver
+
+
 HARNESSES: dict[str, Callable[[], ContractHarness]] = {
     "simulator": SimulatorHarness,
     "modbus": ModbusHarness,
+    "can": CanHarness,
 }
 
 
