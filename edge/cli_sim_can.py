@@ -32,7 +32,7 @@ def add_can_arguments(serve: Any) -> None:
     serve.add_argument("--record", help="CAN: write the bus traffic to this file (.blf, .asc, .log, .csv, .trc)")
 
 
-def build_can_node(args: argparse.Namespace):  # type: ignore[no-untyped-def]
+def build_can_node(args: argparse.Namespace) -> Any:
     """The PlantCanNode described by the arguments and the config (not started)."""
     from drivers.simulator import SimulatorOptions
     from edge.config import driver_options, load_config
