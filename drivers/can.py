@@ -254,6 +254,7 @@ class CanDriver(PushedDriver):
         self._notifier = can.Notifier(bus, listeners, timeout=0.2)  # thread based; the listener hops to the loop
         for alive in self._alive.values():
             alive.reset()
+        self._sync_value = None  # after a (re)connect the first sync frame on this bus counts
         for tx in self._tx.values():
             if tx.task is not None:  # restart periodic transmission after a reconnect
                 tx.task = None
@@ -348,8 +349,8 @@ class CanDriver(PushedDriver):
                 self._sync_event.set()
 
     async def read(self, tags: Sequence[str]) -> dict[str, Reading]:
-        if self._plan is not None and self._plan.sync is not None and self._bus is not None:
-            await self._wait_sync()
+        if self._plan is not None and self._plan.sync is not None and self.opts.sync is not None:
+            await self._wait_sync(self.opts.sync.timeout)
         now = self.clock.now()
         out: dict[str, Reading] = {}
         for name in tags:
@@ -370,13 +371,19 @@ class CanDriver(PushedDriver):
             out[name] = reading
         return out
 
-    async def _wait_sync(self) -> None:
-        if self._sync_value is None or self._sync_value == self._sync_consumed:
-            self._sync_event.clear()
-            try:
-                await asyncio.wait_for(self._sync_event.wait(), timeout=self.opts.sync.timeout if self.opts.sync else 0)
-            except TimeoutError:
-                pass
+    async def _wait_sync(self, timeout: float) -> None:
+        """Wait (at most ``timeout`` in all) for the bus, if it is down, and for the sync
+        signal to change since the previous read."""
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + timeout
+        try:
+            if self._bus is None:
+                await asyncio.wait_for(self._bus_ok.wait(), timeout=timeout)
+            if self._sync_value is None or self._sync_value == self._sync_consumed:
+                self._sync_event.clear()
+                await asyncio.wait_for(self._sync_event.wait(), timeout=max(0.0, deadline - loop.time()))
+        except TimeoutError:
+            pass
         self._sync_consumed = self._sync_value
 
     def _as_sent(self, name: str, now: float) -> Reading:

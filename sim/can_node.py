@@ -252,6 +252,7 @@ class PlantCanNode:
         assert self.bridge is not None
         logging.getLogger("can_remote").setLevel(logging.WARNING)
         host, port = self.bridge
+        port = self.port or port  # a restart listens where the first start did
         try:
             self._server = RemoteServer(host, port, interface=self.interface, channel=self.channel, **self.bus_options)
         except OSError as exc:
@@ -288,6 +289,8 @@ class PlantCanNode:
         self.state = STATE_FINISHED
 
     async def close(self) -> None:
+        """Close the bus and the bridge; the plant is kept, so ``start`` brings the same
+        plant back (on the same port), as a node that was power-cycled with its process."""
         for task in self._tasks:
             task.cancel()
         for task in self._tasks:

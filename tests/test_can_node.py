@@ -10,6 +10,7 @@ import signal
 import subprocess
 import sys
 import threading
+from collections.abc import Awaitable, Callable
 from pathlib import Path
 
 import can
@@ -21,9 +22,12 @@ from can_helpers import WB_DBC, wait_for
 
 from drivers.base import Quality, TagBinding
 from drivers.can import CanDriver, CanOptions
+from drivers.simulator import SimulatorOptions
 from edge.clock import SimClock, WallClock
-from edge.config import AppConfig, parse_config
+from edge.config import AppConfig, driver_options, parse_config
 from edge.runtime import run_async
+from sim.can_node import PlantCanNode
+from sim.plant_host import PlantHost
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM_CFG = ROOT / "config" / "woodberry-sim.yaml"
@@ -135,6 +139,61 @@ async def test_closed_loop_over_can_equals_the_in_process_simulator(tmp_path: Pa
         assert len(commands) == 301, path
         assert max(s["K"] for s in status) == 300, path  # type: ignore[index]
         assert commands[-1]["U1"] == pytest.approx(via.trend["u1"][-1], abs=1e-5), path  # type: ignore[index]
+
+
+class HookClock(SimClock):
+    """Simulated time that runs a test action when a given time is reached (between samples)."""
+
+    def __init__(self, hooks: dict[float, Callable[[], Awaitable[None]]]) -> None:
+        super().__init__()
+        self.hooks = dict(hooks)
+
+    async def sleep_until(self, deadline: float) -> None:
+        await super().sleep_until(deadline)
+        for t in sorted(self.hooks):
+            if deadline >= t:
+                await self.hooks.pop(t)()
+
+
+async def test_node_outage_failsafe_at_once_and_bumpless_return() -> None:
+    """The runtime over the bridge; the node (this process, so the plant survives) goes
+    away at 300 min and is back at 303 min. Quality is BAD from the first sample of the
+    outage (the bridge's socket closes: no receive timeout to wait for), the loops are in
+    their fail-safe (hold / value 0.2), and control resumes without a proportional kick
+    from the first sample after the return."""
+    sim = sim_config()
+    opts = driver_options(sim)["plant"]
+    assert isinstance(opts, SimulatorOptions)
+    host = PlantHost(opts.plant, opts.scenario, sim.sample_period, setpoints=opts.setpoints, step=opts.step)
+    node = PlantCanNode(host, str(WB_DBC), bridge=("127.0.0.1", 0), lockstep=True)
+    await node.start()
+    clock = HookClock({300 * MIN: node.close, 303 * MIN: node.start})
+    data = yaml.safe_load(CAN_CFG.read_text(encoding="utf-8"))
+    data["drivers"]["plant"]["options"].update(
+        channel=node.url, database=str(WB_DBC), reconnect_min="0.02 s", reconnect_max="0.1 s",
+        sync={"message": "WB_Status", "signal": "K", "timeout": "1 s"},
+    )  # fmt: skip
+    data["loops"][1]["failsafe"] = {"action": "value", "value": 0.2}
+    for u in ("u1", "u2"):  # the refused writes of the outage would hold the fail-safe one sample longer
+        data["tags"][u]["max_failed_writes"] = 100
+    try:
+        result = await run_async(parse_config(data, source=str(CAN_CFG)), clock=clock, duration=330 * MIN)
+    finally:
+        await node.close()
+    tr = result.trend
+    t = tr["t_min"]
+    out = (t >= 300) & (t < 303)
+    assert set(tr["q_y1"][out]) == {"bad"} and set(tr["q_d"][out]) == {"bad"}
+    assert set(tr["q_y1"][~out]) == {"good"} and set(tr["q_y2"][~out]) == {"good"}
+    assert set(tr["state_y1"][out]) == {"FAILSAFE"} and set(tr["state_y2"][out]) == {"FAILSAFE"}
+    assert set(tr["state_y1"][~out]) == {"AUTO"}
+    k0 = int(np.argmax(out))
+    assert np.all(tr["u1"][out] == tr["u1"][k0 - 1]) and np.all(tr["u2"][out] == 0.2)
+    k1 = int(np.argmax(t >= 303))
+    for u, y, r, kc, ti in (("u1", "y1", "r_y1", 0.2, 4.44), ("u2", "y2", "r_y2", -0.04, 2.67)):
+        e = tr[r][k1] - tr[y][k1]
+        assert abs(tr[u][k1] - tr[u][k1 - 1]) <= abs(kc / ti * e) + 1e-12, u  # integral step only, no P kick
+    assert len(np.unique(tr["u1"][k1:])) > 10  # controlling again
 
 
 def _node_driver(url: str) -> CanDriver:
