@@ -65,6 +65,7 @@ async def test_every_signal_type_and_byte_order_round_trips(pick: int) -> None:
         results = await a.write({f"w_{s}": v for m in TX_SIGNALS for s, v in values[m].items()})
         assert all(r.accepted for r in results.values()), results
         await wait_for(lambda: all(b.cached(t.name) is not None for t in rx_tags), what="every signal received")
+        await wait_for(lambda: all(peer.of(m) for m in TX_SIGNALS), what="every frame seen by the peer")
         got = await b.read([t.name for t in rx_tags])
         for m, sigs in TX_SIGNALS.items():
             msg = db.get_message_by_name(m)
