@@ -86,7 +86,7 @@ def generated_dbc() -> str:
 def responder(bus: can.BusABC, dbc: str, stop: threading.Event) -> None:
     """Answer every Cmd9 with Ans0..9 (pre-encoded; Seq advances): the far end of the
     100-signal workload, in a thread of this process or of the subprocess."""
-    db = cantools.database.load_file(dbc)
+    db: Any = cantools.database.load_file(dbc)
     answers = [db.get_message_by_name(f"Ans{m}") for m in range(10)]
     payloads = [a.encode({s.name: 0.25 for s in a.signals}) for a in answers[:9]]
     seq = 0
@@ -231,13 +231,12 @@ class RawClient:
 
     def __init__(self, workload: str, dbc: str, bus: dict[str, Any]) -> None:
         self.workload = workload
-        self.db = cantools.database.load_file(str(WB_DBC) if workload == "woodberry" else dbc)
+        db: Any = cantools.database.load_file(str(WB_DBC) if workload == "woodberry" else dbc)
+        self.db = db
         self.bus = can.Bus(**bus)
         self.loop = asyncio.get_running_loop()
         self.queue: asyncio.Queue[can.Message] = asyncio.Queue()
-        self.notifier = can.Notifier(
-            self.bus, [lambda m: self.loop.call_soon_threadsafe(self.queue.put_nowait, m)], timeout=0.2
-        )
+        self.notifier = can.Notifier(self.bus, [self._on_frame], timeout=0.2)
         if workload == "woodberry":
             self.tx = [self.db.get_message_by_name("WB_Command")]
             self.seq_id, self.seq_signal = 0x300, "K"
@@ -247,6 +246,9 @@ class RawClient:
         self.counter = 0
         self.last_seq: float | None = None
         self.values: dict[str, float] = {}
+
+    def _on_frame(self, msg: can.Message) -> None:
+        self.loop.call_soon_threadsafe(self.queue.put_nowait, msg)
 
     def _crc(self, message: Any, data: dict[str, float]) -> int:
         return crc8_sae_j1850(message.encode({**data, "CRC": 0}))
@@ -281,7 +283,7 @@ class RawClient:
             msg = self.queue.get_nowait()
             if msg.arbitration_id == self.seq_id:
                 decoded = self.db.get_message_by_frame_id(self.seq_id).decode(msg.data, decode_choices=False)
-                self.last_seq = decoded[self.seq_signal]  # type: ignore[index]
+                self.last_seq = decoded[self.seq_signal]
 
     def close(self) -> None:
         self.notifier.stop()
