@@ -20,7 +20,7 @@ from edge.errors import ConfigError, EdgeError, ScenarioError
 EXIT_OK, EXIT_RUNTIME, EXIT_USAGE = 0, 1, 2
 
 #: top-level module -> the extra that installs it
-_EXTRAS = {"pymodbus": "modbus", "asyncua": "opcua", "can": "can", "cantools": "can", "can_remote": "can", "matplotlib": "plots"}
+_EXTRAS = {"pymodbus": "modbus", "asyncua": "opcua", "can": "can", "cantools": "can", "matplotlib": "plots"}
 
 
 class _Parser(argparse.ArgumentParser):
