@@ -40,6 +40,9 @@ from edge.errors import ConfigError, DriverError
 
 __all__ = ["CanAddress", "CanDriver", "CanOptions"]
 
+#: consecutive send errors after which the bus is reopened
+SEND_FAILURES_TO_REOPEN = 3
+
 
 class _Listener:
     """python-can listener that moves frames and errors to the event loop thread."""
@@ -137,6 +140,8 @@ class CanDriver(PushedDriver):
         self._tx_tag: dict[str, str] = {}
         self._tx_ids: set[int] = set()
         self._echoed = 0  # own frames seen again (recording only)
+        self._send_failures = 0
+        self._tasks: set[asyncio.Task[None]] = set()
         self._alive: dict[int, AliveCheck] = {}
         self._stale_after: dict[str, float | None] = {}
         self._bad_after: dict[str, float | None] = {}
@@ -161,6 +166,7 @@ class CanDriver(PushedDriver):
     @classmethod
     def check_bindings(cls, options: BaseModel, tags: Sequence[TagBinding]) -> None:
         assert isinstance(options, CanOptions)
+        _check_interface(options)
         resolve(options, tags)
 
     @classmethod
@@ -170,6 +176,7 @@ class CanDriver(PushedDriver):
 
     def configure(self) -> None:
         try:
+            _check_interface(self.opts)
             plan = resolve(self.opts, list(self.tags.values()))
         except ValueError as exc:
             raise ConfigError(f"driver {self.name!r}: {exc}") from exc
@@ -299,12 +306,17 @@ class CanDriver(PushedDriver):
             if not await self._open():
                 delay = min(delay * 2, self.opts.reconnect_max)
 
+    def _background(self, coro: Any) -> None:
+        task = asyncio.get_running_loop().create_task(coro)
+        self._tasks.add(task)  # keep a reference until it is done
+        task.add_done_callback(self._tasks.discard)
+
     def _on_bus_error(self, exc: Exception, generation: int) -> None:
         if generation != self._generation or self._closing:
             return
         self._health.counters["bus_errors"] += 1
         self._lost(f"bus lost: {exc or type(exc).__name__}")
-        asyncio.get_running_loop().create_task(self._drop_bus())
+        self._background(self._drop_bus())
 
     # ------------------------------------------------------------ receive
 
@@ -437,15 +449,7 @@ class CanDriver(PushedDriver):
                 tx.task = None
                 return self._start_periodic(tx) or "periodic task stopped; restarted"
             return None  # the task's modifier picks up the new values before its next frame
-        try:
-            frame = tx.frame(can)
-            self._bus.send(frame, timeout=self.opts.send_timeout)
-        except Exception as exc:  # CanOperationError, bus off, a closed bridge socket
-            self._health.counters["send_errors"] += 1
-            self._health.last_error = f"send {tx.codec.name}: {exc}"
-            return f"send error: {exc}"
-        self._health.counters["frames_tx"] += 1
-        return None
+        return self._send_now(can, tx)
 
     def _start_periodic(self, tx: _Tx) -> str | None:
         """A python-can periodic task at the message's cycle time (re-encoded every frame)."""
@@ -494,11 +498,22 @@ class CanDriver(PushedDriver):
         return results
 
     def _send_now(self, can: Any, tx: _Tx) -> str | None:
+        """One frame now; the refusal reason or None. ``SEND_FAILURES_TO_REOPEN`` failures
+        in a row (a bus-off that does not clear, a dead adapter or bridge) drop the bus,
+        and the supervisor reopens it."""
+        if self._bus is None:
+            return f"bus down: {self._health.last_error or 'not connected'}"
         try:
             self._bus.send(tx.frame(can), timeout=self.opts.send_timeout)
-        except Exception as exc:
+        except Exception as exc:  # CanOperationError, bus off, a closed bridge socket
             self._health.counters["send_errors"] += 1
+            self._health.last_error = f"send {tx.codec.name}: {exc}"
+            self._send_failures += 1
+            if self._send_failures >= SEND_FAILURES_TO_REOPEN and not self._closing:
+                self._lost(f"bus lost: {self._send_failures} sends failed, last: {exc}")
+                self._background(self._drop_bus())
             return f"send error: {exc}"
+        self._send_failures = 0
         self._health.counters["frames_tx"] += 1
         return None
 
@@ -554,6 +569,14 @@ def _ms(seconds: float) -> str:
 
 def _is_remote(bus: Any) -> bool:
     return type(bus).__module__.startswith("can_remote")
+
+
+def _check_interface(options: CanOptions) -> None:
+    if options.interface not in _interfaces():
+        raise ValueError(
+            f"interface: {options.interface!r} is not a python-can interface "
+            f"(installed: {', '.join(sorted(_interfaces()))})"
+        )
 
 
 def _interfaces() -> set[str]:

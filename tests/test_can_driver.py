@@ -305,6 +305,36 @@ async def test_periodic_transmission_keeps_its_cycle_and_stops_after_the_safe_ou
         peer.close()
 
 
+async def test_send_errors_are_refused_per_tag_and_the_bus_comes_back() -> None:
+    """The driver's bus object dies under it (as a USB adapter unplugged: python-can raises
+    on every call): writes are refused per tag with the reason, the bus is reopened in the
+    background, and writes reach the peer again."""
+    chan = channel()
+    peer = Peer(chan, WB_DBC)
+    tags = [tag("u1", "WB_Command", "U1", writable=True, readable=False), tag("y1", "WB_Measurements", "Y1")]
+    d = make_driver(tags, WallClock(), database=str(WB_DBC), interface="virtual", channel=chan, reconnect_min="0.02 s")
+    await d.activate()
+    try:
+        assert (await d.write({"u1": 1.0}))["u1"].accepted
+        d._bus.shutdown()  # the real bus object closed from under the driver
+        res = await d.write({"u1": 2.0})
+        assert not res["u1"].accepted and ("send error" in res["u1"].reason or "bus down" in res["u1"].reason)
+        await wait_for(lambda: d.health().counters["connects"] == 2, what="the bus reopened")
+        assert d.health().state == "connected"
+        assert (await d.write({"u1": 3.0}))["u1"].accepted
+        await wait_for(
+            lambda: any(abs(f["U1"] - 3.0) < 1e-9 for f in peer.decoded("WB_Command")), what="the frame after recovery"
+        )
+        peer.send("WB_Measurements", {"Y1": 1.25, "Y2": 0, "Alive": 0, "CRC": 0})
+        await wait_for(
+            lambda: d.cached("y1") is not None and abs(d.cached("y1").value - 1.25) < 1e-9,
+            what="receive after recovery",
+        )  # type: ignore[union-attr]
+    finally:
+        await d.close()
+        peer.close()
+
+
 def _err(tags: list, **options) -> str:  # type: ignore[no-untyped-def]
     with pytest.raises(ConfigError) as info:
         make_driver(tags, **options)
@@ -324,6 +354,8 @@ def test_config_errors_name_the_tag() -> None:
         [tag("a", "WB_Measurements", "Alive")], database=str(WB_DBC), e2e={"WB_Measurements": {"counter": "Alive"}}
     )
     assert "tag 'a'" in msg and "end-to-end" in msg
+    msg = _err([tag("a", "T_Short", "V")], interface="vcan")
+    assert "'vcan' is not a python-can interface" in msg and "socketcan" in msg
     msg = _err([tag("a", "T_Short", "V")], database="nowhere.dbc")
     assert "nowhere.dbc" in msg and "no such file" in msg
 
