@@ -137,7 +137,8 @@ async def test_closed_loop_over_can_equals_the_in_process_simulator(tmp_path: Pa
             if m.arbitration_id == 0x300
         ]
         assert len(commands) == 301, path
-        assert max(s["K"] for s in status) == 300, path  # type: ignore[index]
+        # the node recorded its answer to the last command; the controller may close before it arrives
+        assert max(s["K"] for s in status) in ((300,) if path.name == "node.blf" else (299, 300)), path  # type: ignore[index]
         assert commands[-1]["U1"] == pytest.approx(via.trend["u1"][-1], abs=1e-5), path  # type: ignore[index]
 
 
