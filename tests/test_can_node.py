@@ -4,12 +4,14 @@ equals the in-process simulator run, the node killed and restarted, recordings."
 
 from __future__ import annotations
 
+import asyncio
 import os
 import re
 import signal
 import subprocess
 import sys
 import threading
+import time
 from collections.abc import Awaitable, Callable
 from pathlib import Path
 
@@ -197,9 +199,10 @@ async def test_node_outage_failsafe_at_once_and_bumpless_return() -> None:
     assert len(np.unique(tr["u1"][k1:])) > 10  # controlling again
 
 
-def _node_driver(url: str) -> CanDriver:
+def _node_driver(url: str, **options: object) -> CanDriver:
     opts = CanOptions.model_validate(
         {
+            **options,
             "database": str(WB_DBC),
             "interface": "remote",
             "channel": url,
@@ -261,3 +264,33 @@ def test_serve_refuses_a_non_loopback_host() -> None:
     )  # fmt: skip
     assert out.returncode != 0
     assert "not a loopback address" in out.stderr + out.stdout and "Traceback" not in out.stderr
+
+
+async def test_periodic_commands_over_the_bridge_reach_the_node_and_stop_after_the_safe_outputs() -> None:
+    """tx: periodic on a remote bus runs python-can's thread-based task on the client
+    (python-can-remote's own cannot re-encode frames): the node counts ~10 commands a
+    second, all passing its CRC and alive checks, the last one the safe outputs; none after."""
+    sim = sim_config()
+    opts = driver_options(sim)["plant"]
+    assert isinstance(opts, SimulatorOptions)
+    host = PlantHost(opts.plant, opts.scenario, sim.sample_period, setpoints=opts.setpoints, step=opts.step)
+    node = PlantCanNode(host, str(WB_DBC), bridge=("127.0.0.1", 0), speed=1.0)
+    await node.start()
+    driver = _node_driver(node.url or "", tx="periodic")
+    try:
+        await driver.activate()
+        await wait_for(lambda: driver.health().state == "connected")
+        assert all(r.accepted for r in (await driver.write({"u1": 0.5, "u2": -0.25})).values())
+        t0 = time.monotonic()
+        await wait_for(lambda: node.commands >= 10, timeout=10, what="10 periodic commands at the node")
+        rate = node.commands / (time.monotonic() - t0)
+        assert 5 < rate < 15, rate  # 100 ms cycle (loose: arrival at the node, through the bridge)
+        assert host.value("u1") == pytest.approx(0.5) and node.rejected == 0
+        await driver.deactivate({"u1": 0.0, "u2": 0.0})
+        await wait_for(lambda: host.value("u1") == 0.0, what="the safe outputs at the node")
+        n = node.commands
+        await asyncio.sleep(0.35)
+        assert node.commands == n  # the task stopped after the safe frame
+    finally:
+        await driver.close()
+        await node.close()
