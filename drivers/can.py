@@ -261,7 +261,7 @@ class CanDriver(PushedDriver):
         self._notifier = can.Notifier(bus, listeners, timeout=0.2)  # thread based; the listener hops to the loop
         for alive in self._alive.values():
             alive.reset()
-        self._sync_value = None  # after a (re)connect the first sync frame on this bus counts
+        self._sync_value = self._sync_consumed = None  # after a (re)connect the first sync frame counts
         for tx in self._tx.values():
             if tx.task is not None:  # restart periodic transmission after a reconnect
                 tx.task = None
@@ -279,11 +279,11 @@ class CanDriver(PushedDriver):
 
     async def _drop_bus(self) -> None:
         notifier, bus = self._notifier, self._bus
+        tasks = [tx.task for tx in self._tx.values() if tx.task is not None]  # this bus's, not a reopened one's
         self._notifier = self._bus = None
         self._generation += 1  # frames still queued from the old bus are ignored
-        for tx in self._tx.values():
-            if tx.task is not None:
-                await _stop_task(tx.task)
+        for task in tasks:
+            await _stop_task(task)
         if notifier is not None:
             await asyncio.to_thread(notifier.stop, 1.0)
         if bus is not None:
