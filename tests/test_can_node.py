@@ -294,3 +294,39 @@ async def test_periodic_commands_over_the_bridge_reach_the_node_and_stop_after_t
     finally:
         await driver.close()
         await node.close()
+
+
+async def test_node_process_killed_mid_run_failsafe_within_one_sample_then_bumpless() -> None:
+    """The runtime against the lockstep node in another process, killed with SIGKILL at
+    300 min and started again (a fresh plant, same port) at 303 min: the first sample
+    after the kill is already BAD and in fail-safe, the first after the restart GOOD and
+    in AUTO, without a proportional kick."""
+    holder = {"node": NodeProcess("--lockstep").start()}
+
+    async def kill() -> None:
+        holder["node"].kill()
+
+    async def restart() -> None:
+        holder["node"] = NodeProcess("--lockstep", port=holder["node"].port).start()
+
+    clock = HookClock({300 * MIN: kill, 303 * MIN: restart})
+    data = yaml.safe_load(CAN_CFG.read_text(encoding="utf-8"))
+    data["drivers"]["plant"]["options"].update(
+        channel=holder["node"].url, database=str(WB_DBC), reconnect_min="0.02 s", reconnect_max="0.1 s",
+        sync={"message": "WB_Status", "signal": "K", "timeout": "1 s"},
+    )  # fmt: skip
+    for u in ("u1", "u2"):  # the refused writes of the outage would hold the fail-safe one sample longer
+        data["tags"][u]["max_failed_writes"] = 100
+    try:
+        result = await run_async(parse_config(data, source=str(CAN_CFG)), clock=clock, duration=320 * MIN)
+    finally:
+        holder["node"].stop()
+    tr = result.trend
+    t = tr["t_min"]
+    out = (t >= 300) & (t < 303)
+    assert set(tr["q_y1"][out]) == {"bad"} and set(tr["state_y1"][out]) == {"FAILSAFE"}
+    assert set(tr["q_y1"][~out]) == {"good"} and set(tr["state_y1"][~out]) == {"AUTO"}
+    k1 = int(np.argmax(t >= 303))
+    for u, y, r, kc, ti in (("u1", "y1", "r_y1", 0.2, 4.44), ("u2", "y2", "r_y2", -0.04, 2.67)):
+        e = tr[r][k1] - tr[y][k1]
+        assert abs(tr[u][k1] - tr[u][k1 - 1]) <= abs(kc / ti * e) + 1e-12, u  # integral step only, no P kick
