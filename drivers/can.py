@@ -33,7 +33,7 @@ from typing import Any, ClassVar
 from pydantic import BaseModel
 
 from drivers.base import ACCEPTED, Capabilities, PushedDriver, Quality, Reading, TagBinding, WriteResult, bad, refused
-from drivers.can_db import CanAddress, CanOptions, MessageCodec, Plan, resolve
+from drivers.can_db import CanAddress, CanOptions, MessageCodec, Plan, Recorder, resolve
 from drivers.can_e2e import AliveCheck, AliveVerdict
 from edge.clock import Clock
 from edge.errors import ConfigError, DriverError
@@ -78,20 +78,6 @@ class _Listener:
         pass
 
 
-class _KeepOpen:
-    """The recorder as a Notifier listener that outlives the Notifier: a reconnect makes a
-    new Notifier, and ``Notifier.stop`` would otherwise close the file."""
-
-    def __init__(self, writer: Any) -> None:
-        self._writer = writer
-
-    def __call__(self, msg: Any) -> None:
-        self._writer.on_message_received(msg)
-
-    def stop(self) -> None:
-        pass
-
-
 class _Tx:
     """One transmitted message: its current signal values and its periodic task."""
 
@@ -130,7 +116,7 @@ class CanDriver(PushedDriver):
         self._plan: Plan | None = None
         self._bus: Any = None
         self._notifier: Any = None
-        self._writer: Any = None
+        self._writer: Recorder | None = None
         self._generation = 0
         self._loop: asyncio.AbstractEventLoop | None = None
         self._supervisor: asyncio.Task[None] | None = None
@@ -251,12 +237,12 @@ class CanDriver(PushedDriver):
         listeners: list[Any] = [_Listener(self._loop, self, self._generation)]
         if self.opts.record and self._writer is None:
             try:
-                self._writer = can.Logger(self.opts.record)
+                self._writer = Recorder(self.opts.record)
             except Exception as exc:
                 await asyncio.to_thread(bus.shutdown)
                 raise DriverError(f"driver {self.name!r}: cannot record to {self.opts.record!r}: {exc}") from exc
         if self._writer is not None:
-            listeners.append(_KeepOpen(self._writer))
+            listeners.append(self._writer)
         self._bus = bus
         self._notifier = can.Notifier(bus, listeners, timeout=0.2)  # thread based; the listener hops to the loop
         for alive in self._alive.values():
@@ -536,7 +522,7 @@ class CanDriver(PushedDriver):
         await self._drop_bus()
         if self._writer is not None:
             writer, self._writer = self._writer, None
-            await asyncio.to_thread(writer.stop)
+            await asyncio.to_thread(writer.close)
         self._health.state = "closed"
 
 

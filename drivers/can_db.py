@@ -13,6 +13,7 @@ The plant node (``sim.can_node``) uses the same codec, so both ends agree.
 from __future__ import annotations
 
 import difflib
+import logging
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -27,6 +28,7 @@ from edge.units import Duration
 
 __all__ = [
     "CanAddress",
+    "Recorder",
     "CanOptions",
     "E2EOptions",
     "MessageCodec",
@@ -115,6 +117,37 @@ class CanOptions(StrictModel):
             if self.data_bitrate is not None:
                 kw["data_bitrate"] = self.data_bitrate
         return kw
+
+
+log = logging.getLogger("edge.can")
+
+
+class Recorder:
+    """The bus traffic to a file with python-can's writer for the suffix (``can.Logger``:
+    .blf, .asc, .log, .csv, .trc, ...), as a Notifier listener that never breaks the
+    receive path (a frame the writer cannot store is counted and logged once) and that
+    outlives a Notifier (``Notifier.stop`` calls ``stop``; the file closes in ``close``)."""
+
+    def __init__(self, path: str) -> None:
+        import can
+
+        self.path = path
+        self._writer = can.Logger(path)
+        self.errors = 0
+
+    def __call__(self, msg: Any) -> None:
+        try:
+            self._writer.on_message_received(msg)
+        except Exception as exc:  # a writer's format limit must not stop the Notifier thread
+            self.errors += 1
+            if self.errors == 1:
+                log.warning("recording %s: a frame could not be written (%s); counting further ones", self.path, exc)
+
+    def stop(self) -> None:
+        """Called by ``Notifier.stop``: the file stays open for the next Notifier."""
+
+    def close(self) -> None:
+        self._writer.stop()
 
 
 def load_database(path: str) -> Any:

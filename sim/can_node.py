@@ -34,7 +34,7 @@ import threading
 import time
 from typing import Any
 
-from drivers.can_db import E2EOptions, MessageCodec, load_database
+from drivers.can_db import E2EOptions, MessageCodec, Recorder, load_database
 from drivers.can_e2e import AliveCheck
 from edge.errors import ConfigError
 from sim.plant_host import Lockstep, PlantHost
@@ -97,7 +97,9 @@ class PlantCanNode:
             raise ConfigError("speed must be > 0")
         self.node = node
         self.interface = interface
-        self.channel = channel or f"edge-plant-{id(self):x}"
+        # a private virtual channel; the name ends in "can0" because recorders (BLF) read a
+        # channel number from its trailing digits
+        self.channel = channel or f"edge-plant-{id(self):x}-can0"
         self.bus_options = dict(bus_options or {})
         self.bridge = None if bridge is None else (check_loopback_host(bridge[0]), int(bridge[1]))
         self.record = record
@@ -229,7 +231,7 @@ class PlantCanNode:
         listeners: list[Any] = [lambda msg: loop.call_soon_threadsafe(self._on_frame, msg)]
         if self.record:
             try:
-                self._writer = can.Logger(self.record)
+                self._writer = Recorder(self.record)
             except Exception as exc:
                 self._bus.shutdown()
                 raise ConfigError(f"cannot record to {self.record!r}: {exc}") from exc
@@ -308,16 +310,15 @@ class PlantCanNode:
                     client.close()
                 except Exception:
                     pass
-        if self._notifier is not None:  # stops its listeners too: the recording is closed
+        if self._notifier is not None:
             notifier, self._notifier = self._notifier, None
             await asyncio.to_thread(notifier.stop, 1.0)
-            self._writer = None
         if self._bus is not None:
             bus, self._bus = self._bus, None
             bus.shutdown()
         if self._writer is not None:
             writer, self._writer = self._writer, None
-            writer.stop()
+            writer.close()
 
 
 def describe(node: PlantCanNode) -> str:

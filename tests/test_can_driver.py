@@ -335,6 +335,24 @@ async def test_send_errors_are_refused_per_tag_and_the_bus_comes_back() -> None:
         peer.close()
 
 
+async def test_a_frame_the_recorder_cannot_store_does_not_stop_receiving(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """BLF stores a channel number, taken from the channel name's trailing digits; a
+    name ending in 13 digits does not fit. The recording counts it; the driver still
+    receives every frame (the writer runs in the Notifier thread, which must not die)."""
+    chan = f"bad-{10**12}"
+    d = make_driver([tag("v", "T_Short", "V")], interface="virtual", channel=chan, record=str(tmp_path / "t.blf"))
+    peer = Peer(chan)
+    await d.activate()
+    try:
+        for k in range(3):
+            peer.send("T_Short", {"V": 10 + k, "Cnt": k})
+        await wait_for(lambda: d.cached("v") is not None and d.cached("v").value == 12, what="all three frames")  # type: ignore[union-attr]
+        assert d._writer is not None and d._writer.errors >= 3
+    finally:
+        await d.close()
+        peer.close()
+
+
 def _err(tags: list, **options) -> str:  # type: ignore[no-untyped-def]
     with pytest.raises(ConfigError) as info:
         make_driver(tags, **options)

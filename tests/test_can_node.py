@@ -70,8 +70,9 @@ class NodeProcess:
         if not ready.wait(timeout) or self.proc.poll() is not None:
             self.stop()
             raise AssertionError("plant node did not get ready:\n" + "\n".join(self.lines))
-        found = re.search(r"ws://127\.0\.0\.1:(\d+)/", self.lines[-1])
-        assert found, self.lines[-1]
+        ready_line = next(line for line in self.lines if line.startswith("ready:"))
+        found = re.search(r"ws://127\.0\.0\.1:(\d+)/", ready_line)
+        assert found, ready_line
         self.url, self.port = found.group(0), int(found.group(1))
         return self
 
