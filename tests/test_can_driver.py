@@ -25,6 +25,7 @@ TX_SIGNALS = {
     "T_Float": ["F32", "F32M"],
     "T_Double": ["F64"],
     "T_Extended": ["S32", "U32"],
+    "T_FD": ["FD_U16", "FD_F64", "FD_S32M", "FD_Last"],  # CAN FD, 64 bytes
 }
 
 
@@ -49,7 +50,8 @@ def _values(db: cantools.database.Database, message: str, pick: int) -> dict[str
 @pytest.mark.parametrize("pick", [0, 1, 2])
 async def test_every_signal_type_and_byte_order_round_trips(pick: int) -> None:
     """Driver A sends every signal (Intel and Motorola, signed and unsigned, 1..64 bits,
-    scaled with offsets, float32 both orders, float64, an extended id); driver B reads
+    scaled with offsets, float32 both orders, float64, an extended id, a 64-byte CAN FD
+    frame); driver B reads
     them. Both must equal cantools' own round trip, and A's frames cantools' encoding."""
     chan = channel()
     db = cantools.database.load_file(str(TYPES_DBC))
@@ -72,6 +74,7 @@ async def test_every_signal_type_and_byte_order_round_trips(pick: int) -> None:
             expected_bytes = msg.encode(values[m])
             expected = msg.decode(expected_bytes, decode_choices=False)
             assert [bytes(f.data) for f in peer.of(m)] == [bytes(expected_bytes)], m  # one frame, cantools' bytes
+            assert [f.is_fd for f in peer.of(m)] == [msg.is_fd], m
             for s in sigs:
                 assert got[f"r_{s}"].quality is Quality.GOOD, (s, got[f"r_{s}"])
                 assert got[f"r_{s}"].value == pytest.approx(float(expected[s]), rel=1e-12, abs=0), s
