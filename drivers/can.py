@@ -191,16 +191,7 @@ class CanDriver(PushedDriver):
     # ------------------------------------------------------------ bus lifecycle
 
     async def activate(self) -> None:
-        _ = self.plan
-        try:
-            import can  # noqa: F401 - fail early and clearly if python-can is missing
-        except ImportError as exc:
-            raise DriverError(f"driver {self.name!r}: python-can is not installed ({exc})") from exc
-        if self.opts.interface not in _interfaces():
-            raise DriverError(
-                f"driver {self.name!r}: unknown python-can interface {self.opts.interface!r} "
-                f"(installed: {', '.join(sorted(_interfaces()))})"
-            )
+        _ = self.plan  # configured (the interface name and the database checked)
         self._loop = asyncio.get_running_loop()
         self._closing = False
         self._health.state = "connecting"
@@ -430,10 +421,10 @@ class CanDriver(PushedDriver):
         if self.opts.tx == "periodic" and tx.codec.cycle_time:
             if tx.task is None:
                 return self._start_periodic(tx)
-            if getattr(tx.task, "stopped", False):  # the task died on a send error
+            if getattr(tx.task, "stopped", False):  # the task died on a send error: a new one
                 self._health.counters["send_errors"] += 1
                 tx.task = None
-                return self._start_periodic(tx) or "periodic task stopped; restarted"
+                return self._start_periodic(tx)
             return None  # the task's modifier picks up the new values before its next frame
         return self._send_now(can, tx)
 
