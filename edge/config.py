@@ -21,6 +21,7 @@ from drivers import available_drivers, load_driver_class
 from drivers.base import TagBinding
 from edge.errors import ConfigError
 from edge.schema import StrictModel
+from edge.trend import TrendOptions
 from edge.units import Duration, Rate
 from edge.yaml_lines import KeyPath, format_path, line_of, load_yaml_with_lines
 
@@ -196,6 +197,7 @@ class RunConfig(StrictModel):
         default=False, description="the devices' clocks and this PC's are synchronised (allows max_age_by: source)"
     )
     audit_file: str | None = Field(default=None, description="append every operator command as a JSON line here")
+    trend: TrendOptions = Field(default_factory=TrendOptions, description="rolling trend files in out_dir")
 
 
 class NeuralRuntimeConfig(StrictModel):

@@ -480,7 +480,7 @@ async def run_async(
         app.stats = scheduler.stats
         built = build_observers(  # the metrics are served above, before the drivers start
             Path(out_dir) if out_dir is not None else None,
-            None,  # TrendOptions defaults until RunConfig has its 'trend' block
+            cfg.run.trend,
             max_samples if progress else False,
             None,
             samples=max_samples,
