@@ -202,6 +202,12 @@ class Driver(ABC):
         """Cross-tag checks at config time (overlaps, unknown names); raise ValueError."""
 
     @classmethod
+    def default_limits(cls, options: BaseModel, tags: Sequence[TagBinding]) -> dict[str, tuple[float, float]]:
+        """Valid ranges (driver units) the device declares for some tags, e.g. a CAN
+        signal's min/max in the database; a tag without ``limits`` takes them."""
+        return {}
+
+    @classmethod
     def cycle_budget(cls, options: BaseModel) -> float | None:
         """The longest (real seconds) one read plus one write may block, from the options
         (its timeouts); the runtime checks it against the sample period. None: no wire."""

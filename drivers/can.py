@@ -156,6 +156,19 @@ class CanDriver(PushedDriver):
         resolve(options, tags)
 
     @classmethod
+    def default_limits(cls, options: BaseModel, tags: Sequence[TagBinding]) -> dict[str, tuple[float, float]]:
+        """Each signal's minimum and maximum from the database, where both are declared."""
+        assert isinstance(options, CanOptions)
+        plan = resolve(options, tags)
+        out: dict[str, tuple[float, float]] = {}
+        for name, addr in plan.address.items():
+            signal = plan.database.get_message_by_name(addr.message).get_signal_by_name(addr.signal)
+            lo, hi = signal.minimum, signal.maximum
+            if lo is not None and hi is not None and float(lo) < float(hi):
+                out[name] = (float(lo), float(hi))
+        return out
+
+    @classmethod
     def cycle_budget(cls, options: BaseModel) -> float | None:
         assert isinstance(options, CanOptions)
         return options.send_timeout + (options.sync.timeout if options.sync else 0.0)

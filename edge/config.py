@@ -363,8 +363,16 @@ def _cross_check(cfg: AppConfig, p: _Problems) -> dict[str, Any]:
         cls = load_driver_class(cfg.drivers[dname].type)
         try:
             cls.check_bindings(driver_options[dname], binds)
+            declared = cls.default_limits(driver_options[dname], binds)
         except ValueError as exc:
             p.add(("drivers", dname), str(exc))
+            continue
+        for tname, (lo, hi) in declared.items():  # the device's declared range, in EU
+            tag = tags[tname]
+            if tag.limits is None:
+                gain, offset = tag.scale.coefficients() if tag.scale is not None else (1.0, 0.0)
+                a, b = sorted((lo * gain + offset, hi * gain + offset))
+                tags[tname] = tag.model_copy(update={"limits": (a, b)})
 
     def need_tag(path: KeyPath, name: str | None, *, writable: bool = False) -> None:
         if name is None:

@@ -10,7 +10,7 @@ import statistics
 
 import cantools
 import pytest
-from can_helpers import TYPES_DBC, WB_DBC, ManualClock, Peer, channel, make_driver, tag, wait_for
+from can_helpers import ROOT, TYPES_DBC, WB_DBC, ManualClock, Peer, channel, make_driver, tag, wait_for
 
 from drivers import load_driver_class
 from drivers.base import Quality
@@ -401,3 +401,20 @@ def test_options_are_validated() -> None:
         CanOptions.model_validate({"database": "x.dbc", "bitrat": 500000})
     with pytest.raises(ValidationError, match="counter"):
         CanOptions.model_validate({"database": "x.dbc", "e2e": {"M": {}}})
+
+
+def test_tag_limits_default_to_the_signal_range_from_the_database() -> None:
+    """A tag without `limits` takes the signal's [min, max] (through its scale); given ones win."""
+    import yaml
+
+    from edge.config import parse_config
+
+    data = yaml.safe_load((ROOT / "config" / "woodberry-can.yaml").read_text())
+    data["drivers"]["plant"]["options"]["database"] = str(WB_DBC)
+    del data["tags"]["y1"]["limits"]
+    data["tags"]["y2"].pop("limits")
+    data["tags"]["y2"]["scale"] = {"gain": 2.0, "offset": 1.0}
+    cfg = parse_config(data, source="test")
+    assert cfg.tags["y1"].limits == (-80.0, 80.0)
+    assert cfg.tags["y2"].limits == (-159.0, 161.0)
+    assert cfg.tags["u1"].limits == (-1.9, 1.9)
