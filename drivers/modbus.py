@@ -59,6 +59,7 @@ from drivers.base import (
     refused,
 )
 from drivers.modbus_map import (
+    INT_RANGE,
     Block,
     EncodeError,
     ModbusAddress,
@@ -138,6 +139,20 @@ class ModbusDriver(Driver):
     def check_bindings(cls, options: BaseModel, tags: Sequence[TagBinding]) -> None:
         assert isinstance(options, ModbusOptions)
         check_layout([(t.name, t.address, t.writable) for t in tags], options.device_id)
+
+    @classmethod
+    def default_limits(cls, options: BaseModel, tags: Sequence[TagBinding]) -> dict[str, tuple[float, float]]:
+        """The range each integer register holds (int16: -32768..32767) and 0..1 for bits;
+        floats declare none."""
+        out: dict[str, tuple[float, float]] = {}
+        for tag in tags:
+            addr: ModbusAddress = tag.address
+            if addr.is_bits:
+                out[tag.name] = (0.0, 1.0)
+            elif addr.type in INT_RANGE:
+                lo, hi = INT_RANGE[addr.type]
+                out[tag.name] = (float(lo), float(hi))
+        return out
 
     @classmethod
     def cycle_budget(cls, options: BaseModel) -> float:

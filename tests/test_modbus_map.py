@@ -287,3 +287,16 @@ def test_driver_check_bindings_is_the_config_hook() -> None:
                 TagBinding("b", A(table="holding", address=3, type="int16"), True),
             ],
         )
+
+
+def test_integer_registers_and_bits_declare_their_range_as_default_limits() -> None:
+    from drivers.base import TagBinding
+
+    tags = [
+        TagBinding("a", A(table="holding", address=0, type="int16"), True),
+        TagBinding("b", A(table="input", address=0, type="uint32"), False),
+        TagBinding("c", A(table="coil", address=0), True),
+        TagBinding("f", A(table="input", address=2, type="float32"), False),
+    ]
+    limits = ModbusDriver.default_limits(ModbusOptions(host="127.0.0.1"), tags)
+    assert limits == {"a": (-32768.0, 32767.0), "b": (0.0, 4294967295.0), "c": (0.0, 1.0)}  # floats: none
