@@ -60,6 +60,7 @@ __all__ = [
     "Reading",
     "StrictModel",
     "TagBinding",
+    "TagError",
     "WriteResult",
     "bad",
     "refused",
@@ -119,6 +120,17 @@ ACCEPTED = WriteResult(True)
 
 def refused(reason: str) -> WriteResult:
     return WriteResult(False, reason)
+
+
+class TagError(ValueError):
+    """A config-time problem of named tags (``check_bindings``): the config loader points
+    each problem at its tag's ``address`` line instead of the driver's. ``problems``:
+    (tag, message) pairs; ``tag``: the first tag."""
+
+    def __init__(self, tag: str, message: str, *, more: Sequence[tuple[str, str]] = ()) -> None:
+        self.problems = [(tag, message), *more]
+        self.tag = tag
+        super().__init__("; ".join(m for _, m in self.problems))
 
 
 @dataclass(frozen=True)
@@ -199,7 +211,8 @@ class Driver(ABC):
 
     @classmethod
     def check_bindings(cls, options: BaseModel, tags: Sequence[TagBinding]) -> None:
-        """Cross-tag checks at config time (overlaps, unknown names); raise ValueError."""
+        """Cross-tag checks at config time (overlaps, unknown names); raise ValueError, or
+        TagError when the problem belongs to named tags."""
 
     @classmethod
     def default_limits(cls, options: BaseModel, tags: Sequence[TagBinding]) -> dict[str, tuple[float, float]]:

@@ -22,6 +22,7 @@ from typing import Any, Literal
 
 from pydantic import Field, model_validator
 
+from drivers.base import TagError
 from drivers.can_e2e import CRC_ALGORITHMS
 from edge.schema import StrictModel
 from edge.units import Duration
@@ -269,17 +270,18 @@ class Plan:
 
 def resolve(options: CanOptions, tags: Sequence[Any]) -> Plan:
     """Resolve every tag (``TagBinding``-like: name, address, writable) against the
-    database; ValueError naming the tag for anything the database lacks or forbids."""
+    database; TagError (a ValueError) naming the tag for anything the database lacks or forbids."""
     db = load_database(options.database)
     names = [m.name for m in db.messages]
     plan = Plan(db)
     by_name: dict[str, Any] = {}
 
-    def message(name: str, where: str) -> Any:
+    def message(name: str, where: str, tag: str | None = None) -> Any:
         try:
             return db.get_message_by_name(name)
         except KeyError:
-            raise ValueError(f"{where}: message {name!r} is not in {options.database}{_suggest(name, names)}") from None
+            text = f"{where}: message {name!r} is not in {options.database}{_suggest(name, names)}"
+            raise (TagError(tag, text) if tag is not None else ValueError(text)) from None
 
     for msg_name, prot in options.e2e.items():
         m = message(msg_name, f"e2e.{msg_name}")
@@ -294,24 +296,26 @@ def resolve(options: CanOptions, tags: Sequence[Any]) -> Plan:
     for tag in tags:
         addr = tag.address if isinstance(tag.address, CanAddress) else CanAddress.model_validate(tag.address)
         where = f"tag {tag.name!r}"
-        m = message(addr.message, where)
+        m = message(addr.message, where, tag.name)
         sigs = [s.name for s in m.signals]
         if addr.signal not in sigs:
-            raise ValueError(
-                f"{where}: signal {addr.signal!r} is not in message {addr.message}{_suggest(addr.signal, sigs)}"
+            raise TagError(
+                tag.name,
+                f"{where}: signal {addr.signal!r} is not in message {addr.message}{_suggest(addr.signal, sigs)}",
             )
         e2e = options.e2e.get(m.name)
         if e2e is not None and addr.signal in (e2e.counter, e2e.crc):
-            raise ValueError(f"{where}: {addr.signal} is {m.name}'s end-to-end signal; the driver owns it")
+            raise TagError(tag.name, f"{where}: {addr.signal} is {m.name}'s end-to-end signal; the driver owns it")
         key = (m.name, addr.signal)
         if key in seen and (tag.writable or tags_writable(tags, seen[key])):
-            raise ValueError(f"{where}: {m.name}.{addr.signal} is already written by tag {seen[key]!r}")
+            raise TagError(tag.name, f"{where}: {m.name}.{addr.signal} is already written by tag {seen[key]!r}")
         seen.setdefault(key, tag.name)
         other = by_name.get(m.name)
         if other is not None and other[1] != bool(tag.writable):
-            raise ValueError(
+            raise TagError(
+                tag.name,
                 f"{where}: message {m.name} is both sent (writable tag) and received (tag {other[0]!r}); "
-                "a message goes one way"
+                "a message goes one way",
             )
         by_name.setdefault(m.name, (tag.name, bool(tag.writable)))
         plan.address[tag.name] = addr
@@ -320,16 +324,20 @@ def resolve(options: CanOptions, tags: Sequence[Any]) -> Plan:
             codec = MessageCodec(m, e2e)
         if tag.writable:
             if options.node is not None and m.senders and options.node not in m.senders:
-                raise ValueError(
-                    f"{where}: message {m.name} is sent by {', '.join(m.senders)}, not by node {options.node}"
+                raise TagError(
+                    tag.name, f"{where}: message {m.name} is sent by {', '.join(m.senders)}, not by node {options.node}"
                 )
             if codec.multiplexed:
-                raise ValueError(f"{where}: sending multiplexed message {m.name} is not supported (receiving is)")
+                raise TagError(
+                    tag.name, f"{where}: sending multiplexed message {m.name} is not supported (receiving is)"
+                )
             plan.tx[m.name] = codec
             plan.tx_tags.setdefault(m.name, {})[addr.signal] = tag.name
         else:
             if options.node is not None and options.node in m.senders:
-                raise ValueError(f"{where}: message {m.name} is sent by this node ({options.node}); it is not received")
+                raise TagError(
+                    tag.name, f"{where}: message {m.name} is sent by this node ({options.node}); it is not received"
+                )
             plan.rx[m.frame_id] = codec
             plan.rx_tags.setdefault(m.frame_id, {}).setdefault(addr.signal, []).append(tag.name)
 

@@ -28,6 +28,7 @@ from typing import Literal
 from pydantic import Field, model_validator
 from pymodbus.client.mixin import ModbusClientMixin
 
+from drivers.base import TagError
 from edge.schema import StrictModel
 
 Table = Literal["holding", "input", "coil", "discrete"]
@@ -291,13 +292,14 @@ def split_at_gaps(block: Block) -> list[Block]:
 def check_layout(items: Sequence[tuple[str, ModbusAddress, bool]], default_device: int) -> None:
     """Config-time checks across tags: writes only to writable tables, no two tags share a register.
 
-    Raises ValueError naming the tags involved.
+    Raises TagError (a ValueError) naming the tags involved; each problem belongs to the
+    later tag (the one to move).
     """
-    problems: list[str] = []
+    problems: list[tuple[str, str]] = []
     for name, addr, writable in items:
         if writable and addr.table not in WRITABLE_TABLES:
             problems.append(
-                f"tag {name!r} is writable but {addr.table} is a read-only table (write to holding or coil)"
+                (name, f"tag {name!r} is writable but {addr.table} is a read-only table (write to holding or coil)")
             )
     groups = _group(((n, a) for n, a, _ in items), default_device)
     for (device, table), members in sorted(groups.items()):
@@ -305,13 +307,17 @@ def check_layout(items: Sequence[tuple[str, ModbusAddress, bool]], default_devic
         for name, addr in members:
             if addr.address <= reach_end:
                 problems.append(
-                    f"tags {reach_name!r} and {name!r} overlap on device {device} {table} "
-                    f"(address {addr.address} is already used by {reach_name!r})"
+                    (
+                        name,
+                        f"tags {reach_name!r} and {name!r} overlap on device {device} {table} "
+                        f"(address {addr.address} is already used by {reach_name!r})",
+                    )
                 )
             if addr.end > reach_end:
                 reach_name, reach_end = name, addr.end
     if problems:
-        raise ValueError("; ".join(problems))
+        (tag, message), *more = problems
+        raise TagError(tag, message, more=more)
 
 
 # ---------------------------------------------------------------- block codec

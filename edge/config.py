@@ -18,7 +18,7 @@ from typing import Any, Literal
 from pydantic import Field, PrivateAttr, ValidationError, field_validator, model_validator
 
 from drivers import available_drivers, load_driver_class
-from drivers.base import TagBinding
+from drivers.base import TagBinding, TagError
 from edge.errors import ConfigError
 from edge.schema import StrictModel
 from edge.trend import TrendOptions
@@ -364,6 +364,10 @@ def _cross_check(cfg: AppConfig, p: _Problems) -> dict[str, Any]:
         try:
             cls.check_bindings(driver_options[dname], binds)
             declared = cls.default_limits(driver_options[dname], binds)
+        except TagError as exc:  # the tags' lines, not the driver's
+            for tname, message in exc.problems:
+                p.add(("tags", tname, "address") if tname in tags else ("drivers", dname), message)
+            continue
         except ValueError as exc:
             p.add(("drivers", dname), str(exc))
             continue
