@@ -92,9 +92,30 @@ def _name(obs: Observer) -> str:
     return type(obs).__name__
 
 
+def remote_metrics_warning(host: str) -> str | None:
+    """The start-up warning for a metrics endpoint reachable from other machines (the
+    config allows it only with ``run.metrics_allow_remote: true``); None on loopback."""
+    import ipaddress
+
+    try:
+        loopback = host == "localhost" or ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        loopback = False
+    if loopback:
+        return None
+    return (
+        f"metrics served on {host} with no authentication (run.metrics_allow_remote: true): anyone who reaches "
+        "this address reads the plant's values; put a reverse proxy with authentication in front "
+        "(docs/CONFIG.md, metrics)"
+    )
+
+
 def serve_metrics(host: str, port: int) -> tuple[Metrics, int]:
     """A Metrics observer with its endpoint started; returns it and the bound port. An
     address that cannot be bound is one EdgeError line, not a traceback."""
+    warning = remote_metrics_warning(host)
+    if warning is not None:
+        log.warning(warning)
     metrics = Metrics()
     try:
         return metrics, metrics.serve(host, port)
