@@ -20,6 +20,7 @@ run:
   clock: simulated           # lockstep demo; a real plant needs `clock: wall`
   speed: 0                   # as fast as the plant node answers
   out_dir: runs/can
+  watchdog: [k]              # a stalled plant (k frozen) puts the loops in fail-safe
 
 drivers:
   plant:
@@ -49,6 +50,9 @@ tags:
   r2: {driver: plant, address: {message: WB_Setpoints, signal: R2}, unit: mol%, max_age: 3 min}
   r1_next: {driver: plant, address: {message: WB_SetpointsNext, signal: R1_Next}, unit: mol%, max_age: 3 min}
   r2_next: {driver: plant, address: {message: WB_SetpointsNext, signal: R2_Next}, unit: mol%, max_age: 3 min}
+  # the plant's sample counter: unchanged for 3 min while the loops move their outputs is
+  # UNCERTAIN, for 6 min BAD; as a run.watchdog tag its BAD fails safe every loop of `plant`
+  k:  {driver: plant, address: {message: WB_Status, signal: K}, max_age: 3 min, frozen_after: 3 min, description: plant samples advanced}
   u1: {driver: plant, address: {message: WB_Command, signal: U1}, writable: true, unit: lb/min, limits: [-1.9, 1.9], description: reflux}
   u2: {driver: plant, address: {message: WB_Command, signal: U2}, writable: true, unit: lb/min, limits: [-1.7, 1.7], description: steam}
 

@@ -18,6 +18,7 @@ run:
   speed: 0                   # as fast as the lockstep server answers (900 samples in a few seconds);
                              # `--speed 60` watches it at 60x real time (900 min in 15 min)
   out_dir: runs/modbus
+  watchdog: [k]              # a stalled plant (k frozen) puts the loops in fail-safe
 
 drivers:
   plant:
@@ -38,6 +39,9 @@ tags:
   r2: {driver: plant, address: {table: input, address: 8, type: float32}, unit: mol%}
   r1_next: {driver: plant, address: {table: input, address: 10, type: float32}, unit: mol%}
   r2_next: {driver: plant, address: {table: input, address: 12, type: float32}, unit: mol%}
+  # the plant's sample counter: unchanged for 3 min while the loops move their outputs is
+  # UNCERTAIN, for 6 min BAD; as a run.watchdog tag its BAD fails safe every loop of `plant`
+  k:  {driver: plant, address: {table: input, address: 14, type: uint32}, frozen_after: 3 min, description: plant samples advanced}
   u1: {driver: plant, address: {table: holding, address: 0, type: float32}, writable: true, unit: lb/min, limits: [-1.9, 1.9], description: reflux}
   u2: {driver: plant, address: {table: holding, address: 2, type: float32}, writable: true, unit: lb/min, limits: [-1.7, 1.7], description: steam}
 

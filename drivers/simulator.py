@@ -77,7 +77,7 @@ class SimulatorDriver(Driver):
     def check_bindings(cls, options: BaseModel, tags: Sequence[TagBinding]) -> None:
         assert isinstance(options, SimulatorOptions)
         outs, mvs, dists, sps = cls.signal_names(options)
-        readable = set(outs) | set(mvs) | set(dists) | set(sps) | {f"{s}.next" for s in sps}
+        readable = set(outs) | set(mvs) | set(dists) | set(sps) | {f"{s}.next" for s in sps} | {"k"}
         for tag in tags:
             if tag.address not in readable:
                 raise ValueError(

@@ -97,9 +97,20 @@ class TagConfig(StrictModel):
         le=1_000_000,
         description="outputs: this many refused writes in a row put the loop in fail-safe",
     )
+    frozen_after: Duration | None = Field(
+        default=None,
+        description="unchanged this long while the loop moves its output: UNCERTAIN, twice as long: BAD (edge/frozen.py)",
+    )
     description: str | None = None
 
     _limits = field_validator("limits")(_check_limits)
+
+    @field_validator("frozen_after")
+    @classmethod
+    def _frozen_positive(cls, value: float | None) -> float | None:
+        if value is not None and not (math.isfinite(value) and value > 0):
+            raise ValueError("frozen_after must be > 0")
+        return value
 
     @model_validator(mode="after")
     def _output_keys(self) -> TagConfig:
@@ -198,6 +209,10 @@ class RunConfig(StrictModel):
     )
     audit_file: str | None = Field(default=None, description="append every operator command as a JSON line here")
     trend: TrendOptions = Field(default_factory=TrendOptions, description="rolling trend files in out_dir")
+    watchdog: list[str] = Field(
+        default_factory=list,
+        description="tags (a device's sample counter) whose BAD puts every loop of that driver in fail-safe",
+    )
 
 
 class NeuralRuntimeConfig(StrictModel):
@@ -434,6 +449,8 @@ def _cross_check(cfg: AppConfig, p: _Problems) -> dict[str, Any]:
                 )
     for j, dname in enumerate(cfg.disturbances):
         need_tag(("disturbances", j), dname)
+    for j, wname in enumerate(cfg.run.watchdog):
+        need_tag(("run", "watchdog", j), wname)
     for tname, tag in tags.items():
         if tag.max_age_by == "source" and not cfg.run.clocks_in_sync:
             p.add(

@@ -42,12 +42,14 @@ from edge.config import AppConfig
 from edge.controller import ControllerOutput, LoopState, MultiLoopController, NeuralAugment
 from edge.errors import EdgeError
 from edge.frame import FrameBuilder, LoopSignals, TagPolicy
+from edge.frozen import FrozenWatch
 from edge.io import TagIO
 from edge.observers import ObserverSet, build_observers, serve_metrics
 from edge.scheduler import Scheduler, SchedulerStats
 from edge.snapshot import Health, LoopSnapshot, NetworkSnapshot, Observer, Snapshot, TagState
 from edge.trend import TrendWriter
 from edge.units import format_duration
+from edge.watchdog import Watchdog
 
 log = logging.getLogger("edge.runtime")
 
@@ -187,6 +189,12 @@ class ControlApp:
             cfg.disturbances,
             {name: TagPolicy(tag.uncertain, tag.max_age) for name, tag in cfg.tags.items()},
         )
+        pv_out = [(lp.pv, lp.out) for lp in self.loops]
+        self.frozen = FrozenWatch.for_loops({n: t.frozen_after for n, t in cfg.tags.items() if t.frozen_after}, pv_out)
+        self.watchdog = Watchdog(
+            {n: cfg.tags[n].driver for n in cfg.run.watchdog},
+            [(cfg.tags[p].driver, cfg.tags[o].driver) for p, o in pv_out],
+        )
         self.inbox = CommandInbox()
         self.operator = OperatorState(
             [
@@ -239,11 +247,11 @@ class ControlApp:
         t = deadline - self._t0
         when = format_time(t, self.cfg.sample_period)
         started = self.clock.now()
-        readings = await self.io.read_inputs()
+        readings = self.frozen.apply(await self.io.read_inputs(), self.clock.now())
         mismatches = self.io.readback_mismatches(readings)  # the device's value vs the last write
         self.tag_commands.poll(readings)
         self.operator.apply(self.inbox.drain(), t)
-        writes_failing = self._writes_failing()
+        writes_failing = self.watchdog.merge(self._writes_failing(), readings)
         frame, extras = self.frames.build(
             readings,
             self.clock.now(),
@@ -255,7 +263,9 @@ class ControlApp:
         out = self.controller.update(frame)
         if self.wiring is not None:
             self.wiring.maybe_save(t)
-        await self.io.write_outputs({loop.out: float(out.u[i]) for i, loop in enumerate(self.loops)})
+        written = {loop.out: float(out.u[i]) for i, loop in enumerate(self.loops)}
+        await self.io.write_outputs(written)
+        self.frozen.note_outputs(written, self.clock.now())
         reasons = [
             (extras.reasons[i] or "output not finite or outside limits") if s is LoopState.FAILSAFE else ""
             for i, s in enumerate(out.states)

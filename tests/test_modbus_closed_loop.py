@@ -34,7 +34,8 @@ def modbus_config(port: int, dtype: str = "float32", loops: list[dict] | None = 
     data["drivers"]["plant"]["options"]["port"] = port
     if dtype == "float64":  # the same map with 4-register values
         for tag in data["tags"].values():
-            tag["address"] = {**tag["address"], "type": "float64", "address": tag["address"]["address"] * 2}
+            float64 = "float64" if tag["address"]["type"] == "float32" else tag["address"]["type"]  # k stays uint32
+            tag["address"] = {**tag["address"], "type": float64, "address": tag["address"]["address"] * 2}
     for i, fields in enumerate(loops or []):
         data["loops"][i].update(fields)
     return parse_config(data, source=str(MODBUS_CFG))
