@@ -182,8 +182,8 @@ class MultiLoopController:
                     network_on = True
         # bumpless hand-over of the network's share to / from the PI integrators
         if self._network_on and not network_on:
-            for pid, share in zip(pids, self._un):
-                pid.shift_integral(float(share))
+            for pid, held in zip(pids, self._un.tolist()):
+                pid.shift_integral(held)
         elif network_on and not self._network_on:
             for pid, share in zip(pids, un):
                 pid.shift_integral(-share)
