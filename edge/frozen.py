@@ -50,6 +50,7 @@ class FrozenWatch:
         return cls(frozen_after, {name: own.get(name, every) for name in frozen_after})
 
     def apply(self, readings: Mapping[str, Reading], now: float) -> dict[str, Reading]:
+        """``now``: the sample's time (its deadline: the same reference as ``note_outputs``)."""
         out = dict(readings)
         for name, w in self._watch.items():
             rd = readings.get(name)
@@ -61,8 +62,8 @@ class FrozenWatch:
             if w.since is None:
                 continue
             still = now - w.since
-            if still >= w.limit:
-                quality = Quality.BAD if still >= 2.0 * w.limit else Quality.UNCERTAIN
+            if still >= w.limit * (1 - 1e-9):  # whole periods may sum a rounding below the limit
+                quality = Quality.BAD if still >= 2.0 * w.limit * (1 - 1e-9) else Quality.UNCERTAIN
                 out[name] = replace(rd, quality=quality, status=f"frozen for {still:.4g} s")
         return out
 

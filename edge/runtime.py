@@ -247,7 +247,7 @@ class ControlApp:
         t = deadline - self._t0
         when = format_time(t, self.cfg.sample_period)
         started = self.clock.now()
-        readings = self.frozen.apply(await self.io.read_inputs(), self.clock.now())
+        readings = self.frozen.apply(await self.io.read_inputs(), deadline)  # deadlines: no I/O jitter
         mismatches = self.io.readback_mismatches(readings)  # the device's value vs the last write
         self.tag_commands.poll(readings)
         self.operator.apply(self.inbox.drain(), t)
@@ -265,7 +265,7 @@ class ControlApp:
             self.wiring.maybe_save(t)
         written = {loop.out: float(out.u[i]) for i, loop in enumerate(self.loops)}
         await self.io.write_outputs(written)
-        self.frozen.note_outputs(written, self.clock.now())
+        self.frozen.note_outputs(written, deadline)
         reasons = [
             (extras.reasons[i] or "output not finite or outside limits") if s is LoopState.FAILSAFE else ""
             for i, s in enumerate(out.states)
