@@ -138,6 +138,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     if fs:
         print("fail-safe samples: " + ", ".join(f"{k}={v}" for k, v in fs.items()))
     print(f"trend: {out_dir}/trend.csv, {out_dir}/trend.png, {out_dir}/summary.json")
+    if result.trend_error is not None:
+        print(f"trend incomplete: {result.trend_error}")
     if result.never_connected:
         for name in result.never_connected:
             reason = result.drivers[name].get("last_error") or "no connection"

@@ -47,7 +47,7 @@ from edge.io import TagIO
 from edge.observers import ObserverSet, build_observers, serve_metrics
 from edge.scheduler import Scheduler, SchedulerStats
 from edge.snapshot import Health, LoopSnapshot, NetworkSnapshot, Observer, Snapshot, TagState
-from edge.trend import TrendWriter
+from edge.trend import TrendWriter, ensure_out_dir
 from edge.units import format_duration
 from edge.watchdog import Watchdog
 
@@ -69,6 +69,7 @@ class RunResult:
     network: dict[str, Any] | None = None
     drivers: dict[str, dict[str, Any]] = field(default_factory=dict)
     never_connected: list[str] = field(default_factory=list)  # drivers that never reached their device
+    trend_error: str | None = None  # why the trend files stopped (a full disk), None if complete
 
 
 def choose_clock(cfg: AppConfig, speed: float | None) -> Clock:
@@ -464,6 +465,8 @@ async def run_async(
     'off') overrides the configured initial state of the neural controller; ``observers``
     receive every Snapshot; ``on_ready`` is called once the drivers are active and the
     signal handlers installed (tests wait for it instead of guessing a time)."""
+    if out_dir is not None:
+        ensure_out_dir(Path(out_dir))  # before any driver starts
     clock = clock or choose_clock(cfg, speed)
     drivers = build_drivers(cfg, clock, scenario)
     app = ControlApp(cfg, clock, drivers, neural, network)
@@ -538,9 +541,13 @@ async def run_async(
         network=_network_summary(app),
         drivers={name: {"state": h.state, "last_error": h.last_error, **h.counters} for name, h in health.items()},
         never_connected=[name for name, h in health.items() if h.counters.get("connects", 1) == 0],
+        trend_error=trend.error,
     )
     if out_dir is not None:
-        _write_outputs(app, trend, result, Path(out_dir))
+        try:
+            _write_outputs(app, trend, result, Path(out_dir))
+        except OSError as exc:  # a full disk at the end: say so in one line
+            log.error("could not write %s: %s", exc.filename or out_dir, exc.strerror or exc)
     return result
 
 
@@ -576,9 +583,13 @@ def _write_outputs(app: ControlApp, trend: TrendWriter, result: RunResult, out_d
         "io": result.io_errors,
         "drivers": result.drivers,
         "alarms_raised": app.alarms.raised_total,
+        "trend_error": result.trend_error,
         "network": result.network,
     }
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+    if trend.error is not None:
+        log.warning("trend.png not drawn: the trend is incomplete (see the error above)")
+        return
     try:
         trend.plot(out_dir / "trend.png", title=f"{app.cfg.source}")
     except Exception as exc:

@@ -35,6 +35,7 @@ is in fail-safe ``failsafe_PV`` ('' otherwise) and the PV's status detail ``stat
 from __future__ import annotations
 
 import csv
+import logging
 import math
 import re
 import time
@@ -50,7 +51,10 @@ from pydantic import BeforeValidator, Field
 
 from edge.schema import StrictModel
 from edge.snapshot import Snapshot
+from edge.errors import EdgeError
 from edge.units import Duration
+
+log = logging.getLogger("edge.trend")
 
 CURRENT = "trend.csv"
 _ROTATED = re.compile(r"^trend-(\d{6,})\.csv$")
@@ -191,6 +195,15 @@ class _Ring:
         return np.roll(self._num, -cut, axis=0), np.roll(self._txt, -cut, axis=0)
 
 
+def ensure_out_dir(path: Path) -> None:
+    """Create a run's output folder before anything starts: a folder that cannot be made
+    is one line at start, not a traceback after the run."""
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise EdgeError(f"out_dir {path}: cannot create it: {exc.strerror or exc}") from None
+
+
 class TrendWriter:
     """Observer of the Snapshot: streams the trend to a rolling CSV (see the module doc)."""
 
@@ -220,6 +233,7 @@ class TrendWriter:
         self._t_first = 0.0  # run time of the current file's first row
         self._flushed = 0.0
         self._closed = False
+        self.error: str | None = None  # why the files stopped being written (a full disk, ...)
 
     # ------------------------------------------------------------------ writing
 
@@ -231,7 +245,10 @@ class TrendWriter:
         if self._closed:
             raise RuntimeError("TrendWriter.on_snapshot after close")
         if self._layout is None:
-            self._start(snap)
+            try:
+                self._start(snap)
+            except OSError as exc:
+                self._fail(snap.k, exc)
         assert self._layout is not None
         nums, texts = _row(snap)
         self.samples += 1
@@ -239,6 +256,12 @@ class TrendWriter:
             self._ring.append(nums, texts)
         if self._writer is None:
             return
+        try:
+            self._write(snap, nums, texts)
+        except OSError as exc:
+            self._fail(snap.k, exc)
+
+    def _write(self, snap: Snapshot, nums: list[float], texts: list[str]) -> None:
         opts = self.options
         if self._rows and (
             (opts.rotate_size is not None and self._size >= opts.rotate_size)
@@ -255,12 +278,27 @@ class TrendWriter:
             self._fh.flush()
             self._flushed = now
 
+    def _fail(self, k: int, exc: OSError) -> None:
+        """A file that cannot be written (disk full, RLIMIT_FSIZE, a folder gone): one line,
+        the files stop, the rows stay counted (and in memory, if kept); control goes on."""
+        where = exc.filename or (self.out_dir / CURRENT if self.out_dir is not None else "trend")
+        self.error = f"cannot write {where}: {exc.strerror or exc}; no trend rows from sample {k} on"
+        log.error("trend: %s (the control goes on)", self.error)
+        fh, self._fh, self._writer = self._fh, None, None
+        if fh is not None:
+            try:
+                fh.close()
+            except OSError:
+                pass  # the buffered rows are what could not be written
+
     def close(self) -> None:
         """Flush and close the current file (idempotent); the trend stays readable."""
         if self._fh is not None:
-            self._fh.close()
-            self._fh = None
-            self._writer = None
+            fh, self._fh, self._writer = self._fh, None, None
+            try:
+                fh.close()
+            except OSError as exc:
+                self._fail(self.samples, exc)
         self._closed = True
 
     def _start(self, snap: Snapshot) -> None:
