@@ -49,9 +49,9 @@ from typing import IO, Annotated, Any
 import numpy as np
 from pydantic import BeforeValidator, Field
 
+from edge.errors import EdgeError
 from edge.schema import StrictModel
 from edge.snapshot import Snapshot
-from edge.errors import EdgeError
 from edge.units import Duration
 
 log = logging.getLogger("edge.trend")

@@ -70,7 +70,7 @@ class Controller:
                 if hit is not None:
                     return hit
                 left = deadline - time.monotonic()
-                if left <= 0 or self.proc.poll() is not None and not self._reader.is_alive():
+                if left <= 0 or (self.proc.poll() is not None and not self._reader.is_alive()):
                     raise AssertionError(f"no line with {text!r} in {timeout} s; got: {self.lines[-10:]}")
                 self._cv.wait(min(left, 0.1))
 
