@@ -21,13 +21,18 @@ ROOT = Path(__file__).resolve().parents[2]
 SIM_CFG = ROOT / "config" / "woodberry-sim.yaml"
 
 
-def sim_config(tmp: Path, *, duration: str = "4 s", neural: bool = False, **run: Any) -> Path:
-    """woodberry-sim (or -neural) on the wall clock at 200 ms, servo scenario, trend flushed often."""
+def sim_config(
+    tmp: Path, *, duration: str = "4 s", neural: bool = False, checkpoint_interval: str = "0.4 s", **run: Any
+) -> Path:
+    """woodberry-sim (or -neural, its checkpoint in ``tmp``) on the wall clock at 200 ms,
+    servo scenario, trend flushed often."""
     src = ROOT / "config" / ("woodberry-neural.yaml" if neural else "woodberry-sim.yaml")
     data = yaml.safe_load(src.read_text(encoding="utf-8"))
     data["sample_period"] = "200 ms"
     data["run"].update(clock="wall", duration=duration, progress=False, trend={"flush_every": "0.1 s"}, **run)
     data["drivers"]["plant"]["options"]["scenario"] = "servo"
+    if neural:
+        data["neural"].update(checkpoint=str(tmp / "weights.npz"), checkpoint_interval=checkpoint_interval)
     path = tmp / "cfg.yaml"
     path.write_text(yaml.safe_dump(data), encoding="utf-8")
     return path
@@ -45,7 +50,7 @@ class Controller:
     ``wait_for_line`` is the readiness wait (bounded)."""
 
     def __init__(self, cfg: Path, out: Path, *args: str, preexec: Callable[[], None] | None = None) -> None:
-        cmd = [sys.executable, "-m", "edge.cli", "run", str(cfg), "--out", str(out), *args]
+        cmd = [sys.executable, "-m", "edge.cli", "--log-level", "INFO", "run", str(cfg), "--out", str(out), *args]
         self.out = out
         self.proc = subprocess.Popen(
             cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, preexec_fn=preexec
@@ -79,11 +84,13 @@ class Controller:
 
     def finish(self, timeout: float = 60.0) -> tuple[int, str, str]:
         """Exit code, stdout, stderr (the process is killed if it does not end in time)."""
-        try:
-            stdout, _ = self.proc.communicate(timeout=timeout)
+        try:  # not communicate(): the reader thread owns stderr (the run prints little to stdout)
+            self.proc.wait(timeout=timeout)
         except subprocess.TimeoutExpired:
             self.proc.kill()
-            stdout, _ = self.proc.communicate(timeout=10)
+            self.proc.wait(timeout=10)
+        assert self.proc.stdout is not None
+        stdout = self.proc.stdout.read()
         self._reader.join(10)
         return self.proc.returncode, stdout, "\n".join(self.lines)
 

@@ -1,0 +1,63 @@
+"""Faults of the controller's own process: stopped (SIGSTOP / SIGCONT), SIGTERM, SIGKILL
+while checkpointing. The controller is `edge run` in a subprocess on the wall clock (200 ms)."""
+
+from __future__ import annotations
+
+import signal
+import time
+from pathlib import Path
+
+from proc_harness import Controller, sim_config
+
+
+def test_stopped_controller_skips_the_missed_samples_no_catch_up_burst(tmp_path: Path) -> None:
+    ctl = Controller(sim_config(tmp_path, duration="5 s"), tmp_path / "out")
+    ctl.wait_for_line("running:")
+    time.sleep(1.0)  # the fault's moment, not a readiness wait
+    ctl.signal(signal.SIGSTOP)
+    time.sleep(2.0)  # the fault's length
+    ctl.signal(signal.SIGCONT)
+    rc, _, stderr = ctl.finish()
+    assert rc == 0, stderr
+    t = ctl.trend_t()
+    gaps = [b - a for a, b in zip(t, t[1:])]
+    # a catch-up burst would run every missed deadline (no gap in t); the scheduler skips them
+    assert max(gaps) >= 1.6, gaps
+    summary = ctl.summary()
+    assert summary["skipped_samples"] >= 7, summary
+    # every row is a sample run on time after the gap (the duration counts samples run: 25)
+    assert len(t) == summary["samples"] == 25, (len(t), summary)
+    assert summary["skipped_samples"] in range(8, 13), summary  # 2 s stopped at 0.2 s
+
+
+def test_sigterm_writes_the_safe_outputs_and_the_summary(tmp_path: Path) -> None:
+    ctl = Controller(sim_config(tmp_path, duration="60 s"), tmp_path / "out")
+    ctl.wait_for_line("running:")
+    time.sleep(0.6)
+    ctl.signal(signal.SIGTERM)
+    rc, stdout, stderr = ctl.finish(timeout=30)
+    assert rc == 0, stderr
+    assert "safe outputs written" in stderr
+    assert "Traceback" not in stderr
+    assert 0 < ctl.summary()["samples"] < 300
+
+
+def test_sigkill_while_checkpointing_never_leaves_a_checkpoint_that_does_not_load(tmp_path: Path) -> None:
+    cfg = sim_config(tmp_path, duration="60 s", neural=True, checkpoint_interval="0.2 s")
+    weights = tmp_path / "weights.npz"
+    for attempt in range(3):
+        ctl = Controller(cfg, tmp_path / f"out{attempt}")
+        ctl.wait_for_line("checkpoint saved")
+        time.sleep(0.05 + 0.07 * attempt)  # somewhere in the save cycle
+        killed_at = time.time()
+        ctl.signal(signal.SIGKILL)
+        rc, _, stderr = ctl.finish(timeout=30)
+        assert rc == -signal.SIGKILL
+        assert weights.exists()
+        # at most one checkpoint interval (plus a sample) of learning lost
+        assert killed_at - weights.stat().st_mtime <= 0.2 + 0.2 + 0.5, killed_at - weights.stat().st_mtime
+    ctl = Controller(cfg, tmp_path / "final", "--duration", "0.4 s")
+    rc, _, stderr = ctl.finish(timeout=60)
+    assert rc == 0, stderr
+    assert "neural weights loaded from" in stderr, stderr
+    assert "not used" not in stderr and not (tmp_path / "weights.npz.rejected").exists()
