@@ -35,7 +35,7 @@ def test_sigterm_writes_the_safe_outputs_and_the_summary(tmp_path: Path) -> None
     ctl.wait_for_line("running:")
     time.sleep(0.6)
     ctl.signal(signal.SIGTERM)
-    rc, stdout, stderr = ctl.finish(timeout=30)
+    rc, _, stderr = ctl.finish(timeout=30)
     assert rc == 0, stderr
     assert "safe outputs written" in stderr
     assert "Traceback" not in stderr
