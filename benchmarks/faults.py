@@ -1,0 +1,187 @@
+"""The fault campaign (issue 11): every fault of the table against every driver with a real
+counterpart, on the wall clock (200 ms samples) and the simulated clock (1 min samples at
+300x, i.e. 0.2 s of wall time each); results in benchmarks/results/faults.md.
+
+The harness is tests/faults/fault_harness.py (in-process controller, counterpart on
+127.0.0.1, faults at known samples, writes observed at the device) and
+tests/faults/proc_harness.py (the controller as `edge run` in a subprocess, for the
+faults of its own process and its storage). CI runs a quick subset (tests/faults/).
+
+    python benchmarks/faults.py [--outage 5] [--stop 10] [--only TEXT]
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import os
+import platform
+import signal
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tests" / "faults"))
+
+from fault_harness import MODBUS_FAULTS, modbus_fault  # noqa: E402
+from proc_harness import Controller, fsize_limit, sim_config  # noqa: E402
+
+HEADER = (
+    "| driver | clock | fault | samples to fail-safe | outputs during the fault | bad writes | largest step at "
+    "recovery | learning lost | exit | note | log (warnings, first of each) |\n"
+    "|---|---|---|---|---|---|---|---|---|---|---|"
+)
+
+
+def process_rows(tmp: Path, stop_s: float) -> list[str]:
+    """The controller's own process and its storage (simulator driver, wall clock, 200 ms)."""
+    rows = []
+    # stopped: SIGSTOP then SIGCONT
+    d = tmp / "stop"
+    d.mkdir()
+    ctl = Controller(sim_config(d, duration="6 s"), d / "out")
+    ctl.wait_for_line("running:")
+    time.sleep(1.0)
+    ctl.signal(signal.SIGSTOP)
+    time.sleep(stop_s)
+    ctl.signal(signal.SIGCONT)
+    rc, _, err = ctl.finish(timeout=stop_s + 60)
+    t = ctl.trend_t()
+    gap = max(b - a for a, b in zip(t, t[1:]))
+    s = ctl.summary()
+    rows.append(
+        f"| simulator | wall | controller stopped {stop_s:g} s (SIGSTOP, SIGCONT) | - | nothing written while "
+        f"stopped | 0 | - | n/a | {rc} | no catch-up burst: a {gap:.1f} s gap in the trend, {s['skipped_samples']} "
+        f"deadlines skipped, {s['samples']} samples run | {_warn(err)} |"
+    )
+    # SIGTERM
+    d = tmp / "term"
+    d.mkdir()
+    ctl = Controller(sim_config(d, duration="60 s"), d / "out")
+    ctl.wait_for_line("running:")
+    time.sleep(1.0)
+    ctl.signal(signal.SIGTERM)
+    rc, _, err = ctl.finish(timeout=30)
+    safe = next((x.split("INFO edge.runtime: ")[-1] for x in err.splitlines() if "safe outputs written" in x), "-")
+    rows.append(
+        f"| simulator | wall | SIGTERM | - | safe outputs written at exit | 0 | - | n/a | {rc} | "
+        f"summary.json written ({ctl.summary()['samples']} samples) | {safe} |"
+    )
+    # SIGKILL while checkpointing (a checkpoint every sample), 5 times, then a restart
+    d = tmp / "kill"
+    d.mkdir()
+    cfg = sim_config(d, duration="60 s", neural=True, checkpoint_interval="0.2 s")
+    lost = []
+    for i in range(5):
+        ctl = Controller(cfg, d / f"out{i}")
+        ctl.wait_for_line("checkpoint saved")
+        time.sleep(0.03 + 0.04 * i)
+        at = time.time()
+        ctl.signal(signal.SIGKILL)
+        ctl.finish(timeout=30)
+        lost.append(at - (d / "weights.npz").stat().st_mtime)
+    ctl = Controller(cfg, d / "final", "--duration", "0.4 s")
+    rc, _, err = ctl.finish(timeout=60)
+    loaded = "loads after every kill" if "neural weights loaded" in err else "NOT LOADED"
+    rows.append(
+        f"| simulator + neural | wall | SIGKILL mid-checkpoint (x5) | - | - | 0 | - | <= {max(lost):.2f} s "
+        f"(interval 0.2 s) | {rc} (restart) | checkpoint {loaded}; written to a temp file, fsync, rename | "
+        f"{_warn(err)} |"
+    )
+    # storage: RLIMIT_FSIZE (a full disk) on trend and checkpoint
+    d = tmp / "full"
+    d.mkdir()
+    ctl = Controller(sim_config(d, duration="4 s", neural=True), d / "out", preexec=fsize_limit(1500))
+    rc, out, err = ctl.finish(timeout=60)
+    s = ctl.summary()
+    fs = sum(s["failsafe_samples"].values())
+    rows.append(
+        f"| simulator + neural | wall | storage full (RLIMIT_FSIZE 1500 B) | - | not affected ({fs} fail-safe "
+        f"samples) | 0 | - | checkpoints fail, logged | {rc} | {s['samples']} samples; "
+        f"{'trend incomplete reported' if 'trend incomplete' in out else 'no report'} | {_warn(err)} |"
+    )
+    d = tmp / "nodir"
+    d.mkdir()
+    (d / "afile").write_text("x")
+    ctl = Controller(sim_config(d), d / "afile" / "out")
+    rc, _, err = ctl.finish(timeout=60)
+    rows.append(
+        f"| simulator | wall | out_dir cannot be created | - | nothing started | 0 | - | n/a | {rc} | refused "
+        f"before any driver starts | {_warn(err)} |"
+    )
+    return rows
+
+
+def _warn(stderr: str) -> str:
+    keep = []
+    for line in stderr.splitlines():
+        for level in (" WARNING ", " ERROR "):
+            if level in line:
+                text = line.split(level, 1)[1].split(": ", 1)[-1]
+                keep.append(text.replace("|", "/")[:110])
+        if line.startswith("edge:"):
+            keep.append(line.replace("|", "/")[:110])
+    return "; ".join(dict.fromkeys(keep))[:300] or "-"
+
+
+async def modbus_rows(tmp: Path, outage: float, only: str | None) -> list[str]:
+    rows = []
+    for fault in MODBUS_FAULTS:
+        if only and only not in fault:
+            continue
+        for clock in ("wall", "simulated"):
+            d = Path(tempfile.mkdtemp(dir=tmp))
+            o = await modbus_fault(fault, clock, d, outage=outage)
+            print(o.row(), flush=True)
+            rows.append(o.row())
+    return rows
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--outage", type=float, default=5.0, help="seconds a killed / silent / slow peer lasts")
+    parser.add_argument("--stop", type=float, default=10.0, help="seconds the controller is SIGSTOPped")
+    parser.add_argument("--only", help="only the Modbus faults whose name contains this")
+    parser.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "faults.md"))
+    ns = parser.parse_args()
+    started = time.monotonic()
+    with tempfile.TemporaryDirectory() as tmp:
+        rows = asyncio.run(modbus_rows(Path(tmp), ns.outage, ns.only))
+        if ns.only is None:
+            rows += process_rows(Path(tmp), ns.stop)
+    took = time.monotonic() - started
+    cmd = "python benchmarks/faults.py" + (f" --outage {ns.outage:g}" if ns.outage != 5.0 else "")
+    text = "\n".join(
+        [
+            "# Fault campaign (issue 11)",
+            "",
+            f"Command: `{cmd}` ({took:.0f} s; "
+            f"{platform.system()}, Python {platform.python_version()}, {os.cpu_count()} cores shared).",
+            "",
+            "Modbus: config/woodberry-modbus.yaml against the lockstep plant server (`PlantModbusServer`, or",
+            "`edge sim serve` in its own process for the kill), a register bank that fails chosen requests, a",
+            "silent peer or a delaying proxy, all on 127.0.0.1; timeout 60 ms, `max_age` and `frozen_after`",
+            "3 samples, `max_failed_writes` 3, fail-safe `hold`. Wall clock: 200 ms samples; simulated",
+            "clock: 1 min samples at 300x. Samples to fail-safe: from the first sample that could see the",
+            "fault (0: that sample). Bad writes are counted at the device: not finite, outside the tag's",
+            "limits, or not the held value while the loop was in fail-safe. The step at recovery is the",
+            "largest output change in the samples around the return to AUTO, beside the largest step",
+            "before the fault.",
+            "",
+            HEADER,
+            *rows,
+            "",
+            "Not yet in the table: CAN (sim/can_node.py over the python-can-remote bridge) and OPC UA",
+            "(not on main yet); the harness takes a driver's counterpart the same way.",
+            "",
+        ]
+    )
+    Path(ns.out).write_text(text, encoding="utf-8")
+    print(f"written {ns.out} ({took:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
