@@ -1,9 +1,12 @@
 """The YAML description of a simulated plant, shared by the simulator driver and the
 plant servers (Modbus, OPC UA, CAN), so every protocol serves the same model.
 
-Either a named preset (``model: wood-berry``) or a general FOPDT matrix
-(``channels``), then optional per-channel overrides (``overrides: {y1.u1: {gain: 14}}``)
-and global scale factors for mismatch studies, and optional seeded measurement noise.
+Either a named preset (``model: wood-berry``) or a general matrix (``channels``) whose
+entries are FOPDT (``{gain, tau, delay}``) or any proper rational transfer function with
+dead time (``{num, den, delay, time_unit}``), then optional per-channel overrides (``overrides: {y1.u1: {gain: 14}}``)
+and global scale factors for mismatch studies, optional plant changes mid-run
+(``changes: [{at: 900 min, gain: 1.3, delay: 0.7}]``, factors on the nominal plant), and
+optional seeded measurement noise.
 """
 
 from __future__ import annotations
@@ -14,22 +17,63 @@ from pydantic import Field, model_validator
 
 from edge.schema import StrictModel
 from edge.units import Duration
-from sim.plant import FOPDT, PRESETS, FOPDTMatrix, apply_overrides
+from sim.plant import FOPDT, PRESETS, Channel, FOPDTMatrix, PlantChange, RationalTF, apply_overrides
 
 PRESET_NAMES = {"wood-berry": (("y1", "y2"), ("u1", "u2"), ("d",))}
 
 
 class ChannelSpec(StrictModel):
-    """One FOPDT channel: ``{gain: 12.8, tau: 16.7 min, delay: 1 min}``."""
+    """One channel: FOPDT ``{gain: 12.8, tau: 16.7 min, delay: 1 min}``, or a proper rational
+    transfer function ``{num: [10.1, 0.87], den: [73.1, 22.7, 1], delay: 1 min, time_unit: 1 min}``
+    (coefficients in descending powers of s, s in 1 / time_unit)."""
 
-    gain: float
-    tau: Duration
+    gain: float | None = None
+    tau: Duration | None = None
     delay: Duration = 0.0
+    num: list[float] | None = None
+    den: list[float] | None = None
+    time_unit: Duration | None = Field(default=None, description="the time unit of s in num / den")
 
     @model_validator(mode="after")
     def _positive(self) -> ChannelSpec:
-        if self.tau < 0 or self.delay < 0:
+        rational = self.num is not None or self.den is not None
+        if rational:
+            if self.num is None or self.den is None or self.time_unit is None:
+                raise ValueError("a rational channel needs num, den and time_unit (e.g. 1 min)")
+            if self.gain is not None or self.tau is not None:
+                raise ValueError("give either gain / tau (FOPDT) or num / den (rational), not both")
+            if not self.time_unit > 0:
+                raise ValueError("time_unit must be > 0")
+            try:
+                self.channel()
+            except ValueError as exc:
+                raise ValueError(str(exc)) from None
+        elif self.gain is None or self.tau is None:
+            raise ValueError("an FOPDT channel needs gain and tau (or give num, den and time_unit)")
+        if (self.tau is not None and self.tau < 0) or self.delay < 0:
             raise ValueError("tau and delay must be >= 0")
+        return self
+
+    def channel(self) -> Channel:
+        """The plant channel, times in seconds."""
+        if self.num is not None and self.den is not None and self.time_unit is not None:
+            return RationalTF(tuple(self.num), tuple(self.den), 0.0).scaled(tau=self.time_unit)._with_delay(self.delay)
+        assert self.gain is not None and self.tau is not None
+        return FOPDT(self.gain, self.tau, self.delay)
+
+
+class PlantChangeSpec(StrictModel):
+    """From ``at`` on, the plant's gains / time constants / delays are nominal x these factors."""
+
+    at: Duration
+    gain: float = Field(default=1.0, gt=0)
+    tau: float = Field(default=1.0, gt=0)
+    delay: float = Field(default=1.0, gt=0)
+
+    @model_validator(mode="after")
+    def _at(self) -> PlantChangeSpec:
+        if self.at < 0:
+            raise ValueError("a plant change's 'at' must be >= 0")
         return self
 
 
@@ -57,6 +101,9 @@ class PlantOptions(StrictModel):
     delay_scale: float = Field(default=1.0, gt=0)
     noise_std: float | list[float] = 0.0
     seed: int | None = 0
+    changes: list[PlantChangeSpec] = Field(
+        default_factory=list, description="plant parameter changes mid-run (factors on the nominal plant)"
+    )
 
     @model_validator(mode="after")
     def _consistent(self) -> PlantOptions:
@@ -85,6 +132,9 @@ class PlantOptions(StrictModel):
 
     def signal_names(self) -> tuple[list[str], list[str], list[str]]:
         """(outputs, manipulated inputs, disturbance inputs)."""
+        p_out: tuple[str, ...]
+        p_mv: tuple[str, ...]
+        p_d: tuple[str, ...]
         if self.channels is None and self.model is not None:
             p_out, p_mv, p_d = PRESET_NAMES[self.model]
         else:
@@ -101,11 +151,11 @@ class PlantOptions(StrictModel):
         outs, mvs, dists = self.signal_names()
         inputs = [*mvs, *dists]
         if self.channels is not None:
-            channels: list[list[FOPDT | None]] = [
-                [None if c is None else FOPDT(c.gain, c.tau, c.delay) for c in row] for row in self.channels
+            channels: list[list[Channel | None]] = [
+                [None if c is None else c.channel() for c in row] for row in self.channels
             ]
         else:
-            channels = PRESETS[self.model]()  # type: ignore[index]
+            channels = [list(row) for row in PRESETS[self.model]()]  # type: ignore[index]
         overrides = {}
         for key, ov in self.overrides.items():
             out, _, inp = key.partition(".")
@@ -114,5 +164,11 @@ class PlantOptions(StrictModel):
             channels, overrides, gain_scale=self.gain_scale, tau_scale=self.tau_scale, delay_scale=self.delay_scale
         )
         return FOPDTMatrix(
-            channels, dt, output_names=outs, input_names=inputs, noise_std=self.noise_std, seed=self.seed
+            channels,
+            dt,
+            output_names=outs,
+            input_names=inputs,
+            noise_std=self.noise_std,
+            seed=self.seed,
+            changes=[PlantChange(c.at, c.gain, c.tau, c.delay) for c in self.changes],
         )
