@@ -1,23 +1,42 @@
 """Control-quality benchmark of the Lee & Park neural controller (not a test).
 
-    PYTHONPATH=. python benchmarks/control_quality.py                 # full: 110 cycles, 3 seeds
-    PYTHONPATH=. python benchmarks/control_quality.py --cycles 20 --seeds 1 --long-cycles 0   # quick
+    nice -n 10 python benchmarks/control_quality.py            # every table and plot (~10 min on 2 cores)
+    python benchmarks/control_quality.py --quick --out /tmp/cq # smoke run, about a minute
 
-Writes benchmarks/results/control_quality.md (tables) and PNG plots beside it:
-learning curve; held-out servo / regulatory tests (PI alone, untrained network, trained
-network, exact-model DMC with feed-forward), the split of U into Uc and Un (the paper's
-Figs. 3-5); plant mismatch (gains x1.3, delays x0.7); 20 % of the weights corrupted
-mid-run; a long run of the safe and the literal scheme (--long-cycles); step cost and
-training wall time. Every ISE is a ratio to PI alone on the same plant and scenario.
+Writes benchmarks/results/control_quality.md (tables) and PNG plots beside it.
+
+Seeds. Three disjoint sets, fixed here and printed in the report:
+
+* training: the 900-min training pattern, seed 0 (``training_pattern`` draws from its own
+  seed stream; ``edge train``'s default pattern seed 1 is also training, never a test);
+* validation: test scenarios with seeds 1-3 (every earlier choice of preset, rate and
+  option in docs/NEURAL.md was made on these; this benchmark reports them separately);
+* test: test scenarios with seeds 2000-2019 (20 per kind), first run for this report;
+* smoke (``--quick`` only): seeds 900-901, so a smoke run never looks at a test seed.
+
+Test scenarios (600 min each, ``sim.scenarios``): servo (random setpoint steps), regulatory
+(random measured-disturbance steps), mixed (both at once). Results are ISE ratios to PI alone
+on the same plant and scenario, per output, over the test seeds: mean, worst (largest) and
+the 10-90 % spread; plus how many tests have any output above 1.0 (worse than PI).
+
+Sections: Wood-Berry at 1 min and at the paper's 3 min, default preset and the paper's
+literal preset (learning curves, test tables, Figs. 3-5 analogues); other columns from
+config/ (default preset, no plant-specific neural constants); adaptation to a plant change
+mid-run (learning vs frozen vs retrained, windows of 900 min, DMC with the nominal model);
+20 % of the weights corrupted; a long run; step cost.
 """
 
 from __future__ import annotations
 
 import argparse
 import copy
+import os
 import sys
 import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -28,38 +47,99 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
-from edge.controller import NeuralInputs
+from edge.controller import Frame, NeuralInputs
 from edge.neural import NeuralConfig, NeuralController
 from edge.neural.config import SupervisorConfig
-from edge.training import pi_baseline, train, wood_berry_loops
+from edge.training import PILoops, pi_baseline, train, wood_berry_loops
 from sim.closed_loop import Trajectory, simulate
-from sim.plant import FOPDTMatrix, apply_overrides, wood_berry_channels
+from sim.plant import FOPDT, FOPDTMatrix, PlantChange, wood_berry_channels
 from sim.plant_config import PlantOptions
-from sim.scenarios import regulatory_test, servo_test
+from sim.scenarios import Scenario, mixed_test, regulatory_test, servo_test, training_pattern
 
 try:
     from sim.dmc import DMC
-except ImportError:  # pragma: no cover - the DMC section is skipped
-    DMC = None
+except ImportError:  # pragma: no cover - the DMC columns are skipped
+    DMC = None  # type: ignore[assignment,misc]
 
-SP, DN = ["r1", "r2"], ["d"]
-DEFAULT_PRESET = "lee-park-2000-ff2"
-PREVIOUS_PRESET = "lee-park-2000-ff"  # the default before lee-park-2000-ff2, kept as a comparison
+ROOT = Path(__file__).resolve().parents[1]
 OUT = Path(__file__).resolve().parent / "results"
-CONFIG = Path(__file__).resolve().parents[1] / "config" / "woodberry-neural.yaml"
+CONFIG = ROOT / "config" / "woodberry-neural.yaml"
+DEFAULT_PRESET = "lee-park-2000-ff2"
+LITERAL_PRESET = "lee-park-2000"
+TRAINING_SEED = 0
+VALIDATION_SEEDS = [1, 2, 3]
+TEST_SEEDS = list(range(2000, 2020))
+SMOKE_SEEDS = [900, 901]
+KINDS = ("servo", "regulatory", "mixed")
+WINDOW = 900 * 60.0  # one training-pattern cycle
 
 
-def runtime_rate_scale(path: Path = CONFIG) -> float:
-    """neural.learning_rate_scale of the shipped config: the rate `edge run` keeps learning at."""
-    import yaml
-
-    block = (yaml.safe_load(path.read_text(encoding="utf-8")) or {}).get("neural") or {}
-    return float(block.get("learning_rate_scale", 1.0))
+# --------------------------------------------------------------------------- cases
 
 
-def wood_berry_overrides(path: Path = CONFIG) -> dict:
-    """What config/woodberry-neural.yaml sets beside its preset: the column's own numbers
-    (per-loop learn_delay), which the plant-independent presets do not hold."""
+@dataclass
+class Case:
+    """One plant with its PI loops, test amplitudes and the default network's YAML settings."""
+
+    name: str
+    plant: PlantOptions
+    loops: PILoops
+    dt: float
+    n_loops: int
+    n_dist: int
+    network: dict[str, Any]  # what the plant's YAML sets beside the preset
+    sp_amplitude: float | list[float] = 1.0
+    d_amplitude: float | list[float] = 0.5
+    dmc_channels: list[list[FOPDT | None]] | None = None
+    source: str = ""
+
+    @property
+    def names(self) -> tuple[list[str], list[str]]:
+        p = self.plant.build(self.dt)
+        return [f"r_{o}" for o in p.output_names[: self.n_loops]], list(p.input_names[self.n_loops :])
+
+    def scenario(self, kind: str, seed: int) -> Scenario:
+        sp, d = self.names
+        if kind == "servo":
+            return servo_test(sp, d, seed=seed, dt=self.dt, sp_amplitude=self.sp_amplitude)
+        if kind == "regulatory":
+            return regulatory_test(sp, d, seed=seed, dt=self.dt, d_amplitude=self.d_amplitude)
+        if kind == "mixed":
+            return mixed_test(
+                sp, d, seed=seed, dt=self.dt, sp_amplitude=self.sp_amplitude, d_amplitude=self.d_amplitude
+            )
+        raise ValueError(kind)
+
+    def kinds(self) -> list[str]:
+        return [k for k in KINDS if self.n_dist or k == "servo"]
+
+    def pattern(self, seed: int = TRAINING_SEED) -> Scenario:
+        sp, d = self.names
+        return training_pattern(
+            sp, d, seed=seed, dt=self.dt, sp_amplitude=self.sp_amplitude, d_amplitude=self.d_amplitude
+        )
+
+    def config(self, preset: str, baseline: Any = None, **extra: Any) -> NeuralConfig:
+        settings = {**self.network, **extra} if preset == DEFAULT_PRESET else dict(extra)
+        if baseline is not None and preset != LITERAL_PRESET:
+            settings["supervisor"] = SupervisorConfig(baseline=baseline)
+        return NeuralConfig.preset_config(preset, **settings)
+
+    def build(self, changes: Sequence[PlantChange] = ()) -> FOPDTMatrix:
+        p = self.plant.build(self.dt)
+        if changes:
+            p = FOPDTMatrix(
+                p.nominal,
+                self.dt,
+                output_names=p.output_names,
+                input_names=p.input_names,
+                changes=changes,
+            )
+        return p
+
+
+def yaml_network(path: Path) -> dict[str, Any]:
+    """What a config sets beside its preset (its own numbers), and its runtime rate scale."""
     import yaml
 
     from edge.config import split_neural
@@ -70,17 +150,57 @@ def wood_berry_overrides(path: Path = CONFIG) -> dict:
     return network
 
 
-def default_config(**overrides) -> NeuralConfig:  # type: ignore[no-untyped-def]
-    """The network of config/woodberry-neural.yaml (its preset and its own numbers)."""
-    return NeuralConfig.preset_config(DEFAULT_PRESET, **{**wood_berry_overrides(), **overrides})
+def runtime_rate_scale(path: Path = CONFIG) -> float:
+    """neural.learning_rate_scale of a config: the rate `edge run` keeps learning at."""
+    import yaml
+
+    block = (yaml.safe_load(path.read_text(encoding="utf-8")) or {}).get("neural") or {}
+    return float(block.get("learning_rate_scale", 1.0))
 
 
-def plant(dt: float, gain: float = 1.0, delay: float = 1.0) -> FOPDTMatrix:
-    return FOPDTMatrix(apply_overrides(wood_berry_channels(), gain_scale=gain, delay_scale=delay), dt)
+def wood_berry(dt: float) -> Case:
+    return Case(
+        name=f"wood-berry-{dt / 60:g}min",
+        plant=PlantOptions(),
+        loops=wood_berry_loops(dt),
+        dt=dt,
+        n_loops=2,
+        n_dist=1,
+        network=yaml_network(CONFIG),
+        dmc_channels=wood_berry_channels(),  # type: ignore[arg-type]
+        source="config/woodberry-neural.yaml",
+    )
 
 
-def run(ctl, p: FOPDTMatrix, scenario) -> Trajectory:
-    return simulate(p, ctl, scenario, int(round(scenario.duration / p.dt)))
+# test-signal sizes of the other columns (the test's choice, not the controller's): setpoint
+# and disturbance steps the PI follows without saturating its outputs (docs/NEURAL.md)
+OTHER_PLANTS: dict[str, dict[str, Any]] = {
+    "ogunnaike-ray": {"sp_amplitude": [0.1, 0.1, 1.0], "d_amplitude": [0.5, 1.0]},
+    "vinante-luyben": {"sp_amplitude": 1.0, "d_amplitude": 0.5},
+}
+
+
+def from_config(name: str) -> Case:
+    from drivers.simulator import SimulatorOptions
+    from edge.config import driver_options, load_config
+
+    path = ROOT / "config" / f"{name}-neural.yaml"
+    cfg = load_config(str(path))
+    plant = next(o for o in driver_options(cfg).values() if isinstance(o, SimulatorOptions)).plant
+    return Case(
+        name=name,
+        plant=plant,
+        loops=PILoops.from_config(cfg),
+        dt=cfg.sample_period,
+        n_loops=len(cfg.loops),
+        n_dist=len(cfg.disturbances),
+        network=yaml_network(path),
+        source=f"config/{name}-neural.yaml",
+        **OTHER_PLANTS[name],
+    )
+
+
+# --------------------------------------------------------------------------- running
 
 
 def fresh_copy(aug: NeuralController, learning: bool, rate_scale: float = 1.0) -> NeuralController:
@@ -89,17 +209,60 @@ def fresh_copy(aug: NeuralController, learning: bool, rate_scale: float = 1.0) -
     a.eta_sample *= rate_scale
     a.bpp.reset()
     a.mark_discontinuity()
-    if learning:
-        a.enable(learning=True, reason="benchmark")
-    else:
-        a.enable(learning=False, reason="benchmark")
+    a.enable(learning=learning, reason="benchmark")
     return a
 
 
-def tests(seeds: list[int]):
-    return [("servo", s, servo_test(SP, DN, seed=s)) for s in seeds] + [
-        ("regulatory", s, regulatory_test(SP, DN, seed=s)) for s in seeds
-    ]
+def run(ctl: Any, p: FOPDTMatrix, scenario: Scenario) -> Trajectory:
+    return simulate(p, ctl, scenario, int(round(scenario.duration / p.dt)))
+
+
+Controllers = dict[str, Callable[[], Any]]
+
+
+def evaluate(case: Case, controllers: Controllers, seeds: Sequence[int], changes: Sequence[PlantChange] = ()):  # type: ignore[no-untyped-def]
+    """ratios[name][kind] = array (seeds, outputs) of ISE / PI-alone ISE; one example per kind."""
+    ratios: dict[str, dict[str, np.ndarray]] = {k: {} for k in controllers}
+    pi_ise: dict[str, np.ndarray] = {}
+    examples: dict[str, dict[str, Trajectory]] = {}
+    n = case.n_loops
+    for kind in case.kinds():
+        rows: dict[str, list[np.ndarray]] = {k: [] for k in controllers}
+        pis = []
+        for i, seed in enumerate(seeds):
+            sc = case.scenario(kind, seed)
+            pi = run(case.loops.controller(), case.build(changes), sc)
+            pis.append(pi.ise[:n])
+            ex = {"pi": pi}
+            for name, make in controllers.items():
+                traj = run(make(), case.build(changes), sc)
+                rows[name].append(traj.ise[:n] / pi.ise[:n])
+                ex[name] = traj
+            if i == 0:
+                examples[kind] = ex
+        for name in controllers:
+            ratios[name][kind] = np.array(rows[name])
+        pi_ise[kind] = np.array(pis)
+    return ratios, pi_ise, examples
+
+
+def stats(r: np.ndarray) -> dict[str, np.ndarray | int]:
+    return {
+        "mean": r.mean(axis=0),
+        "worst": r.max(axis=0),
+        "p10": np.percentile(r, 10, axis=0),
+        "p90": np.percentile(r, 90, axis=0),
+        "over1": int(np.sum(np.any(r > 1.0, axis=1))),
+        "n": r.shape[0],
+    }
+
+
+def f3(v: np.ndarray) -> str:
+    return " / ".join(f"{x:.3f}" for x in v)
+
+
+def f2(v: np.ndarray) -> str:
+    return " / ".join(f"{x:.2f}" for x in v)
 
 
 def table(rows: list[list[str]], head: list[str]) -> str:
@@ -108,15 +271,363 @@ def table(rows: list[list[str]], head: list[str]) -> str:
     return "\n".join(lines)
 
 
-def fmt(r: np.ndarray) -> str:
-    return f"{r[0]:.3f} / {r[1]:.3f}"
+def stats_table(ratios: dict[str, dict[str, np.ndarray]]) -> str:
+    rows = []
+    for name, by_kind in ratios.items():
+        for kind, r in by_kind.items():
+            s = stats(r)
+            rows.append(
+                [
+                    name,
+                    kind,
+                    f3(s["mean"]),  # type: ignore[arg-type]
+                    f3(s["worst"]),  # type: ignore[arg-type]
+                    f"{f2(s['p10'])} .. {f2(s['p90'])}",  # type: ignore[arg-type]
+                    f"{s['over1']} / {s['n']}",
+                ]
+            )
+    return table(rows, ["controller", "test", "mean", "worst", "10-90 %", "tests with an output > 1.0"])
+
+
+@dataclass
+class Report:
+    md: list[str] = field(default_factory=list)
+    summary: list[list[str]] = field(default_factory=list)
+
+    def add(self, *lines: str) -> None:
+        self.md.extend(lines)
+
+
+def learning_curve_plot(out: Path, tag: str, curves: dict[str, Any]) -> None:
+    first = next(iter(curves.values()))
+    n_out = first.ise.shape[1]
+    fig, axes = plt.subplots(1, n_out, figsize=(5.5 * n_out, 4), sharex=True, squeeze=False)
+    for i, ax in enumerate(axes[0]):
+        for name, res in curves.items():
+            ax.semilogy(range(1, len(res.cycles) + 1), res.ise[:, i], label=f"PI + {name}")
+        ax.semilogy(range(1, len(first.cycles) + 1), first.ise_pi[:, i], "k--", label="PI alone")
+        ax.set_title(f"{tag}: ISE of y{i + 1} per 900-min training cycle", fontsize=9)
+        ax.set_xlabel("cycle")
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0][0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out / f"learning_curve_{tag}.png", dpi=100)
+    plt.close(fig)
+
+
+def example_plots(out: Path, tag: str, examples: dict[str, dict[str, Trajectory]], seed: int) -> None:
+    """Figs. 3-4 analogues (outputs, PI vs trained) and Fig. 5 (U = Uc + Un) of one test seed."""
+    for kind, trajs in examples.items():
+        pi = trajs["pi"]
+        n = pi.r.shape[1]
+        fig, axes = plt.subplots(n + 1, 1, figsize=(10, 2.6 * (n + 1)), sharex=True)
+        t = pi.t / 60.0
+        for i in range(n):
+            axes[i].plot(t, pi.r[:, i], "k:", label="setpoint")
+            for k, style in (("pi", "C0"), ("default", "C3"), ("literal", "C2--"), ("dmc", "C4-.")):
+                if k in trajs:
+                    axes[i].plot(t, trajs[k].y[:, i], style, label=k, lw=1.1)
+            axes[i].set_ylabel(f"y{i + 1}")
+        axes[0].legend(ncol=5, fontsize=8)
+        if pi.d.shape[1]:
+            axes[n].plot(t, pi.d, "k")
+        axes[n].set_ylabel("d")
+        axes[n].set_xlabel("time (min)")
+        fig.suptitle(f"{tag}: {kind} test, test seed {seed}")
+        fig.tight_layout()
+        fig.savefig(out / f"test_{tag}_{kind}.png", dpi=100)
+        plt.close(fig)
+    tr = examples["mixed" if "mixed" in examples else "servo"]["default"]
+    n = tr.u.shape[1]
+    fig, axes = plt.subplots(n, 1, figsize=(10, 2.6 * n), sharex=True)
+    t = tr.t / 60.0
+    for i in range(n):
+        axes[i].plot(t, tr.u[:, i], "k", label="U")
+        axes[i].plot(t, tr.up[:, i] + tr.ui[:, i] + tr.ud[:, i], "C0", label="Uc (PI)")
+        axes[i].plot(t, tr.un[:, i], "C3", label="Un (network)")
+        axes[i].set_ylabel(f"u{i + 1}")
+    axes[0].legend(fontsize=8)
+    axes[-1].set_xlabel("time (min)")
+    fig.suptitle(f"{tag}: trained default controller, U = Uc + Un (paper Fig. 5)")
+    fig.tight_layout()
+    fig.savefig(out / f"u_split_{tag}.png", dpi=100)
+    plt.close(fig)
+
+
+# --------------------------------------------------------------------------- sections
+
+
+def wood_berry_section(rep: Report, args: argparse.Namespace, dt_min: float, rate_scale: float) -> dict[str, Any]:
+    case = wood_berry(dt_min * 60.0)
+    tag = case.name
+    base = pi_baseline(case.plant, case.loops, dt=case.dt)
+    cfg = case.config(DEFAULT_PRESET, base)
+    t0 = time.perf_counter()
+    default = train(case.plant, case.loops, cfg, args.cycles, dt=case.dt, pattern=case.pattern())
+    wall = time.perf_counter() - t0
+    literal = train(
+        case.plant, case.loops, case.config(LITERAL_PRESET), args.cycles, dt=case.dt, pattern=case.pattern()
+    )
+    learning_curve_plot(args.out, tag, {"default": default, "literal": literal})
+    marks = sorted({1, 10, 25, 50, args.cycles} & set(range(1, args.cycles + 1)))
+    rep.add(f"## Wood-Berry, sample period {dt_min:g} min\n")
+    rep.add(
+        f"Training: pattern seed {TRAINING_SEED}, {args.cycles} cycles of 900 min; default = `{DEFAULT_PRESET}` with "
+        f"the settings of {case.source} (`learn_delay: [1 min, 2 min]`, i.e. "
+        f"{cfg.learn_delay_samples(2, case.dt)} samples at this period); literal = `{LITERAL_PRESET}` (the paper as "
+        f"written). Training wall time of the default: {wall:.1f} s. Plot: `learning_curve_{tag}.png`.\n"
+    )
+    rep.add(
+        table(
+            [
+                [str(c), f3(default.cycles[c - 1].ratio), f3(literal.cycles[c - 1].ratio), default.cycles[c - 1].state]
+                for c in marks
+            ],
+            ["cycle", "default", "literal", "default state"],
+        )
+    )
+    rep.add(
+        f"\nDefault: {default.augment.rollbacks} supervisor rollbacks, final state {default.augment.state.value}.\n"
+    )
+    trained = default.augment
+    untrained = NeuralController(cfg, 2, 1, case.dt)
+    controllers: Controllers = {
+        "default": lambda: case.loops.controller(fresh_copy(trained, False)),
+        "default (learning)": lambda: case.loops.controller(fresh_copy(trained, True, rate_scale)),
+        "literal": lambda: case.loops.controller(fresh_copy(literal.augment, True)),
+        "untrained": lambda: case.loops.controller(fresh_copy(untrained, False)),
+    }
+    if DMC is not None:
+        controllers["dmc"] = lambda: DMC(wood_berry_channels(), case.dt, 2, u_min=-2.0, u_max=2.0)
+    val, _, _ = evaluate(case, controllers, VALIDATION_SEEDS[: args.validation_seeds])
+    test, _, examples = evaluate(case, controllers, args.seeds)
+    example_plots(args.out, tag, examples, args.seeds[0])
+    rep.add(
+        f"### {args.seed_label} ({len(args.seeds)} per kind)\n",
+        f"Ratios to PI alone, `y1 / y2`. default = trained, frozen; default (learning) = learning on during the test "
+        f"at {rate_scale:g} x the training rate (`neural.learning_rate_scale` of {case.source}); literal = trained "
+        "literal preset, learning on at its own rate as in the paper (it has no frozen mode); untrained = the default's initial "
+        "weights; DMC = exact model with measured-disturbance feed-forward (sim/dmc.py), an anchor.\n",
+        stats_table(test),
+        f"\nPlots: `test_{tag}_servo.png`, `test_{tag}_regulatory.png`, `test_{tag}_mixed.png` (Figs. 3-4), "
+        f"`u_split_{tag}.png` (Fig. 5).\n",
+        f"### Validation seeds {VALIDATION_SEEDS[: args.validation_seeds]} (where the choices were made)\n",
+        stats_table({k: v for k, v in val.items() if k in ("default", "literal")}),
+        "",
+    )
+    share_traj = examples["mixed"]["default"]
+    share = np.abs(share_traj.un).sum(axis=0) / np.abs(share_traj.u).sum(axis=0).clip(1e-12)
+    rep.add(f"Share of |Un| in |U| on the mixed test, seed {args.seeds[0]}: {f2(share)} (Fig. 5).\n")
+    return {"case": case, "default": default, "cfg": cfg, "test": test, "literal": literal, "base": base}
+
+
+def other_plant_section(rep: Report, args: argparse.Namespace, name: str) -> dict[str, Any]:
+    case = from_config(name)
+    base = pi_baseline(case.plant, case.loops, dt=case.dt)
+    cfg = case.config(DEFAULT_PRESET, base)
+    t0 = time.perf_counter()
+    res = train(case.plant, case.loops, cfg, args.cycles, dt=case.dt, pattern=case.pattern())
+    wall = time.perf_counter() - t0
+    learning_curve_plot(args.out, name, {"default": res})
+    rate = runtime_rate_scale(ROOT / case.source)
+    controllers: Controllers = {
+        "default": lambda: case.loops.controller(fresh_copy(res.augment, False)),
+        "default (learning)": lambda: case.loops.controller(fresh_copy(res.augment, True, rate)),
+    }
+    test, _, examples = evaluate(case, controllers, args.seeds)
+    example_plots(args.out, name, examples, args.seeds[0])
+    marks = sorted({1, 10, 25, 50, args.cycles} & set(range(1, args.cycles + 1)))
+    n = case.n_loops
+    outs = " / ".join(f"y{i + 1}" for i in range(n))
+    rep.add(
+        f"## {name} ({case.source}), sample period {case.dt / 60:g} min\n",
+        f"{n} loops, {case.n_dist} measured disturbances; default preset `{DEFAULT_PRESET}` with nothing of this "
+        f"plant (one-sample learning delay, the preset's lag ages, alpha and spans). Test amplitudes: setpoints "
+        f"{case.sp_amplitude}, disturbances {case.d_amplitude}. Training: pattern seed {TRAINING_SEED} at these "
+        f"amplitudes, {args.cycles} cycles ({wall:.1f} s), {res.augment.rollbacks} rollbacks, final state "
+        f"{res.augment.state.value}. Ratios `{outs}`.\n",
+        table(
+            [[str(c), f3(res.cycles[c - 1].ratio), res.cycles[c - 1].state] for c in marks],
+            ["cycle", "default", "state"],
+        ),
+        "",
+        f"{args.seed_label}:\n",
+        stats_table(test),
+        "",
+        f"Plots: `learning_curve_{name}.png`, `test_{name}_*.png`, `u_split_{name}.png`.\n",
+    )
+    return {"case": case, "test": test}
+
+
+def adaptation_section(rep: Report, args: argparse.Namespace, wb: dict[str, Any], rate_scale: float) -> list[str]:
+    """A plant change at the start of window 1; windows of 900 min of the training pattern."""
+    case: Case = wb["case"]
+    cfg: NeuralConfig = wb["cfg"]
+    trained: NeuralController = wb["default"].augment
+    notes: list[str] = []
+    rep.add(
+        "## Adaptation: the plant changes mid-run (Wood-Berry, 1 min)\n",
+        f"Window 0 is the nominal plant; at {WINDOW / 60:.0f} min (`PlantChange`, `plant.changes` in YAML) every "
+        f"gain / delay is multiplied as stated and stays so for {args.adapt_windows} windows of 900 min (the training "
+        f"pattern, seed {TRAINING_SEED + 1}: not the pattern the network was trained on). Per window: ISE ratio to PI "
+        f"alone on the same changed plant and window. learning = the trained default learning on at the runtime rate "
+        f"({rate_scale:g} x); frozen = the same network frozen; retrained = a network trained {args.retrain_cycles} "
+        "cycles on the changed plant from fresh weights, then frozen (what learning should approach).\n",
+    )
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharex=True)
+    for ci, (gain, delay) in enumerate(((1.3, 0.7), (0.7, 1.0))):
+        change = PlantChange(WINDOW, gain=gain, delay=delay)
+        windows = args.adapt_windows + 1
+        pattern = case.pattern(TRAINING_SEED + 1)
+
+        def windows_of(
+            aug: NeuralController, change: PlantChange = change, windows: int = windows, pattern: Scenario = pattern
+        ) -> tuple[np.ndarray, NeuralController]:
+            r = train(case.build([change]), case.loops, cfg, windows, dt=case.dt, augment=aug, pattern=pattern)
+            return r.ise / r.ise_pi, aug
+
+        learn, learned = windows_of(fresh_copy(trained, True, rate_scale))
+        frozen, _ = windows_of(fresh_copy(trained, False))
+        changed = PlantOptions(gain_scale=gain, delay_scale=delay)
+        base = pi_baseline(changed, case.loops, dt=case.dt)
+        re = train(
+            changed,
+            case.loops,
+            case.config(DEFAULT_PRESET, base),
+            args.retrain_cycles,
+            dt=case.dt,
+            pattern=case.pattern(),
+        )
+        retrained, _ = windows_of(fresh_copy(re.augment, False))
+        rows = [
+            [
+                str(w),
+                f3(learn[w]),
+                f3(frozen[w]),
+                f3(retrained[w]),
+                " / ".join(f"{(a / b - 1) * 100:+.0f} %" for a, b in zip(learn[w], frozen[w], strict=True)),
+            ]
+            for w in range(windows)
+        ]
+        rep.add(
+            f"### gains x{gain:g}, delays x{delay:g}\n",
+            table(rows, ["window", "learning", "frozen", "retrained", "learning vs frozen (y1 / y2)"]),
+            "",
+        )
+        worst = learn[1:].max()
+        last = learn[-1] / frozen[-1]
+        notes.append(
+            f"gains x{gain:g} delays x{delay:g}: window {args.adapt_windows} learning/frozen {f2(last)} "
+            f"(target <= 0.85), worst window {worst:.3f} x PI (bound 1.1), retrained {f3(retrained[-1])}"
+        )
+        rep.add(
+            f"Worst learning window after the change: {worst:.3f} x PI; supervisor rollbacks {learned.rollbacks}.\n"
+        )
+        # servo tests on the changed plant: the network after the windows (frozen) vs DMC with the nominal model
+        if DMC is not None:
+            adapted = learned
+            controllers: Controllers = {
+                "net after the windows": lambda a=adapted: case.loops.controller(fresh_copy(a, False)),  # type: ignore[misc]
+                "frozen (nominal training)": lambda: case.loops.controller(fresh_copy(trained, False)),
+                "dmc (nominal model)": lambda: DMC(wood_berry_channels(), case.dt, 2, u_min=-2.0, u_max=2.0),
+            }
+            servo_case = copy.copy(case)
+            servo_case.n_dist = 0  # kinds(): servo only
+            changed_plant = [PlantChange(0.0, gain=gain, delay=delay)]
+            r, _, _ = evaluate(servo_case, controllers, args.seeds, changed_plant)
+            rep.add(f"Servo tests on the changed plant, {args.seed_label}:\n", stats_table(r), "")
+            m_net, m_dmc = r["net after the windows"]["servo"].mean(0), r["dmc (nominal model)"]["servo"].mean(0)
+            notes.append(f"  servo on the changed plant: adapted net {f3(m_net)} vs nominal-model DMC {f3(m_dmc)}")
+        for i in range(2):
+            ax = axes[i]
+            ax.plot(range(windows), learn[:, i], "C3o-", label=f"learning, x{gain:g}/x{delay:g}" if i == 0 else None)
+            ax.plot(
+                range(windows), frozen[:, i], f"C{ci}s--", label=f"frozen, x{gain:g}/x{delay:g}" if i == 0 else None
+            )
+            ax.plot(
+                range(windows),
+                retrained[:, i],
+                f"C{ci + 4}^:",
+                label=f"retrained, x{gain:g}/x{delay:g}" if i == 0 else None,
+            )
+    for i in range(2):
+        axes[i].axhline(1.1, color="k", lw=0.8, ls="--")
+        axes[i].set_title(f"y{i + 1}: ISE / PI-only ISE per 900-min window (change at window 1)", fontsize=9)
+        axes[i].set_xlabel("window")
+    axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(args.out / "adaptation_windows.png", dpi=100)
+    plt.close(fig)
+    rep.add("Plot: `adaptation_windows.png`.\n")
+    return notes
+
+
+def robustness_and_long_run(rep: Report, args: argparse.Namespace, wb: dict[str, Any]) -> None:
+    case: Case = wb["case"]
+    cfg: NeuralConfig = wb["cfg"]
+    aug = fresh_copy(wb["default"].augment, True)
+    p = case.build()
+    before = train(p, case.loops, cfg, 3, dt=case.dt, augment=aug, pattern=case.pattern())
+    rollbacks = aug.rollbacks
+    rng = np.random.default_rng(42)
+    for w in (aug.net.w1, aug.net.w2):
+        mask = rng.random(w.shape) < 0.2
+        w[mask] = rng.uniform(-cfg.weight_max, cfg.weight_max, size=mask.sum())
+    after = train(before.plant, case.loops, cfg, 10, dt=case.dt, augment=aug, pattern=case.pattern())  # type: ignore[arg-type]
+    rep.add(
+        "## Robustness: 20 % of the weights corrupted mid-run (Wood-Berry, 1 min)\n",
+        f"Training pattern; 20 % of W1 and W2 set to random values in +/-{cfg.weight_max}; learning and supervisor on.\n",
+        table(
+            [[f"before {c.cycle}", f3(c.ratio), c.state] for c in before.cycles]
+            + [[f"after {c.cycle}", f3(c.ratio), c.state] for c in after.cycles],
+            ["cycle", "ratio to PI", "state"],
+        ),
+        f"\nSupervisor rollbacks after the corruption: {aug.rollbacks - rollbacks}.\n",
+    )
+    if not args.long_cycles:
+        return
+    rows = []
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharex=True)
+    for name, c in (("default", cfg), ("literal", case.config(LITERAL_PRESET))):
+        t1 = time.perf_counter()
+        long = train(case.plant, case.loops, c, args.long_cycles, dt=case.dt, pattern=case.pattern())
+        ratio = long.ise / long.ise_pi
+        rows.append(
+            [
+                name,
+                f3(ratio[-1]),
+                f3(ratio.max(axis=0)),
+                str(int(np.sum(np.any(ratio > 1.1, axis=1)))),
+                f"{max(cy.u_max for cy in long.cycles):.3f}",
+                long.augment.state.value,  # type: ignore[union-attr]
+                str(long.augment.rollbacks),  # type: ignore[union-attr]
+                f"{time.perf_counter() - t1:.0f}",
+            ]
+        )
+        for i in range(2):
+            axes[i].semilogy(ratio[:, i], label=name)
+    for i in range(2):
+        axes[i].axhline(1.1, color="k", ls="--", lw=0.8)
+        axes[i].set_title(f"y{i + 1}: ISE / PI-only ISE per cycle")
+    axes[0].legend()
+    fig.tight_layout()
+    fig.savefig(args.out / "long_run.png", dpi=100)
+    plt.close(fig)
+    rep.add(
+        f"## Long run: {args.long_cycles} training cycles (Wood-Berry, 1 min)\n",
+        table(
+            rows,
+            ["scheme", "last cycle", "worst cycle", "cycles > 1.1 x PI", "max |U|", "state", "rollbacks", "wall s"],
+        ),
+        "\nPlot: `long_run.png`.\n",
+    )
 
 
 class _Recorder:
     """Passes every step to the network and keeps a copy of its inputs."""
 
     def __init__(self, aug: NeuralController) -> None:
-        self.aug, self.seen = aug, []
+        self.aug, self.seen = aug, []  # type: ignore[var-annotated]
 
     def step(self, inputs: NeuralInputs):  # type: ignore[no-untyped-def]
         self.seen.append(
@@ -125,402 +636,130 @@ class _Recorder:
         return self.aug.step(inputs)
 
 
-def _recorded_inputs(cfg: NeuralConfig, dt: float) -> list[NeuralInputs]:
-    from sim.scenarios import training_pattern
-
-    rec = _Recorder(NeuralController(cfg, 2, 1, dt))
-    sc = training_pattern(SP, DN, seed=0, dt=dt)
-    run(wood_berry_loops(dt).controller(rec), plant(dt), sc)  # type: ignore[arg-type]
-    return rec.seen
-
-
-def _step_times(step, items: list, n: int) -> np.ndarray:  # type: ignore[no-untyped-def]
-    """Nanoseconds of ``step(item)`` for n calls, cycling through ``items``."""
-    times = np.empty(n)
-    for k in range(n):
-        item = items[k % len(items)]
-        t0 = time.perf_counter_ns()
-        step(item)
-        times[k] = time.perf_counter_ns() - t0
-    return times
-
-
-def step_cost(dt: float, cfg: NeuralConfig, n: int = 10000) -> dict[str, float]:
-    import os
-
-    load = os.getloadavg()[0]
-    aug = NeuralController(cfg, 2, 1, dt)
-    # inputs as the plant gives them: recorded from PI + this (untrained) network on the training
-    # pattern. Independent random signals every sample would saturate a network fed with setpoint
-    # changes, its supervisor would freeze it, and the cost measured would not include learning.
-    inputs = _recorded_inputs(cfg, dt)
-    from edge.controller import Frame
-
-    ctl = wood_berry_loops(dt).controller(NeuralController(cfg, 2, 1, dt))
+def step_cost(case: Case, cfg: NeuralConfig, n: int = 10000) -> dict[str, float]:
+    """Median step cost on inputs recorded from the training pattern (independent random
+    inputs would saturate a network fed with setpoint changes and freeze it)."""
+    rec = _Recorder(NeuralController(cfg, 2, 1, case.dt))
+    run(case.loops.controller(rec), case.build(), case.pattern())  # type: ignore[arg-type]
+    inputs = rec.seen
+    aug = NeuralController(cfg, 2, 1, case.dt)
     frames = [
         Frame(y=i.y, r=i.r, r_next=i.r_next, d=i.d, y_good=np.ones(2, bool), r_good=np.ones(2, bool)) for i in inputs
     ]
-    times = _step_times(aug.step, inputs, n)
-    times_c = _step_times(ctl.update, frames, n)
-    times_p = _step_times(wood_berry_loops(dt).controller().update, frames, n)
-    return {
-        "augment": float(np.median(times)) / 1e3,
-        "controller": float(np.median(times_c)) / 1e3,
-        "pi_only": float(np.median(times_p)) / 1e3,
-        "load": load,
-        "state": aug.state.value,
-        "controller_state": ctl.neural.state.value,
-    }
+    ctl = case.loops.controller(NeuralController(cfg, 2, 1, case.dt))
+
+    def times(step, items) -> float:  # type: ignore[no-untyped-def]
+        t = np.empty(n)
+        for k in range(n):
+            t0 = time.perf_counter_ns()
+            step(items[k % len(items)])
+            t[k] = time.perf_counter_ns() - t0
+        return float(np.median(t)) / 1e3
+
+    return {"augment": times(aug.step, inputs), "controller": times(ctl.update, frames)}
 
 
-def main() -> None:
+# --------------------------------------------------------------------------- main
+
+
+def parse(argv: Sequence[str] | None = None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--cycles", type=int, default=110, help="training cycles of 900 min")
-    ap.add_argument("--seeds", type=int, default=3, help="held-out test seeds (1..N)")
-    ap.add_argument("--dt", type=float, default=1.0, help="sample period in minutes")
-    ap.add_argument("--long-cycles", type=int, default=1000, help="long safety run (0: skip)")
-    ap.add_argument("--adapt-cycles", type=int, default=20, help="training cycles on the mismatched plant")
+    ap.add_argument("--quick", action="store_true", help="smoke run: few cycles and seeds, no long run")
+    ap.add_argument("--cycles", type=int, default=None, help="training cycles of 900 min (default 110)")
+    ap.add_argument("--test-seeds", type=int, default=None, help=f"test seeds per kind (default {len(TEST_SEEDS)})")
+    ap.add_argument("--long-cycles", type=int, default=None, help="long safety run (default 1000; 0: skip)")
+    ap.add_argument("--plants", default="ogunnaike-ray,vinante-luyben", help="other columns from config/ ('' none)")
     ap.add_argument("--out", type=Path, default=OUT)
-    ap.add_argument(
-        "--rate-scale",
-        type=float,
-        default=None,
-        help="learning-rate scale of 'trained (learning)' (default: neural.learning_rate_scale of "
-        "config/woodberry-neural.yaml, else 1)",
+    args = ap.parse_args(argv)
+    quick = args.quick
+    args.cycles = args.cycles if args.cycles is not None else (4 if quick else 110)
+    n_seeds = min(args.test_seeds if args.test_seeds is not None else len(TEST_SEEDS), len(TEST_SEEDS))
+    args.seeds = SMOKE_SEEDS if quick else TEST_SEEDS[:n_seeds]
+    args.seed_label = (
+        f"smoke seeds {SMOKE_SEEDS} (--quick: not the test set)"
+        if quick
+        else f"test seeds {args.seeds[0]}-{args.seeds[-1]}"
     )
-    args = ap.parse_args()
-    dt = args.dt * 60.0
+    args.validation_seeds = 1 if quick else len(VALIDATION_SEEDS)
+    args.long_cycles = args.long_cycles if args.long_cycles is not None else (0 if quick else 1000)
+    args.adapt_windows = 2 if quick else 5
+    args.retrain_cycles = 3 if quick else 110
+    return args
+
+
+def main(argv: Sequence[str] | None = None) -> Report:
+    args = parse(argv)
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
-    seeds = list(range(1, args.seeds + 1))
-    loops = wood_berry_loops(dt)
-    md: list[str] = [
+    t_start = time.perf_counter()
+    load = os.getloadavg()[0]
+    rate_scale = runtime_rate_scale()
+    given = [a for a in (sys.argv[1:] if argv is None else argv)]
+    command = " ".join(["nice -n 10 python benchmarks/control_quality.py", *given])
+    rep = Report()
+    rep.add(
         "# Control quality of the Lee & Park neural controller\n",
-        f"Command: `PYTHONPATH=. python benchmarks/control_quality.py --cycles {args.cycles} "
-        f"--seeds {args.seeds} --dt {args.dt:g} --long-cycles {args.long_cycles} "
-        f"--adapt-cycles {args.adapt_cycles}"
-        + (f" --rate-scale {args.rate_scale:g}" if args.rate_scale is not None else "")
-        + "`\n",
-        f"Wood-Berry column, sample period {args.dt:g} min, PI tunings of Wood & Berry, outputs "
-        f"+/-2 lb/min. ISE ratios are `y1 / y2`, network (or DMC) over PI alone on the same plant "
-        f"and scenario; held-out tests use seeds {seeds} (training used seed 0).\n",
+        f"Command (reproduces every table and plot here): `{command}`\n",
+        f"Seeds: training pattern seed {TRAINING_SEED} (adaptation windows: {TRAINING_SEED + 1}); validation test "
+        f"seeds {VALIDATION_SEEDS} (all earlier choices were made there); **test seeds {TEST_SEEDS[0]}-"
+        f"{TEST_SEEDS[-1]}** ({len(args.seeds)} used per kind{', NOT in this --quick run: smoke seeds ' + str(SMOKE_SEEDS) if args.quick else ''}), first run for this report. Every number below is a "
+        "ratio of ISE to PI alone on the same plant and scenario, per output; tables give the mean over the test "
+        "seeds, the worst test and the 10-90 % spread.\n",
+    )
+    wb = {dt: wood_berry_section(rep, args, dt, rate_scale) for dt in (1.0, 3.0)}
+    others = {}
+    for name in [p for p in args.plants.split(",") if p]:
+        others[name] = other_plant_section(rep, args, name)
+    notes = adaptation_section(rep, args, wb[1.0], rate_scale)
+    robustness_and_long_run(rep, args, wb[1.0])
+    cost = step_cost(wb[1.0]["case"], wb[1.0]["cfg"])
+    rep.add(
+        "## Cost\n",
+        f"Default preset at 1 min: neural step {cost['augment']:.1f} us, controller step (2 PI + network) "
+        f"{cost['controller']:.1f} us (medians of 10000 steps; load average at the start {load:.2f}; "
+        "benchmarks/step_cost.py is the dedicated measurement).\n",
+    )
+
+    # ---- summary against the targets (test seeds only)
+    rows = []
+    for dt, res in wb.items():
+        for name in ("default", "literal"):
+            for kind in KINDS:
+                s = stats(res["test"][name][kind])
+                target = (
+                    {"servo": 0.40, "regulatory": 0.20, "mixed": 0.40}[kind]
+                    if (dt == 1.0 and name == "default")
+                    else None
+                )
+                met = "" if target is None else ("met" if np.all(s["mean"] <= target) and s["over1"] == 0 else "missed")  # type: ignore[operator]
+                rows.append(
+                    [
+                        f"Wood-Berry {dt:g} min",
+                        name,
+                        kind,
+                        f3(s["mean"]),
+                        f3(s["worst"]),
+                        f"{s['over1']}",
+                        "" if target is None else f"<= {target}, none > 1: {met}",
+                    ]  # type: ignore[arg-type]
+                )
+    for name, res in others.items():
+        for kind, r in res["test"]["default"].items():
+            s = stats(r)
+            met = "met" if np.all(s["mean"] <= 0.6) and s["over1"] == 0 else "missed"  # type: ignore[operator]
+            target = f"<= 0.6 (mixed), none > 1: {met}" if kind == ("mixed" if res["case"].n_dist else "servo") else ""
+            rows.append([name, "default", kind, f3(s["mean"]), f3(s["worst"]), f"{s['over1']}", target])  # type: ignore[arg-type]
+    summary = [
+        f"## Summary against the targets ({args.seed_label})\n",
+        table(rows, ["plant", "preset", "test", "mean", "worst", "tests > 1.0", "target"]),
+        "",
+        "Adaptation (Wood-Berry 1 min): " + "; ".join(notes) + ".\n",
+        f"Wall time of this run: {time.perf_counter() - t_start:.0f} s.\n",
     ]
-    base = pi_baseline(PlantOptions(), loops, dt=dt)
-    # "safe" below is the default preset of config/woodberry-neural.yaml (the feed-forward one);
-    # "safe27" the 27-input safe preset it replaced, kept as the comparison
-    safe_cfg = default_config(supervisor=SupervisorConfig(baseline=base))
-    literal_cfg = NeuralConfig.preset_config("lee-park-2000")
-    ff_cfg = NeuralConfig.preset_config("lee-park-2000-safe", supervisor=SupervisorConfig(baseline=base))
-    prev_cfg = NeuralConfig.preset_config(PREVIOUS_PRESET, supervisor=SupervisorConfig(baseline=base))
-    rate_scale = runtime_rate_scale() if args.rate_scale is None else args.rate_scale
-
-    # -- learning curves -------------------------------------------------------------
-    t0 = time.perf_counter()
-    safe = train(PlantOptions(), loops, safe_cfg, args.cycles, dt=dt)
-    train_wall = time.perf_counter() - t0
-    literal = train(PlantOptions(), loops, literal_cfg, args.cycles, dt=dt)
-    ff = train(PlantOptions(), loops, ff_cfg, args.cycles, dt=dt)
-    prev = train(PlantOptions(), loops, prev_cfg, args.cycles, dt=dt)
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharex=True)
-    for i, ax in enumerate(axes):
-        ax.semilogy(range(1, args.cycles + 1), safe.ise[:, i], label=f"PI + network ({DEFAULT_PRESET})")
-        ax.semilogy(range(1, args.cycles + 1), prev.ise[:, i], label=f"PI + network ({PREVIOUS_PRESET})", alpha=0.7)
-        ax.semilogy(range(1, args.cycles + 1), ff.ise[:, i], label="PI + network (lee-park-2000-safe)", alpha=0.7)
-        ax.semilogy(range(1, args.cycles + 1), literal.ise[:, i], label="PI + network (literal)", alpha=0.7)
-        ax.semilogy(range(1, args.cycles + 1), safe.ise_pi[:, i], "k--", label="PI alone")
-        ax.set_title(f"ISE of y{i + 1} per 900-min training cycle")
-        ax.set_xlabel("cycle")
-        ax.grid(True, which="both", alpha=0.3)
-    axes[0].legend()
-    fig.tight_layout()
-    fig.savefig(out / "learning_curve.png", dpi=110)
-    plt.close(fig)
-    marks = sorted({1, 10, 25, 50, args.cycles} & set(range(1, args.cycles + 1)))
-    md.append("## Learning curve (training pattern, ISE ratio to PI alone of the same cycle)\n")
-    md.append(
-        f"`default` = `{DEFAULT_PRESET}` (the preset of config/woodberry-neural.yaml), `ff` = "
-        f"`{PREVIOUS_PRESET}` (the previous default), `safe27` = `lee-park-2000-safe`, `literal` = `lee-park-2000`.\n"
-    )
-    md.append(
-        table(
-            [
-                [
-                    str(c),
-                    fmt(safe.cycles[c - 1].ratio),
-                    fmt(prev.cycles[c - 1].ratio),
-                    fmt(ff.cycles[c - 1].ratio),
-                    fmt(literal.cycles[c - 1].ratio),
-                    safe.cycles[c - 1].state,
-                ]
-                for c in marks
-            ],
-            ["cycle", "default", "ff", "safe27", "literal", "default state"],
-        )
-    )
-    md.append(
-        f"\nDefault preset: {safe.augment.rollbacks} supervisor rollbacks, final state "
-        f"{safe.augment.state.value}. Plot: `learning_curve.png`.\n"
-    )
-
-    # -- held-out tests ----------------------------------------------------------------
-    untrained = NeuralController(safe_cfg, 2, 1, dt)
-    untrained.freeze("benchmark")
-    rows, ratios = (
-        [],
-        {
-            k: {"servo": [], "regulatory": []}
-            for k in ("untrained", "trained", "trained_learning", "ff_trained", "safe27_trained", "dmc")
-        },
-    )
-    example: dict[str, dict[str, Trajectory]] = {}
-    for kind, seed, sc in tests(seeds):
-        pi = run(loops.controller(), plant(dt), sc)
-        res = {
-            "untrained": run(loops.controller(fresh_copy(untrained, False)), plant(dt), sc),
-            "trained": run(loops.controller(fresh_copy(safe.augment, False)), plant(dt), sc),
-            "trained_learning": run(loops.controller(fresh_copy(safe.augment, True, rate_scale)), plant(dt), sc),
-            "ff_trained": run(loops.controller(fresh_copy(prev.augment, False)), plant(dt), sc),
-            "safe27_trained": run(loops.controller(fresh_copy(ff.augment, False)), plant(dt), sc),
-        }
-        if DMC is not None:
-            res["dmc"] = run(DMC(wood_berry_channels(), dt, 2, u_min=-2.0, u_max=2.0), plant(dt), sc)
-        for k, traj in res.items():
-            ratios[k][kind].append(traj.ise[:2] / pi.ise[:2])
-        if seed == 1:
-            example[kind] = {"pi": pi, **res}
-        rows.append(
-            [kind, str(seed), f"{pi.ise[0]:.3f} / {pi.ise[1]:.3f}"]
-            + [fmt(res[k].ise[:2] / pi.ise[:2]) if k in res else "n/a" for k in ratios]
-        )
-    md.append("## Held-out tests (paper Figs. 3 and 4)\n")
-    md.append(
-        "Trained = after the training above, frozen; trained (learning) = continues to learn during the "
-        f"test at {rate_scale:g} x the training rate (`neural.learning_rate_scale`, what `edge run` uses; "
-        f"read from config/woodberry-neural.yaml unless --rate-scale is given); ff trained = the previous default `{PREVIOUS_PRESET}`, frozen; safe27 trained = the 27-input `lee-park-2000-safe` preset after the same training, frozen; DMC = exact model, "
-        "measured-disturbance feed-forward (sim/dmc.py defaults).\n"
-    )
-    md.append(
-        table(
-            rows,
-            [
-                "test",
-                "seed",
-                "PI ISE",
-                "untrained",
-                "trained",
-                "trained (learning)",
-                "ff trained",
-                "safe27 trained",
-                "DMC",
-            ],
-        )
-    )
-    means = [
-        [k] + [fmt(np.mean(ratios[k][kind], axis=0)) if ratios[k][kind] else "n/a" for kind in ("servo", "regulatory")]
-        for k in ratios
-    ]
-    md.append("\n**Means over seeds (ratio to PI alone):**\n")
-    md.append(table(means, ["controller", "servo", "regulatory"]))
-    for kind, trajs in example.items():
-        fig, axes = plt.subplots(3, 1, figsize=(10, 9), sharex=True)
-        t = trajs["pi"].t / 60.0
-        for i in range(2):
-            axes[i].plot(t, trajs["pi"].r[:, i], "k:", label="setpoint")
-            for k, style in (("pi", "C0"), ("untrained", "C2--"), ("trained", "C3"), ("dmc", "C4-.")):
-                if k in trajs:
-                    axes[i].plot(t, trajs[k].y[:, i], style, label=k, lw=1.2)
-            axes[i].set_ylabel(f"y{i + 1} (mol%)")
-        axes[0].legend(ncol=5, fontsize=8)
-        axes[2].plot(t, trajs["pi"].d[:, 0], "k", label="feed d")
-        axes[2].set_ylabel("d (lb/min)")
-        axes[2].set_xlabel("time (min)")
-        fig.suptitle(f"Held-out {kind} test, seed 1")
-        fig.tight_layout()
-        fig.savefig(out / f"heldout_{kind}.png", dpi=110)
-        plt.close(fig)
-    tr = example["servo"]["trained"]
-    fig, axes = plt.subplots(2, 1, figsize=(10, 6), sharex=True)
-    t = tr.t / 60.0
-    for i in range(2):
-        axes[i].plot(t, tr.u[:, i], "k", label="U")
-        axes[i].plot(t, tr.up[:, i] + tr.ui[:, i] + tr.ud[:, i], "C0", label="Uc (PI)")
-        axes[i].plot(t, tr.un[:, i], "C3", label="Un (network)")
-        axes[i].set_ylabel(f"u{i + 1} (lb/min)")
-    axes[0].legend()
-    axes[1].set_xlabel("time (min)")
-    fig.suptitle("Trained controller, servo test seed 1: U = Uc + Un (paper Fig. 5)")
-    fig.tight_layout()
-    fig.savefig(out / "u_split.png", dpi=110)
-    plt.close(fig)
-    share = np.abs(tr.un).sum(axis=0) / (np.abs(tr.un).sum(axis=0) + np.abs(tr.u - tr.un).sum(axis=0))
-    md.append(
-        f"\nShare of |Un| in |Uc| + |Un| on the servo test (seed 1): u1 {share[0]:.2f}, u2 {share[1]:.2f}. "
-        "Plots: `heldout_servo.png`, `heldout_regulatory.png`, `u_split.png`.\n"
-    )
-
-    # -- plant mismatch ----------------------------------------------------------------
-    for gain, delay in ((1.3, 0.7), (0.7, 1.0)):
-        mismatch(md, args, safe, safe_cfg, loops, dt, seeds, gain, delay)
-    corruption_and_long_run(md, args, safe, safe_cfg, ff_cfg, literal_cfg, loops, dt, train_wall, prev_cfg)
-
-
-def mismatch(md, args, safe, safe_cfg, loops, dt, seeds, gain, delay) -> None:  # type: ignore[no-untyped-def]
-    md.append(f"## Plant mismatch: gains x{gain:g}, delays x{delay:g}\n")
-    mm = PlantOptions(gain_scale=gain, delay_scale=delay)
-    adapted = (
-        train(mm, loops, safe_cfg, args.adapt_cycles, dt=dt, augment=fresh_copy(safe.augment, True))
-        if args.adapt_cycles
-        else None
-    )
-    rows, acc = [], {"net_learning": [], "net_adapted": [], "dmc": []}
-    for kind, seed, sc in tests(seeds):
-        pi = run(loops.controller(), plant(dt, gain, delay), sc)
-        res = {"net_learning": run(loops.controller(fresh_copy(safe.augment, True)), plant(dt, gain, delay), sc)}
-        if adapted is not None:
-            res["net_adapted"] = run(loops.controller(fresh_copy(adapted.augment, True)), plant(dt, gain, delay), sc)
-        if DMC is not None:
-            res["dmc"] = run(DMC(wood_berry_channels(), dt, 2, u_min=-2.0, u_max=2.0), plant(dt, gain, delay), sc)
-        for k, traj in res.items():
-            acc[k].append(traj.ise[:2] / pi.ise[:2])
-        rows.append(
-            [kind, str(seed), f"{pi.ise[0]:.3f} / {pi.ise[1]:.3f}"]
-            + [fmt(res[k].ise[:2] / pi.ise[:2]) if k in res else "n/a" for k in acc]
-        )
-    md.append(
-        "Network trained on the nominal plant, learning during the test at the full training rate; 'adapted' = after "
-        f"{args.adapt_cycles} more training cycles on the mismatched plant; DMC with the nominal model.\n"
-    )
-    md.append(table(rows, ["test", "seed", "PI ISE", "net (learning)", "net (adapted)", "DMC nominal model"]))
-    md.append("\nMeans: " + ", ".join(f"{k} {fmt(np.mean(v, axis=0))}" for k, v in acc.items() if v) + "\n")
-
-
-def corruption_and_long_run(
-    md,
-    args,
-    safe,
-    safe_cfg,
-    safe27_cfg,
-    literal_cfg,
-    loops,
-    dt,
-    train_wall,  # type: ignore[no-untyped-def]
-    prev_cfg,
-) -> None:  # type: ignore[no-untyped-def]
-    out: Path = args.out
-    # -- weight corruption -------------------------------------------------------------
-    md.append("## Robustness: 20 % of the weights corrupted mid-run\n")
-    aug = fresh_copy(safe.augment, True)
-    p = plant(dt)
-    before = train(p, loops, safe_cfg, 3, dt=dt, augment=aug)
-    rollbacks_before = aug.rollbacks
-    rng = np.random.default_rng(42)
-    for w in (aug.net.w1, aug.net.w2):
-        mask = rng.random(w.shape) < 0.2
-        w[mask] = rng.uniform(-safe_cfg.weight_max, safe_cfg.weight_max, size=mask.sum())
-    after = train(before.plant, loops, safe_cfg, 10, dt=dt, augment=aug)
-    rows = [[f"before {c.cycle}", fmt(c.ratio), c.state] for c in before.cycles]
-    rows += [[f"after {c.cycle}", fmt(c.ratio), c.state] for c in after.cycles]
-    md.append(
-        "Training pattern, cycles before and after 20 % of W1 and W2 were set to random values in "
-        f"+/-weight_max ({safe_cfg.weight_max}); learning and the supervisor stay on.\n"
-    )
-    md.append(table(rows, ["cycle", "ratio to PI", "state"]))
-    md.append(f"\nSupervisor rollbacks after the corruption: {aug.rollbacks - rollbacks_before}.\n")
-
-    # -- long run ------------------------------------------------------------------------
-    if args.long_cycles:
-        md.append(f"## Long run: {args.long_cycles} training cycles\n")
-        rows = []
-        fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharex=True)
-        for name, cfg in (
-            (DEFAULT_PRESET, safe_cfg),
-            (PREVIOUS_PRESET, prev_cfg),
-            ("lee-park-2000-safe", safe27_cfg),
-            ("literal", literal_cfg),
-        ):
-            t1 = time.perf_counter()
-            long = train(PlantOptions(), loops, cfg, args.long_cycles, dt=dt)
-            ratio = long.ise / long.ise_pi
-            worst = ratio.max(axis=0)
-            over = int(np.sum(np.any(ratio > 1.1, axis=1)))
-            rows.append(
-                [
-                    name,
-                    fmt(ratio[-1]),
-                    fmt(worst),
-                    str(over),
-                    f"{max(c.u_max for c in long.cycles):.3f}",
-                    f"{max(c.y_max for c in long.cycles):.3f}",
-                    long.augment.state.value,
-                    str(long.augment.rollbacks),
-                    f"{time.perf_counter() - t1:.0f}",
-                ]
-            )
-            for i in range(2):
-                axes[i].semilogy(ratio[:, i], label=name)
-        for i in range(2):
-            axes[i].axhline(1.1, color="k", ls="--", lw=0.8)
-            axes[i].set_title(f"y{i + 1}: ISE / PI-only ISE per cycle")
-            axes[i].set_xlabel("cycle")
-        axes[0].legend()
-        fig.tight_layout()
-        fig.savefig(out / "long_run.png", dpi=110)
-        plt.close(fig)
-        md.append(
-            table(
-                rows,
-                [
-                    "scheme",
-                    "last cycle",
-                    "worst cycle",
-                    "cycles > 1.1 x PI",
-                    "max |U|",
-                    "max |Y|",
-                    "final state",
-                    "rollbacks",
-                    "wall s",
-                ],
-            )
-        )
-        md.append(
-            "\nPI outputs are clamped to +/-2 lb/min by the PID, so U never leaves its limits; max |Y| is the "
-            "largest deviation of a composition in the run. Plot: `long_run.png`.\n"
-        )
-
-    # -- cost ------------------------------------------------------------------------------
-    cost = step_cost(dt, NeuralConfig())  # the 27-10-2 network the target is stated for
-    cost_ff = step_cost(dt, default_config())
-    cost_prev = step_cost(dt, NeuralConfig.preset_config(PREVIOUS_PRESET))
-    size = lambda c: f"{NeuralController(c, 2, 1, dt).bpp.n_inputs}-{c.hidden}-2"  # noqa: E731
-    md.append("## Cost\n")
-    md.append(
-        table(
-            [
-                ["neural step (learn + forward, 27-10-2), median", f"{cost['augment']:.1f} us"],
-                ["controller step: 2 PI + neural, median", f"{cost['controller']:.1f} us"],
-                ["controller step: 2 PI alone, median", f"{cost['pi_only']:.1f} us"],
-                [
-                    f"neural step, {DEFAULT_PRESET} ({size(safe_cfg)}, learn delays 1 / 2 samples), median",
-                    f"{cost_ff['augment']:.1f} us",
-                ],
-                [f"controller step: 2 PI + {DEFAULT_PRESET}, median", f"{cost_ff['controller']:.1f} us"],
-                [
-                    f"neural step, {PREVIOUS_PRESET} ({size(prev_cfg)}, learn delay 1 sample), median",
-                    f"{cost_prev['augment']:.1f} us",
-                ],
-                [f"training, {args.cycles} cycles at {args.dt:g} min (incl. PI-only shadow)", f"{train_wall:.1f} s"],
-            ],
-            ["what", "measured"],
-        )
-    )
-    md.append("")
-    states = {cost["state"], cost_ff["state"], cost_prev["state"]}
-    md.append(
-        f"\nStep costs: median of 10000 steps replaying inputs recorded on the training pattern, one run; "
-        f"load average before the run {cost['load']:.2f}; network state after the timing {'/'.join(sorted(states))}.\n"
-    )
-    (out / "control_quality.md").write_text("\n".join(md) + "\n", encoding="utf-8")
-    print("\n".join(md))
+    rep.md[3:3] = summary  # right after the header
+    (out / "control_quality.md").write_text("\n".join(rep.md) + "\n", encoding="utf-8")
+    print("\n".join(rep.md))
+    return rep
 
 
 if __name__ == "__main__":

@@ -16,6 +16,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -112,6 +113,17 @@ def disturbance_step(
     return _table(f"disturbance-step-{d_names[index]}", sp_names, d_names, [[] for _ in sp_names], d, duration)
 
 
+Amplitude = float | Sequence[float]
+
+
+def _amplitudes(amplitude: Amplitude, n: int, what: str) -> list[float]:
+    """One amplitude per signal: a number for all, or a list of n."""
+    values = [float(amplitude)] * n if isinstance(amplitude, int | float) else [float(a) for a in amplitude]
+    if len(values) != n or any(not (math.isfinite(a) and a >= 0) for a in values):
+        raise ScenarioError(f"{what} amplitude needs one number >= 0 or {n} (one per signal), got {amplitude!r}")
+    return values
+
+
 def _random_steps(
     rng: np.random.Generator,
     duration: float,
@@ -136,8 +148,8 @@ def training_pattern(
     seed: int = 0,
     duration: float = 900 * MIN,
     dt: float = MIN,
-    sp_amplitude: float = 1.0,
-    d_amplitude: float = 0.5,
+    sp_amplitude: Amplitude = 1.0,
+    d_amplitude: Amplitude = 0.5,
     hold: tuple[float, float] = (60 * MIN, 150 * MIN),
     start_at_rest: bool = True,
 ) -> Scenario:
@@ -145,14 +157,17 @@ def training_pattern(
     consecutive random disturbance steps, reproducible from ``seed``.
 
     Levels are uniform in +/-amplitude (1 mol% setpoints, 0.5 lb/min feed for the
-    Wood-Berry column: inside what the PI can reach without saturating), each held for
+    Wood-Berry column: inside what the PI can reach without saturating; one number for
+    all signals or one per signal, for plants whose outputs have other scales), each held for
     60-150 min, changes on sample instants. With ``start_at_rest`` the first level of
     every signal is 0, so a repeated pattern starts where the previous cycle's plant
     was last asked to be only approximately; cycles are meant to be run back to back.
     """
     rng = np.random.default_rng(seed)
-    sp = [_random_steps(rng, duration, dt, hold, sp_amplitude) for _ in sp_names]
-    d = [_random_steps(rng, duration, dt, hold, d_amplitude) for _ in d_names]
+    sp_amp = _amplitudes(sp_amplitude, len(sp_names), "setpoint")
+    d_amp = _amplitudes(d_amplitude, len(d_names), "disturbance")
+    sp = [_random_steps(rng, duration, dt, hold, a) for a in sp_amp]
+    d = [_random_steps(rng, duration, dt, hold, a) for a in d_amp]
     if start_at_rest:
         for changes in sp + d:
             changes[0] = (0.0, 0.0)
@@ -166,10 +181,12 @@ def servo_test(
     seed: int,
     duration: float = 600 * MIN,
     dt: float = MIN,
+    sp_amplitude: Amplitude = 1.0,
 ) -> Scenario:
     """Held-out servo test: random consecutive setpoint steps only (no disturbance)."""
     rng = np.random.default_rng(10_000 + seed)
-    sp = [_random_steps(rng, duration, dt, (50 * MIN, 120 * MIN), 1.0) for _ in sp_names]
+    amp = _amplitudes(sp_amplitude, len(sp_names), "setpoint")
+    sp = [_random_steps(rng, duration, dt, (50 * MIN, 120 * MIN), a) for a in amp]
     return _table(f"servo-test-seed{seed}", sp_names, d_names, sp, [[] for _ in d_names], duration)
 
 
@@ -180,11 +197,35 @@ def regulatory_test(
     seed: int,
     duration: float = 600 * MIN,
     dt: float = MIN,
+    d_amplitude: Amplitude = 0.5,
 ) -> Scenario:
     """Held-out regulatory test: random consecutive disturbance steps, setpoints at zero."""
     rng = np.random.default_rng(20_000 + seed)
-    d = [_random_steps(rng, duration, dt, (50 * MIN, 120 * MIN), 0.5) for _ in d_names]
+    amp = _amplitudes(d_amplitude, len(d_names), "disturbance")
+    d = [_random_steps(rng, duration, dt, (50 * MIN, 120 * MIN), a) for a in amp]
     return _table(f"regulatory-test-seed{seed}", sp_names, d_names, [[] for _ in sp_names], d, duration)
+
+
+def mixed_test(
+    sp_names: Sequence[str],
+    d_names: Sequence[str],
+    *,
+    seed: int,
+    duration: float = 600 * MIN,
+    dt: float = MIN,
+    sp_amplitude: Amplitude = 1.0,
+    d_amplitude: Amplitude = 0.5,
+) -> Scenario:
+    """Held-out mixed test: random consecutive setpoint steps on every loop and random
+    disturbance steps at once (the paper's training pattern and its Figs. 3-4 test both
+    together), from a seed stream of its own (30000 + seed) so it never repeats a servo,
+    regulatory or training pattern."""
+    rng = np.random.default_rng(30_000 + seed)
+    sp_amp = _amplitudes(sp_amplitude, len(sp_names), "setpoint")
+    d_amp = _amplitudes(d_amplitude, len(d_names), "disturbance")
+    sp = [_random_steps(rng, duration, dt, (50 * MIN, 120 * MIN), a) for a in sp_amp]
+    d = [_random_steps(rng, duration, dt, (50 * MIN, 120 * MIN), a) for a in d_amp]
+    return _table(f"mixed-test-seed{seed}", sp_names, d_names, sp, d, duration)
 
 
 def from_csv(path: str | Path, sp_names: Sequence[str], d_names: Sequence[str]) -> Scenario:
@@ -258,7 +299,7 @@ def parse_scenario_spec(
     """Build a scenario from a short spec, as written in YAML or on the command line.
 
     ``servo`` / ``servo:LOOP[:SIZE]``, ``regulatory`` / ``regulatory:DIST[:SIZE]``,
-    ``training[:SEED]``, ``servo-test:SEED``, ``regulatory-test:SEED``, ``csv:PATH``,
+    ``training[:SEED]``, ``servo-test:SEED``, ``regulatory-test:SEED``, ``mixed-test:SEED``, ``csv:PATH``,
     ``none`` (everything at zero). LOOP and DIST are names or 1-based indices.
     """
     kind, _, rest = spec.strip().partition(":")
@@ -290,7 +331,7 @@ def parse_scenario_spec(
         except ValueError:
             raise ScenarioError(f"scenario {spec!r}: seed {token!r} is not an integer") from None
 
-    extra: dict[str, float] = {} if duration is None else {"duration": duration}
+    extra: dict[str, Any] = {} if duration is None else {"duration": duration}
     if kind == "servo":
         loop = pick(sp_names, args[0], "setpoint") if args else 0
         size = number(args[1]) if len(args) > 1 else 1.0
@@ -307,6 +348,8 @@ def parse_scenario_spec(
         return servo_test(sp_names, d_names, seed=integer(args[0]) if args else 0, dt=dt, **extra)
     if kind == "regulatory-test":
         return regulatory_test(sp_names, d_names, seed=integer(args[0]) if args else 0, dt=dt, **extra)
+    if kind == "mixed-test":
+        return mixed_test(sp_names, d_names, seed=integer(args[0]) if args else 0, dt=dt, **extra)
     if kind == "csv":
         if not rest:
             raise ScenarioError("scenario 'csv:' needs a path, e.g. csv:history.csv")
@@ -315,5 +358,5 @@ def parse_scenario_spec(
         return _table("none", sp_names, d_names, [[] for _ in sp_names], [[] for _ in d_names], duration or 200 * MIN)
     raise ScenarioError(
         f"unknown scenario {spec!r}; use servo[:LOOP[:SIZE]], regulatory[:DIST[:SIZE]], training[:SEED], "
-        "servo-test:SEED, regulatory-test:SEED, csv:PATH or none"
+        "servo-test:SEED, regulatory-test:SEED, mixed-test:SEED, csv:PATH or none"
     )

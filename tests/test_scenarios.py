@@ -64,3 +64,18 @@ def test_spec_parsing() -> None:
     for bad in ("servo:r9", "training:x", "bogus", "servo:1:abc"):
         with pytest.raises(ScenarioError):
             parse_scenario_spec(bad, SP, D)
+
+
+def test_mixed_test_moves_setpoints_and_disturbances_from_its_own_seed_stream() -> None:
+    from sim.scenarios import mixed_test, regulatory_test, servo_test
+
+    m = parse_scenario_spec("mixed-test:4", SP, D, dt=3 * MIN)
+    assert m.name == "mixed-test-seed4" and m.duration == 600 * MIN
+    assert all(len(np.unique(m.setpoint_values[:, i])) >= 3 for i in range(2))
+    assert len(np.unique(m.disturbance_values[:, 0])) >= 3
+    assert np.allclose(m.times % (3 * MIN), 0)
+    assert np.array_equal(m.setpoint_values, mixed_test(SP, D, seed=4, dt=3 * MIN).setpoint_values)
+    assert not np.array_equal(mixed_test(SP, D, seed=5).setpoint_values, mixed_test(SP, D, seed=4).setpoint_values)
+    servo, reg = servo_test(SP, D, seed=4), regulatory_test(SP, D, seed=4)
+    assert servo.setpoint_values[1:].tolist() != m.setpoint_values[1 : len(servo.times)].tolist()
+    assert reg.disturbance_values[1:].tolist() != m.disturbance_values[1 : len(reg.times)].tolist()

@@ -1,0 +1,90 @@
+# Ogunnaike-Ray 3x3 ethanol-water pilot column with the Lee & Park neural controller beside
+# multi-loop PI. Deviation variables, time in minutes.
+#   edge train config/ogunnaike-ray-neural.yaml --cycles 110
+#   edge run config/ogunnaike-ray-neural.yaml --scenario mixed-test:1
+#
+# Plant: Ogunnaike, B. A., Lemaire, J. P., Morari, M. & Ray, W. H. (1983), "Advanced
+# multivariable control of a pilot-plant distillation column", AIChE J. 29(4), 632-640; as
+# reproduced in Ogunnaike & Ray, "Process Dynamics, Modeling, and Control" (1994), and in
+# Luyben (1986) below. y1 overhead ethanol mole fraction, y2 side-stream ethanol mole
+# fraction, y3 temperature on tray 19 (degC, the bottoms composition); u1 reflux flow, u2
+# side-stream draw, u3 reboiler steam pressure; d1 feed flow, d2 feed temperature.
+# Process transfer functions (u -> y): transcribed from memory of the widely reproduced
+# matrix, which I am confident of; checked here only for self-consistency: a unit step in
+# u1 gives y1(10 min) = 0.66 (1 - e^(-7.4/6.7)) = 0.4407 (tests/test_columns.py).
+# Disturbance transfer functions (d -> y): as commonly reproduced with the model; I am NOT
+# certain of every digit (in particular the two lead-lag feed-temperature channels): treat
+# them as representative, not as a transcription verified against the original paper.
+#
+# PI tunings: the BLT tunings of Luyben, W. L. (1986), "Simple method for tuning SISO
+# controllers in multivariable systems", Ind. Eng. Chem. Process Des. Dev. 25, 654-660
+# (detuning factor F = 2.15): Kc = 1.51, -0.295, 2.63; tauI = 16.4, 18.0, 6.61 min. Written
+# down from memory of that table; NOT verified against the paper. Checked here with a
+# closed-loop step test: every loop settles (tests/test_columns.py).
+sample_period: 1 min
+
+run:
+  duration: 900 min
+  clock: auto
+  out_dir: runs/ogunnaike-ray
+
+drivers:
+  plant:
+    type: simulator
+    options:
+      plant:
+        model: null
+        outputs: [y1, y2, y3]
+        manipulated: [u1, u2, u3]
+        disturbances: [d1, d2]
+        channels:
+          # columns: u1, u2, u3, d1 (feed flow), d2 (feed temperature)
+          - - {gain: 0.66, tau: 6.7 min, delay: 2.6 min}
+            - {gain: -0.61, tau: 8.64 min, delay: 3.5 min}
+            - {gain: -0.0049, tau: 9.06 min, delay: 1 min}
+            - {gain: 0.14, tau: 6.2 min, delay: 12 min}
+            - {num: [-0.028952, -0.0011], den: [114.8455, 22.48, 1], delay: 3.3 min, time_unit: 1 min}  # -0.0011 (26.32 s + 1) / ((7.85 s + 1)(14.63 s + 1))
+          - - {gain: 1.11, tau: 3.25 min, delay: 6.5 min}
+            - {gain: -2.36, tau: 5 min, delay: 3 min}
+            - {gain: -0.01, tau: 7.09 min, delay: 1.2 min}
+            - {gain: 0.53, tau: 6.9 min, delay: 10.5 min}
+            - {num: [-0.062784, -0.0032], den: [65.1726, 16.23, 1], delay: 1.2 min, time_unit: 1 min}  # -0.0032 (19.62 s + 1) / ((7.29 s + 1)(8.94 s + 1))
+          - - {gain: -34.68, tau: 8.15 min, delay: 9.2 min}
+            - {gain: 46.2, tau: 10.9 min, delay: 9.4 min}
+            - {num: [10.1007, 0.87], den: [73.132, 22.69, 1], delay: 1 min, time_unit: 1 min}  # 0.87 (11.61 s + 1) / ((3.89 s + 1)(18.8 s + 1))
+            - {gain: -11.54, tau: 7.01 min, delay: 0.6 min}
+            - {gain: 0.32, tau: 7.76 min, delay: 2.6 min}
+        noise_std: 0.0
+        seed: 0
+      scenario: training:1
+
+tags:
+  y1: {driver: plant, address: y1, limits: [-50, 50], description: overhead ethanol}
+  y2: {driver: plant, address: y2, limits: [-50, 50], description: side-stream ethanol}
+  y3: {driver: plant, address: y3, limits: [-200, 200], description: tray-19 temperature}
+  r1: {driver: plant, address: r1}
+  r2: {driver: plant, address: r2}
+  r3: {driver: plant, address: r3}
+  r1_next: {driver: plant, address: r1.next}
+  r2_next: {driver: plant, address: r2.next}
+  r3_next: {driver: plant, address: r3.next}
+  d1: {driver: plant, address: d1, description: feed flow (measured)}
+  d2: {driver: plant, address: d2, description: feed temperature (measured)}
+  u1: {driver: plant, address: u1, writable: true, limits: [-20, 20], description: reflux}
+  u2: {driver: plant, address: u2, writable: true, limits: [-20, 20], description: side-stream draw}
+  u3: {driver: plant, address: u3, writable: true, limits: [-20, 20], description: steam pressure}
+
+loops:
+  - {name: top, pv: y1, sp: r1, sp_next: r1_next, out: u1, kc: 1.51, ti: 16.4 min, failsafe: {action: hold}}
+  - {name: side, pv: y2, sp: r2, sp_next: r2_next, out: u2, kc: -0.295, ti: 18.0 min, failsafe: {action: hold}}
+  - {name: bottom, pv: y3, sp: r3, sp_next: r3_next, out: u3, kc: 2.63, ti: 6.61 min, failsafe: {action: hold}}
+
+disturbances: [d1, d2]
+
+# The default preset with nothing of this column: eta_period, lag ages, learn delay (one
+# sample), alpha and spans are the preset's own (docs/NEURAL.md, "Other plants").
+neural:
+  preset: lee-park-2000-ff2
+  checkpoint: runs/ogunnaike-ray-neural.npz
+  checkpoint_interval: 60 min
+  learning_rate_scale: 0.33
