@@ -1,6 +1,8 @@
 # Ogunnaike-Ray 3x3 ethanol-water pilot column with the Lee & Park neural controller beside
 # multi-loop PI. Deviation variables, time in minutes.
-#   edge train config/ogunnaike-ray-neural.yaml --cycles 110
+#   edge train config/ogunnaike-ray-neural.yaml --cycles 110 --sp-amplitude 0.1,0.1,1 --d-amplitude 0.5,1
+# (setpoint steps of 0.1 mole fraction on y1, y2 and 1 degC on y3: unit steps on every
+# output would saturate the PI, the column being strongly coupled)
 #   edge run config/ogunnaike-ray-neural.yaml --scenario mixed-test:1
 #
 # Plant: Ogunnaike, B. A., Lemaire, J. P., Morari, M. & Ray, W. H. (1983), "Advanced
@@ -11,7 +13,8 @@
 # side-stream draw, u3 reboiler steam pressure; d1 feed flow, d2 feed temperature.
 # Process transfer functions (u -> y): transcribed from memory of the widely reproduced
 # matrix, which I am confident of; checked here only for self-consistency: a unit step in
-# u1 gives y1(10 min) = 0.66 (1 - e^(-7.4/6.7)) = 0.4407 (tests/test_columns.py).
+# u1 gives y1(10 min) = 0.66 (1 - e^(-7.4/6.7)) = 0.44129, and a unit step in u3
+# gives y3(10 min) = 0.5655 through the lead-lag channel (tests/test_columns.py).
 # Disturbance transfer functions (d -> y): as commonly reproduced with the model; I am NOT
 # certain of every digit (in particular the two lead-lag feed-temperature channels): treat
 # them as representative, not as a transcription verified against the original paper.

@@ -8,7 +8,7 @@
 # tray temperature, y2 bottom tray temperature; u1 reflux, u2 reboiler heat input.
 # Transfer functions transcribed from memory of the widely reproduced matrix (confident of
 # the numbers); checked here for self-consistency with a step test: a unit step in u1 gives
-# y1(10 min) = -2.2 (1 - e^(-9/7)) = -1.6074 (tests/test_columns.py).
+# y1(10 min) = -2.2 (1 - e^(-9/7)) = -1.5918 (tests/test_columns.py).
 # No disturbance model is given here: I do not know a published one for this column, so
 # none is invented. Its benchmark has servo tests only ("mixed" = servo on this plant).
 #

@@ -34,7 +34,30 @@ def add_train_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--fresh", action="store_true", help="ignore an existing checkpoint and start from new weights")
     p.add_argument("--out", help="folder for learning_curve.csv/png (default: the config's run.out_dir)")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument(
+        "--sp-amplitude",
+        type=_amplitude,
+        default=None,
+        help="setpoint step size of the pattern: one number or one per loop, comma-separated (default 1)",
+    )
+    p.add_argument(
+        "--d-amplitude",
+        type=_amplitude,
+        default=None,
+        help="disturbance step size of the pattern: one number or one per disturbance (default 0.5)",
+    )
     p.set_defaults(handler=cmd_train)
+
+
+def _amplitude(text: str) -> list[float]:
+    """``0.5`` or ``0.1,0.1,1``: finite numbers >= 0 (argparse turns the ValueError into one line)."""
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: give a number or comma-separated numbers") from None
+    if not values or any(not (math.isfinite(v) and v >= 0) for v in values):
+        raise argparse.ArgumentTypeError(f"{text!r}: amplitudes must be finite and >= 0")
+    return values
 
 
 def cmd_train(args: argparse.Namespace) -> int:
@@ -42,9 +65,11 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     from drivers.simulator import SimulatorOptions
     from edge.config import driver_options, load_config
+    from edge.errors import ScenarioError
     from edge.neural.augment import NeuralController
     from edge.neural.checkpoint import load_checkpoint, save_checkpoint
     from edge.training import PILoops, train
+    from sim.scenarios import training_pattern
 
     cfg = load_config(args.config)
     if cfg.neural is None:
@@ -63,6 +88,22 @@ def cmd_train(args: argparse.Namespace) -> int:
     augment = NeuralController(net_cfg, len(cfg.loops), len(cfg.disturbances), cfg.sample_period)
     if not args.fresh and Path(checkpoint).exists() and load_checkpoint(checkpoint, augment, augment.fingerprint):
         print(f"continuing from {checkpoint}")
+    pattern = None
+    if args.sp_amplitude is not None or args.d_amplitude is not None:
+        outs, _, dists = plant_opts.signal_names()
+        sp_amp = args.sp_amplitude or [1.0]
+        d_amp = args.d_amplitude or [0.5]
+        try:
+            pattern = training_pattern(
+                [f"r_{o}" for o in outs[: len(cfg.loops)]],
+                dists,
+                seed=args.seed,
+                dt=cfg.sample_period,
+                sp_amplitude=sp_amp[0] if len(sp_amp) == 1 else sp_amp,
+                d_amplitude=d_amp[0] if len(d_amp) == 1 else d_amp,
+            )
+        except ScenarioError as exc:
+            raise ConfigError(f"edge train: {exc}") from None
     out_dir = Path(args.out or cfg.run.out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     show = not args.no_progress and sys.stderr.isatty()
@@ -98,6 +139,7 @@ def cmd_train(args: argparse.Namespace) -> int:
             dt=cfg.sample_period,
             augment=augment,
             progress=progress,
+            pattern=pattern,
         )
     finally:
         if bar is not None:
