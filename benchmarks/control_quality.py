@@ -11,7 +11,9 @@ Seeds. Three disjoint sets, fixed here and printed in the report:
   seed stream; ``edge train``'s default pattern seed 1 is also training, never a test);
 * validation: test scenarios with seeds 1-3 (every earlier choice of preset, rate and
   option in docs/NEURAL.md was made on these; this benchmark reports them separately);
-* test: test scenarios with seeds 2000-2019 (20 per kind), first run for this report;
+* test: test scenarios with seeds 3000-3019 (20 per kind), first run for this report (the first
+  test set, 2000-2019, was used once before one change made on validation seeds; that run is
+  kept in benchmarks/results/control_quality_first_test_run.md and not used again);
 * smoke (``--quick`` only): seeds 900-901, so a smoke run never looks at a test seed.
 
 Test scenarios (600 min each, ``sim.scenarios``): servo (random setpoint steps), regulatory
@@ -68,7 +70,8 @@ DEFAULT_PRESET = "lee-park-2000-ff2"
 LITERAL_PRESET = "lee-park-2000"
 TRAINING_SEED = 0
 VALIDATION_SEEDS = [1, 2, 3]
-TEST_SEEDS = list(range(2000, 2020))
+TEST_SEEDS = list(range(3000, 3020))
+RETIRED_TEST_SEEDS = list(range(2000, 2020))  # looked at once: never a test set again
 SMOKE_SEEDS = [900, 901]
 KINDS = ("servo", "regulatory", "mixed")
 WINDOW = 900 * 60.0  # one training-pattern cycle

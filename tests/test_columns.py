@@ -116,7 +116,13 @@ def _benchmark():  # type: ignore[no-untyped-def]
 
 def test_benchmark_seed_sets_are_disjoint_and_the_test_set_is_large_enough() -> None:
     cq = _benchmark()
-    sets = [{cq.TRAINING_SEED}, set(cq.VALIDATION_SEEDS), set(cq.TEST_SEEDS), set(cq.SMOKE_SEEDS)]
+    sets = [
+        {cq.TRAINING_SEED},
+        set(cq.VALIDATION_SEEDS),
+        set(cq.TEST_SEEDS),
+        set(cq.SMOKE_SEEDS),
+        set(cq.RETIRED_TEST_SEEDS),
+    ]
     assert sum(len(s) for s in sets) == len(set().union(*sets))
     assert len(cq.TEST_SEEDS) >= 20
     assert cq.parse(["--quick"]).seeds == cq.SMOKE_SEEDS  # a smoke run never looks at the test set

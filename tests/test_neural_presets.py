@@ -139,3 +139,14 @@ def test_edge_validate_reports_the_learn_delay_mismatch_with_its_line(tmp_path, 
     err = capsys.readouterr().err
     assert f"unit.yaml:{line}: neural.learn_delay: learn_delay needs one duration or 2 (one per loop), got 3" in err
     assert "Traceback" not in err and "ValueError" not in err
+
+
+def test_a_non_zero_learn_delay_never_rounds_to_zero_samples() -> None:
+    """[1 min, 2 min] is [1, 2] samples at 1 min and [1, 1] at 3 min (not [0, 1]); 0 stays 0."""
+    from edge.neural.config import NeuralConfig
+
+    cfg = NeuralConfig.preset_config("lee-park-2000-ff2", learn_delay=["1 min", "2 min"])
+    assert cfg.learn_delay_samples(2, 60.0) == [1, 2]
+    assert cfg.learn_delay_samples(2, 180.0) == [1, 1]
+    assert cfg.learn_delay_samples(2, 600.0) == [1, 1]
+    assert NeuralConfig.preset_config("lee-park-2000-safe").learn_delay_samples(2, 180.0) == [0, 0]

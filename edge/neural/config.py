@@ -293,7 +293,10 @@ class NeuralConfig(StrictModel):
             )
         if any(d < 0 for d in delays):
             raise NeuralSetupError("learn_delay", "learn_delay must be >= 0")
-        return [int(np.rint(d / dt)) for d in delays]
+        # a non-zero delay never rounds to zero samples: at a period longer than the delay the
+        # error of k-1 still cannot have been caused by the input of k-1 itself (docs/NEURAL.md,
+        # "Sample period": [1 min, 2 min] at 3 min gave [0, 1] and froze; [1, 1] is measured better)
+        return [max(1, int(np.rint(d / dt))) if d > 0 else 0 for d in delays]
 
     def fingerprint(self, n_loops: int, n_disturbances: int, dt: float) -> str:
         """Hash of everything that gives the weights their meaning.
