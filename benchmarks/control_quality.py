@@ -52,7 +52,7 @@ import matplotlib.pyplot as plt
 from edge.controller import Frame, NeuralInputs
 from edge.neural import NeuralConfig, NeuralController
 from edge.neural.config import SupervisorConfig
-from edge.training import PILoops, pi_baseline, train, wood_berry_loops
+from edge.training import PILoops, TrainResult, pi_baseline, train, wood_berry_loops
 from sim.closed_loop import Trajectory, simulate
 from sim.plant import FOPDT, FOPDTMatrix, PlantChange, wood_berry_channels
 from sim.plant_config import PlantOptions
@@ -206,6 +206,12 @@ def from_config(name: str) -> Case:
 # --------------------------------------------------------------------------- running
 
 
+def net(res: TrainResult) -> NeuralController:
+    """The trained network of a training run (always set by ``train``)."""
+    assert res.augment is not None
+    return res.augment
+
+
 def fresh_copy(aug: NeuralController, learning: bool, rate_scale: float = 1.0) -> NeuralController:
     """A copy for one test: history cleared, learning or frozen, at rate_scale x its rate."""
     a = copy.deepcopy(aug)
@@ -223,7 +229,9 @@ def run(ctl: Any, p: FOPDTMatrix, scenario: Scenario) -> Trajectory:
 Controllers = dict[str, Callable[[], Any]]
 
 
-def evaluate(case: Case, controllers: Controllers, seeds: Sequence[int], changes: Sequence[PlantChange] = ()):  # type: ignore[no-untyped-def]
+def evaluate(
+    case: Case, controllers: Controllers, seeds: Sequence[int], changes: Sequence[PlantChange] = ()
+) -> tuple[dict[str, dict[str, np.ndarray]], dict[str, np.ndarray], dict[str, dict[str, Trajectory]]]:
     """ratios[name][kind] = array (seeds, outputs) of ISE / PI-alone ISE; one example per kind."""
     ratios: dict[str, dict[str, np.ndarray]] = {k: {} for k in controllers}
     pi_ise: dict[str, np.ndarray] = {}
@@ -249,7 +257,7 @@ def evaluate(case: Case, controllers: Controllers, seeds: Sequence[int], changes
     return ratios, pi_ise, examples
 
 
-def stats(r: np.ndarray) -> dict[str, np.ndarray | int]:
+def stats(r: np.ndarray) -> dict[str, Any]:
     return {
         "mean": r.mean(axis=0),
         "worst": r.max(axis=0),
@@ -283,9 +291,9 @@ def stats_table(ratios: dict[str, dict[str, np.ndarray]]) -> str:
                 [
                     name,
                     kind,
-                    f3(s["mean"]),  # type: ignore[arg-type]
-                    f3(s["worst"]),  # type: ignore[arg-type]
-                    f"{f2(s['p10'])} .. {f2(s['p90'])}",  # type: ignore[arg-type]
+                    f3(s["mean"]),
+                    f3(s["worst"]),
+                    f"{f2(s['p10'])} .. {f2(s['p90'])}",
                     f"{s['over1']} / {s['n']}",
                 ]
             )
@@ -342,7 +350,8 @@ def example_plots(out: Path, tag: str, examples: dict[str, dict[str, Trajectory]
         plt.close(fig)
     tr = examples["mixed" if "mixed" in examples else "servo"]["default"]
     n = tr.u.shape[1]
-    fig, axes = plt.subplots(n, 1, figsize=(10, 2.6 * n), sharex=True)
+    fig, axes = plt.subplots(n, 1, figsize=(10, 2.6 * n), sharex=True, squeeze=False)
+    axes = axes[:, 0]
     t = tr.t / 60.0
     for i in range(n):
         axes[i].plot(t, tr.u[:, i], "k", label="U")
@@ -389,15 +398,13 @@ def wood_berry_section(rep: Report, args: argparse.Namespace, dt_min: float, rat
             ["cycle", "default", "literal", "default state"],
         )
     )
-    rep.add(
-        f"\nDefault: {default.augment.rollbacks} supervisor rollbacks, final state {default.augment.state.value}.\n"
-    )
-    trained = default.augment
+    rep.add(f"\nDefault: {net(default).rollbacks} supervisor rollbacks, final state {net(default).state.value}.\n")
+    trained = net(default)
     untrained = NeuralController(cfg, 2, 1, case.dt)
     controllers: Controllers = {
         "default": lambda: case.loops.controller(fresh_copy(trained, False)),
         "default (learning)": lambda: case.loops.controller(fresh_copy(trained, True, rate_scale)),
-        "literal": lambda: case.loops.controller(fresh_copy(literal.augment, True)),
+        "literal": lambda: case.loops.controller(fresh_copy(net(literal), True)),
         "untrained": lambda: case.loops.controller(fresh_copy(untrained, False)),
     }
     if DMC is not None:
@@ -434,8 +441,8 @@ def other_plant_section(rep: Report, args: argparse.Namespace, name: str) -> dic
     learning_curve_plot(args.out, name, {"default": res})
     rate = runtime_rate_scale(ROOT / case.source)
     controllers: Controllers = {
-        "default": lambda: case.loops.controller(fresh_copy(res.augment, False)),
-        "default (learning)": lambda: case.loops.controller(fresh_copy(res.augment, True, rate)),
+        "default": lambda: case.loops.controller(fresh_copy(net(res), False)),
+        "default (learning)": lambda: case.loops.controller(fresh_copy(net(res), True, rate)),
     }
     test, _, examples = evaluate(case, controllers, args.seeds)
     example_plots(args.out, name, examples, args.seeds[0])
@@ -447,8 +454,8 @@ def other_plant_section(rep: Report, args: argparse.Namespace, name: str) -> dic
         f"{n} loops, {case.n_dist} measured disturbances; default preset `{DEFAULT_PRESET}` with nothing of this "
         f"plant (one-sample learning delay, the preset's lag ages, alpha and spans). Test amplitudes: setpoints "
         f"{case.sp_amplitude}, disturbances {case.d_amplitude}. Training: pattern seed {TRAINING_SEED} at these "
-        f"amplitudes, {args.cycles} cycles ({wall:.1f} s), {res.augment.rollbacks} rollbacks, final state "
-        f"{res.augment.state.value}. Ratios `{outs}`.\n",
+        f"amplitudes, {args.cycles} cycles ({wall:.1f} s), {net(res).rollbacks} rollbacks, final state "
+        f"{net(res).state.value}. Ratios `{outs}`.\n",
         table(
             [[str(c), f3(res.cycles[c - 1].ratio), res.cycles[c - 1].state] for c in marks],
             ["cycle", "default", "state"],
@@ -466,7 +473,7 @@ def adaptation_section(rep: Report, args: argparse.Namespace, wb: dict[str, Any]
     """A plant change at the start of window 1; windows of 900 min of the training pattern."""
     case: Case = wb["case"]
     cfg: NeuralConfig = wb["cfg"]
-    trained: NeuralController = wb["default"].augment
+    trained: NeuralController = net(wb["default"])
     notes: list[str] = []
     rep.add(
         "## Adaptation: the plant changes mid-run (Wood-Berry, 1 min)\n",
@@ -501,7 +508,7 @@ def adaptation_section(rep: Report, args: argparse.Namespace, wb: dict[str, Any]
             dt=case.dt,
             pattern=case.pattern(),
         )
-        retrained, _ = windows_of(fresh_copy(re.augment, False))
+        retrained, _ = windows_of(fresh_copy(net(re), False))
         rows = [
             [
                 str(w),
@@ -568,7 +575,7 @@ def adaptation_section(rep: Report, args: argparse.Namespace, wb: dict[str, Any]
 def robustness_and_long_run(rep: Report, args: argparse.Namespace, wb: dict[str, Any]) -> None:
     case: Case = wb["case"]
     cfg: NeuralConfig = wb["cfg"]
-    aug = fresh_copy(wb["default"].augment, True)
+    aug = fresh_copy(net(wb["default"]), True)
     p = case.build()
     before = train(p, case.loops, cfg, 3, dt=case.dt, augment=aug, pattern=case.pattern())
     rollbacks = aug.rollbacks
@@ -576,7 +583,8 @@ def robustness_and_long_run(rep: Report, args: argparse.Namespace, wb: dict[str,
     for w in (aug.net.w1, aug.net.w2):
         mask = rng.random(w.shape) < 0.2
         w[mask] = rng.uniform(-cfg.weight_max, cfg.weight_max, size=mask.sum())
-    after = train(before.plant, case.loops, cfg, 10, dt=case.dt, augment=aug, pattern=case.pattern())  # type: ignore[arg-type]
+    assert before.plant is not None  # the plant as the 3 cycles left it: the run continues
+    after = train(before.plant, case.loops, cfg, 10, dt=case.dt, augment=aug, pattern=case.pattern())
     rep.add(
         "## Robustness: 20 % of the weights corrupted mid-run (Wood-Berry, 1 min)\n",
         f"Training pattern; 20 % of W1 and W2 set to random values in +/-{cfg.weight_max}; learning and supervisor on.\n",
@@ -602,8 +610,8 @@ def robustness_and_long_run(rep: Report, args: argparse.Namespace, wb: dict[str,
                 f3(ratio.max(axis=0)),
                 str(int(np.sum(np.any(ratio > 1.1, axis=1)))),
                 f"{max(cy.u_max for cy in long.cycles):.3f}",
-                long.augment.state.value,  # type: ignore[union-attr]
-                str(long.augment.rollbacks),  # type: ignore[union-attr]
+                net(long).state.value,
+                str(net(long).rollbacks),
                 f"{time.perf_counter() - t1:.0f}",
             ]
         )
@@ -630,11 +638,12 @@ class _Recorder:
     """Passes every step to the network and keeps a copy of its inputs."""
 
     def __init__(self, aug: NeuralController) -> None:
-        self.aug, self.seen = aug, []  # type: ignore[var-annotated]
+        self.aug = aug
+        self.seen: list[NeuralInputs] = []
 
-    def step(self, inputs: NeuralInputs):  # type: ignore[no-untyped-def]
+    def step(self, inputs: NeuralInputs) -> Any:
         self.seen.append(
-            NeuralInputs(**{k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in vars(inputs).items()})
+            NeuralInputs(**{k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in vars(inputs).items()})  # type: ignore[arg-type]
         )
         return self.aug.step(inputs)
 
@@ -643,7 +652,7 @@ def step_cost(case: Case, cfg: NeuralConfig, n: int = 10000) -> dict[str, float]
     """Median step cost on inputs recorded from the training pattern (independent random
     inputs would saturate a network fed with setpoint changes and freeze it)."""
     rec = _Recorder(NeuralController(cfg, 2, 1, case.dt))
-    run(case.loops.controller(rec), case.build(), case.pattern())  # type: ignore[arg-type]
+    run(case.loops.controller(rec), case.build(), case.pattern())
     inputs = rec.seen
     aug = NeuralController(cfg, 2, 1, case.dt)
     frames = [
@@ -651,7 +660,7 @@ def step_cost(case: Case, cfg: NeuralConfig, n: int = 10000) -> dict[str, float]
     ]
     ctl = case.loops.controller(NeuralController(cfg, 2, 1, case.dt))
 
-    def times(step, items) -> float:  # type: ignore[no-untyped-def]
+    def times(step: Callable[[Any], Any], items: Sequence[Any]) -> float:
         t = np.empty(n)
         for k in range(n):
             t0 = time.perf_counter_ns()
@@ -729,12 +738,12 @@ def main(argv: Sequence[str] | None = None) -> Report:
         for name in ("default", "literal"):
             for kind in KINDS:
                 s = stats(res["test"][name][kind])
-                target = (
+                target: float | None = (
                     {"servo": 0.40, "regulatory": 0.20, "mixed": 0.40}[kind]
                     if (dt == 1.0 and name == "default")
                     else None
                 )
-                met = "" if target is None else ("met" if np.all(s["mean"] <= target) and s["over1"] == 0 else "missed")  # type: ignore[operator]
+                met = "" if target is None else ("met" if np.all(s["mean"] <= target) and s["over1"] == 0 else "missed")
                 rows.append(
                     [
                         f"Wood-Berry {dt:g} min",
@@ -744,14 +753,14 @@ def main(argv: Sequence[str] | None = None) -> Report:
                         f3(s["worst"]),
                         f"{s['over1']}",
                         "" if target is None else f"<= {target}, none > 1: {met}",
-                    ]  # type: ignore[arg-type]
+                    ]
                 )
     for name, res in others.items():
         for kind, r in res["test"]["default"].items():
             s = stats(r)
-            met = "met" if np.all(s["mean"] <= 0.6) and s["over1"] == 0 else "missed"  # type: ignore[operator]
-            target = f"<= 0.6 (mixed), none > 1: {met}" if kind == ("mixed" if res["case"].n_dist else "servo") else ""
-            rows.append([name, "default", kind, f3(s["mean"]), f3(s["worst"]), f"{s['over1']}", target])  # type: ignore[arg-type]
+            met = "met" if np.all(s["mean"] <= 0.6) and s["over1"] == 0 else "missed"
+            goal = f"<= 0.6 (mixed), none > 1: {met}" if kind == ("mixed" if res["case"].n_dist else "servo") else ""
+            rows.append([name, "default", kind, f3(s["mean"]), f3(s["worst"]), f"{s['over1']}", goal])
     summary = [
         f"## Summary against the targets ({args.seed_label})\n",
         table(rows, ["plant", "preset", "test", "mean", "worst", "tests > 1.0", "target"]),

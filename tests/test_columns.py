@@ -8,22 +8,24 @@ import importlib.util
 import math
 import sys
 from pathlib import Path
+from types import ModuleType
 
 import numpy as np
 import pytest
 
 from drivers.simulator import SimulatorOptions
 from edge.cli import main
-from edge.config import driver_options, load_config
+from edge.config import AppConfig, driver_options, load_config
 from edge.training import PILoops
 from sim.closed_loop import simulate
+from sim.plant_config import PlantOptions
 from sim.scenarios import servo_step
 
 ROOT = Path(__file__).resolve().parents[1]
 COLUMNS = ["ogunnaike-ray", "vinante-luyben"]
 
 
-def _column(name: str):  # type: ignore[no-untyped-def]
+def _column(name: str) -> tuple[AppConfig, PlantOptions]:
     cfg = load_config(str(ROOT / "config" / f"{name}-neural.yaml"))
     plant = next(o for o in driver_options(cfg).values() if isinstance(o, SimulatorOptions)).plant
     return cfg, plant
@@ -105,7 +107,7 @@ def test_edge_train_rejects_a_wrong_amplitude_count(tmp_path: Path, capsys: pyte
     assert rc != 0 and "one per signal" in err and "Traceback" not in err
 
 
-def _benchmark():  # type: ignore[no-untyped-def]
+def _benchmark() -> ModuleType:
     spec = importlib.util.spec_from_file_location("control_quality", ROOT / "benchmarks" / "control_quality.py")
     assert spec is not None and spec.loader is not None
     module = importlib.util.module_from_spec(spec)

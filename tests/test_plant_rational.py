@@ -61,7 +61,7 @@ def test_biproper_channel_direct_term_reads_the_delayed_input() -> None:
     assert plant.step([1.0])[0] == pytest.approx(1 + math.exp(-1), abs=1e-12)
 
 
-def _rk4(f, x0: np.ndarray, t_end: float, h: float) -> np.ndarray:  # type: ignore[no-untyped-def]
+def _rk4(f, x0: np.ndarray, t_end: float, h: float) -> np.ndarray:
     x, t = x0.copy(), 0.0
     while t < t_end - 1e-9:
         k1 = f(t, x)
