@@ -17,11 +17,15 @@ from drivers.modbus_map import (
     EncodeError,
     ModbusAddress,
     check_layout,
+    decode,
+    decode_block,
     encode,
     encode_bit,
+    encode_block,
     plan_reads,
     plan_writes,
     split_at_gaps,
+    to_number,
 )
 from edge.config import parse_config
 from edge.errors import ConfigError
@@ -139,6 +143,45 @@ def test_split_at_gaps_keeps_every_tag() -> None:
     assert not any(p.has_gaps for p in parts)
 
 
+def test_decode_block_batches_runs_and_equals_decoding_each_tag() -> None:
+    """Runs of one type and layout are decoded in one pymodbus call; a change of type, of
+    word or byte order, or a gap starts a new run. The result is the per-tag decode."""
+    items = [
+        ("a", A(table="input", address=0, type="float32")),
+        ("b", A(table="input", address=2, type="float32")),
+        ("c", A(table="input", address=4, type="float32", word_order="little")),
+        ("d", A(table="input", address=6, type="float32", byte_order="little")),
+        ("e", A(table="input", address=8, type="int16")),
+        ("f", A(table="input", address=9, type="int16")),
+        ("g", A(table="input", address=12, type="float32")),  # after a gap of 2
+        ("h", A(table="input", address=14, type="float64")),
+        ("i", A(table="input", address=18, type="uint32")),
+        ("j", A(table="input", address=20, type="uint32")),
+    ]
+    values = {"a": 1.5, "b": -2.25, "c": 3.0, "d": -0.125, "e": -7, "f": 300, "g": 9.5, "h": 1 / 3, "i": 4e9, "j": 5}
+    regs = [0xFFFF] * 22
+    for name, addr in items:
+        regs[addr.address : addr.end + 1] = encode(values[name], addr)
+    (block,) = plan_reads(items, 1, max_gap=8)
+    assert block.names == tuple(n for n, _ in items)
+    assert [len(run) for run in block.runs] == [2, 1, 1, 2, 1, 1, 2]
+    for value, (name, addr) in zip(decode_block(block, regs), items, strict=True):
+        assert value == decode(regs[addr.address : addr.end + 1], addr) == values[name], name
+    # and back: the payload of the contiguous tags a..f as one write block is the registers they came from
+    (write,) = plan_writes(
+        [
+            (n, A(table="holding", address=a.address, type=a.type, word_order=a.word_order, byte_order=a.byte_order))
+            for n, a in items[:6]
+        ],
+        1,
+    )
+    numbers = {n: to_number(values[n], a) for n, a in items[:6]}
+    assert write.names == ("a", "b", "c", "d", "e", "f")
+    assert encode_block(write, numbers) == regs[0:10]
+    bits = plan_reads([("x", A(table="coil", address=0)), ("y", A(table="coil", address=3))], 1, max_gap=8)[0]
+    assert decode_block(bits, [True, False, False, False]) == [1.0, 0.0]
+
+
 def test_encode_refuses_unrepresentable_values() -> None:
     with pytest.raises(EncodeError, match="does not fit int16"):
         encode(40000, A(table="holding", address=0, type="int16"))
@@ -226,8 +269,16 @@ def test_config_errors_are_located(write_config) -> None:  # type: ignore[no-unt
 
 def test_driver_check_bindings_is_the_config_hook() -> None:
     from drivers.base import TagBinding
+    from edge.clock import SimClock
 
     opts = ModbusOptions(host="127.0.0.1")
+    overlapping = [
+        TagBinding("a", A(table="holding", address=0, type="float64"), True),
+        TagBinding("b", A(table="holding", address=3, type="int16"), True),
+    ]
+    driver = ModbusDriver("plc", opts, overlapping, SimClock(), 60.0)
+    with pytest.raises(ConfigError, match="driver 'plc': tags 'a' and 'b' overlap"):
+        driver.configure()  # no I/O: edge validate runs this step too
     with pytest.raises(ValueError, match="overlap"):
         ModbusDriver.check_bindings(
             opts,
@@ -236,3 +287,16 @@ def test_driver_check_bindings_is_the_config_hook() -> None:
                 TagBinding("b", A(table="holding", address=3, type="int16"), True),
             ],
         )
+
+
+def test_integer_registers_and_bits_declare_their_range_as_default_limits() -> None:
+    from drivers.base import TagBinding
+
+    tags = [
+        TagBinding("a", A(table="holding", address=0, type="int16"), True),
+        TagBinding("b", A(table="input", address=0, type="uint32"), False),
+        TagBinding("c", A(table="coil", address=0), True),
+        TagBinding("f", A(table="input", address=2, type="float32"), False),
+    ]
+    limits = ModbusDriver.default_limits(ModbusOptions(host="127.0.0.1"), tags)
+    assert limits == {"a": (-32768.0, 32767.0), "b": (0.0, 4294967295.0), "c": (0.0, 1.0)}  # floats: none
