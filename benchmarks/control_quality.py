@@ -550,7 +550,9 @@ def adaptation_section(rep: Report, args: argparse.Namespace, wb: dict[str, Any]
             notes.append(f"  servo on the changed plant: adapted net {f3(m_net)} vs nominal-model DMC {f3(m_dmc)}")
         for i in range(2):
             ax = axes[i]
-            ax.plot(range(windows), learn[:, i], "C3o-", label=f"learning, x{gain:g}/x{delay:g}" if i == 0 else None)
+            ax.plot(
+                range(windows), learn[:, i], f"C{ci + 2}o-", label=f"learning, x{gain:g}/x{delay:g}" if i == 0 else None
+            )
             ax.plot(
                 range(windows), frozen[:, i], f"C{ci}s--", label=f"frozen, x{gain:g}/x{delay:g}" if i == 0 else None
             )
