@@ -19,6 +19,7 @@ from .base import Driver, Quality, Reading, TagBinding
 BUILTIN_DRIVERS: dict[str, tuple[str, str]] = {
     "simulator": ("drivers.simulator", "SimulatorDriver"),
     "modbus": ("drivers.modbus", "ModbusDriver"),
+    "opcua": ("drivers.opcua", "OpcUaDriver"),
 }
 
 __all__ = ["BUILTIN_DRIVERS", "Driver", "Quality", "Reading", "TagBinding", "available_drivers", "load_driver_class"]

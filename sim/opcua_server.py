@@ -1,0 +1,412 @@
+"""The simulated plant served over OPC UA (asyncua server), for HIL runs and CI.
+
+The plant is ``sim.plant_host.PlantHost`` (the one every plant server and the simulator
+driver share). Address space, in the namespace ``NAMESPACE_URI`` (fixed, so clients
+address nodes by URI whatever index the server gives it):
+
+* ``Objects/WoodBerry`` (an object) with AnalogItemType variables ``Y1``, ``Y2``, ``D``,
+  ``R1``, ``R2``, ``R1Next``, ``R2Next`` (read-only) and ``U1``, ``U2`` (writable), each
+  Double with the standard ``EURange`` and ``EngineeringUnits`` properties, NodeIds
+  ``s=WoodBerry.<name>``; and ``K`` (UInt32, read-only), the sample counter.
+
+The plant advances in scaled real time (one sample every ``period / speed`` wall seconds)
+or in **lockstep**: one sample each time every U was written. The advance happens in
+asyncua's PostWrite callback, before the Write response is sent, so a client that reads
+after its write is answered sees the next sample.
+
+``stop()`` closes the network side only (the plant is kept) and ``start()`` builds a
+fresh asyncua server on the same port: a test can take the server away mid-run and bring
+it back. ``extra_namespaces`` are registered before the plant's, to give it another
+index. ``set_status`` makes one node report a StatusCode (a failed sensor).
+
+Security: a list of ``drivers.opcua_security.Security`` settings; insecure only when
+``none`` is in it. The server's certificate is created in its ``pki`` folder on first
+use; client certificates are checked against that folder's trust list (a refused one is
+copied to ``pki/rejected/certs``). ``users``: user name -> password; when given,
+anonymous sessions are refused. Binds loopback addresses only.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import time
+from collections import deque
+from collections.abc import Iterator, Mapping, Sequence
+from contextlib import contextmanager
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+from asyncua import Node, Server, ua
+from asyncua.common.callback import CallbackType
+from asyncua.common.instantiate_util import instantiate
+from asyncua.crypto.permission_rules import User, UserRole
+from asyncua.server.user_managers import UserManager
+
+from drivers.opcua_security import Pki, Security, TrustListValidator, create_certificate
+from edge.errors import ConfigError
+from sim.modbus_server import check_loopback
+from sim.plant_config import PlantOptions
+from sim.plant_host import Lockstep, PlantHost
+
+log = logging.getLogger("edge.sim.opcua")
+
+NAMESPACE_URI = "urn:edge-controller:sim:woodberry"
+APPLICATION_URI = "urn:edge-controller:sim:server"
+OBJECT_NAME = "WoodBerry"
+ENDPOINT_PATH = "/edge/woodberry"
+UNECE_URI = "http://www.opcfoundation.org/UA/units/un/cefact"
+
+# signal kind -> (engineering unit display name, UNECE code or None, EURange)
+_WOOD_BERRY_UNITS = {
+    "output": ("mol%", "P1", (-20.0, 20.0)),  # P1: percent
+    "setpoint": ("mol%", "P1", (-20.0, 20.0)),
+    "manipulated": ("lb/min", None, (-5.0, 5.0)),
+    "disturbance": ("lb/min", None, (-5.0, 5.0)),
+}
+
+
+def node_name(signal: str) -> str:
+    """Plant signal name -> browse name: ``y1`` -> ``Y1``, ``r1.next`` -> ``R1Next``."""
+    if signal.endswith(".next"):
+        return signal[:-5].upper() + "Next"
+    return signal.upper()
+
+
+def unece_id(code: str) -> int:
+    """The UnitId of a UNECE Rec. 20 common code (OPC 10000-8 5.6.3)."""
+    n = 0
+    for c in code:
+        n = (n << 8) | ord(c)
+    return n
+
+
+@contextmanager
+def _quiet(logger: str) -> Iterator[None]:
+    lg = logging.getLogger(logger)
+    level = lg.level
+    lg.setLevel(logging.ERROR)
+    try:
+        yield
+    finally:
+        lg.setLevel(level)
+
+
+class _Users(UserManager):
+    """User name + password from the ``--users`` file; no anonymous access."""
+
+    def __init__(self, users: Mapping[str, str]) -> None:
+        self._users = dict(users)
+
+    def get_user(
+        self, iserver: Any, username: str | None = None, password: str | None = None, certificate: Any = None
+    ) -> User | None:
+        if username is not None and username in self._users and self._users[username] == password:
+            return User(role=UserRole.User, name=username)
+        return None
+
+
+def read_users_file(path: Path) -> dict[str, str]:
+    """``name:password`` per line ('#' comments); ConfigError naming the line otherwise."""
+    try:
+        lines = path.read_text().splitlines()
+    except OSError as exc:
+        raise ConfigError(f"cannot read users file {path}: {exc.strerror}") from None
+    users: dict[str, str] = {}
+    for i, line in enumerate(lines, 1):
+        if not line.strip() or line.lstrip().startswith("#"):
+            continue
+        name, sep, password = line.partition(":")
+        if not sep or not name.strip():
+            raise ConfigError(f"{path}:{i}: expected name:password")
+        users[name.strip()] = password
+    if not users:
+        raise ConfigError(f"{path}: no users")
+    return users
+
+
+class PlantOpcUaServer:
+    """A PlantHost served as OPC UA variables (see the module docstring)."""
+
+    def __init__(
+        self,
+        plant: PlantOptions,
+        scenario: str,
+        sample_period: float,
+        *,
+        setpoints: Sequence[str] | None = None,
+        step: float | None = None,
+        host: str = "127.0.0.1",
+        port: int = 0,
+        lockstep: bool = False,
+        speed: float = 1.0,
+        max_samples: int | None = None,
+        security: Sequence[Security] = (),
+        pki: Path | None = None,
+        users: Mapping[str, str] | None = None,
+        extra_namespaces: Sequence[str] = (),
+    ) -> None:
+        self.host = check_loopback(host)
+        if not 0 <= port <= 65535:
+            raise ConfigError(f"port {port} is out of range 0..65535")
+        if not lockstep and not (math.isfinite(speed) and speed > 0):
+            raise ConfigError(f"speed must be a finite number > 0, got {speed!r}")
+        if not security:
+            raise ConfigError("give at least one security setting (none only if asked for)")
+        if any(not s.insecure for s in security) and pki is None:
+            raise ConfigError("a secure endpoint needs a pki folder for the server certificate and trust list")
+        self.port = port
+        self.lockstep = lockstep
+        self.speed = speed
+        self.security = list(security)
+        self.pki = Pki(pki) if pki is not None else None
+        self.users = dict(users) if users else None
+        self.extra_namespaces = list(extra_namespaces)
+        self.plant_host = PlantHost(
+            plant, scenario, sample_period, setpoints=setpoints, step=step, max_samples=max_samples
+        )
+        self._lockstep = Lockstep(self.plant_host)
+        self.period = self.plant_host.period
+        self.writes: deque[tuple[int, str, float]] = deque(maxlen=100_000)
+        self.rejected_writes = 0
+        self.last_request = time.monotonic()
+        self.advanced = asyncio.Event()
+        self.statuses: dict[str, ua.StatusCode] = {}  # signal -> forced StatusCode
+        self._server: Server | None = None
+        self._nodes: dict[str, Node] = {}  # signal -> variable ('k' for the counter)
+        self._by_id: dict[ua.NodeId, str] = {}
+        self._ticker: asyncio.Task[None] | None = None
+        self.ns_index: int | None = None
+
+    # ------------------------------------------------------------ plant side
+
+    @property
+    def k(self) -> int:
+        return self.plant_host.k
+
+    @property
+    def time(self) -> float:
+        return self.plant_host.time
+
+    @property
+    def finished(self) -> bool:
+        return self.plant_host.finished
+
+    @property
+    def max_samples(self) -> int | None:
+        return self.plant_host.max_samples
+
+    @property
+    def running(self) -> bool:
+        return self._server is not None
+
+    @property
+    def endpoint(self) -> str:
+        return f"opc.tcp://{self.host}:{self.port}{ENDPOINT_PATH}"
+
+    def _kind(self, signal: str) -> str:
+        h = self.plant_host
+        if signal in h.outputs:
+            return "output"
+        if signal in h.manipulated:
+            return "manipulated"
+        if signal in h.disturbances:
+            return "disturbance"
+        return "setpoint"
+
+    async def _publish(self) -> None:
+        """Every signal's current value into its node (K last), with one source time."""
+        server = self._server
+        if server is None:
+            return
+        now = datetime.now(UTC)
+        values = self.plant_host.values()
+        for signal, node in self._nodes.items():
+            status = self.statuses.get(signal)
+            if signal == "k":
+                variant = ua.Variant(int(values["k"]), ua.VariantType.UInt32)
+            else:
+                variant = ua.Variant(float(values[signal]), ua.VariantType.Double)
+            dv = ua.DataValue(variant, status or ua.StatusCode(ua.StatusCodes.Good), now, now)
+            await server.write_attribute_value(node.nodeid, dv)
+
+    async def advance(self) -> None:
+        """One sample (real-time mode, or a test driving the plant by hand)."""
+        if self.finished:
+            return
+        self.plant_host.advance()
+        await self._advanced()
+
+    async def _advanced(self) -> None:
+        await self._publish()
+        self.advanced.set()
+        self.advanced = asyncio.Event()
+
+    async def set_status(self, signal: str, status: int | None) -> None:
+        """Make ``signal``'s node report ``status`` (a ua.StatusCodes value); None: Good again."""
+        if status is None:
+            self.statuses.pop(signal, None)
+        else:
+            self.statuses[signal] = ua.StatusCode(status)
+        await self._publish()
+
+    async def _tick(self) -> None:
+        loop = asyncio.get_running_loop()
+        interval = self.period / self.speed
+        t0, k0 = loop.time(), self.k
+        while not self.finished:  # bounded by max_samples, or cancelled by close()
+            await asyncio.sleep(max(0.0, t0 + (self.k - k0 + 1) * interval - loop.time()))
+            await self.advance()
+
+    # ------------------------------------------------------------ OPC UA side
+
+    async def _post_write(self, event: Any, dispatcher: Any) -> None:
+        """asyncua's PostWrite: take the client's U writes; in lockstep, advance."""
+        self.last_request = time.monotonic()
+        params, results = event.request_params, event.response_params
+        written: list[str] = []
+        for wv, status in zip(params.NodesToWrite, results or [], strict=False):
+            signal = self._by_id.get(wv.NodeId)
+            if signal is None or signal not in self.plant_host.manipulated or not status.is_good():
+                continue
+            value = wv.Value.Value.Value if wv.Value is not None and wv.Value.Value is not None else None
+            try:
+                self.plant_host.set_input(signal, float(value))  # type: ignore[arg-type]
+            except (TypeError, ValueError) as exc:
+                self.rejected_writes += 1
+                log.error("refused write %s = %r: %s", signal, value, exc)
+                continue
+            self.writes.append((self.k, signal, float(value)))  # type: ignore[arg-type]
+            written.append(signal)
+        if self.lockstep and written and not self.finished:
+            if self._lockstep.written(written):
+                await self._advanced()
+
+    async def _on_request(self, event: Any, dispatcher: Any) -> None:
+        self.last_request = time.monotonic()
+
+    async def _build(self) -> Server:
+        server = Server()
+        await server.init()
+        server.set_endpoint(f"opc.tcp://{self.host}:{self.port}{ENDPOINT_PATH}")
+        server.set_server_name("edge-controller simulated plant")
+        await server.set_application_uri(APPLICATION_URI)
+        server.set_security_policy([s.server_type() for s in self.security])
+        if self.pki is not None:
+            self.pki.create()
+            cert, key = self.pki.own_pair("server")
+            if create_certificate(
+                cert, key, APPLICATION_URI, common_name="edge-sim-server", server=True, host_name="localhost"
+            ):
+                log.info("created server certificate %s", cert)
+            await server.load_certificate(str(cert))
+            await server.load_private_key(str(key))
+            validator = TrustListValidator(self.pki, peer="client")
+            await validator.load()
+            server.set_certificate_validator(validator)  # type: ignore[arg-type]
+        if self.users is not None:
+            server.iserver.set_user_manager(_Users(self.users))  # type: ignore[arg-type]
+            server.set_identity_tokens([ua.UserNameIdentityToken])
+        for uri in self.extra_namespaces:
+            await server.register_namespace(uri)
+        idx = await server.register_namespace(NAMESPACE_URI)
+        self.ns_index = idx
+        obj = await server.nodes.objects.add_object(ua.NodeId(OBJECT_NAME, idx), ua.QualifiedName(OBJECT_NAME, idx))
+        analog_type = server.get_node(ua.NodeId(ua.ObjectIds.AnalogItemType))
+        self._nodes, self._by_id = {}, {}
+        values = self.plant_host.values()
+        h = self.plant_host
+        signals = [*h.outputs, *h.disturbances, *h.setpoints, *(f"{s}.next" for s in h.setpoints), *h.manipulated]
+        for signal in signals:
+            name = node_name(signal)
+            # asyncua logs a warning per attribute a variable type lacks (AccessLevel...): noise here
+            with _quiet("asyncua.common.copy_node_util"):
+                created = await instantiate(
+                    obj,
+                    analog_type,
+                    nodeid=ua.NodeId(f"{OBJECT_NAME}.{name}", idx),
+                    bname=ua.QualifiedName(name, idx),
+                    idx=idx,
+                )
+            var = created[0]
+            await var.write_attribute(
+                ua.AttributeIds.DataType,
+                ua.DataValue(ua.Variant(ua.NodeId(ua.ObjectIds.Double), ua.VariantType.NodeId)),
+            )
+            await var.write_value(ua.Variant(float(values[signal]), ua.VariantType.Double))
+            unit, code, (lo, hi) = _WOOD_BERRY_UNITS[self._kind(signal)]
+            eu_range = await var.get_child(ua.QualifiedName("EURange", 0))
+            await eu_range.write_value(ua.Variant(ua.Range(Low=lo, High=hi), ua.VariantType.ExtensionObject))
+            eu = ua.EUInformation(
+                NamespaceUri=UNECE_URI,
+                UnitId=unece_id(code) if code else -1,
+                DisplayName=ua.LocalizedText(unit),
+                Description=ua.LocalizedText(unit),
+            )
+            try:
+                units = await var.get_child(ua.QualifiedName("EngineeringUnits", 0))
+            except ua.UaStatusCodeError:
+                units = await var.add_property(
+                    ua.NodeId(f"{OBJECT_NAME}.{name}.EngineeringUnits", idx),
+                    ua.QualifiedName("EngineeringUnits", 0),
+                    eu,
+                    datatype=ua.NodeId(ua.ObjectIds.EUInformation),
+                )
+            else:
+                await units.write_value(ua.Variant(eu, ua.VariantType.ExtensionObject))
+            if signal in h.manipulated:
+                await var.set_writable(True)
+            self._nodes[signal] = var
+            self._by_id[var.nodeid] = signal
+        counter = await obj.add_variable(
+            ua.NodeId(f"{OBJECT_NAME}.K", idx),
+            ua.QualifiedName("K", idx),
+            ua.Variant(int(values["k"]), ua.VariantType.UInt32),
+        )
+        self._nodes["k"] = counter
+        server.subscribe_server_callback(CallbackType.PostWrite, self._post_write)
+        server.subscribe_server_callback(CallbackType.PreRead, self._on_request)
+        return server
+
+    async def start(self) -> int:
+        """Listen (port 0: an ephemeral port, reused by later restarts). Returns the port."""
+        if self._server is not None:
+            return self.port
+        server = await self._build()
+        try:
+            await server.start()
+        except OSError as exc:
+            raise ConfigError(f"cannot listen on {self.host}:{self.port}: {exc.strerror or exc}") from None
+        self.port = server.bserver.port  # type: ignore[union-attr]
+        self._server = server
+        await self._publish()
+        if not self.lockstep and self._ticker is None:
+            self._ticker = asyncio.create_task(self._tick(), name="plant-opcua-ticker")
+        return self.port
+
+    async def stop(self) -> None:
+        """Stop listening and drop every session (the plant is kept)."""
+        server, self._server = self._server, None
+        if server is not None:
+            await server.stop()
+
+    async def close(self) -> None:
+        if self._ticker is not None:
+            self._ticker.cancel()
+            try:
+                await self._ticker
+            except asyncio.CancelledError:
+                pass
+            self._ticker = None
+        await self.stop()
+
+    def describe(self) -> str:
+        """The served nodes, for the console and the docs."""
+        lines = [f"namespace {NAMESPACE_URI} (index {self.ns_index})", "node                      access  signal"]
+        for signal in self._nodes:
+            access = "rw" if signal in self.plant_host.manipulated else "r"
+            name = "K" if signal == "k" else node_name(signal)
+            lines.append(f"s={OBJECT_NAME}.{name:<16} {access:<7} {signal}")
+        return "\n".join(lines)
