@@ -642,10 +642,10 @@ class OpcUaDriver(PushedDriver):
         client.connection_lost_callback = None
         try:
             await asyncio.wait_for(client.disconnect(), timeout=1.0)
-        except BaseException:  # noqa: BLE001 - best effort on a dead connection
+        except BaseException:
             try:
                 client.disconnect_socket()
-            except Exception:  # noqa: BLE001
+            except Exception:
                 pass
 
     def _backoff(self, step: int) -> float:
@@ -668,7 +668,7 @@ class OpcUaDriver(PushedDriver):
                     log.info("%s: reconnected to %s", self.name, self.options.endpoint)
                 except asyncio.CancelledError:
                     raise
-                except BaseException as exc:  # noqa: BLE001 - every failure is retried
+                except BaseException as exc:
                     self._health.state = "disconnected"
                     self._health.counters["failed_connects"] += 1
                     self._health.last_error = str(exc) if isinstance(exc, _Fatal) else _status_name(exc)
@@ -707,7 +707,7 @@ class OpcUaDriver(PushedDriver):
         if sub is not None and self._connected:
             try:
                 await asyncio.wait_for(sub.delete(), self.options.timeout)
-            except BaseException:  # noqa: BLE001 - the session goes away in close() anyway
+            except BaseException:
                 pass
         return results
 
@@ -718,7 +718,7 @@ class OpcUaDriver(PushedDriver):
             task.cancel()
             try:
                 await task
-            except BaseException:  # noqa: BLE001
+            except BaseException:
                 pass
         self._connected = False
         client, self._client, self._subscription = self._client, None, None

@@ -159,7 +159,7 @@ def cert_file_name(cert: x509.Certificate) -> str:
 def _sha1():  # type: ignore[no-untyped-def]
     from cryptography.hazmat.primitives import hashes
 
-    return hashes.SHA1()  # noqa: S303 - a thumbprint for the file name, not a signature
+    return hashes.SHA1()
 
 
 class RejectedCertificate(Exception):

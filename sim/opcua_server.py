@@ -14,9 +14,9 @@ or in **lockstep**: one sample each time every U was written. The advance happen
 asyncua's PostWrite callback, before the Write response is sent, so a client that reads
 after its write is answered sees the next sample.
 
-``stop()`` closes the network side only (the plant is kept) and ``start()`` builds a
-fresh asyncua server on the same port: a test can take the server away mid-run and bring
-it back. ``extra_namespaces`` are registered before the plant's, to give it another
+``stop()`` closes the network side only (every connection dropped; the plant and the
+address space are kept) and ``start()`` listens again on the same port: a test can take
+the server away mid-run and bring it back. ``extra_namespaces`` are registered before the plant's, to give it another
 index. ``set_status`` makes one node report a StatusCode (a failed sensor).
 
 Security: a list of ``drivers.opcua_security.Security`` settings; insecure only when
@@ -178,6 +178,7 @@ class PlantOpcUaServer:
         self._nodes: dict[str, Node] = {}  # signal -> variable ('k' for the counter)
         self._by_id: dict[ua.NodeId, str] = {}
         self._ticker: asyncio.Task[None] | None = None
+        self._listening = False
         self.ns_index: int | None = None
 
     # ------------------------------------------------------------ plant side
@@ -200,7 +201,7 @@ class PlantOpcUaServer:
 
     @property
     def running(self) -> bool:
-        return self._server is not None
+        return self._listening
 
     @property
     def endpoint(self) -> str:
@@ -280,9 +281,8 @@ class PlantOpcUaServer:
                 continue
             self.writes.append((self.k, signal, float(value)))  # type: ignore[arg-type]
             written.append(signal)
-        if self.lockstep and written and not self.finished:
-            if self._lockstep.written(written):
-                await self._advanced()
+        if self.lockstep and written and not self.finished and self._lockstep.written(written):
+            await self._advanced()
 
     async def _on_request(self, event: Any, dispatcher: Any) -> None:
         self.last_request = time.monotonic()
@@ -371,28 +371,40 @@ class PlantOpcUaServer:
         return server
 
     async def start(self) -> int:
-        """Listen (port 0: an ephemeral port, reused by later restarts). Returns the port."""
-        if self._server is not None:
+        """Listen (port 0: an ephemeral port, reused by later restarts). Returns the port.
+        After ``stop()`` only the network side is rebuilt: the address space is kept."""
+        if self._listening:
             return self.port
-        server = await self._build()
-        try:
-            await server.start()
-        except OSError as exc:
-            raise ConfigError(f"cannot listen on {self.host}:{self.port}: {exc.strerror or exc}") from None
-        self.port = server.bserver.port  # type: ignore[union-attr]
-        self._server = server
+        if self._server is None:
+            server = await self._build()
+            try:
+                await server.start()
+            except OSError as exc:
+                raise ConfigError(f"cannot listen on {self.host}:{self.port}: {exc.strerror or exc}") from None
+            self._server = server
+        else:
+            bserver = self._server.bserver
+            assert bserver is not None
+            bserver.port = self.port
+            try:
+                await bserver.start()
+            except OSError as exc:
+                raise ConfigError(f"cannot listen on {self.host}:{self.port}: {exc.strerror or exc}") from None
+        self.port = self._server.bserver.port  # type: ignore[union-attr]
+        self._listening = True
         await self._publish()
         if not self.lockstep and self._ticker is None:
             self._ticker = asyncio.create_task(self._tick(), name="plant-opcua-ticker")
         return self.port
 
     async def stop(self) -> None:
-        """Stop listening and drop every session (the plant is kept)."""
-        server, self._server = self._server, None
-        if server is not None:
-            await server.stop()
+        """Stop listening and drop every connection (the plant and address space are kept)."""
+        if self._server is not None and self._listening:
+            self._listening = False
+            await self._server.bserver.stop()  # type: ignore[union-attr]
 
     async def close(self) -> None:
+        """Stop the ticker and the whole server."""
         if self._ticker is not None:
             self._ticker.cancel()
             try:
@@ -400,7 +412,10 @@ class PlantOpcUaServer:
             except asyncio.CancelledError:
                 pass
             self._ticker = None
-        await self.stop()
+        server, self._server = self._server, None
+        self._listening = False
+        if server is not None:
+            await server.stop()
 
     def describe(self) -> str:
         """The served nodes, for the console and the docs."""
