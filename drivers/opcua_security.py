@@ -181,15 +181,22 @@ class TrustListValidator:
         self._store = TrustStore([pki.trusted, pki.issuers], [pki.trusted_crl, pki.issuers_crl])
         self._validator = CertificateValidator(CertificateValidatorOptions.TRUSTED_VALIDATION | role, self._store)
         self.last_rejected: RejectedCertificate | None = None
+        self._empty = True
 
     async def load(self) -> None:
         """(Re)read the trust list: a certificate moved to trusted counts at the next connect."""
         self.pki.create()
-        await self._store.load()
+        try:
+            await self._store.load()
+            self._empty = False
+        except ValueError:  # cryptography refuses an empty store: nothing is trusted yet
+            self._empty = True
 
     async def __call__(self, cert: x509.Certificate, app_description: ua.ApplicationDescription) -> None:
         await self.load()
         try:
+            if self._empty:
+                raise ServiceError(ua.StatusCodes.BadCertificateUntrusted)
             await self._validator.validate(cert, app_description)
         except ServiceError as exc:
             status = ua.StatusCode(exc.code).name

@@ -297,9 +297,7 @@ class PlantOpcUaServer:
         if self.pki is not None:
             self.pki.create()
             cert, key = self.pki.own_pair("server")
-            if create_certificate(
-                cert, key, APPLICATION_URI, common_name="edge-sim-server", server=True, host_name="localhost"
-            ):
+            if create_certificate(cert, key, APPLICATION_URI, common_name="edge-sim-server", server=True):
                 log.info("created server certificate %s", cert)
             await server.load_certificate(str(cert))
             await server.load_private_key(str(key))
