@@ -77,6 +77,12 @@ def _extra_command_hooks():  # type: ignore[no-untyped-def]
         hooks.append(add_train_commands)
     except ImportError:
         pass
+    try:
+        from edge.cli_certs import add_certs_commands
+
+        hooks.append(add_certs_commands)
+    except ImportError:
+        pass
     return hooks
 
 

@@ -25,7 +25,7 @@ from edge.cli_args import duration as duration_arg
 from edge.cli_args import int_in_range, number
 from edge.errors import ConfigError
 
-PROTOCOLS = ("modbus",)
+PROTOCOLS = ("modbus", "opcua")
 
 
 _port = int_in_range(0, 65535, "port", " (0: any free port)")
@@ -67,6 +67,9 @@ def add_sim_commands(subparsers: Any) -> None:
         default=600.0,
         help="exit when no request arrived for this many seconds (default 600)",
     )
+    from edge.cli_sim_opcua import add_opcua_arguments
+
+    add_opcua_arguments(serve)
     serve.set_defaults(handler=cmd_sim_serve)
 
 
@@ -98,6 +101,10 @@ def build_server(args: argparse.Namespace):  # type: ignore[no-untyped-def]
         )
     duration = args.duration if args.duration is not None else cfg.run.duration
     max_samples = None if duration is None else max(1, int(math.ceil(duration / cfg.sample_period - 1e-9)))
+    if args.protocol == "opcua":
+        from edge.cli_sim_opcua import build_opcua_server
+
+        return build_opcua_server(args, opts, cfg.sample_period, max_samples)
     return PlantModbusServer(
         opts.plant,
         opts.scenario,
@@ -121,12 +128,17 @@ async def _serve(server, args: argparse.Namespace) -> int:  # type: ignore[no-un
         loop.add_signal_handler(sig, stop.set)
     try:
         port = await server.start()
-        mode = "lockstep" if server.lockstep else f"real time x{server.speed:g}"
-        print(
-            f"serving plant over Modbus TCP on {server.host}:{port} (device {server.device_id}, {mode}, "
-            f"{server.period / 60:g} min sample, {server.max_samples or 'unlimited'} samples)"
-        )
-        print(server.map.describe(), flush=True)
+        if args.protocol == "opcua":
+            from edge.cli_sim_opcua import banner
+
+            print(banner(server), flush=True)
+        else:
+            mode = "lockstep" if server.lockstep else f"real time x{server.speed:g}"
+            print(
+                f"serving plant over Modbus TCP on {server.host}:{port} (device {server.device_id}, {mode}, "
+                f"{server.period / 60:g} min sample, {server.max_samples or 'unlimited'} samples)"
+            )
+            print(server.map.describe(), flush=True)
         reason = "stopped"
         while True:  # bounded: every pass waits at most 0.2 s, and idle/linger limits end it
             try:

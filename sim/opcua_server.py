@@ -147,6 +147,7 @@ class PlantOpcUaServer:
         pki: Path | None = None,
         users: Mapping[str, str] | None = None,
         extra_namespaces: Sequence[str] = (),
+        server_clock: bool = True,
     ) -> None:
         self.host = check_loopback(host)
         if not 0 <= port <= 65535:
@@ -164,6 +165,7 @@ class PlantOpcUaServer:
         self.pki = Pki(pki) if pki is not None else None
         self.users = dict(users) if users else None
         self.extra_namespaces = list(extra_namespaces)
+        self.server_clock = server_clock  # off in tests: asyncua's clock task makes stop() wait 1 s
         self.plant_host = PlantHost(
             plant, scenario, sample_period, setpoints=setpoints, step=step, max_samples=max_samples
         )
@@ -290,6 +292,7 @@ class PlantOpcUaServer:
     async def _build(self) -> Server:
         server = Server()
         await server.init()
+        server.disable_clock(not self.server_clock)
         server.set_endpoint(f"opc.tcp://{self.host}:{self.port}{ENDPOINT_PATH}")
         server.set_server_name("edge-controller simulated plant")
         await server.set_application_uri(APPLICATION_URI)

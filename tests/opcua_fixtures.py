@@ -10,7 +10,7 @@ import time
 from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 from drivers.base import TagBinding
 from drivers.opcua import OpcUaDriver, OpcUaOptions
@@ -29,7 +29,9 @@ def plant_server(
 ) -> PlantOpcUaServer:
     settings = [security] if isinstance(security, str) else security
     parsed: list[Security] = [parse_security(s) for s in settings]
-    return PlantOpcUaServer(PlantOptions(), scenario, MIN, lockstep=True, security=parsed, pki=pki, **kw)
+    return PlantOpcUaServer(
+        PlantOptions(), scenario, MIN, lockstep=True, security=parsed, pki=pki, server_clock=False, **kw
+    )
 
 
 def plant_tags(names: tuple[str, ...] = INPUTS, outputs: tuple[str, ...] = OUTPUTS) -> list[TagBinding]:
@@ -83,3 +85,31 @@ async def until(cond: Callable[[], Any], what: str, timeout: float = 10.0) -> No
         if time.monotonic() > deadline:
             raise AssertionError(f"timed out after {timeout:g} s waiting for {what}")
         await asyncio.sleep(0.01)
+
+
+class OpcUaHarness:
+    """The plant server for drivers/contract.py: the peer is killed and restarted whole
+    (a fresh asyncua server on the same port), the driver subscribes."""
+
+    has_peer = True
+    inputs = ("Y1", "Y2", "D")
+    outputs: ClassVar[dict[str, float]] = {"U1": 0.25, "U2": -0.5}
+    read_budget = 0.5
+    reconnect_within = 10.0
+
+    def __init__(self) -> None:
+        self.server: PlantOpcUaServer | None = None
+        self.port = 0
+
+    async def start_peer(self) -> None:
+        if self.server is None:
+            self.server = plant_server(port=self.port)
+            self.port = await self.server.start()
+
+    async def stop_peer(self) -> None:
+        server, self.server = self.server, None
+        if server is not None:
+            await server.close()
+
+    def make_driver(self) -> OpcUaDriver:
+        return driver_for(f"opc.tcp://127.0.0.1:{self.port}/edge/woodberry", plant_tags(self.inputs), timeout="0.5 s")

@@ -80,9 +80,16 @@ class ModbusHarness:
         return driver
 
 
+def _opcua_harness() -> ContractHarness:
+    from opcua_fixtures import OpcUaHarness
+
+    return OpcUaHarness()
+
+
 HARNESSES: dict[str, Callable[[], ContractHarness]] = {
     "simulator": SimulatorHarness,
     "modbus": ModbusHarness,
+    "opcua": _opcua_harness,
 }
 
 

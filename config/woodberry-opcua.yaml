@@ -1,0 +1,67 @@
+# The same Wood & Berry controller as woodberry-sim.yaml, with every signal through
+# OPC UA, secure by default (Basic256Sha256 + SignAndEncrypt). The nodes are the ones
+# `edge sim serve --protocol opcua` serves (docs/OPCUA.md): object WoodBerry in the
+# namespace urn:edge-controller:sim:woodberry, addressed by URI, not by index.
+# Two terminals (the trust exchange once, see docs/OPCUA.md "Security setup"):
+#
+#   edge certs create                      # pki/own/certs/edge-controller.der
+#   edge sim serve --protocol opcua --port 4840 --config config/woodberry-sim.yaml --lockstep
+#   cp pki-sim/own/certs/server.der pki/trusted/certs/          # we trust the server
+#   cp pki/own/certs/edge-controller.der pki-sim/trusted/certs/ # the server trusts us
+#   edge run config/woodberry-opcua.yaml
+#
+# With --lockstep the plant advances one sample each time this controller has written
+# U1 and U2, and `input: read` reads right after, so the run is deterministic and gives
+# exactly the in-process ISE. Against a real server: set the endpoint, `clock: wall`,
+# the NodeIds of its address space, and leave `input` at its default (subscription).
+sample_period: 1 min
+
+run:
+  duration: 900 min
+  clock: simulated           # lockstep demo; a real plant needs `clock: wall`
+  speed: 60                  # 60x real time: 900 min in 15 s (0 = as fast as the server answers)
+  out_dir: runs/opcua
+
+drivers:
+  plant:
+    type: opcua
+    options:
+      endpoint: opc.tcp://127.0.0.1:4840/edge/woodberry
+      security: Basic256Sha256,SignAndEncrypt   # the default; `none` must be written out
+      pki: pki                # own/, trusted/, issuers/, rejected/ (created on first use)
+      input: read             # lockstep demo; default `subscription` (monitored items, queue 1)
+      timeout: 1 s            # one Read or Write request
+      keepalive: 2 s          # session keep-alive probe and subscription keep-alive
+      reconnect_min: 0.5 s    # backoff after a lost session: doubling, with jitter
+      reconnect_max: 30 s
+
+tags:
+  y1: {driver: plant, address: "nsu=urn:edge-controller:sim:woodberry;s=WoodBerry.Y1", unit: mol%, limits: [-20, 20], max_age: 3 min, description: overhead methanol}
+  y2: {driver: plant, address: "nsu=urn:edge-controller:sim:woodberry;s=WoodBerry.Y2", unit: mol%, limits: [-20, 20], max_age: 3 min, description: bottoms methanol}
+  d:  {driver: plant, address: "nsu=urn:edge-controller:sim:woodberry;s=WoodBerry.D", unit: lb/min, max_age: 3 min, description: feed flow (measured)}
+  r1: {driver: plant, address: "nsu=urn:edge-controller:sim:woodberry;s=WoodBerry.R1", unit: mol%}
+  r2: {driver: plant, address: "nsu=urn:edge-controller:sim:woodberry;s=WoodBerry.R2", unit: mol%}
+  r1_next: {driver: plant, address: "nsu=urn:edge-controller:sim:woodberry;s=WoodBerry.R1Next", unit: mol%}
+  r2_next: {driver: plant, address: {path: WoodBerry/R2Next, namespace: "urn:edge-controller:sim:woodberry"}, unit: mol%}
+  u1: {driver: plant, address: "nsu=urn:edge-controller:sim:woodberry;s=WoodBerry.U1", writable: true, unit: lb/min, limits: [-1.9, 1.9], description: reflux}
+  u2: {driver: plant, address: "nsu=urn:edge-controller:sim:woodberry;s=WoodBerry.U2", writable: true, unit: lb/min, limits: [-1.7, 1.7], description: steam}
+
+loops:
+  - name: top
+    pv: y1
+    sp: r1
+    sp_next: r1_next
+    out: u1
+    kc: 0.2
+    ti: 4.44 min
+    failsafe: {action: hold}
+  - name: bottom
+    pv: y2
+    sp: r2
+    sp_next: r2_next
+    out: u2
+    kc: -0.04               # reverse acting: more steam lowers bottoms methanol
+    ti: 2.67 min
+    failsafe: {action: hold}
+
+disturbances: [d]
