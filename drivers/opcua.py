@@ -534,7 +534,7 @@ class OpcUaDriver(PushedDriver):
                 continue
             dt_id = dt.Value.Value if dt.Value is not None else None
             vtype = (
-                _DATA_TYPES.get(dt_id.Identifier)
+                _DATA_TYPES.get(int(dt_id.Identifier))
                 if isinstance(dt_id, ua.NodeId) and dt_id.NamespaceIndex == 0
                 else None
             )
@@ -567,7 +567,7 @@ class OpcUaDriver(PushedDriver):
         if addr.node is not None:
             nid = ua.NodeId.from_string(addr.node)
             if isinstance(nid, ua.ExpandedNodeId) and nid.NamespaceUri:
-                nid = ua.NodeId(nid.Identifier, index(nid.NamespaceUri), nid.NodeIdType)
+                nid = ua.NodeId(nid.Identifier, ua.Int16(index(nid.NamespaceUri)), nid.NodeIdType)
             return client.get_node(nid)
         assert addr.path is not None and addr.namespace is not None
         idx = index(addr.namespace)

@@ -28,7 +28,7 @@ from asyncua.crypto import cert_gen, security_policies
 from asyncua.crypto.truststore import TrustStore
 from asyncua.crypto.validator import CertificateValidator, CertificateValidatorOptions
 from cryptography import x509
-from cryptography.hazmat.primitives import serialization
+from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.x509.oid import ExtendedKeyUsageOID
 
 POLICIES: dict[str, type[security_policies.SecurityPolicy]] = {
@@ -75,7 +75,7 @@ class Security:
         if self.policy is None:
             return ua.SecurityPolicyType.NoSecurity
         assert self.mode is not None
-        return getattr(ua.SecurityPolicyType, _SERVER_TYPES[(self.policy, self.mode)])  # type: ignore[no-any-return]
+        return getattr(ua.SecurityPolicyType, _SERVER_TYPES[(self.policy, self.mode)])
 
 
 def parse_security(text: str) -> Security:
@@ -156,9 +156,7 @@ def cert_file_name(cert: x509.Certificate) -> str:
     return f"{cn} [{thumb}].der"
 
 
-def _sha1():  # type: ignore[no-untyped-def]
-    from cryptography.hazmat.primitives import hashes
-
+def _sha1() -> hashes.HashAlgorithm:
     return hashes.SHA1()
 
 
@@ -199,7 +197,7 @@ class TrustListValidator:
                 raise ServiceError(ua.StatusCodes.BadCertificateUntrusted)
             await self._validator.validate(cert, app_description)
         except ServiceError as exc:
-            status = ua.StatusCode(exc.code).name
+            status = ua.StatusCode(ua.UInt32(exc.code)).name
             path = self.pki.rejected / cert_file_name(cert)
             path.write_bytes(cert.public_bytes(serialization.Encoding.DER))
             self.last_rejected = RejectedCertificate(path, status)

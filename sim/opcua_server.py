@@ -68,6 +68,11 @@ _WOOD_BERRY_UNITS = {
 }
 
 
+def node_id(identifier: str | int, namespace: int = 0) -> ua.NodeId:
+    """A NodeId from plain values (asyncua types its fields as NewType aliases)."""
+    return ua.NodeId(identifier, namespace)  # type: ignore[arg-type]
+
+
 def node_name(signal: str) -> str:
     """Plant signal name -> browse name: ``y1`` -> ``Y1``, ``r1.next`` -> ``R1Next``."""
     if signal.endswith(".next"):
@@ -224,7 +229,7 @@ class PlantOpcUaServer:
         server = self._server
         if server is None:
             return
-        now = datetime.now(UTC)
+        now: Any = datetime.now(UTC)  # asyncua's DateTime alias
         values = self.plant_host.values()
         for signal, node in self._nodes.items():
             status = self.statuses.get(signal)
@@ -232,7 +237,7 @@ class PlantOpcUaServer:
                 variant = ua.Variant(int(values["k"]), ua.VariantType.UInt32)
             else:
                 variant = ua.Variant(float(values[signal]), ua.VariantType.Double)
-            dv = ua.DataValue(variant, status or ua.StatusCode(ua.StatusCodes.Good), now, now)
+            dv = ua.DataValue(variant, status or ua.StatusCode(), now, now)
             await server.write_attribute_value(node.nodeid, dv)
 
     async def advance(self) -> None:
@@ -252,7 +257,7 @@ class PlantOpcUaServer:
         if status is None:
             self.statuses.pop(signal, None)
         else:
-            self.statuses[signal] = ua.StatusCode(status)
+            self.statuses[signal] = ua.StatusCode(ua.UInt32(status))
         await self._publish()
 
     async def _tick(self) -> None:
@@ -306,16 +311,16 @@ class PlantOpcUaServer:
             await server.load_private_key(str(key))
             validator = TrustListValidator(self.pki, peer="client")
             await validator.load()
-            server.set_certificate_validator(validator)  # type: ignore[arg-type]
+            server.set_certificate_validator(validator)
         if self.users is not None:
-            server.iserver.set_user_manager(_Users(self.users))  # type: ignore[arg-type]
+            server.iserver.set_user_manager(_Users(self.users))
             server.set_identity_tokens([ua.UserNameIdentityToken])
         for uri in self.extra_namespaces:
             await server.register_namespace(uri)
         idx = await server.register_namespace(NAMESPACE_URI)
         self.ns_index = idx
-        obj = await server.nodes.objects.add_object(ua.NodeId(OBJECT_NAME, idx), ua.QualifiedName(OBJECT_NAME, idx))
-        analog_type = server.get_node(ua.NodeId(ua.ObjectIds.AnalogItemType))
+        obj = await server.nodes.objects.add_object(node_id(OBJECT_NAME, idx), ua.QualifiedName(OBJECT_NAME, idx))
+        analog_type = server.get_node(node_id(ua.ObjectIds.AnalogItemType))
         self._nodes, self._by_id = {}, {}
         values = self.plant_host.values()
         h = self.plant_host
@@ -327,14 +332,14 @@ class PlantOpcUaServer:
                 created = await instantiate(
                     obj,
                     analog_type,
-                    nodeid=ua.NodeId(f"{OBJECT_NAME}.{name}", idx),
+                    nodeid=node_id(f"{OBJECT_NAME}.{name}", idx),
                     bname=ua.QualifiedName(name, idx),
                     idx=idx,
                 )
             var = created[0]
             await var.write_attribute(
                 ua.AttributeIds.DataType,
-                ua.DataValue(ua.Variant(ua.NodeId(ua.ObjectIds.Double), ua.VariantType.NodeId)),
+                ua.DataValue(ua.Variant(node_id(ua.ObjectIds.Double), ua.VariantType.NodeId)),
             )
             await var.write_value(ua.Variant(float(values[signal]), ua.VariantType.Double))
             unit, code, (lo, hi) = _WOOD_BERRY_UNITS[self._kind(signal)]
@@ -350,10 +355,10 @@ class PlantOpcUaServer:
                 units = await var.get_child(ua.QualifiedName("EngineeringUnits", 0))
             except ua.UaStatusCodeError:
                 units = await var.add_property(
-                    ua.NodeId(f"{OBJECT_NAME}.{name}.EngineeringUnits", idx),
+                    node_id(f"{OBJECT_NAME}.{name}.EngineeringUnits", idx),
                     ua.QualifiedName("EngineeringUnits", 0),
                     eu,
-                    datatype=ua.NodeId(ua.ObjectIds.EUInformation),
+                    datatype=node_id(ua.ObjectIds.EUInformation),
                 )
             else:
                 await units.write_value(ua.Variant(eu, ua.VariantType.ExtensionObject))
@@ -362,7 +367,7 @@ class PlantOpcUaServer:
             self._nodes[signal] = var
             self._by_id[var.nodeid] = signal
         counter = await obj.add_variable(
-            ua.NodeId(f"{OBJECT_NAME}.K", idx),
+            node_id(f"{OBJECT_NAME}.K", idx),
             ua.QualifiedName("K", idx),
             ua.Variant(int(values["k"]), ua.VariantType.UInt32),
         )
