@@ -213,6 +213,9 @@ class OpcUaOptions(StrictModel):
     certificate: Path | None = Field(default=None, description="client certificate; default pki/own/certs/")
     private_key: Path | None = None
     create_certificate: bool = Field(default=True, description="create the client certificate on first use")
+    server_certificate: Path | None = Field(
+        default=None, description="the server's certificate, for servers that refuse GetEndpoints without security"
+    )
     application_uri: str | None = Field(default=None, description="default: the certificate's, else urn:HOST:edge")
     user: UserIdentity = Field(default_factory=UserIdentity)
     input: Literal["subscription", "read"] = "subscription"
@@ -411,8 +414,19 @@ class OpcUaDriver(PushedDriver):
             self._validator = self._validator or TrustListValidator(self.pki, peer="server")
             await self._validator.load()
             client.certificate_validator = self._validator
-            await client.set_security(
-                self.security.policy_class(), str(cert), str(key), mode=self.security.message_mode()
+            server_cert = str(opts.server_certificate) if opts.server_certificate is not None else None
+            if server_cert is not None and not Path(server_cert).is_file():
+                raise _Fatal(f"server_certificate {server_cert} does not exist")
+            # without server_certificate, asyncua asks GetEndpoints over an unsecured channel for it
+            await asyncio.wait_for(
+                client.set_security(
+                    self.security.policy_class(),
+                    str(cert),
+                    str(key),
+                    server_certificate=server_cert,
+                    mode=self.security.message_mode(),
+                ),
+                timeout=max(opts.timeout, 1.0) * 4,
             )
         elif self._application_uri:
             client.application_uri = self._application_uri
@@ -460,7 +474,10 @@ class OpcUaDriver(PushedDriver):
     async def _connect(self) -> None:
         """One connection attempt: session, nodes, subscription. Raises _Fatal for what
         retrying cannot fix, anything else for a transient failure."""
-        client = await self._make_client()
+        try:
+            client = await self._make_client()
+        except ua.UaStatusCodeError as exc:
+            raise self._classify(exc, discovery=True) from None
         try:
             try:
                 await asyncio.wait_for(client.connect(), timeout=max(self.options.timeout, 1.0) * 4)
@@ -487,7 +504,7 @@ class OpcUaDriver(PushedDriver):
         self._health.state = "connected"
         self._health.counters["connects"] += 1
 
-    def _classify(self, exc: ua.UaStatusCodeError) -> Exception:
+    def _classify(self, exc: ua.UaStatusCodeError, discovery: bool = False) -> Exception:
         code, name = exc.code, ua.StatusCode(exc.code).name
         if code in _CREDENTIALS:
             return _Fatal(f"{self.options.endpoint} refused the user identity ({self.options.user.kind}): {name}")
@@ -500,6 +517,11 @@ class OpcUaDriver(PushedDriver):
         if code in _SECURITY:
             cert, _ = self._own_pair() if not self.security.insecure else (None, None)
             hint = f"; trust the client certificate {cert} on the server" if cert else ""
+            if discovery:
+                hint = (
+                    " while asking for its endpoints without security; if it allows no unsecured discovery, "
+                    "give its certificate as `server_certificate`"
+                )
             return _Fatal(f"{self.options.endpoint} refused the secure connection ({self.security}): {name}{hint}")
         return exc
 

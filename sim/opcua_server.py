@@ -335,6 +335,7 @@ class PlantOpcUaServer:
                     nodeid=node_id(f"{OBJECT_NAME}.{name}", idx),
                     bname=ua.QualifiedName(name, idx),
                     idx=idx,
+                    instantiate_optional=False,  # EURange only; EngineeringUnits is added below
                 )
             var = created[0]
             await var.write_attribute(
