@@ -19,7 +19,7 @@ sample_period: 1 min
 run:
   duration: 900 min
   clock: simulated           # lockstep demo; a real plant needs `clock: wall`
-  speed: 60                  # 60x real time: 900 min in 15 s (0 = as fast as the server answers)
+  speed: 0                   # as fast as the lockstep server answers (60: one sample per second)
   out_dir: runs/opcua
 
 drivers:

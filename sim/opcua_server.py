@@ -272,6 +272,8 @@ class PlantOpcUaServer:
 
     async def _post_write(self, event: Any, dispatcher: Any) -> None:
         """asyncua's PostWrite: take the client's U writes; in lockstep, advance."""
+        if not event.is_external:
+            return
         self.last_request = time.monotonic()
         params, results = event.request_params, event.response_params
         written: list[str] = []
@@ -292,7 +294,8 @@ class PlantOpcUaServer:
             await self._advanced()
 
     async def _on_request(self, event: Any, dispatcher: Any) -> None:
-        self.last_request = time.monotonic()
+        if event.is_external:  # not the server's own reads (its clock task reads every second)
+            self.last_request = time.monotonic()
 
     async def _build(self) -> Server:
         server = Server()
