@@ -413,6 +413,7 @@ class OpcUaDriver(PushedDriver):
             client.application_uri = self._application_uri or client.application_uri
             self._validator = self._validator or TrustListValidator(self.pki, peer="server")
             await self._validator.load()
+            self._validator.last_rejected = None  # only this attempt's refusal names a file
             client.certificate_validator = self._validator
             server_cert = str(opts.server_certificate) if opts.server_certificate is not None else None
             if server_cert is not None and not Path(server_cert).is_file():

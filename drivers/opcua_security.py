@@ -152,12 +152,8 @@ def cert_file_name(cert: x509.Certificate) -> str:
     cns = cert.subject.get_attributes_for_oid(x509.NameOID.COMMON_NAME)
     cn = str(cns[0].value) if cns else "certificate"
     cn = re.sub(r"[^A-Za-z0-9._@-]+", "_", cn).strip("_") or "certificate"
-    thumb = cert.fingerprint(cert.signature_hash_algorithm or _sha1()).hex()[:40].upper()
+    thumb = cert.fingerprint(hashes.SHA1()).hex().upper()
     return f"{cn} [{thumb}].der"
-
-
-def _sha1() -> hashes.HashAlgorithm:
-    return hashes.SHA1()
 
 
 class RejectedCertificate(Exception):
