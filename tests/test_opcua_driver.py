@@ -6,14 +6,22 @@ from __future__ import annotations
 
 import asyncio
 import math
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
 from collections.abc import AsyncIterator
+from pathlib import Path
 
 import pytest
 from asyncua import Server, ua
+from conftest import ROOT
 from opcua_fixtures import INPUTS, driver_for, plant_server, plant_tags, running, until
 
 from drivers.base import Quality, TagBinding
-from drivers.opcua import OpcUaDriver, OpcUaOptions
+from drivers.opcua import MAX_TIMEOUTS, OpcUaDriver, OpcUaOptions
 from edge.errors import DriverError
 from sim.opcua_server import NAMESPACE_URI
 
@@ -336,3 +344,74 @@ async def test_pushed_values_go_stale_when_the_subscription_dies() -> None:
             await until(good, "GOOD after the subscription was recreated", timeout=10.0)
     finally:
         await server.close()
+
+
+async def test_hung_server_reads_are_bounded_then_reconnect(tmp_path: Path) -> None:
+    """The server process frozen (SIGSTOP: the socket stays open, nothing answers): every
+    read returns BAD within its timeout, three timeouts drop the session, and once the
+    process runs again the driver reconnects by itself."""
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "edge.cli",
+            "sim",
+            "serve",
+            "--protocol",
+            "opcua",
+            "--port",
+            "0",
+            "--security",
+            "none",
+            "--config",
+            str(ROOT / "config" / "woodberry-sim.yaml"),
+            "--idle-exit",
+            "120",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        cwd=tmp_path,
+    )
+    try:
+        assert proc.stdout is not None
+        endpoint = None
+        for _ in range(200):  # bounded: the banner comes within a few lines
+            line = proc.stdout.readline()
+            if not line:
+                break
+            m = re.search(r"at (opc\.tcp://\S+)", line)
+            if m:
+                endpoint = m.group(1)
+                break
+        assert endpoint, "server did not start"
+        driver = driver_for(endpoint, plant_tags(("Y1", "D")), input="read", timeout="0.3 s", keepalive="5 s")
+        async with running(driver):
+            assert (await driver.read(["Y1"]))["Y1"].quality is Quality.GOOD
+            os.kill(proc.pid, signal.SIGSTOP)
+            try:
+                for _ in range(MAX_TIMEOUTS):
+                    started = time.monotonic()
+                    got = await driver.read(["Y1", "D"])
+                    took = time.monotonic() - started
+                    assert took < 0.3 * 1.5 + 0.5, took
+                    assert {r.quality for r in got.values()} == {Quality.BAD}
+                assert not driver.health().connected  # dropped after MAX_TIMEOUTS timeouts
+                assert driver.health().counters["timeouts"] >= MAX_TIMEOUTS
+                results = await driver.write({"U1": 0.1, "U2": 0.1})
+                assert not any(r.accepted for r in results.values())
+            finally:
+                os.kill(proc.pid, signal.SIGCONT)
+
+            async def good() -> bool:
+                return (await driver.read(["Y1"]))["Y1"].quality is Quality.GOOD
+
+            await until(good, "GOOD again after the server runs again", timeout=30.0)
+    finally:
+        os.kill(proc.pid, signal.SIGCONT)
+        proc.terminate()
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=5)
