@@ -692,9 +692,12 @@ class OpcUaDriver(PushedDriver):
                 except asyncio.CancelledError:
                     raise
                 except BaseException as exc:
+                    error = str(exc) if isinstance(exc, _Fatal) else _status_name(exc)
+                    if error != self._health.last_error:  # once per new reason, not every attempt
+                        log.warning("%s: reconnect to %s failed: %s; retrying", self.name, self.options.endpoint, error)
                     self._health.state = "disconnected"
                     self._health.counters["failed_connects"] += 1
-                    self._health.last_error = str(exc) if isinstance(exc, _Fatal) else _status_name(exc)
+                    self._health.last_error = error
 
     # ------------------------------------------------------------ lifecycle
 

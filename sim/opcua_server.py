@@ -22,8 +22,9 @@ index. ``set_status`` makes one node report a StatusCode (a failed sensor).
 Security: a list of ``drivers.opcua_security.Security`` settings; insecure only when
 ``none`` is in it. The server's certificate is created in its ``pki`` folder on first
 use; client certificates are checked against that folder's trust list (a refused one is
-copied to ``pki/rejected/certs``). ``users``: user name -> password; when given,
-anonymous sessions are refused. Binds loopback addresses only.
+copied to ``pki/rejected/certs``). ``users``: user name -> password;
+``user_certificates``: X.509 user certificates accepted as identities; when either is
+given, anonymous sessions are refused. Binds loopback addresses only.
 """
 
 from __future__ import annotations
@@ -44,8 +45,9 @@ from asyncua.common.callback import CallbackType
 from asyncua.common.instantiate_util import instantiate
 from asyncua.crypto.permission_rules import User, UserRole
 from asyncua.server.user_managers import UserManager
+from cryptography.hazmat.primitives import serialization
 
-from drivers.opcua_security import Pki, Security, TrustListValidator, create_certificate
+from drivers.opcua_security import Pki, Security, TrustListValidator, create_certificate, load_certificate_file
 from edge.errors import ConfigError
 from sim.modbus_server import check_loopback
 from sim.plant_config import PlantOptions
@@ -100,16 +102,20 @@ def _quiet(logger: str) -> Iterator[None]:
 
 
 class _Users(UserManager):
-    """User name + password from the ``--users`` file; no anonymous access."""
+    """User name + password (the ``--users`` file) and X.509 user certificates (DER
+    bytes; asyncua has checked the token's signature before asking); no anonymous access."""
 
-    def __init__(self, users: Mapping[str, str]) -> None:
+    def __init__(self, users: Mapping[str, str], certificates: Sequence[bytes] = ()) -> None:
         self._users = dict(users)
+        self._certificates = set(certificates)
 
     def get_user(
         self, iserver: Any, username: str | None = None, password: str | None = None, certificate: Any = None
     ) -> User | None:
         if username is not None and username in self._users and self._users[username] == password:
             return User(role=UserRole.User, name=username)
+        if certificate is not None and bytes(certificate) in self._certificates:
+            return User(role=UserRole.User, name="x509")
         return None
 
 
@@ -153,6 +159,7 @@ class PlantOpcUaServer:
         users: Mapping[str, str] | None = None,
         extra_namespaces: Sequence[str] = (),
         server_clock: bool = True,
+        user_certificates: Sequence[Path] = (),
     ) -> None:
         self.host = check_loopback(host)
         if not 0 <= port <= 65535:
@@ -169,6 +176,7 @@ class PlantOpcUaServer:
         self.security = list(security)
         self.pki = Pki(pki) if pki is not None else None
         self.users = dict(users) if users else None
+        self.user_certificates = list(user_certificates)  # X.509 user identities accepted
         self.extra_namespaces = list(extra_namespaces)
         self.server_clock = server_clock  # off in tests: asyncua's clock task makes stop() wait 1 s
         self.plant_host = PlantHost(
@@ -315,9 +323,11 @@ class PlantOpcUaServer:
             validator = TrustListValidator(self.pki, peer="client")
             await validator.load()
             server.set_certificate_validator(validator)
-        if self.users is not None:
-            server.iserver.set_user_manager(_Users(self.users))
-            server.set_identity_tokens([ua.UserNameIdentityToken])
+        if self.users is not None or self.user_certificates:
+            ders = [load_certificate_file(p).public_bytes(serialization.Encoding.DER) for p in self.user_certificates]
+            server.iserver.set_user_manager(_Users(self.users or {}, ders))
+            tokens: list[type] = [ua.UserNameIdentityToken] if self.users is not None else []
+            server.set_identity_tokens([*tokens, *([ua.X509IdentityToken] if ders else [])])
         for uri in self.extra_namespaces:
             await server.register_namespace(uri)
         idx = await server.register_namespace(NAMESPACE_URI)

@@ -164,3 +164,39 @@ async def test_none_client_against_secure_only_server_is_refused(tmp_path: Path)
         await driver.close()
     finally:
         await server.close()
+
+
+async def test_x509_user_identity(tmp_path: Path) -> None:
+    """An X.509 user certificate as the session's identity: the accepted one works, another
+    user certificate is refused with a clear error."""
+    user_ok = (tmp_path / "users" / "op.der", tmp_path / "users" / "op.pem")
+    user_other = (tmp_path / "users" / "other.der", tmp_path / "users" / "other.pem")
+    for cert, key in (user_ok, user_other):
+        create_certificate(cert, key, f"urn:edge-controller:test:{cert.stem}", common_name=cert.stem)
+    server = await secure_server(tmp_path, SECURE, user_certificates=[user_ok[0]])
+    try:
+        pki = client_pki(tmp_path)
+        assert server.pki is not None
+        trust(pki.own_pair(CLIENT_NAME)[0], server.pki)
+        trust(server_cert(server), pki)
+        common = {"input": "read", "security": SECURE, "pki": str(pki.root)}
+        other = driver_for(
+            server.endpoint,
+            plant_tags(),
+            user={"certificate": str(user_other[0]), "private_key": str(user_other[1])},
+            **common,
+        )
+        with pytest.raises(DriverError, match=r"refused the user identity \(certificate\)"):
+            await other.activate()
+        await other.close()
+        ok = driver_for(
+            server.endpoint,
+            plant_tags(),
+            user={"certificate": str(user_ok[0]), "private_key": str(user_ok[1])},
+            **common,
+        )
+        async with running(ok):
+            assert (await ok.read(["Y1"]))["Y1"].quality is Quality.GOOD
+            assert (await ok.write({"U1": 0.1, "U2": 0.1}))["U1"].accepted
+    finally:
+        await server.close()
