@@ -234,7 +234,7 @@ def test_sim_serve_refuses_non_loopback_hosts(host: str, capsys: pytest.CaptureF
     [
         (["--port", "70000"], "port must be 0..65535"),
         (["--speed", "-1"], "finite number > 0"),
-        (["--protocol", "opcua"], "invalid choice"),
+        (["--protocol", "profibus"], "invalid choice"),
         (["--duration", "10"], "needs a unit"),
     ],
 )
