@@ -223,3 +223,32 @@ def test_edge_sim_serve_opcua_and_edge_run_end_to_end(tmp_path: Path) -> None:
                 serve.wait(timeout=10)
             except subprocess.TimeoutExpired:
                 serve.kill()
+
+
+async def test_bad_status_on_one_node_fails_safe_only_its_loop(tmp_path: Path) -> None:
+    """BadSensorFailure on Y1 from 50 to 60 min: the top loop fails safe, the bottom loop
+    keeps controlling, and the top loop returns once Y1 is Good again."""
+    from asyncua import ua
+
+    sim = sim_config()
+    server, pki = await secure_server(sim, tmp_path)
+
+    async def fail() -> None:
+        await server.set_status("y1", ua.StatusCodes.BadSensorFailure)
+
+    async def heal() -> None:
+        await server.set_status("y1", None)
+
+    clock = HookClock({50 * MIN: fail, 60 * MIN: heal})
+    try:
+        result = await run_async(opcua_config(server.port, pki), clock=clock, duration=100 * MIN)
+    finally:
+        await server.close()
+    tr = result.trend
+    t = tr["t_min"]
+    window = (t >= 50) & (t < 60)
+    assert set(tr["q_y1"][window]) == {"bad"} and set(tr["state_y1"][window]) == {"FAILSAFE"}
+    assert set(tr["q_y2"]) == {"good"} and set(tr["state_y2"]) == {"AUTO"}  # the other loop never noticed
+    assert set(tr["state_y1"][t >= 60]) == {"AUTO"} and set(tr["state_y1"][t < 50]) == {"AUTO"}
+    k0 = int(np.argmax(window))
+    assert np.all(tr["u1"][window] == tr["u1"][k0 - 1])  # held, as configured
