@@ -88,8 +88,8 @@ async def until(cond: Callable[[], Any], what: str, timeout: float = 10.0) -> No
 
 
 class OpcUaHarness:
-    """The plant server for drivers/contract.py: the peer is killed and restarted whole
-    (a fresh asyncua server on the same port), the driver subscribes."""
+    """The plant server for drivers/contract.py: the peer goes away and comes back on its
+    network side (every connection dropped, the port closed), the driver subscribes."""
 
     has_peer = True
     inputs = ("Y1", "Y2", "D")
@@ -98,18 +98,13 @@ class OpcUaHarness:
     reconnect_within = 10.0
 
     def __init__(self) -> None:
-        self.server: PlantOpcUaServer | None = None
-        self.port = 0
+        self.server = plant_server()
 
     async def start_peer(self) -> None:
-        if self.server is None:
-            self.server = plant_server(port=self.port)
-            self.port = await self.server.start()
+        await self.server.start()
 
     async def stop_peer(self) -> None:
-        server, self.server = self.server, None
-        if server is not None:
-            await server.close()
+        await self.server.stop()
 
     def make_driver(self) -> OpcUaDriver:
-        return driver_for(f"opc.tcp://127.0.0.1:{self.port}/edge/woodberry", plant_tags(self.inputs), timeout="0.5 s")
+        return driver_for(self.server.endpoint, plant_tags(self.inputs), timeout="0.5 s")
