@@ -135,10 +135,17 @@ class CanHarness:
         return driver
 
 
+def _opcua_harness() -> ContractHarness:
+    from opcua_fixtures import OpcUaHarness
+
+    return OpcUaHarness()
+
+
 HARNESSES: dict[str, Callable[[], ContractHarness]] = {
     "simulator": SimulatorHarness,
     "modbus": ModbusHarness,
     "can": CanHarness,
+    "opcua": _opcua_harness,
 }
 
 
