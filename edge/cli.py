@@ -10,7 +10,8 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from typing import Any, NoReturn
 
 from edge import __version__
 from edge.cli_args import duration as duration_arg
@@ -24,7 +25,7 @@ _EXTRAS = {"pymodbus": "modbus", "asyncua": "opcua", "can": "can", "cantools": "
 
 
 class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> None:  # argparse's default already exits 2; keep one line
+    def error(self, message: str) -> NoReturn:  # argparse's default already exits 2; keep one line
         self.print_usage(sys.stderr)
         self.exit(EXIT_USAGE, f"edge: error: {message}\n")
 
@@ -62,28 +63,14 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _extra_command_hooks():  # type: ignore[no-untyped-def]
-    """Subcommands contributed by optional modules (plant servers, training)."""
-    hooks = []
-    try:
-        from edge.cli_sim import add_sim_commands
+def _extra_command_hooks() -> list[Callable[[Any], None]]:
+    """Subcommands from their own modules (plant servers, training, certificates), imported
+    here so ``edge --help`` stays quick and each module stays small."""
+    from edge.cli_certs import add_certs_commands
+    from edge.cli_sim import add_sim_commands
+    from edge.cli_train import add_train_commands
 
-        hooks.append(add_sim_commands)
-    except ImportError:
-        pass
-    try:
-        from edge.cli_train import add_train_commands
-
-        hooks.append(add_train_commands)
-    except ImportError:
-        pass
-    try:
-        from edge.cli_certs import add_certs_commands
-
-        hooks.append(add_certs_commands)
-    except ImportError:
-        pass
-    return hooks
+    return [add_sim_commands, add_train_commands, add_certs_commands]
 
 
 def cmd_validate(args: argparse.Namespace) -> int:

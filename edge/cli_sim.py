@@ -80,7 +80,7 @@ def add_sim_commands(subparsers: Any) -> None:
     serve.set_defaults(handler=cmd_sim_serve)
 
 
-def build_server(args: argparse.Namespace):  # type: ignore[no-untyped-def]
+def build_server(args: argparse.Namespace) -> Any:
     """The PlantModbusServer described by the arguments and the config (not started)."""
     from drivers.simulator import SimulatorOptions
     from edge.config import driver_options, load_config
@@ -129,7 +129,7 @@ def build_server(args: argparse.Namespace):  # type: ignore[no-untyped-def]
     )
 
 
-async def _serve(server, args: argparse.Namespace) -> int:  # type: ignore[no-untyped-def]
+async def _serve(server: Any, args: argparse.Namespace) -> int:
     loop = asyncio.get_running_loop()
     stop = asyncio.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
