@@ -22,7 +22,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from control_quality import default_config, step_cost
+from control_quality import CONFIG, step_cost, wood_berry, yaml_network
 
 from edge.neural import NeuralConfig
 
@@ -39,19 +39,20 @@ def main() -> None:
     rows = []
     for name in ("lee-park-2000-safe", "lee-park-2000-ff", "lee-park-2000-ff2"):
         # the default preset as config/woodberry-neural.yaml sets it (per-loop learn_delay)
-        cfg = default_config() if name == "lee-park-2000-ff2" else NeuralConfig.preset_config(name)
-        c = step_cost(args.dt * 60.0, cfg, n=args.steps)
-        rows.append(
-            f"| {name} | {c['augment']:.1f} us | {c['controller']:.1f} us | {c['pi_only']:.1f} us | {c['state']} |"
-        )
+        if name == "lee-park-2000-ff2":
+            cfg = NeuralConfig.model_validate({"preset": name, **yaml_network(CONFIG)})
+        else:
+            cfg = NeuralConfig.preset_config(name)
+        c = step_cost(wood_berry(args.dt), cfg, n=args.steps)
+        rows.append(f"| {name} | {c['augment']:.1f} us | {c['controller']:.1f} us |")
     md = "\n".join(
         [
             "# Step cost of the neural controller\n",
             f"Command: `PYTHONPATH=. python benchmarks/step_cost.py --steps {args.steps}`; median of {args.steps} steps, "
             f"one run; {os.cpu_count()} CPUs, load average {load[0]:.2f} / {load[1]:.2f} / {load[2]:.2f} (1 / 5 / 15 min) "
             "at the start. Target: neural step of the 27-10-2 network < 30 us.\n",
-            "| preset | neural step (learn + forward + supervisor) | controller step (2 PI + network) | 2 PI alone | state after |",
-            "|---|---|---|---|---|",
+            "| preset | neural step (learn + forward + supervisor) | controller step (2 PI + network) |",
+            "|---|---|---|",
             *rows,
             "",
         ]
