@@ -29,9 +29,9 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
 from edge.controller import NeuralInputs
-from edge.neural import NeuralConfig, NeuralController, pi_baseline, train
+from edge.neural import NeuralConfig, NeuralController
 from edge.neural.config import SupervisorConfig
-from edge.neural.training import build_controller, wood_berry_loops
+from edge.training import pi_baseline, train, wood_berry_loops
 from sim.closed_loop import Trajectory, simulate
 from sim.plant import FOPDTMatrix, apply_overrides, wood_berry_channels
 from sim.plant_config import PlantOptions
@@ -55,6 +55,24 @@ def runtime_rate_scale(path: Path = CONFIG) -> float:
 
     block = (yaml.safe_load(path.read_text(encoding="utf-8")) or {}).get("neural") or {}
     return float(block.get("learning_rate_scale", 1.0))
+
+
+def wood_berry_overrides(path: Path = CONFIG) -> dict:
+    """What config/woodberry-neural.yaml sets beside its preset: the column's own numbers
+    (per-loop learn_delay), which the plant-independent presets do not hold."""
+    import yaml
+
+    from edge.config import split_neural
+
+    block = (yaml.safe_load(path.read_text(encoding="utf-8")) or {}).get("neural") or {}
+    network = split_neural(block)[1]
+    network.pop("preset", None)
+    return network
+
+
+def default_config(**overrides) -> NeuralConfig:  # type: ignore[no-untyped-def]
+    """The network of config/woodberry-neural.yaml (its preset and its own numbers)."""
+    return NeuralConfig.preset_config(DEFAULT_PRESET, **{**wood_berry_overrides(), **overrides})
 
 
 def plant(dt: float, gain: float = 1.0, delay: float = 1.0) -> FOPDTMatrix:
@@ -112,7 +130,7 @@ def _recorded_inputs(cfg: NeuralConfig, dt: float) -> list[NeuralInputs]:
 
     rec = _Recorder(NeuralController(cfg, 2, 1, dt))
     sc = training_pattern(SP, DN, seed=0, dt=dt)
-    run(build_controller(wood_berry_loops(), dt, rec), plant(dt), sc)  # type: ignore[arg-type]
+    run(wood_berry_loops(dt).controller(rec), plant(dt), sc)  # type: ignore[arg-type]
     return rec.seen
 
 
@@ -138,13 +156,13 @@ def step_cost(dt: float, cfg: NeuralConfig, n: int = 10000) -> dict[str, float]:
     inputs = _recorded_inputs(cfg, dt)
     from edge.controller import Frame
 
-    ctl = build_controller(wood_berry_loops(), dt, NeuralController(cfg, 2, 1, dt))
+    ctl = wood_berry_loops(dt).controller(NeuralController(cfg, 2, 1, dt))
     frames = [
         Frame(y=i.y, r=i.r, r_next=i.r_next, d=i.d, y_good=np.ones(2, bool), r_good=np.ones(2, bool)) for i in inputs
     ]
     times = _step_times(aug.step, inputs, n)
     times_c = _step_times(ctl.update, frames, n)
-    times_p = _step_times(build_controller(wood_berry_loops(), dt).update, frames, n)
+    times_p = _step_times(wood_berry_loops(dt).controller().update, frames, n)
     return {
         "augment": float(np.median(times)) / 1e3,
         "controller": float(np.median(times_c)) / 1e3,
@@ -175,7 +193,7 @@ def main() -> None:
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
     seeds = list(range(1, args.seeds + 1))
-    loops = wood_berry_loops()
+    loops = wood_berry_loops(dt)
     md: list[str] = [
         "# Control quality of the Lee & Park neural controller\n",
         f"Command: `PYTHONPATH=. python benchmarks/control_quality.py --cycles {args.cycles} "
@@ -190,7 +208,7 @@ def main() -> None:
     base = pi_baseline(PlantOptions(), loops, dt=dt)
     # "safe" below is the default preset of config/woodberry-neural.yaml (the feed-forward one);
     # "safe27" the 27-input safe preset it replaced, kept as the comparison
-    safe_cfg = NeuralConfig.preset_config(DEFAULT_PRESET, supervisor=SupervisorConfig(baseline=base))
+    safe_cfg = default_config(supervisor=SupervisorConfig(baseline=base))
     literal_cfg = NeuralConfig.preset_config("lee-park-2000")
     ff_cfg = NeuralConfig.preset_config("lee-park-2000-safe", supervisor=SupervisorConfig(baseline=base))
     prev_cfg = NeuralConfig.preset_config(PREVIOUS_PRESET, supervisor=SupervisorConfig(baseline=base))
@@ -256,15 +274,13 @@ def main() -> None:
     )
     example: dict[str, dict[str, Trajectory]] = {}
     for kind, seed, sc in tests(seeds):
-        pi = run(build_controller(loops, dt), plant(dt), sc)
+        pi = run(loops.controller(), plant(dt), sc)
         res = {
-            "untrained": run(build_controller(loops, dt, fresh_copy(untrained, False)), plant(dt), sc),
-            "trained": run(build_controller(loops, dt, fresh_copy(safe.augment, False)), plant(dt), sc),
-            "trained_learning": run(
-                build_controller(loops, dt, fresh_copy(safe.augment, True, rate_scale)), plant(dt), sc
-            ),
-            "ff_trained": run(build_controller(loops, dt, fresh_copy(prev.augment, False)), plant(dt), sc),
-            "safe27_trained": run(build_controller(loops, dt, fresh_copy(ff.augment, False)), plant(dt), sc),
+            "untrained": run(loops.controller(fresh_copy(untrained, False)), plant(dt), sc),
+            "trained": run(loops.controller(fresh_copy(safe.augment, False)), plant(dt), sc),
+            "trained_learning": run(loops.controller(fresh_copy(safe.augment, True, rate_scale)), plant(dt), sc),
+            "ff_trained": run(loops.controller(fresh_copy(prev.augment, False)), plant(dt), sc),
+            "safe27_trained": run(loops.controller(fresh_copy(ff.augment, False)), plant(dt), sc),
         }
         if DMC is not None:
             res["dmc"] = run(DMC(wood_berry_channels(), dt, 2, u_min=-2.0, u_max=2.0), plant(dt), sc)
@@ -358,14 +374,10 @@ def mismatch(md, args, safe, safe_cfg, loops, dt, seeds, gain, delay) -> None:  
     )
     rows, acc = [], {"net_learning": [], "net_adapted": [], "dmc": []}
     for kind, seed, sc in tests(seeds):
-        pi = run(build_controller(loops, dt), plant(dt, gain, delay), sc)
-        res = {
-            "net_learning": run(build_controller(loops, dt, fresh_copy(safe.augment, True)), plant(dt, gain, delay), sc)
-        }
+        pi = run(loops.controller(), plant(dt, gain, delay), sc)
+        res = {"net_learning": run(loops.controller(fresh_copy(safe.augment, True)), plant(dt, gain, delay), sc)}
         if adapted is not None:
-            res["net_adapted"] = run(
-                build_controller(loops, dt, fresh_copy(adapted.augment, True)), plant(dt, gain, delay), sc
-            )
+            res["net_adapted"] = run(loops.controller(fresh_copy(adapted.augment, True)), plant(dt, gain, delay), sc)
         if DMC is not None:
             res["dmc"] = run(DMC(wood_berry_channels(), dt, 2, u_min=-2.0, u_max=2.0), plant(dt, gain, delay), sc)
         for k, traj in res.items():
@@ -477,7 +489,7 @@ def corruption_and_long_run(
 
     # -- cost ------------------------------------------------------------------------------
     cost = step_cost(dt, NeuralConfig())  # the 27-10-2 network the target is stated for
-    cost_ff = step_cost(dt, NeuralConfig.preset_config(DEFAULT_PRESET))
+    cost_ff = step_cost(dt, default_config())
     cost_prev = step_cost(dt, NeuralConfig.preset_config(PREVIOUS_PRESET))
     size = lambda c: f"{NeuralController(c, 2, 1, dt).bpp.n_inputs}-{c.hidden}-2"  # noqa: E731
     md.append("## Cost\n")

@@ -23,9 +23,11 @@ from typing import Any
 
 from edge.cli_args import duration as duration_arg
 from edge.cli_args import int_in_range, number
+from edge.cli_sim_can import add_can_arguments, cmd_serve_can
+from edge.cli_sim_opcua import add_opcua_arguments
 from edge.errors import ConfigError
 
-PROTOCOLS = ("modbus", "opcua")
+PROTOCOLS = ("modbus", "opcua", "can")
 
 
 _port = int_in_range(0, 65535, "port", " (0: any free port)")
@@ -54,6 +56,11 @@ def add_sim_commands(subparsers: Any) -> None:
     serve.add_argument("--device-id", type=_device_id, default=1, help="Modbus unit id served (default 1)")
     serve.add_argument("--dtype", choices=("float32", "float64"), default="float32", help="register data type")
     serve.add_argument("--driver", help="which simulator driver of the config to serve (if it has several)")
+    serve.add_argument(
+        "--writer",
+        metavar="HOST[:PORT]",
+        help="modbus: the one client address allowed to write the outputs (default in lockstep: the first writer)",
+    )
     serve.add_argument("--duration", type=_duration, help="simulated time to serve (default: the config's)")
     serve.add_argument(
         "--linger",
@@ -67,8 +74,7 @@ def add_sim_commands(subparsers: Any) -> None:
         default=600.0,
         help="exit when no request arrived for this many seconds (default 600)",
     )
-    from edge.cli_sim_opcua import add_opcua_arguments
-
+    add_can_arguments(serve)
     add_opcua_arguments(serve)
     serve.set_defaults(handler=cmd_sim_serve)
 
@@ -118,6 +124,7 @@ def build_server(args: argparse.Namespace):  # type: ignore[no-untyped-def]
         speed=args.speed,
         dtype=args.dtype,
         max_samples=max_samples,
+        writer=args.writer,
     )
 
 
@@ -168,5 +175,7 @@ async def _serve(server, args: argparse.Namespace) -> int:  # type: ignore[no-un
 
 def cmd_sim_serve(args: argparse.Namespace) -> int:
     """Handler of ``edge sim serve``; returns the exit code (errors raise EdgeError)."""
+    if args.protocol == "can":
+        return cmd_serve_can(args)
     server = build_server(args)
     return asyncio.run(_serve(server, args))

@@ -21,6 +21,7 @@ from drivers import available_drivers, load_driver_class
 from drivers.base import TagBinding
 from edge.errors import ConfigError
 from edge.schema import StrictModel
+from edge.trend import TrendOptions
 from edge.units import Duration, Rate
 from edge.yaml_lines import KeyPath, format_path, line_of, load_yaml_with_lines
 
@@ -196,6 +197,7 @@ class RunConfig(StrictModel):
         default=False, description="the devices' clocks and this PC's are synchronised (allows max_age_by: source)"
     )
     audit_file: str | None = Field(default=None, description="append every operator command as a JSON line here")
+    trend: TrendOptions = Field(default_factory=TrendOptions, description="rolling trend files in out_dir")
 
 
 class NeuralRuntimeConfig(StrictModel):
@@ -361,8 +363,16 @@ def _cross_check(cfg: AppConfig, p: _Problems) -> dict[str, Any]:
         cls = load_driver_class(cfg.drivers[dname].type)
         try:
             cls.check_bindings(driver_options[dname], binds)
+            declared = cls.default_limits(driver_options[dname], binds)
         except ValueError as exc:
             p.add(("drivers", dname), str(exc))
+            continue
+        for tname, (lo, hi) in declared.items():  # the device's declared range, in EU
+            tag = tags[tname]
+            if tag.limits is None:
+                gain, offset = tag.scale.coefficients() if tag.scale is not None else (1.0, 0.0)
+                a, b = sorted((lo * gain + offset, hi * gain + offset))
+                tags[tname] = tag.model_copy(update={"limits": (a, b)})
 
     def need_tag(path: KeyPath, name: str | None, *, writable: bool = False) -> None:
         if name is None:
@@ -484,8 +494,11 @@ def parse_config(data: Any, lines: dict[KeyPath, int] | None = None, source: str
 
 
 def _check_neural(cfg: AppConfig, p: _Problems) -> None:
-    """Validate the ``neural`` section: runtime keys here, the rest by the network's schema."""
-    from edge.neural.config import NeuralConfig
+    """Validate the ``neural`` section: runtime keys here, the rest by the network's schema,
+    then build the neural controller exactly as ``edge run`` does (sizes of this unit, its
+    sample period), so a setting that validates also runs; a failure is a located error."""
+    from edge.neural.augment import NeuralController
+    from edge.neural.config import NeuralConfig, NeuralSetupError
 
     assert cfg.neural is not None
     runtime, network = split_neural(cfg.neural)
@@ -503,9 +516,12 @@ def _check_neural(cfg: AppConfig, p: _Problems) -> None:
     except ValidationError as exc:
         p.add_validation(("neural",), exc)
         return
-    alphas = net.alpha if isinstance(net.alpha, list) else [net.alpha]
-    if len(alphas) not in (1, len(cfg.loops)):
-        p.add(("neural", "alpha"), f"alpha needs one value or one per loop ({len(cfg.loops)})")
+    try:
+        NeuralController(net, len(cfg.loops), len(cfg.disturbances), cfg.sample_period)
+    except NeuralSetupError as exc:
+        p.add(("neural", *exc.key.split(".")), str(exc))
+    except ValueError as exc:
+        p.add(("neural",), f"the neural controller cannot be built for this unit: {exc}")
 
 
 def load_config(path: str | Path) -> AppConfig:

@@ -1,93 +1,183 @@
 """Prometheus metrics of a running controller, for the operator's dashboards.
 
-Per tag: value and quality; per loop: setpoint, measurement, output, state; counters
-of samples, overruns, bad reads and write errors; sample lateness as a histogram.
-Each run has its own registry (no global state), served over HTTP only when
-``run.metrics_port`` is set, on ``run.metrics_host`` (loopback by default).
+``Metrics`` is an observer of the per-sample ``Snapshot``. Each run has its own
+registry (no global state); the HTTP endpoint is opt-in (``serve``), on loopback unless
+the configuration names another address (``run.metrics_host``).
+
+Exported (labels in braces):
+
+* ``edge_tag_value{tag}``, ``edge_tag_quality{tag}``: the last value read (engineering
+  units) and its quality as a number: 0 good, 1 uncertain, 2 stale, 3 bad (higher is
+  worse, so ``max()`` over tags is the worst one); ``edge_bad_reads_total{tag}``: reads
+  whose quality was not good.
+* ``edge_loop_setpoint``, ``edge_loop_pv``, ``edge_loop_output``, ``edge_loop_network_share``
+  ``{loop}``; ``edge_loop_state{loop,state}``: 1 for the loop's state (AUTO, MAN,
+  FAILSAFE), 0 for the others; ``edge_loop_write_failures{loop}``: consecutive refused
+  writes of the output.
+* ``edge_network_state{state}``: 1 for NONE, OFF, FROZEN or LEARNING; ``edge_network_on``:
+  1 while the network's share is applied (FROZEN or LEARNING); ``edge_network_updates``,
+  ``edge_network_rollbacks``.
+* ``edge_samples_total``, ``edge_overruns``, ``edge_skipped_samples``;
+  ``edge_sample_lateness_seconds`` and ``edge_cycle_time_seconds`` (histograms; the
+  cycle is the sample's work from read to write).
+* per driver, from its health: ``edge_driver_connected{driver}`` (1 or 0) and its
+  counters ``edge_driver_connects``, ``edge_driver_timeouts``, ``edge_driver_exceptions``,
+  ``edge_driver_refused_writes`` (``DriverHealth.counters`` keys ``connects``,
+  ``timeouts``, ``exceptions``, ``refused_writes``; 0 when a driver does not count
+  one); any other counter as ``edge_driver_counter{driver,counter}``.
+* ``edge_alarms_active``: the number of active alarms.
+
+Cost: a sample stores its Snapshot (immutable) and counts the not-good reads; the
+gauges are made from the last Snapshot when Prometheus scrapes (a custom collector,
+prometheus_client's way to export another system's state), so the control loop pays a
+few microseconds per sample rather than one locked ``Gauge.set`` per value.
 """
 
 from __future__ import annotations
 
 import logging
-from collections.abc import Mapping, Sequence
+import threading
+from collections.abc import Iterator
+from typing import Any
 
-from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest, start_http_server
+from prometheus_client import CollectorRegistry, Histogram, generate_latest, start_http_server
+from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
 
-from drivers.base import Quality, Reading
+from drivers.base import Quality
+from edge.snapshot import Snapshot
 
 log = logging.getLogger("edge.metrics")
 
-_QUALITY_CODE = {Quality.GOOD: 0, Quality.STALE: 1, Quality.BAD: 2}
+QUALITY_CODE = {Quality.GOOD: 0, Quality.UNCERTAIN: 1, Quality.STALE: 2, Quality.BAD: 3}
+LOOP_STATES = ("AUTO", "MAN", "FAILSAFE")
+NETWORK_STATES = ("NONE", "OFF", "FROZEN", "LEARNING")
+DRIVER_COUNTERS = ("connects", "timeouts", "exceptions", "refused_writes")
+
+_LATENESS_BUCKETS = (0.0005, 0.001, 0.005, 0.01, 0.05, 0.1, 0.5, 1.0, 5.0)
+_CYCLE_BUCKETS = (0.0001, 0.0005, 0.001, 0.005, 0.01, 0.05, 0.1, 0.5, 1.0)
 
 
 class Metrics:
-    def __init__(self, loops: Sequence[str]) -> None:
+    """Observer of the Snapshot holding the run's Prometheus registry (see the module doc)."""
+
+    def __init__(self) -> None:
         self.registry = CollectorRegistry()
-        r = self.registry
-        self.tag_value = Gauge("edge_tag_value", "Last value read, engineering units", ["tag"], registry=r)
-        self.tag_quality = Gauge(
-            "edge_tag_quality", "Quality of the last read: 0 good, 1 stale, 2 bad", ["tag"], registry=r
-        )
-        self.loop_sp = Gauge("edge_loop_setpoint", "Setpoint in use", ["loop"], registry=r)
-        self.loop_pv = Gauge("edge_loop_pv", "Measurement", ["loop"], registry=r)
-        self.loop_out = Gauge("edge_loop_output", "Output written", ["loop"], registry=r)
-        self.loop_un = Gauge("edge_loop_network_share", "Neural share Un of the output", ["loop"], registry=r)
-        self.loop_state = Gauge("edge_loop_state", "1 for the loop's current state", ["loop", "state"], registry=r)
-        self.network_on = Gauge("edge_network_on", "1 when the neural share is applied", registry=r)
-        self.samples = Counter("edge_samples", "Samples executed", registry=r)
-        self.overruns = Gauge("edge_overruns", "Samples that ended after the next deadline", registry=r)
-        self.bad_reads = Counter("edge_bad_reads", "Reads with bad or stale quality", ["tag"], registry=r)
-        self.write_errors = Gauge("edge_write_errors", "Driver write failures", registry=r)
         self.lateness = Histogram(
             "edge_sample_lateness_seconds",
             "Sample start minus its deadline",
-            registry=r,
-            buckets=(0.0005, 0.001, 0.005, 0.01, 0.05, 0.1, 0.5, 1.0, 5.0),
+            registry=self.registry,
+            buckets=_LATENESS_BUCKETS,
         )
-        self._loops = list(loops)
-        self._server = None
+        self.cycle_time = Histogram(
+            "edge_cycle_time_seconds",
+            "Work of one sample, read to write",
+            registry=self.registry,
+            buckets=_CYCLE_BUCKETS,
+        )
+        self._lock = threading.Lock()  # on_snapshot runs in the control task, collect in the HTTP thread
+        self._last: Snapshot | None = None
+        self._samples = 0
+        self._not_good: dict[str, int] = {}
+        self.registry.register(self)
+        self._server: Any = None
+        self._thread: Any = None
 
     def serve(self, host: str, port: int) -> int:
-        """Start the HTTP endpoint; returns the bound port (``port`` 0 picks a free one)."""
-        server, _thread = start_http_server(port, addr=host, registry=self.registry)
-        self._server = server
-        bound = int(server.server_port)
+        """Start the HTTP endpoint on ``host`` (the config's default is 127.0.0.1); returns
+        the bound port (``port`` 0 picks a free one). Raises OSError if it cannot bind."""
+        self.close()
+        self._server, self._thread = start_http_server(port, addr=host, registry=self.registry)
+        bound = int(self._server.server_port)
         log.info("metrics on http://%s:%d/metrics", host, bound)
         return bound
 
-    def stop(self) -> None:
+    def close(self) -> None:
+        """Stop the endpoint (idempotent); the registry stays readable through ``text()``."""
         if self._server is not None:
             self._server.shutdown()
             self._server.server_close()
-            self._server = None
-
-    def record(
-        self,
-        readings: Mapping[str, Reading],
-        loops: Sequence[tuple[float, float, float, float, str]],
-        network_on: bool,
-        lateness: float,
-        overruns: int,
-        write_errors: int,
-    ) -> None:
-        """One sample. ``loops``: (sp, pv, out, un, state) per loop, in config order."""
-        self.samples.inc()
-        self.lateness.observe(max(lateness, 0.0))
-        self.overruns.set(overruns)
-        self.write_errors.set(write_errors)
-        for tag, reading in readings.items():
-            self.tag_value.labels(tag).set(reading.value)
-            self.tag_quality.labels(tag).set(_QUALITY_CODE[reading.quality])
-            if reading.quality is not Quality.GOOD:
-                self.bad_reads.labels(tag).inc()
-        for name, (sp, pv, out, un, state) in zip(self._loops, loops):
-            self.loop_sp.labels(name).set(sp)
-            self.loop_pv.labels(name).set(pv)
-            self.loop_out.labels(name).set(out)
-            self.loop_un.labels(name).set(un)
-            for s in ("AUTO", "MAN", "FAILSAFE"):
-                self.loop_state.labels(name, s).set(1.0 if s == state else 0.0)
-        self.network_on.set(1.0 if network_on else 0.0)
+            self._thread.join(timeout=5)
+            self._server = self._thread = None
 
     def text(self) -> str:
+        """The exposition text, as a scrape would return it."""
         return generate_latest(self.registry).decode()
+
+    def on_snapshot(self, snap: Snapshot) -> None:
+        with self._lock:
+            self._last = snap
+            self._samples += 1
+            for name, tag in snap.tags.items():
+                if tag.quality is not Quality.GOOD:
+                    self._not_good[name] = self._not_good.get(name, 0) + 1
+        self.lateness.observe(max(snap.health.lateness, 0.0))
+        self.cycle_time.observe(max(snap.health.cycle_time, 0.0))
+
+    def collect(self) -> Iterator[Metric]:
+        """The registry's collector: every metric but the histograms, from the last Snapshot."""
+        with self._lock:
+            snap, samples, not_good = self._last, self._samples, dict(self._not_good)
+        yield CounterMetricFamily("edge_samples", "Samples executed", value=samples)
+        if snap is None:
+            return
+        value = GaugeMetricFamily("edge_tag_value", "Last value read, engineering units", labels=["tag"])
+        quality = GaugeMetricFamily(
+            "edge_tag_quality", "Quality of the last read: 0 good, 1 uncertain, 2 stale, 3 bad", labels=["tag"]
+        )
+        bad = CounterMetricFamily("edge_bad_reads", "Reads whose quality was not good", labels=["tag"])
+        for name, tag in snap.tags.items():
+            value.add_metric([name], tag.value)
+            quality.add_metric([name], QUALITY_CODE[tag.quality])
+            bad.add_metric([name], not_good.get(name, 0))
+        yield from (value, quality, bad)
+
+        def per_loop(metric: str, doc: str) -> GaugeMetricFamily:
+            return GaugeMetricFamily(metric, doc, labels=["loop"])
+
+        sp = per_loop("edge_loop_setpoint", "Setpoint in use")
+        pv = per_loop("edge_loop_pv", "Measurement")
+        out = per_loop("edge_loop_output", "Output written")
+        un = per_loop("edge_loop_network_share", "Neural share Un of the output")
+        failures = per_loop("edge_loop_write_failures", "Consecutive refused writes of the loop's output")
+        state = GaugeMetricFamily("edge_loop_state", "1 for the loop's current state", labels=["loop", "state"])
+        for lp in snap.loops:
+            for family, v in ((sp, lp.sp), (pv, lp.pv), (out, lp.out), (un, lp.un), (failures, lp.write_failures)):
+                family.add_metric([lp.name], v)
+            for s in LOOP_STATES:
+                state.add_metric([lp.name, s], 1.0 if s == lp.mode else 0.0)
+        yield from (sp, pv, out, un, state, failures)
+
+        net = snap.network
+        net_state = GaugeMetricFamily("edge_network_state", "1 for the network's current state", labels=["state"])
+        for s in NETWORK_STATES:
+            net_state.add_metric([s], 1.0 if s == net.state else 0.0)
+        yield net_state
+        on = net.state in ("FROZEN", "LEARNING")
+        yield GaugeMetricFamily("edge_network_on", "1 when the neural share is applied", value=1.0 if on else 0.0)
+        yield GaugeMetricFamily("edge_network_updates", "Learning steps of the network", value=net.updates)
+        yield GaugeMetricFamily("edge_network_rollbacks", "Rollbacks by the supervisor", value=net.rollbacks)
+
+        h = snap.health
+        yield GaugeMetricFamily("edge_overruns", "Samples that ended after the next deadline", value=h.overruns)
+        yield GaugeMetricFamily("edge_skipped_samples", "Deadlines skipped after overruns", value=h.skipped)
+        connected = GaugeMetricFamily("edge_driver_connected", "1 while the driver is connected", labels=["driver"])
+        known = {
+            name: GaugeMetricFamily(
+                f"edge_driver_{name}", f"Driver counter {name!r} (from its health)", labels=["driver"]
+            )
+            for name in DRIVER_COUNTERS
+        }
+        other = GaugeMetricFamily(
+            "edge_driver_counter", "Other driver counters (from its health)", labels=["driver", "counter"]
+        )
+        for driver, health in h.drivers.items():
+            connected.add_metric([driver], 1.0 if health.connected else 0.0)
+            for name, family in known.items():
+                family.add_metric([driver], health.counters.get(name, 0))
+            for name, count in health.counters.items():
+                if name not in known:
+                    other.add_metric([driver, name], count)
+        yield connected
+        yield from known.values()
+        yield other
+        yield GaugeMetricFamily("edge_alarms_active", "Active alarms", value=len(h.alarms))
