@@ -331,10 +331,6 @@ class _Fatal(Exception):
     """Internal: a connect failure that retrying cannot fix (message for DriverError)."""
 
 
-class _Lost(Exception):
-    """Internal: the session is gone."""
-
-
 # ---------------------------------------------------------------- the driver
 
 
@@ -438,6 +434,9 @@ class OpcUaDriver(PushedDriver):
             client.set_password(user.password())
         elif user.kind == "certificate":
             assert user.certificate is not None and user.private_key is not None
+            for path in (user.certificate, user.private_key):
+                if not path.is_file():
+                    raise _Fatal(f"user identity file {path} does not exist")
             await client.load_client_certificate(str(user.certificate))
             await client.load_private_key(user.private_key)
         return client
