@@ -18,11 +18,11 @@ import asyncio
 import math
 import signal
 import sys
-import time
 from typing import Any
 
 from edge.cli_args import duration as duration_arg
 from edge.cli_args import int_in_range, number
+from edge.cli_serve import wait_until_done
 from edge.cli_sim_can import add_can_arguments, cmd_serve_can
 from edge.errors import ConfigError
 
@@ -147,21 +147,9 @@ async def _serve(server: Any, args: argparse.Namespace) -> int:
                 f"{server.period / 60:g} min sample, {server.max_samples or 'unlimited'} samples)"
             )
             print(server.map.describe(), flush=True)
-        reason = "stopped"
-        while True:  # bounded: every pass waits at most 0.2 s, and idle/linger limits end it
-            try:
-                await asyncio.wait_for(stop.wait(), timeout=0.2)
-                reason = "signal"
-                break
-            except TimeoutError:
-                pass
-            quiet = time.monotonic() - server.last_request
-            if server.finished and quiet >= args.linger:
-                reason = "duration served"
-                break
-            if quiet >= args.idle_exit:
-                reason = f"no request for {args.idle_exit:g} s"
-                break
+        reason = await wait_until_done(
+            stop, lambda: server.last_request, lambda: server.finished, args.linger, args.idle_exit
+        )
     finally:
         await server.close()
         for sig in (signal.SIGINT, signal.SIGTERM):

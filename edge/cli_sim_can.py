@@ -13,9 +13,9 @@ import argparse
 import asyncio
 import math
 import signal
-import time
 from typing import Any
 
+from edge.cli_serve import wait_until_done
 from edge.errors import ConfigError
 
 
@@ -92,21 +92,9 @@ async def serve_can(args: argparse.Namespace) -> int:
             f"{node.host.max_samples or 'unlimited'} samples" + (f", recording {args.record}" if args.record else ""),
             flush=True,
         )
-        reason = "stopped"
-        while True:  # bounded: every pass waits at most 0.2 s; the linger and idle limits end it
-            try:
-                await asyncio.wait_for(stop.wait(), timeout=0.2)
-                reason = "signal"
-                break
-            except TimeoutError:
-                pass
-            quiet = time.monotonic() - node.last_command
-            if node.finished and quiet >= args.linger:
-                reason = "duration served"
-                break
-            if quiet >= args.idle_exit:
-                reason = f"no command for {args.idle_exit:g} s"
-                break
+        reason = await wait_until_done(
+            stop, lambda: node.last_command, lambda: node.finished, args.linger, args.idle_exit, "command"
+        )
     finally:
         await node.close()
         for sig in (signal.SIGINT, signal.SIGTERM):

@@ -1,0 +1,32 @@
+"""The wait loop every ``edge sim serve`` protocol shares: until a signal, until the
+configured duration has been served and the client has been quiet for ``linger``
+seconds, or until nothing arrived for ``idle_exit`` seconds — never unbounded."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from collections.abc import Callable
+
+
+async def wait_until_done(
+    stop: asyncio.Event,
+    last_activity: Callable[[], float],
+    finished: Callable[[], bool],
+    linger: float,
+    idle_exit: float,
+    what: str = "request",
+) -> str:
+    """Returns why serving ended. ``last_activity``: monotonic time of the client's last
+    request or frame."""
+    while True:  # bounded: every pass waits at most 0.2 s, and the linger and idle limits end it
+        try:
+            await asyncio.wait_for(stop.wait(), timeout=0.2)
+            return "signal"
+        except TimeoutError:
+            pass
+        quiet = time.monotonic() - last_activity()
+        if finished() and quiet >= linger:
+            return "duration served"
+        if quiet >= idle_exit:
+            return f"no {what} for {idle_exit:g} s"
