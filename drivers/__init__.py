@@ -20,6 +20,7 @@ BUILTIN_DRIVERS: dict[str, tuple[str, str]] = {
     "simulator": ("drivers.simulator", "SimulatorDriver"),
     "modbus": ("drivers.modbus", "ModbusDriver"),
     "can": ("drivers.can", "CanDriver"),
+    "opcua": ("drivers.opcua", "OpcUaDriver"),
 }
 
 __all__ = ["BUILTIN_DRIVERS", "Driver", "Quality", "Reading", "TagBinding", "available_drivers", "load_driver_class"]

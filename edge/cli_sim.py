@@ -18,15 +18,15 @@ import asyncio
 import math
 import signal
 import sys
-import time
 from typing import Any
 
 from edge.cli_args import duration as duration_arg
 from edge.cli_args import int_in_range, number
+from edge.cli_serve import wait_until_done
 from edge.cli_sim_can import add_can_arguments, cmd_serve_can
 from edge.errors import ConfigError
 
-PROTOCOLS = ("modbus", "can")
+PROTOCOLS = ("modbus", "opcua", "can")
 
 
 _port = int_in_range(0, 65535, "port", " (0: any free port)")
@@ -73,11 +73,14 @@ def add_sim_commands(subparsers: Any) -> None:
         default=600.0,
         help="exit when no request arrived for this many seconds (default 600)",
     )
+    from edge.cli_sim_opcua import add_opcua_arguments
+
     add_can_arguments(serve)
+    add_opcua_arguments(serve)
     serve.set_defaults(handler=cmd_sim_serve)
 
 
-def build_server(args: argparse.Namespace):  # type: ignore[no-untyped-def]
+def build_server(args: argparse.Namespace) -> Any:
     """The PlantModbusServer described by the arguments and the config (not started)."""
     from drivers.simulator import SimulatorOptions
     from edge.config import driver_options, load_config
@@ -105,6 +108,10 @@ def build_server(args: argparse.Namespace):  # type: ignore[no-untyped-def]
         )
     duration = args.duration if args.duration is not None else cfg.run.duration
     max_samples = None if duration is None else max(1, int(math.ceil(duration / cfg.sample_period - 1e-9)))
+    if args.protocol == "opcua":
+        from edge.cli_sim_opcua import build_opcua_server
+
+        return build_opcua_server(args, opts, cfg.sample_period, max_samples)
     return PlantModbusServer(
         opts.plant,
         opts.scenario,
@@ -122,34 +129,27 @@ def build_server(args: argparse.Namespace):  # type: ignore[no-untyped-def]
     )
 
 
-async def _serve(server, args: argparse.Namespace) -> int:  # type: ignore[no-untyped-def]
+async def _serve(server: Any, args: argparse.Namespace) -> int:
     loop = asyncio.get_running_loop()
     stop = asyncio.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, stop.set)
     try:
         port = await server.start()
-        mode = "lockstep" if server.lockstep else f"real time x{server.speed:g}"
-        print(
-            f"serving plant over Modbus TCP on {server.host}:{port} (device {server.device_id}, {mode}, "
-            f"{server.period / 60:g} min sample, {server.max_samples or 'unlimited'} samples)"
+        if args.protocol == "opcua":
+            from edge.cli_sim_opcua import banner
+
+            print(banner(server), flush=True)
+        else:
+            mode = "lockstep" if server.lockstep else f"real time x{server.speed:g}"
+            print(
+                f"serving plant over Modbus TCP on {server.host}:{port} (device {server.device_id}, {mode}, "
+                f"{server.period / 60:g} min sample, {server.max_samples or 'unlimited'} samples)"
+            )
+            print(server.map.describe(), flush=True)
+        reason = await wait_until_done(
+            stop, lambda: server.last_request, lambda: server.finished, args.linger, args.idle_exit
         )
-        print(server.map.describe(), flush=True)
-        reason = "stopped"
-        while True:  # bounded: every pass waits at most 0.2 s, and idle/linger limits end it
-            try:
-                await asyncio.wait_for(stop.wait(), timeout=0.2)
-                reason = "signal"
-                break
-            except TimeoutError:
-                pass
-            quiet = time.monotonic() - server.last_request
-            if server.finished and quiet >= args.linger:
-                reason = "duration served"
-                break
-            if quiet >= args.idle_exit:
-                reason = f"no request for {args.idle_exit:g} s"
-                break
     finally:
         await server.close()
         for sig in (signal.SIGINT, signal.SIGTERM):
