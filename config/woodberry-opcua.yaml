@@ -21,6 +21,7 @@ run:
   clock: simulated           # lockstep demo; a real plant needs `clock: wall`
   speed: 0                   # as fast as the lockstep server answers (60: one sample per second)
   out_dir: runs/opcua
+  watchdog: [k]              # a stalled plant (k frozen) puts the loops in fail-safe
 
 drivers:
   plant:
@@ -43,6 +44,9 @@ tags:
   r2: {driver: plant, address: "nsu=urn:edge-controller:sim:woodberry;s=WoodBerry.R2", unit: mol%}
   r1_next: {driver: plant, address: "nsu=urn:edge-controller:sim:woodberry;s=WoodBerry.R1Next", unit: mol%}
   r2_next: {driver: plant, address: {path: WoodBerry/R2Next, namespace: "urn:edge-controller:sim:woodberry"}, unit: mol%}
+  # the plant's sample counter: unchanged for 3 min while the loops move their outputs is
+  # UNCERTAIN, for 6 min BAD; as a run.watchdog tag its BAD fails safe every loop of `plant`
+  k:  {driver: plant, address: "nsu=urn:edge-controller:sim:woodberry;s=WoodBerry.K", frozen_after: 3 min, description: plant samples advanced}
   u1: {driver: plant, address: "nsu=urn:edge-controller:sim:woodberry;s=WoodBerry.U1", writable: true, unit: lb/min, limits: [-1.9, 1.9], description: reflux}
   u2: {driver: plant, address: "nsu=urn:edge-controller:sim:woodberry;s=WoodBerry.U2", writable: true, unit: lb/min, limits: [-1.7, 1.7], description: steam}
 

@@ -31,7 +31,7 @@ def test_certs_create_writes_the_pki_and_the_uri(tmp_path: Path, capsys: pytest.
 
 def test_validate_accepts_the_shipped_opcua_config(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["validate", str(OPCUA_CFG)]) == 0
-    assert "OK (2 loops, 9 tags" in capsys.readouterr().out
+    assert "OK (2 loops, 10 tags" in capsys.readouterr().out
 
 
 @pytest.mark.parametrize(
