@@ -262,6 +262,7 @@ class TrendWriter:
             self._fail(snap.k, exc)
 
     def _write(self, snap: Snapshot, nums: list[float], texts: list[str]) -> None:
+        assert self._layout is not None
         opts = self.options
         if self._rows and (
             (opts.rotate_size is not None and self._size >= opts.rotate_size)

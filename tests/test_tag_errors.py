@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -15,7 +16,7 @@ def _line_of(text: str, start: str) -> int:
     return next(i for i, line in enumerate(text.splitlines(), 1) if line.startswith(start))
 
 
-def test_modbus_overlap_points_at_the_tags_line(write_config) -> None:  # type: ignore[no-untyped-def]
+def test_modbus_overlap_points_at_the_tags_line(write_config: Callable[..., Path]) -> None:
     from edge.config import load_config
 
     text = (ROOT / "config/woodberry-modbus.yaml").read_text(encoding="utf-8")
@@ -29,7 +30,7 @@ def test_modbus_overlap_points_at_the_tags_line(write_config) -> None:  # type: 
     assert f"cfg.yaml:{line}: tags.y2.address: tags 'y1' and 'y2' overlap on device 1 input" in msg, msg
 
 
-def test_can_tag_problem_points_at_the_tags_line(write_config) -> None:  # type: ignore[no-untyped-def]
+def test_can_tag_problem_points_at_the_tags_line(write_config: Callable[..., Path]) -> None:
     from edge.config import load_config
 
     text = (ROOT / "config/woodberry-can.yaml").read_text(encoding="utf-8")

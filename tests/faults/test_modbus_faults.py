@@ -10,11 +10,12 @@ only when the device was never reached.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import pytest
 from fault_harness import Outcome, modbus_fault
 
-QUICK = {"outage": 0.6, "fault_at": 5, "tail": 7}
+QUICK: dict[str, Any] = {"outage": 0.6, "fault_at": 5, "tail": 7}
 
 
 def _check_held_and_bumpless(o: Outcome) -> None:
