@@ -385,6 +385,7 @@ class Outcome:
     weights_lost: str = "n/a (no neural block)"
     note: str = ""
     samples: int = 0
+    reasons: set[str] = field(default_factory=set)  # fail-safe reasons from the fault's sample on
 
     def row(self) -> str:
         det = "-" if self.detection is None else str(self.detection)
@@ -480,6 +481,7 @@ def analyse(
         list(log),
         note=note,
         samples=len(rows),
+        reasons={x for r in rows if r.k >= fault_k for x in r.reasons if x},
     )
 
 
