@@ -25,7 +25,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests" / "faults"))
 
-from fault_harness import MODBUS_FAULTS, modbus_fault  # noqa: E402
+from fault_harness import CAN_FAULTS, MODBUS_FAULTS, can_fault, modbus_fault  # noqa: E402
 from proc_harness import Controller, fsize_limit, sim_config  # noqa: E402
 
 HEADER = (
@@ -136,6 +136,14 @@ async def modbus_rows(tmp: Path, outage: float, only: str | None) -> list[str]:
             o = await modbus_fault(fault, clock, d, outage=outage)
             print(o.row(), flush=True)
             rows.append(o.row())
+    for fault in CAN_FAULTS:
+        if only and only not in fault:
+            continue
+        for clock in ("wall", "simulated"):
+            d = Path(tempfile.mkdtemp(dir=tmp))
+            o = await can_fault(fault, clock, d, outage=outage)
+            print(o.row(), flush=True)
+            rows.append(o.row())
     return rows
 
 
@@ -170,11 +178,17 @@ def main() -> int:
             "largest output change in the samples around the return to AUTO, beside the largest step",
             "before the fault.",
             "",
+            "CAN: config/woodberry-can.yaml against `edge sim serve --protocol can --lockstep` (the plant",
+            "node and its python-can-remote bridge) in its own process, killed by PID and restarted on",
+            "the same port; the writes are those a second client on the bridge decoded from the bus",
+            "(WB_Command, cantools); `sync` timeout 80 ms.",
+            "",
             HEADER,
             *rows,
             "",
-            "Not yet in the table: CAN (sim/can_node.py over the python-can-remote bridge) and OPC UA",
-            "(not on main yet); the harness takes a driver's counterpart the same way.",
+            "Not yet in the table: the other faults against CAN (silent, slow, bad values, a second",
+            "writer) and OPC UA (landed on main during this work); the harness takes a driver's",
+            "counterpart the same way.",
             "",
         ]
     )

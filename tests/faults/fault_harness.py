@@ -698,3 +698,171 @@ async def modbus_fault(
         logs.lines,
         note=note,
     )
+
+
+# ---------------------------------------------------------------- the CAN faults
+
+CAN_CFG = ROOT / "config" / "woodberry-can.yaml"
+WB_DBC = ROOT / "config" / "woodberry.dbc"
+CAN_FAULTS = ("peer down at start", "peer killed, back after {outage:g} s")
+
+
+class NodeProcess:
+    """``edge sim serve --protocol can --lockstep`` (the plant node and its python-can-remote
+    bridge) in its own process: started, waited for by its 'ready:' line, killed by PID."""
+
+    def __init__(self, port: int = 0, config: Path = SIM_CFG) -> None:
+        self.port, self.config = port, config
+        self.url = ""
+        self.proc: subprocess.Popen[str] | None = None
+
+    def start(self, timeout: float = 30.0) -> None:
+        import re
+
+        cmd = [sys.executable, "-m", "edge.cli", "sim", "serve", "--protocol", "can", "--config", str(self.config)]
+        cmd += ["--port", str(self.port), "--lockstep", "--idle-exit", "60"]
+        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        self.proc = subprocess.Popen(
+            cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env
+        )
+        assert self.proc.stdout is not None
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:  # bounded: the node prints 'ready:' or exits
+            line = self.proc.stdout.readline()
+            if not line:
+                raise RuntimeError(f"plant node exited: rc {self.proc.wait(5)}")
+            found = re.search(r"ws://127\.0\.0\.1:(\d+)/", line) if line.startswith("ready:") else None
+            if found:
+                self.url, self.port = found.group(0), int(found.group(1))
+                return
+        raise RuntimeError("plant node not ready in time")
+
+    def kill(self) -> None:
+        if self.proc is not None:
+            os.kill(self.proc.pid, signal.SIGKILL)
+            self.proc.wait(10)
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(10)
+
+
+class BusTap:
+    """A second client on the node's bridge that decodes every WB_Command frame with
+    cantools: the writes as the bus carried them, stamped with the monotonic clock."""
+
+    def __init__(self) -> None:
+        import cantools
+
+        db = cantools.database.load_file(str(WB_DBC))
+        assert isinstance(db, cantools.database.can.Database)
+        self.command = db.get_message_by_name("WB_Command")
+        self.writes: list[tuple[float, str, float]] = []
+        self._bus: Any = None
+        self._notifier: Any = None
+
+    def attach(self, url: str) -> None:
+        import can
+
+        self.detach()
+        self._bus = can.Bus(interface="remote", channel=url)
+        self._notifier = can.Notifier(self._bus, [self._on], timeout=0.1)
+
+    def _on(self, msg: Any) -> None:
+        if msg.arbitration_id == self.command.frame_id:
+            values: Any = self.command.decode(msg.data, decode_choices=False)
+            now = time.monotonic()
+            self.writes += [(now, "u1", float(values["U1"])), (now, "u2", float(values["U2"]))]
+
+    def detach(self) -> None:
+        if self._notifier is not None:
+            self._notifier.stop(timeout=1.0)
+            self._notifier = None
+        if self._bus is not None:
+            with contextlib.suppress(Exception):
+                self._bus.shutdown()
+            self._bus = None
+
+
+def can_config(url: str, clock: str) -> AppConfig:
+    data = yaml.safe_load(CAN_CFG.read_text(encoding="utf-8"))
+    opts = data["drivers"]["plant"]["options"]
+    opts.update(channel=url, database=str(WB_DBC), reconnect_min="0.05 s", reconnect_max="0.4 s")
+    opts["sync"]["timeout"] = "80 ms"
+    run = data["run"]
+    run["progress"] = False
+    if clock == "wall":
+        data["sample_period"] = f"{PERIOD_WALL * 1000:g} ms"
+        run.update(clock="wall", speed=None)
+        period = PERIOD_WALL
+    else:
+        run.update(clock="simulated", speed=SPEED)
+        period = 60.0
+    for tag in data["tags"].values():
+        if "max_age" in tag:
+            tag["max_age"] = f"{3 * period:g} s"
+        if "frozen_after" in tag:
+            tag["frozen_after"] = f"{3 * period:g} s"
+    return parse_config(data, source=str(CAN_CFG))
+
+
+async def can_fault(
+    fault: str, clock: str, tmp: Path, *, outage: float = 5.0, fault_at: int = 10, tail: int = 15
+) -> Outcome:
+    """One fault of CAN_FAULTS against the plant node in its own process."""
+    name = fault.format(outage=outage)
+    n_out = max(3, int(round(outage / 0.2)))
+    tape = Tape()
+    tap = BusTap()
+    with LogTap() as logs:
+        if fault.startswith("peer down"):
+            cfg = can_config(f"ws://127.0.0.1:{free_port()}/", clock)
+            result = await run_controller(cfg, tape, 10)
+            return analyse("can", clock, name, tape, result, [], limits_of(cfg), 0, None, logs.lines)
+        sim = yaml.safe_load(SIM_CFG.read_text(encoding="utf-8"))
+        sim["drivers"]["plant"]["options"]["scenario"] = "servo"  # the outputs move from the start
+        (tmp / "plant.yaml").write_text(yaml.safe_dump(sim), encoding="utf-8")
+        node = NodeProcess(config=tmp / "plant.yaml")
+        await asyncio.to_thread(node.start)
+        cfg = can_config(node.url, clock)
+        tap.attach(node.url)
+
+        def kill() -> None:
+            tap.detach()
+            node.kill()
+            tape.mark("start")
+
+            async def back() -> None:
+                await asyncio.sleep(outage)
+                await asyncio.to_thread(node.start)
+                tap.attach(node.url)
+                tape.mark("end")
+
+            tape.later(back())
+
+        tape.at[fault_at] = kill
+        try:
+            result = await run_controller(cfg, tape, fault_at + n_out + tail + 10)
+        finally:
+            tap.detach()
+            node.stop()
+    fault_k = tape.first_after(tape.marks["start"])
+    end_k = tape.first_after(tape.marks["end"]) if "end" in tape.marks else None
+    return analyse(
+        "can",
+        clock,
+        name,
+        tape,
+        result,
+        k_writes(tape, tap.writes),
+        limits_of(cfg),
+        fault_k,
+        end_k,
+        logs.lines,
+        note="writes seen on the bus by a second client; restarted plant starts from its initial state",
+    )

@@ -51,7 +51,7 @@ async def test_peer_killed_by_pid_and_restarted(tmp_path: Path) -> None:
     _check_held_and_bumpless(o)
 
 
-@pytest.mark.parametrize("fault", ["exception on one read", "bad value: NaN", "bad value: out of limits"])
+@pytest.mark.parametrize("fault", ["exception on one read", "bad value: NaN"])  # the rest: benchmarks/faults.py
 async def test_bad_reads_fail_safe_in_the_same_sample(tmp_path: Path, fault: str) -> None:
     o = await modbus_fault(fault, "wall", tmp_path, **QUICK)
     _check_held_and_bumpless(o)
