@@ -40,6 +40,7 @@ from drivers.base import Quality, TagBinding  # noqa: E402
 from drivers.opcua import CLIENT_NAME, OpcUaDriver, OpcUaOptions  # noqa: E402
 from drivers.opcua_security import Pki, create_certificate, parse_security  # noqa: E402
 from edge.clock import WallClock  # noqa: E402
+from sim.opcua_server import node_id  # noqa: E402
 
 URI = "urn:edge-controller:bench"
 SECURE = "Basic256Sha256,SignAndEncrypt"
@@ -70,11 +71,11 @@ async def serve(n: int, security: str, pki_dir: str) -> None:
         await validator.load()
         server.set_certificate_validator(validator)
     idx = await server.register_namespace(URI)
-    obj = await server.nodes.objects.add_object(ua.NodeId("Bench", idx), ua.QualifiedName("Bench", idx))
+    obj = await server.nodes.objects.add_object(node_id("Bench", idx), ua.QualifiedName("Bench", idx))
     for i in range(n):
-        await obj.add_variable(ua.NodeId(f"Bench.Y{i}", idx), ua.QualifiedName(f"Y{i}", idx), float(i))
+        await obj.add_variable(node_id(f"Bench.Y{i}", idx), ua.QualifiedName(f"Y{i}", idx), float(i))
     for j in range(2):
-        var = await obj.add_variable(ua.NodeId(f"Bench.U{j}", idx), ua.QualifiedName(f"U{j}", idx), 0.0)
+        var = await obj.add_variable(node_id(f"Bench.U{j}", idx), ua.QualifiedName(f"U{j}", idx), 0.0)
         await var.set_writable(True)
     await server.start()
     print(f"ready {server.bserver.port}", flush=True)  # type: ignore[union-attr]
@@ -177,8 +178,8 @@ async def bench(n: int, security: str, mode: str, cycles: int, tmp: Path) -> dic
         raw = await raw_client(endpoint, security, client_pki, server_cert)
         try:
             idx = await raw.get_namespace_index(URI)
-            in_nodes = [raw.get_node(ua.NodeId(f"Bench.{nm}", idx)) for nm in names]
-            out_nodes = [raw.get_node(ua.NodeId(f"Bench.U{j}", idx)) for j in range(2)]
+            in_nodes = [raw.get_node(node_id(f"Bench.{nm}", idx)) for nm in names]
+            out_nodes = [raw.get_node(node_id(f"Bench.U{j}", idx)) for j in range(2)]
             store = _Store()
             if mode == "subscription":
                 sub = await raw.create_subscription(50, store)
