@@ -183,7 +183,7 @@ async def bench(n: int, security: str, mode: str, cycles: int, tmp: Path) -> dic
             store = _Store()
             if mode == "subscription":
                 sub = await raw.create_subscription(50, store)
-                await sub.subscribe_data_change(in_nodes, queuesize=1, sampling_interval=50)
+                await sub.subscribe_data_change(in_nodes, queuesize=1, sampling_interval=ua.Double(50.0))
             deadline = time.monotonic() + 30
             while time.monotonic() < deadline:  # both sides have every value before timing
                 got = await driver.read(names)
@@ -217,7 +217,9 @@ async def bench(n: int, security: str, mode: str, cycles: int, tmp: Path) -> dic
                     ],
                     raise_on_partial_error=False,
                 )
-                bad += sum(not dv.StatusCode.is_good() for dv in dvs) + sum(not c.is_good() for c in codes)
+                bad += sum(dv.StatusCode is None or not dv.StatusCode.is_good() for dv in dvs) + sum(
+                    not c.is_good() for c in codes
+                )
 
             for _ in range(20):  # warm-up
                 await driver_cycle()
