@@ -80,12 +80,6 @@ class ModbusHarness:
         return driver
 
 
-def _opcua_harness() -> ContractHarness:
-    from opcua_fixtures import OpcUaHarness
-
-    return OpcUaHarness()
-
-
 class CanHarness:
     """The Wood-Berry plant node (sim/can_node.py) with its python-can-remote bridge on an
     ephemeral loopback port; the driver joins with ``interface: remote``. Stopping the
@@ -141,11 +135,17 @@ class CanHarness:
         return driver
 
 
+def _opcua_harness() -> ContractHarness:
+    from opcua_fixtures import OpcUaHarness
+
+    return OpcUaHarness()
+
+
 HARNESSES: dict[str, Callable[[], ContractHarness]] = {
     "simulator": SimulatorHarness,
     "modbus": ModbusHarness,
-    "opcua": _opcua_harness,
     "can": CanHarness,
+    "opcua": _opcua_harness,
 }
 
 
