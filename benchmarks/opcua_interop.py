@@ -73,7 +73,7 @@ async def o6_client_to_plant(tmp: Path, security: str) -> None:
             "securityPolicy": B256,
             "applicationUri": "urn:edge-controller:interop:o6client",
         }
-    client = o6.Client(server.endpoint, **kw)  # type: ignore[arg-type]
+    client = o6.Client(server.endpoint, **kw)
     try:
         await client.connect()
         updated = client.updateRemoteNamespaces()  # o6 keeps one namespace table per process
