@@ -7,6 +7,7 @@ from __future__ import annotations
 import copy
 import math
 import re
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -18,7 +19,13 @@ from hypothesis import strategies as st
 
 from edge.cli import main
 
-CONFIGS = ["woodberry-sim.yaml", "woodberry-neural.yaml", "woodberry-modbus.yaml"]
+CONFIGS = [
+    "woodberry-sim.yaml",
+    "woodberry-neural.yaml",
+    "woodberry-modbus.yaml",
+    "woodberry-opcua.yaml",
+    "woodberry-can.yaml",
+]
 RUNNABLE = {"woodberry-sim.yaml", "woodberry-neural.yaml"}  # in-process: run a few samples too
 
 REPLACEMENTS = [
@@ -91,7 +98,7 @@ def mutated(draw: st.DrawFn) -> tuple[str, str]:
 
 
 @settings(
-    max_examples=60,
+    max_examples=80,
     deadline=None,
     derandomize=True,
     suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow],
@@ -102,6 +109,8 @@ def test_mutated_config_is_rejected_with_a_line_or_runs(
 ) -> None:
     name, text = case
     monkeypatch.chdir(tmp_path)  # relative paths in a mutated config (checkpoints, audit files) land here
+    (tmp_path / "config").mkdir(exist_ok=True)
+    shutil.copy(ROOT / "config" / "woodberry.dbc", tmp_path / "config" / "woodberry.dbc")  # the CAN config's database
     path = tmp_path / name
     path.write_text(text)
     capsys.readouterr()
