@@ -83,6 +83,12 @@ def _extra_command_hooks():  # type: ignore[no-untyped-def]
         hooks.append(add_certs_commands)
     except ImportError:
         pass
+    try:
+        from edge.face.cli import add_face_commands
+
+        hooks.append(add_face_commands)
+    except ImportError:
+        pass
     return hooks
 
 

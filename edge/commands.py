@@ -51,6 +51,7 @@ class Command:
     value: Any
     source: str  # "tag mode_top", "command line", "face"
     user: str | None = None
+    node: str | None = None  # the server node written, when the command came from a face
 
 
 @dataclass(frozen=True)
@@ -127,10 +128,14 @@ class OperatorState:
 
     def apply(self, commands: Sequence[Command], t: float) -> list[Outcome]:
         outcomes = [self._apply(c) for c in commands]
+        self.record(outcomes, t)
+        return outcomes
+
+    def record(self, outcomes: Sequence[Outcome], t: float) -> None:
+        """Audit outcomes decided elsewhere too (a face refusing a write at write time)."""
         for outcome in outcomes:
             self._audit(outcome, t)
             self.history.append(outcome)
-        return outcomes
 
     def _apply(self, c: Command) -> Outcome:
         if c.kind in (Kind.NETWORK, Kind.LEARNING):
@@ -189,9 +194,10 @@ class OperatorState:
         if o.accepted and o.reason:
             result += f" ({o.reason})"
         audit_log.info(
-            "source=%s user=%s %s %s: %s -> %s %s",
+            "source=%s user=%s %s%s %s: %s -> %s %s",
             c.source,
             c.user or "-",
+            f"node={c.node} " if c.node else "",
             c.target,
             c.kind.value,
             _show(o.old),
@@ -206,6 +212,7 @@ class OperatorState:
             "source": c.source,
             "user": c.user,
             "target": c.target,
+            "node": c.node,
             "what": c.kind.value,
             "old": _plain(o.old),
             "new": _plain(o.new),

@@ -20,6 +20,7 @@ from pydantic import Field, PrivateAttr, ValidationError, field_validator, model
 from drivers import available_drivers, load_driver_class
 from drivers.base import TagBinding
 from edge.errors import ConfigError
+from edge.face.config import FaceConfig
 from edge.schema import StrictModel
 from edge.trend import TrendOptions
 from edge.units import Duration, Rate
@@ -251,6 +252,7 @@ class AppConfig(StrictModel):
     disturbances: list[str] = Field(default_factory=list)
     run: RunConfig = Field(default_factory=RunConfig)
     neural: dict[str, Any] | None = None
+    face: FaceConfig | None = Field(default=None, description="the controller's own OPC UA server (docs/FACE.md)")
 
     @field_validator("sample_period")
     @classmethod
@@ -439,6 +441,8 @@ def _cross_check(cfg: AppConfig, p: _Problems) -> dict[str, Any]:
         if tag.max_age_by == "source" and tag.max_age is None:
             p.add(("tags", tname, "max_age_by"), "max_age_by has no effect without max_age")
     _check_io_budget(cfg, driver_options, p)
+    if cfg.face is not None:
+        _check_face(cfg, p)
     if not _is_loopback(cfg.run.metrics_host) and not cfg.run.metrics_allow_remote:
         p.add(
             ("run", "metrics_host"),
@@ -446,6 +450,24 @@ def _cross_check(cfg: AppConfig, p: _Problems) -> dict[str, Any]:
             "set 'metrics_allow_remote: true' to serve it anyway (better: a reverse proxy with authentication)",
         )
     return driver_options
+
+
+def _check_face(cfg: AppConfig, p: _Problems) -> None:
+    """The face's references to loops and tags (its own keys are checked by FaceConfig)."""
+    assert cfg.face is not None
+    names = {lp.name for lp in cfg.loops}
+    for loop in cfg.face.shed:
+        if loop not in names:
+            p.add(("face", "shed", loop), f"no loop named {loop!r}; loops: {', '.join(sorted(names))}")
+    hb = cfg.face.heartbeat
+    if hb is not None and hb.tag is not None and hb.tag not in cfg.tags:
+        p.add(("face", "heartbeat", "tag"), f"tag {hb.tag!r} is used but not defined under 'tags'")
+    if not _is_loopback(cfg.face.host):
+        import logging
+
+        logging.getLogger("edge.config").warning(
+            "face.host %r is not a loopback address: the face is reachable from the network", cfg.face.host
+        )
 
 
 def _is_loopback(host: str) -> bool:

@@ -220,6 +220,7 @@ class ControlApp:
         self._t0: float | None = None
         self.stats: SchedulerStats | None = None
         self.last_snapshot: Snapshot | None = None
+        self.handed_back: set[str] = set()  # output tags the edge does not write (a shed face hands them back)
         self.metrics_port: int | None = None
 
     # ------------------------------------------------------------ one sample
@@ -255,7 +256,9 @@ class ControlApp:
         out = self.controller.update(frame)
         if self.wiring is not None:
             self.wiring.maybe_save(t)
-        await self.io.write_outputs({loop.out: float(out.u[i]) for i, loop in enumerate(self.loops)})
+        await self.io.write_outputs(
+            {loop.out: float(out.u[i]) for i, loop in enumerate(self.loops) if loop.out not in self.handed_back}
+        )
         reasons = [
             (extras.reasons[i] or "output not finite or outside limits") if s is LoopState.FAILSAFE else ""
             for i, s in enumerate(out.states)
@@ -464,7 +467,12 @@ async def run_async(
             loop.add_signal_handler(sig, stop.set)
     for obs in observers:
         app.observers.add(obs)
+    face = None
     try:
+        if cfg.face is not None:  # before the drivers start: a port in use fails the run before any I/O
+            from edge.face.server import start_face
+
+            face = await start_face(app)
         if cfg.run.metrics_port is not None:
             metrics, app.metrics_port = serve_metrics(cfg.run.metrics_host, cfg.run.metrics_port)
             app.observers.add(metrics)
@@ -506,6 +514,8 @@ async def run_async(
                 app.wiring.maybe_save(clock.now() - (app._t0 or 0.0), final=True)
             app.observers.close()
     finally:
+        if face is not None:
+            await face.stop()
         if handle_signals:
             for sig in (signal.SIGINT, signal.SIGTERM):
                 loop.remove_signal_handler(sig)

@@ -1,0 +1,1 @@
+"""The controller's own OPC UA server face to the DCS (docs/FACE.md)."""

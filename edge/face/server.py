@@ -1,0 +1,657 @@
+"""The face: the controller's own OPC UA server, fed by the Snapshot, writing into the inbox.
+
+* ``on_snapshot`` (the control task) only keeps the newest Snapshot, checks the DCS
+  heartbeat and sets an event; a task of the face's own publishes it into the address
+  space (one pass, only the values that changed, the sample's UTC time as SourceTimestamp,
+  the quality as StatusCode). The control sample never waits on a client.
+* A client's write never touches the published value: it becomes a ``Command`` (source
+  ``face``, the session's user name, the node) for the next sample, applied through
+  ``OperatorState.apply`` like every other command. What can be decided at write time is
+  answered at once: a role that may not write the node -> BadUserAccessDenied (asyncua's
+  permission ruleset, per node); a manual OUT outside the limits or a MODE that is not
+  AUTO/MAN -> BadOutOfRange; a remote SP -> BadNotWritable. Every write is one audit line.
+* Security: asyncua's policies, its certificate generation and TrustStore /
+  CertificateValidator through ``drivers.opcua_security`` (refused client certificates
+  land in ``pki/rejected/certs``); users from the hash file (edge.face.users).
+
+Address space (namespace ``NAMESPACE_URI``; NodeIds ``s=<path>``): docs/FACE.md.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import operator
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from asyncua import Node, Server, ua
+from asyncua.common.instantiate_util import instantiate
+from asyncua.common.structures104 import new_enum
+from asyncua.crypto.permission_rules import PermissionRuleset, User, UserRole
+from asyncua.server.address_space import AttributeService
+from asyncua.server.user_managers import UserManager
+
+from drivers.base import DriverHealth, Quality
+from drivers.opcua_security import Pki, TrustListValidator, create_certificate, parse_security
+from edge.commands import Command, Kind, Outcome
+from edge.errors import ConfigError
+from edge.face.config import FaceConfig
+from edge.face.shed import ShedWatch
+from edge.face.users import ROLES, read_users, verify_password
+from edge.snapshot import LoopSnapshot, Snapshot
+
+if TYPE_CHECKING:
+    from edge.runtime import ControlApp
+
+log = logging.getLogger("edge.face")
+
+NAMESPACE_URI = "urn:edge-controller:face"
+APPLICATION_URI = "urn:edge-controller:face:server"
+ENDPOINT_PATH = "/edge/face"
+ROOT = "Edge"
+MODES = ("AUTO", "MAN", "FAILSAFE")
+NETWORK_STATES = ("NONE", "OFF", "FROZEN", "LEARNING")
+UNECE_URI = "http://www.opcfoundation.org/UA/units/un/cefact"
+
+_STATUS = {
+    Quality.GOOD: ua.StatusCodes.Good,
+    Quality.UNCERTAIN: ua.StatusCodes.Uncertain,
+    Quality.BAD: ua.StatusCodes.Bad,
+    Quality.STALE: ua.StatusCodes.UncertainLastUsableValue,
+}
+
+
+def _nid(identifier: str | int, ns: int = 0) -> ua.NodeId:
+    return ua.NodeId(identifier, ns)  # type: ignore[arg-type]
+
+
+def _loop(i: int, f: Callable[[LoopSnapshot], Any]) -> Callable[[Snapshot], Any]:
+    return lambda s: f(s.loops[i])
+
+
+def _driver(name: str, f: Callable[[DriverHealth], Any]) -> Callable[[Snapshot], Any]:
+    return lambda s: f(s.health.drivers[name])
+
+
+def status_of(q: Quality) -> ua.StatusCode:
+    return ua.StatusCode(ua.UInt32(_STATUS[q]))
+
+
+@dataclass
+class FaceUser(User):
+    """asyncua's User with the face's role (viewer / operator / engineer)."""
+
+    face_role: str = "viewer"
+
+
+@dataclass(frozen=True)
+class WriteSpec:
+    """A writable node: what it commands and the least role allowed to write it."""
+
+    path: str
+    kind: str  # setpoint | mode | output | network | learning | heartbeat
+    target: str  # a loop name, or 'network' / 'dcs'
+    role: str
+    variant: ua.VariantType
+
+
+class _Users(UserManager):
+    """Name + password against the hash file; without a file, anonymous viewers only."""
+
+    def __init__(self, users_file: str | None) -> None:
+        self.users = read_users(users_file) if users_file is not None else None
+
+    def get_user(
+        self, iserver: Any, username: str | None = None, password: str | None = None, certificate: Any = None
+    ) -> User | None:
+        if self.users is None:
+            return FaceUser(role=UserRole.User, name="anonymous", face_role="viewer")
+        entry = self.users.get(username or "")
+        if entry is None or password is None or not verify_password(password, entry.hash):
+            log.warning("face: login refused for user %r", username)
+            return None
+        return FaceUser(role=UserRole.User, name=entry.name, face_role=entry.role)
+
+
+def _role_of(user: User | None) -> str | None:
+    if user is None:
+        return None
+    if user.role is UserRole.Admin:
+        return "engineer"
+    return getattr(user, "face_role", None)
+
+
+def _allows(role: str | None, needed: str) -> bool:
+    return role is not None and ROLES.index(role) >= ROLES.index(needed)
+
+
+class _Rules(PermissionRuleset):
+    """asyncua's per-request hook, deciding per node: a Write to a node beyond the user's
+    role, or a Call of a method beyond it, is refused (BadUserAccessDenied) and audited."""
+
+    def __init__(self, face: FaceServer) -> None:
+        self.face = face
+
+    def check_validity(self, user: User, action_type_id: ua.NodeId, body: Any) -> bool:
+        role = _role_of(user)
+        if role is None:
+            return False
+        if action_type_id == _nid(ua.ObjectIds.WriteRequest_Encoding_DefaultBinary):
+            ok = True
+            for wv in body.Parameters.NodesToWrite:
+                spec = self.face.writes.get(wv.NodeId)
+                needed = spec.role if spec is not None else "engineer"
+                if not _allows(role, needed):
+                    ok = False
+                    self.face.audit_refusal(user, spec, wv, f"BadUserAccessDenied: {role} may not write this")
+            return ok
+        if action_type_id == _nid(ua.ObjectIds.CallRequest_Encoding_DefaultBinary):
+            if not _allows(role, "engineer"):
+                for call in body.Parameters.MethodsToCall:
+                    self.face.audit_call(user, call.MethodId, False, f"BadUserAccessDenied: {role} may not call this")
+                return False
+            self.face.caller = user.name or "-"
+        return True
+
+
+_ADMIN = User(role=UserRole.Admin)  # asyncua's default: the server's own writes
+
+
+class _Attributes(AttributeService):
+    """Client writes to the face's nodes become commands; the server's own writes pass."""
+
+    def __init__(self, aspace: Any, face: FaceServer) -> None:
+        super().__init__(aspace)
+        self.face = face
+
+    async def write(self, params: ua.WriteParameters, user: User = _ADMIN) -> list[ua.StatusCode]:
+        if user.role is UserRole.Admin:
+            return await super().write(params, user)
+        return [self.face.client_write(user, wv) for wv in params.NodesToWrite]
+
+
+class FaceServer:
+    """The face of one ControlApp (see the module docstring). ``start`` before the run,
+    ``stop`` after it; it is an Observer of the run in between."""
+
+    def __init__(self, app: ControlApp, cfg: FaceConfig, *, version: str = "") -> None:
+        self.app = app
+        self.cfg = cfg
+        self.version = version
+        self.security = [parse_security(s) for s in cfg.security]
+        for s in self.security:
+            if s.insecure:
+                log.warning(
+                    "face: security 'none' is enabled: anyone on %s can read (and log in) unencrypted", cfg.host
+                )
+        self.pki = Pki(Path(cfg.pki))
+        self.port = cfg.port
+        self.writes: dict[ua.NodeId, WriteSpec] = {}
+        self.caller = "-"
+        self.shed = ShedWatch(app, cfg) if cfg.heartbeat is not None else None
+        self.latest: Snapshot | None = None
+        self.published = 0  # snapshots published
+        self.publish_seconds = 0.0  # time spent publishing (the benchmark reads it)
+        self.validator: TrustListValidator | None = None
+        self._server: Server | None = None
+        self._event = asyncio.Event()
+        self._task: asyncio.Task[None] | None = None
+        self._pub: list[tuple[ua.NodeId, Callable[[Snapshot], tuple[Any, ua.VariantType, ua.StatusCode | None]]]] = []
+        self._last: dict[ua.NodeId, tuple[Any, int]] = {}
+        self._start_time = datetime.now(UTC)
+        self.ns = 0
+        self.dcs_heartbeat_node: ua.NodeId | None = None
+
+    # ------------------------------------------------------------ the observer side (control task)
+
+    def on_snapshot(self, snap: Snapshot) -> None:
+        self.latest = snap
+        if self.shed is not None:
+            self.shed.observe(snap)
+        self._event.set()
+
+    def close(self) -> None:
+        """Observer protocol: the run ended; ``stop`` (async) closes the server."""
+        if self._task is not None:
+            self._task.cancel()
+
+    @property
+    def endpoint(self) -> str:
+        return f"opc.tcp://{self.cfg.host}:{self.port}{ENDPOINT_PATH}"
+
+    # ------------------------------------------------------------ writes from clients
+
+    def client_write(self, user: User, wv: ua.WriteValue) -> ua.StatusCode:
+        spec = self.writes.get(wv.NodeId)
+        if spec is None or wv.AttributeId != ua.AttributeIds.Value:
+            self.audit_refusal(user, spec, wv, "BadNotWritable")
+            return ua.StatusCode(ua.UInt32(ua.StatusCodes.BadNotWritable))
+        variant = wv.Value.Value if wv.Value is not None else None
+        if variant is None or variant.VariantType != spec.variant:
+            self.audit_refusal(user, spec, wv, f"BadTypeMismatch: expected {spec.variant.name}")
+            return ua.StatusCode(ua.UInt32(ua.StatusCodes.BadTypeMismatch))
+        value = variant.Value
+        if spec.kind == "heartbeat":  # not audited: the DCS writes it every few seconds
+            if self.shed is not None:
+                self.shed.dcs_wrote(value)
+            return ua.StatusCode()
+        command, refusal = self._command(spec, value, user.name)
+        if refusal is not None:
+            code, why = refusal
+            self.audit_refusal(user, spec, wv, f"{ua.StatusCode(ua.UInt32(code)).name}: {why}")
+            return ua.StatusCode(ua.UInt32(code))
+        assert command is not None
+        if not self.app.inbox.submit(command):
+            self.audit_refusal(user, spec, wv, "BadTooManyOperations: command inbox full")
+            return ua.StatusCode(ua.UInt32(ua.StatusCodes.BadTooManyOperations))
+        return ua.StatusCode()  # applied (and audited) at the next sample
+
+    def _command(self, spec: WriteSpec, value: Any, user: str | None) -> tuple[Command | None, tuple[int, str] | None]:
+        op = self.app.operator
+        if spec.kind == "network":
+            return Command(Kind.NETWORK, "network", "on" if value else "off", "face", user, spec.path), None
+        if spec.kind == "learning":
+            return Command(Kind.LEARNING, "network", bool(value), "face", user, spec.path), None
+        i = op.index[spec.target]
+        limits = op.loops[i]
+        if spec.kind == "mode":
+            if value not in (0, 1):
+                return None, (ua.StatusCodes.BadOutOfRange, f"MODE {value}: write 0 (AUTO) or 1 (MAN)")
+            return Command(Kind.MODE, spec.target, MODES[value], "face", user, spec.path), None
+        number = float(value)
+        if not math.isfinite(number):
+            return None, (ua.StatusCodes.BadOutOfRange, "not a finite number")
+        if spec.kind == "output":
+            lo, hi = limits.out_limits
+            if not lo <= number <= hi:
+                return None, (ua.StatusCodes.BadOutOfRange, f"outside the output limits [{lo:g}, {hi:g}]")
+            return Command(Kind.OUTPUT, spec.target, number, "face", user, spec.path), None
+        if limits.sp_tag is not None:
+            return None, (ua.StatusCodes.BadNotWritable, f"the setpoint comes from tag {limits.sp_tag!r} (remote)")
+        lo, hi = self._sp_range(spec.target)
+        if not lo <= number <= hi:
+            return None, (ua.StatusCodes.BadOutOfRange, f"outside the PV range [{lo:g}, {hi:g}]")
+        return Command(Kind.SETPOINT, spec.target, number, "face", user, spec.path), None
+
+    def _sp_range(self, loop: str) -> tuple[float, float]:
+        lc = next(lp for lp in self.app.loops if lp.name == loop)
+        return self.app.cfg.tags[lc.pv].limits or (-math.inf, math.inf)
+
+    def _old(self, spec: WriteSpec | None) -> Any:
+        snap = self.latest
+        if spec is None or snap is None:
+            return None
+        if spec.kind in ("network", "learning"):
+            return snap.network.state
+        lp = next((x for x in snap.loops if x.name == spec.target), None)
+        if lp is None:
+            return None
+        return {"setpoint": lp.sp, "mode": lp.mode, "output": lp.out}.get(spec.kind)
+
+    def audit_refusal(self, user: User, spec: WriteSpec | None, wv: ua.WriteValue, why: str) -> None:
+        new = wv.Value.Value.Value if wv.Value is not None and wv.Value.Value is not None else None
+        kind = {"setpoint": Kind.SETPOINT, "mode": Kind.MODE, "output": Kind.OUTPUT, "learning": Kind.LEARNING}.get(
+            spec.kind if spec is not None else "", Kind.NETWORK
+        )
+        node = spec.path if spec is not None else str(wv.NodeId.Identifier)
+        target = spec.target if spec is not None else node
+        command = Command(kind, target, new, "face", user.name, node)
+        self.app.operator.record([Outcome(command, False, self._old(spec), new, why)], self._t())
+
+    def audit_call(self, user: User | None, method: ua.NodeId, ok: bool, why: str = "") -> None:
+        name = user.name if user is not None else self.caller
+        command = Command(Kind.NETWORK, "network", "save checkpoint", "face", name, str(method.Identifier))
+        self.app.operator.record([Outcome(command, ok, None, "save checkpoint", why)], self._t())
+
+    def _t(self) -> float:
+        return self.latest.t if self.latest is not None else 0.0
+
+    async def _save_checkpoint(self, parent: ua.NodeId) -> list[ua.Variant]:
+        wiring = self.app.wiring
+        method = _nid(f"{ROOT}.Network.SaveCheckpoint", self.ns)
+        if wiring is None or wiring.rt.checkpoint is None:
+            self.audit_call(None, method, False, "BadNotSupported: no checkpoint file configured")
+            raise ua.UaStatusCodeError(ua.StatusCodes.BadNotSupported)
+        wiring.maybe_save(self._t(), final=True)
+        if wiring.last_save != self._t():  # maybe_save sets it to t on success only
+            self.audit_call(None, method, False, "BadInternalError: could not save (see the log)")
+            raise ua.UaStatusCodeError(ua.StatusCodes.BadInternalError)
+        self.audit_call(None, method, True)
+        return [ua.Variant(str(wiring.rt.checkpoint), ua.VariantType.String)]
+
+    # ------------------------------------------------------------ the address space
+
+    async def _analog(
+        self, parent: Node, path: str, name: str, unit: str | None, eu_range: tuple[float, float]
+    ) -> Node:
+        analog_type = self._srv().get_node(_nid(ua.ObjectIds.AnalogItemType))
+        created = await instantiate(
+            parent,
+            analog_type,
+            nodeid=_nid(path, self.ns),
+            bname=ua.QualifiedName(name, self.ns),
+            idx=self.ns,
+            instantiate_optional=False,
+        )
+        var = created[0]
+        await var.write_attribute(
+            ua.AttributeIds.DataType, ua.DataValue(ua.Variant(_nid(ua.ObjectIds.Double), ua.VariantType.NodeId))
+        )
+        await var.write_value(ua.Variant(0.0, ua.VariantType.Double))
+        lo, hi = eu_range
+        if math.isfinite(lo) and math.isfinite(hi):
+            rng = await var.get_child(ua.QualifiedName("EURange", 0))
+            await rng.write_value(ua.Variant(ua.Range(Low=lo, High=hi), ua.VariantType.ExtensionObject))
+        if unit:
+            eu = ua.EUInformation(
+                NamespaceUri=UNECE_URI,
+                UnitId=-1,
+                DisplayName=ua.LocalizedText(unit),
+                Description=ua.LocalizedText(unit),
+            )
+            await var.add_property(
+                _nid(f"{path}.EngineeringUnits", self.ns),
+                ua.QualifiedName("EngineeringUnits", 0),
+                eu,
+                datatype=_nid(ua.ObjectIds.EUInformation),
+            )
+        return var
+
+    async def _enum(self, name: str, values: tuple[str, ...]) -> ua.NodeId:
+        dtype = await new_enum(self._srv(), self.ns, name, list(values))
+        await dtype.add_property(
+            _nid(f"{ROOT}.Types.{name}.EnumStrings", self.ns),
+            ua.QualifiedName("EnumStrings", 0),
+            ua.Variant([ua.LocalizedText(v) for v in values], ua.VariantType.LocalizedText),
+        )
+        return dtype.nodeid
+
+    async def _var(
+        self,
+        parent: Node,
+        path: str,
+        name: str,
+        initial: Any,
+        vtype: ua.VariantType,
+        getter: Callable[[Snapshot], Any] | None,
+        *,
+        datatype: ua.NodeId | None = None,
+        status: Callable[[Snapshot], ua.StatusCode | None] | None = None,
+        node: Node | None = None,
+    ) -> Node:
+        if node is None:
+            node = await parent.add_variable(
+                _nid(path, self.ns), ua.QualifiedName(name, self.ns), ua.Variant(initial, vtype), datatype=datatype
+            )
+        if getter is not None:
+            st = status
+
+            def get(snap: Snapshot) -> tuple[Any, ua.VariantType, ua.StatusCode | None]:
+                return getter(snap), vtype, (st(snap) if st is not None else None)
+
+            self._pub.append((node.nodeid, get))
+        return node
+
+    def _writable(self, node: Node, path: str, kind: str, target: str, role: str, vtype: ua.VariantType) -> None:
+        self.writes[node.nodeid] = WriteSpec(path, kind, target, role, vtype)
+
+    async def _build(self) -> Server:
+        server = Server()
+        self._server = server
+        await server.init()
+        server.disable_clock(True)
+        server.set_endpoint(self.endpoint)
+        server.set_server_name("edge-controller face")
+        await server.set_application_uri(APPLICATION_URI)
+        server.set_security_policy([s.server_type() for s in self.security], permission_ruleset=_Rules(self))  # type: ignore[arg-type]
+        if any(not s.insecure for s in self.security):
+            self.pki.create()
+            cert, key = self.pki.own_pair("face")
+            if create_certificate(cert, key, APPLICATION_URI, common_name="edge-face", server=True):
+                log.info("face: created server certificate %s", cert)
+            await server.load_certificate(str(cert))
+            await server.load_private_key(str(key))
+            self.validator = TrustListValidator(self.pki, peer="client")
+            await self.validator.load()
+            server.set_certificate_validator(self.validator)
+        users = _Users(self.cfg.users_file)
+        server.iserver.set_user_manager(users)
+        server.set_identity_tokens(
+            [ua.UserNameIdentityToken] if users.users is not None else [ua.AnonymousIdentityToken]
+        )
+        server.iserver.attribute_service = _Attributes(server.iserver.aspace, self)
+        self.ns = await server.register_namespace(NAMESPACE_URI)
+        await self._address_space(server)
+        return server
+
+    def _srv(self) -> Server:
+        assert self._server is not None
+        return self._server
+
+    async def _address_space(self, server: Server) -> None:
+        ns, app = self.ns, self.app
+        root = await server.nodes.objects.add_object(_nid(ROOT, ns), ua.QualifiedName(ROOT, ns))
+        mode_type = await self._enum("LoopMode", MODES)
+        net_type = await self._enum("NetworkState", NETWORK_STATES)
+        loops = await root.add_folder(_nid(f"{ROOT}.Loops", ns), ua.QualifiedName("Loops", ns))
+        D, S, B = ua.VariantType.Double, ua.VariantType.String, ua.VariantType.Boolean
+        for i, lc in enumerate(app.loops):
+            p = f"{ROOT}.Loops.{lc.name}"
+            obj = await loops.add_object(_nid(p, ns), ua.QualifiedName(lc.name, ns))
+            pv_tag, out_tag = app.cfg.tags[lc.pv], app.cfg.tags[lc.out]
+            pv_range = pv_tag.limits or (-math.inf, math.inf)
+            out_range = app.cfg.loop_out_limits(lc)
+
+            pv = await self._analog(obj, f"{p}.PV", "PV", pv_tag.unit, pv_range)
+            await self._var(
+                obj,
+                "",
+                "",
+                None,
+                D,
+                _loop(i, lambda lp: lp.pv),
+                node=pv,
+                status=_loop(i, lambda lp: status_of(lp.pv_quality)),
+            )
+            sp = await self._analog(obj, f"{p}.SP", "SP", pv_tag.unit, pv_range)
+            await self._var(
+                obj,
+                "",
+                "",
+                None,
+                D,
+                _loop(i, lambda lp: lp.sp),
+                node=sp,
+                status=_loop(i, lambda lp: status_of(lp.sp_quality)),
+            )
+            await sp.set_writable(True)
+            self._writable(sp, f"{p}.SP", "setpoint", lc.name, "operator", D)
+            out = await self._analog(obj, f"{p}.OUT", "OUT", out_tag.unit, out_range)
+            await self._var(obj, "", "", None, D, _loop(i, lambda lp: lp.out), node=out)
+            await out.set_writable(True)
+            self._writable(out, f"{p}.OUT", "output", lc.name, "operator", D)
+            for name, attr in (("OUT_P", "up"), ("OUT_I", "ui"), ("OUT_D", "ud"), ("OUT_N", "un")):
+                await self._var(obj, f"{p}.{name}", name, 0.0, D, _loop(i, operator.attrgetter(attr)))
+            mode = await self._var(
+                obj,
+                f"{p}.MODE",
+                "MODE",
+                0,
+                ua.VariantType.Int32,
+                _loop(i, lambda lp: MODES.index(lp.mode)),
+                datatype=mode_type,
+            )
+            await mode.set_writable(True)
+            self._writable(mode, f"{p}.MODE", "mode", lc.name, "operator", ua.VariantType.Int32)
+            await self._var(
+                obj,
+                f"{p}.RequestedMode",
+                "RequestedMode",
+                0,
+                ua.VariantType.Int32,
+                _loop(i, lambda lp: MODES.index(lp.requested_mode)),
+                datatype=mode_type,
+            )
+            await self._var(
+                obj, f"{p}.FailsafeReason", "FailsafeReason", "", S, _loop(i, lambda lp: lp.failsafe_reason)
+            )
+            await self._var(obj, f"{p}.PVQuality", "PVQuality", "", S, _loop(i, lambda lp: lp.pv_quality.value))
+            await self._var(obj, f"{p}.SPQuality", "SPQuality", "", S, _loop(i, lambda lp: lp.sp_quality.value))
+            await self._var(obj, f"{p}.OutLow", "OutLow", out_range[0], D, None)
+            await self._var(obj, f"{p}.OutHigh", "OutHigh", out_range[1], D, None)
+            await self._var(obj, f"{p}.Kc", "Kc", 0.0, D, _loop(i, lambda lp: lp.kc))
+            await self._var(obj, f"{p}.Ti", "Ti", 0.0, D, _loop(i, lambda lp: lp.ti))
+            await self._var(obj, f"{p}.Td", "Td", 0.0, D, _loop(i, lambda lp: lp.td))
+            await self._var(obj, f"{p}.Shed", "Shed", False, B, self._shed_now)
+        # the network
+        p = f"{ROOT}.Network"
+        net = await root.add_object(_nid(p, ns), ua.QualifiedName("Network", ns))
+        await self._var(
+            net,
+            f"{p}.State",
+            "State",
+            0,
+            ua.VariantType.Int32,
+            lambda s: NETWORK_STATES.index(s.network.state) if s.network.state in NETWORK_STATES else 0,
+            datatype=net_type,
+        )
+        await self._var(net, f"{p}.Reason", "Reason", "", S, lambda s: s.network.reason)
+        enable = await self._var(
+            net, f"{p}.Enable", "Enable", False, B, lambda s: s.network.state in ("FROZEN", "LEARNING")
+        )
+        await enable.set_writable(True)
+        self._writable(enable, f"{p}.Enable", "network", "network", "operator", B)
+        learning = await self._var(net, f"{p}.Learning", "Learning", False, B, lambda s: s.network.state == "LEARNING")
+        await learning.set_writable(True)
+        self._writable(learning, f"{p}.Learning", "learning", "network", "engineer", B)
+        await self._var(net, f"{p}.Share", "Share", [0.0] * len(app.loops), D, lambda s: list(s.network.share))
+        await self._var(net, f"{p}.Updates", "Updates", 0, ua.VariantType.UInt64, lambda s: s.network.updates)
+        await self._var(net, f"{p}.Rollbacks", "Rollbacks", 0, ua.VariantType.UInt64, lambda s: s.network.rollbacks)
+        await self._var(net, f"{p}.IseRatio", "IseRatio", [math.nan] * len(app.loops), D, self._ise_ratio)
+        await self._var(
+            net,
+            f"{p}.LastCheckpoint",
+            "LastCheckpoint",
+            math.nan,
+            D,
+            lambda s: math.nan if s.network.last_checkpoint is None else s.network.last_checkpoint,
+        )
+        await net.add_method(
+            _nid(f"{p}.SaveCheckpoint", ns), ua.QualifiedName("SaveCheckpoint", ns), self._save_checkpoint, [], [S]
+        )
+        # health
+        p = f"{ROOT}.Health"
+        health = await root.add_object(_nid(p, ns), ua.QualifiedName("Health", ns))
+        U32, U64 = ua.VariantType.UInt32, ua.VariantType.UInt64
+        await self._var(health, f"{p}.Sample", "Sample", 0, U64, lambda s: s.k)
+        await self._var(health, f"{p}.Heartbeat", "Heartbeat", 0, U32, lambda s: s.k % 2**32)
+        await self._var(health, f"{p}.CycleTime", "CycleTime", 0.0, D, lambda s: s.health.cycle_time)
+        await self._var(health, f"{p}.Lateness", "Lateness", 0.0, D, lambda s: s.health.lateness)
+        await self._var(health, f"{p}.Overruns", "Overruns", 0, U64, lambda s: s.health.overruns)
+        await self._var(health, f"{p}.Skipped", "Skipped", 0, U64, lambda s: s.health.skipped)
+        await self._var(
+            health, f"{p}.Alarms", "Alarms", [], S, lambda s: [f"{a.since:.6g} s {a.text}" for a in s.health.alarms]
+        )
+        await self._var(health, f"{p}.Version", "Version", self.version, S, None)
+        await self._var(health, f"{p}.StartTime", "StartTime", self._start_time, ua.VariantType.DateTime, None)
+        dcs = await self._var(health, f"{p}.DcsHeartbeat", "DcsHeartbeat", 0, U32, None)
+        await dcs.set_writable(True)
+        self._writable(dcs, f"{p}.DcsHeartbeat", "heartbeat", "dcs", "operator", U32)
+        self.dcs_heartbeat_node = dcs.nodeid
+        await self._var(health, f"{p}.Shed", "Shed", False, B, self._shed_now)
+        drivers = await health.add_folder(_nid(f"{p}.Drivers", ns), ua.QualifiedName("Drivers", ns))
+        for name in app.drivers:
+            dp = f"{p}.Drivers.{name}"
+            dobj = await drivers.add_object(_nid(dp, ns), ua.QualifiedName(name, ns))
+            await self._var(dobj, f"{dp}.State", "State", "", S, _driver(name, lambda h: h.state))
+            await self._var(dobj, f"{dp}.LastError", "LastError", "", S, _driver(name, lambda h: h.last_error or ""))
+
+    def _shed_now(self, snap: Snapshot) -> bool:
+        return self.shed is not None and self.shed.shed
+
+    def _ise_ratio(self, snap: Snapshot) -> list[float]:
+        wiring = self.app.wiring
+        ratio = wiring.controller.status.last_ratio if wiring is not None else None
+        return [float(v) for v in ratio] if ratio is not None else [math.nan] * len(snap.loops)
+
+    # ------------------------------------------------------------ publishing (the face's task)
+
+    async def publish(self, snap: Snapshot) -> int:
+        """Write the snapshot's values that changed (value or status), with the sample's time."""
+        server = self._srv()
+        when = datetime.fromtimestamp(snap.wall_time or time.time(), UTC)
+        aspace = server.iserver.aspace
+        written = 0
+        for nodeid, get in self._pub:
+            value, vtype, status = get(snap)
+            code = status.value if status is not None else 0
+            key = (value, code)
+            if self._last.get(nodeid) == key:
+                continue
+            self._last[nodeid] = key
+            bad = status is not None and status.is_bad()
+            variant = ua.Variant(None, ua.VariantType.Null) if bad else ua.Variant(value, vtype)
+            dv = ua.DataValue(variant, status or ua.StatusCode(), when, when)  # type: ignore[arg-type]
+            await aspace.write_attribute_value(nodeid, ua.AttributeIds.Value, dv)
+            written += 1
+        return written
+
+    async def _publisher(self) -> None:
+        while True:
+            await self._event.wait()
+            self._event.clear()
+            snap = self.latest
+            if snap is None:
+                continue
+            started = time.perf_counter()
+            try:
+                await self.publish(snap)
+            except Exception:  # a publishing bug must not end the face silently
+                log.exception("face: publishing sample %d failed", snap.k)
+            self.publish_seconds += time.perf_counter() - started
+            self.published += 1
+
+    # ------------------------------------------------------------ lifecycle
+
+    async def start(self) -> int:
+        server = await self._build()
+        try:
+            await server.start()
+        except OSError as exc:
+            raise ConfigError(f"face: cannot listen on {self.cfg.host}:{self.port}: {exc.strerror or exc}") from None
+        assert server.bserver is not None
+        self.port = server.bserver.port
+        self._task = asyncio.create_task(self._publisher(), name="edge-face-publisher")
+        log.info("face: serving %s (%s)", self.endpoint, ", ".join(str(s) for s in self.security))
+        return self.port
+
+    async def stop(self) -> None:
+        task, self._task = self._task, None
+        if task is not None:
+            task.cancel()
+            try:
+                await task
+            except asyncio.CancelledError:
+                pass
+        server, self._server = self._server, None
+        if server is not None:
+            await server.stop()
+
+
+async def start_face(app: ControlApp) -> FaceServer:
+    """The face of ``app`` (its ``cfg.face``), listening and added to its observers."""
+    from edge import __version__
+
+    assert app.cfg.face is not None
+    if app.cfg.face.audit_file is not None:
+        app.operator.audit_file = Path(app.cfg.face.audit_file)
+    face = FaceServer(app, app.cfg.face, version=__version__)
+    await face.start()
+    app.observers.add(face)
+    return face
