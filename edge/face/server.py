@@ -33,6 +33,7 @@ from typing import TYPE_CHECKING, Any
 from asyncua import Node, Server, ua
 from asyncua.common.instantiate_util import instantiate
 from asyncua.common.structures104 import new_enum
+from asyncua.ua.ua_binary import struct_from_binary
 from asyncua.crypto.permission_rules import PermissionRuleset, User, UserRole
 from asyncua.server.address_space import AttributeService
 from asyncua.server.user_managers import UserManager
@@ -144,7 +145,8 @@ class _Rules(PermissionRuleset):
             return False
         if action_type_id == _nid(ua.ObjectIds.WriteRequest_Encoding_DefaultBinary):
             ok = True
-            for wv in body.Parameters.NodesToWrite:
+            params = struct_from_binary(ua.WriteParameters, body.copy())  # asyncua decodes the original later
+            for wv in params.NodesToWrite:
                 spec = self.face.writes.get(wv.NodeId)
                 needed = spec.role if spec is not None else "engineer"
                 if not _allows(role, needed):
@@ -153,7 +155,7 @@ class _Rules(PermissionRuleset):
             return ok
         if action_type_id == _nid(ua.ObjectIds.CallRequest_Encoding_DefaultBinary):
             if not _allows(role, "engineer"):
-                for call in body.Parameters.MethodsToCall:
+                for call in struct_from_binary(ua.CallParameters, body.copy()).MethodsToCall:
                     self.face.audit_call(user, call.MethodId, False, f"BadUserAccessDenied: {role} may not call this")
                 return False
             self.face.caller = user.name or "-"
@@ -197,13 +199,13 @@ class FaceServer:
         self.shed = ShedWatch(app, cfg) if cfg.heartbeat is not None else None
         self.latest: Snapshot | None = None
         self.published = 0  # snapshots published
+        self.published_k = -1  # the sample of the newest published snapshot
         self.publish_seconds = 0.0  # time spent publishing (the benchmark reads it)
         self.validator: TrustListValidator | None = None
         self._server: Server | None = None
         self._event = asyncio.Event()
         self._task: asyncio.Task[None] | None = None
         self._pub: list[tuple[ua.NodeId, Callable[[Snapshot], tuple[Any, ua.VariantType, ua.StatusCode | None]]]] = []
-        self._last: dict[ua.NodeId, tuple[Any, int]] = {}
         self._start_time = datetime.now(UTC)
         self.ns = 0
         self.dcs_heartbeat_node: ua.NodeId | None = None
@@ -312,16 +314,16 @@ class FaceServer:
     def _t(self) -> float:
         return self.latest.t if self.latest is not None else 0.0
 
-    async def _save_checkpoint(self, parent: ua.NodeId) -> list[ua.Variant]:
+    async def _save_checkpoint(self, parent: ua.NodeId) -> list[ua.Variant] | ua.StatusCode:
         wiring = self.app.wiring
         method = _nid(f"{ROOT}.Network.SaveCheckpoint", self.ns)
         if wiring is None or wiring.rt.checkpoint is None:
             self.audit_call(None, method, False, "BadNotSupported: no checkpoint file configured")
-            raise ua.UaStatusCodeError(ua.StatusCodes.BadNotSupported)
+            return ua.StatusCode(ua.UInt32(ua.StatusCodes.BadNotSupported))  # asyncua: a StatusCode is the result
         wiring.maybe_save(self._t(), final=True)
         if wiring.last_save != self._t():  # maybe_save sets it to t on success only
             self.audit_call(None, method, False, "BadInternalError: could not save (see the log)")
-            raise ua.UaStatusCodeError(ua.StatusCodes.BadInternalError)
+            return ua.StatusCode(ua.UInt32(ua.StatusCodes.BadInternalError))
         self.audit_call(None, method, True)
         return [ua.Variant(str(wiring.rt.checkpoint), ua.VariantType.String)]
 
@@ -331,14 +333,19 @@ class FaceServer:
         self, parent: Node, path: str, name: str, unit: str | None, eu_range: tuple[float, float]
     ) -> Node:
         analog_type = self._srv().get_node(_nid(ua.ObjectIds.AnalogItemType))
-        created = await instantiate(
-            parent,
-            analog_type,
-            nodeid=_nid(path, self.ns),
-            bname=ua.QualifiedName(name, self.ns),
-            idx=self.ns,
-            instantiate_optional=False,
-        )
+        copy_log = logging.getLogger("asyncua.common.copy_node_util")  # a warning per attribute the type lacks
+        level, copy_log.level = copy_log.level, logging.ERROR
+        try:
+            created = await instantiate(
+                parent,
+                analog_type,
+                nodeid=_nid(path, self.ns),
+                bname=ua.QualifiedName(name, self.ns),
+                idx=self.ns,
+                instantiate_optional=False,
+            )
+        finally:
+            copy_log.setLevel(level)
         var = created[0]
         await var.write_attribute(
             ua.AttributeIds.DataType, ua.DataValue(ua.Variant(_nid(ua.ObjectIds.Double), ua.VariantType.NodeId))
@@ -501,8 +508,8 @@ class FaceServer:
             await self._var(
                 obj, f"{p}.FailsafeReason", "FailsafeReason", "", S, _loop(i, lambda lp: lp.failsafe_reason)
             )
-            await self._var(obj, f"{p}.PVQuality", "PVQuality", "", S, _loop(i, lambda lp: lp.pv_quality.value))
-            await self._var(obj, f"{p}.SPQuality", "SPQuality", "", S, _loop(i, lambda lp: lp.sp_quality.value))
+            await self._var(obj, f"{p}.PVQuality", "PVQuality", "", S, _loop(i, lambda lp: lp.pv_quality.name))
+            await self._var(obj, f"{p}.SPQuality", "SPQuality", "", S, _loop(i, lambda lp: lp.sp_quality.name))
             await self._var(obj, f"{p}.OutLow", "OutLow", out_range[0], D, None)
             await self._var(obj, f"{p}.OutHigh", "OutHigh", out_range[1], D, None)
             await self._var(obj, f"{p}.Kc", "Kc", 0.0, D, _loop(i, lambda lp: lp.kc))
@@ -583,18 +590,14 @@ class FaceServer:
     # ------------------------------------------------------------ publishing (the face's task)
 
     async def publish(self, snap: Snapshot) -> int:
-        """Write the snapshot's values that changed (value or status), with the sample's time."""
+        """Write every published value with the sample's UTC time as SourceTimestamp (each
+        sample, changed or not: a client sees how fresh the edge's view is)."""
         server = self._srv()
         when = datetime.fromtimestamp(snap.wall_time or time.time(), UTC)
         aspace = server.iserver.aspace
         written = 0
         for nodeid, get in self._pub:
             value, vtype, status = get(snap)
-            code = status.value if status is not None else 0
-            key = (value, code)
-            if self._last.get(nodeid) == key:
-                continue
-            self._last[nodeid] = key
             bad = status is not None and status.is_bad()
             variant = ua.Variant(None, ua.VariantType.Null) if bad else ua.Variant(value, vtype)
             dv = ua.DataValue(variant, status or ua.StatusCode(), when, when)  # type: ignore[arg-type]
@@ -616,6 +619,7 @@ class FaceServer:
                 log.exception("face: publishing sample %d failed", snap.k)
             self.publish_seconds += time.perf_counter() - started
             self.published += 1
+            self.published_k = snap.k
 
     # ------------------------------------------------------------ lifecycle
 

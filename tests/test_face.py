@@ -1,0 +1,190 @@
+"""The face over the loopback with asyncua's client: browse, read values and qualities,
+operator commands applied bumplessly at the next sample, role and range refusals, an
+untrusted client certificate, the audit file."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from asyncua import ua
+from face_fixtures import client_for, face_rig, node
+
+from edge.face.server import MODES
+
+LOOP_CHILDREN = {
+    "PV", "SP", "OUT", "OUT_P", "OUT_I", "OUT_D", "OUT_N", "MODE", "RequestedMode", "FailsafeReason",
+    "PVQuality", "SPQuality", "OutLow", "OutHigh", "Kc", "Ti", "Td", "Shed",
+}  # fmt: skip
+
+
+async def test_browse_and_read_every_loop(tmp_path: Path) -> None:
+    # y2 (bottom's PV) is BAD from the start: a Bad StatusCode, not a number
+    faults = "[{tag: y2, start: 0 min, end: 1000 min, kind: bad}]"
+    async with face_rig(tmp_path, faults=faults) as rig, client_for(rig, "vera") as client:
+        await rig.step(2)
+        snap = rig.app.last_snapshot
+        assert snap is not None
+        ns = await client.get_namespace_index("urn:edge-controller:face")
+        edge = await client.nodes.objects.get_child(ua.QualifiedName("Edge", ns))
+        names = {(await n.read_browse_name()).Name for n in await edge.get_children()}
+        assert {"Loops", "Network", "Health"} <= names
+        loops = await edge.get_child(ua.QualifiedName("Loops", ns))
+        assert {(await n.read_browse_name()).Name for n in await loops.get_children()} == {"top", "bottom"}
+        for i, name in enumerate(("top", "bottom")):
+            obj = await loops.get_child(ua.QualifiedName(name, ns))
+            assert {(await n.read_browse_name()).Name for n in await obj.get_children()} == LOOP_CHILDREN
+            lp = snap.loops[i]
+            out = await (await node(client, f"Edge.Loops.{name}.OUT")).read_data_value()
+            assert out.Value.Value == pytest.approx(lp.out)
+            assert out.SourceTimestamp.timestamp() == pytest.approx(snap.wall_time, abs=1e-3)
+            mode = await (await node(client, f"Edge.Loops.{name}.MODE")).read_value()
+            assert MODES[mode] == lp.mode
+            assert await (await node(client, f"Edge.Loops.{name}.Kc")).read_value() == pytest.approx(lp.kc)
+            assert await (await node(client, f"Edge.Loops.{name}.Ti")).read_value() == pytest.approx(lp.ti)
+            rng = await (await node(client, f"Edge.Loops.{name}.PV")).get_child(ua.QualifiedName("EURange", 0))
+            assert (await rng.read_value()).High == 20.0
+            eu = await (await node(client, f"Edge.Loops.{name}.PV")).get_child(
+                ua.QualifiedName("EngineeringUnits", 0)
+            )
+            assert (await eu.read_value()).DisplayName.Text == "mol%"
+        top_pv = await (await node(client, "Edge.Loops.top.PV")).read_data_value()
+        assert top_pv.StatusCode.is_good() and top_pv.Value.Value == pytest.approx(snap.loops[0].pv)
+        bottom_pv = await (await node(client, "Edge.Loops.bottom.PV")).read_data_value(raise_on_bad_status=False)
+        assert bottom_pv.StatusCode.is_bad()
+        assert await (await node(client, "Edge.Loops.bottom.PVQuality")).read_value() == "BAD"
+        assert MODES[await (await node(client, "Edge.Loops.bottom.MODE")).read_value()] == "FAILSAFE"
+        assert "y2" in await (await node(client, "Edge.Loops.bottom.FailsafeReason")).read_value()
+        # the enumeration carries its EnumStrings
+        dtype = client.get_node(await (await node(client, "Edge.Loops.top.MODE")).read_data_type())
+        strings = await (await dtype.get_child(ua.QualifiedName("EnumStrings", 0))).read_value()
+        assert [s.Text for s in strings] == list(MODES)
+        # health and network
+        assert await (await node(client, "Edge.Health.Sample")).read_value() == 2
+        assert await (await node(client, "Edge.Health.Heartbeat")).read_value() == 2
+        alarms = await (await node(client, "Edge.Health.Alarms")).read_value()
+        assert any("bottom" in a for a in alarms)
+        assert await (await node(client, "Edge.Health.Drivers.plant.State")).read_value() == snap.health.drivers[
+            "plant"
+        ].state
+        assert await (await node(client, "Edge.Network.State")).read_value() == 0  # NONE: not configured
+
+
+async def test_operator_changes_sp_and_mode_bumplessly(tmp_path: Path) -> None:
+    async with face_rig(tmp_path) as rig, client_for(rig, "otto") as client:
+        await rig.step(1)
+        await (await node(client, "Edge.Loops.top.SP")).write_value(ua.Variant(1.0, ua.VariantType.Double))
+        await rig.step(1)
+        assert rig.app.last_snapshot is not None and rig.app.last_snapshot.loops[0].sp == 1.0
+        await rig.step(5)
+        held = rig.app.last_snapshot.loops[0].out
+        await (await node(client, "Edge.Loops.top.MODE")).write_value(ua.Variant(1, ua.VariantType.Int32))
+        await rig.step(1)
+        lp = rig.app.last_snapshot.loops[0]
+        assert lp.mode == "MAN" and lp.out == pytest.approx(held)  # bumpless: MAN starts at the held output
+        assert MODES[await (await node(client, "Edge.Loops.top.MODE")).read_value()] == "MAN"
+        await (await node(client, "Edge.Loops.top.OUT")).write_value(ua.Variant(0.3, ua.VariantType.Double))
+        await rig.step(1)
+        assert rig.app.last_snapshot.loops[0].out == pytest.approx(0.3)
+        await (await node(client, "Edge.Loops.top.MODE")).write_value(ua.Variant(0, ua.VariantType.Int32))
+        await rig.step(1)
+        lp = rig.app.last_snapshot.loops[0]
+        # back in AUTO from 0.3: one PI increment, not a jump to kc * e + integral (e ~ 1, kc 0.2)
+        assert lp.mode == "AUTO" and abs(lp.out - 0.3) < 0.06
+        records = [r for r in rig.audit() if r["user"] == "otto"]
+        assert [(r["node"], r["new"], r["accepted"]) for r in records] == [
+            ("Edge.Loops.top.SP", 1.0, True),
+            ("Edge.Loops.top.MODE", "MAN", True),
+            ("Edge.Loops.top.OUT", 0.3, True),
+            ("Edge.Loops.top.MODE", "AUTO", True),
+        ]
+        assert records[1]["old"] == "AUTO" and all(r["source"] == "face" and r["time"] > 0 for r in records)
+
+
+async def test_viewer_write_is_refused_and_audited(tmp_path: Path) -> None:
+    async with face_rig(tmp_path) as rig, client_for(rig, "vera") as client:
+        await rig.step(1)
+        with pytest.raises(ua.uaerrors.BadUserAccessDenied):
+            await (await node(client, "Edge.Loops.top.SP")).write_value(ua.Variant(2.0, ua.VariantType.Double))
+        await rig.step(1)
+        assert rig.app.last_snapshot is not None and rig.app.last_snapshot.loops[0].sp == 0.0
+        (record,) = rig.audit()
+        assert record["user"] == "vera" and record["node"] == "Edge.Loops.top.SP" and record["new"] == 2.0
+        assert not record["accepted"] and record["reason"].startswith("BadUserAccessDenied")
+
+
+async def test_operator_may_not_switch_learning_or_call_checkpoint(tmp_path: Path) -> None:
+    async with face_rig(tmp_path) as rig, client_for(rig, "otto") as client:
+        await rig.step(1)
+        with pytest.raises(ua.uaerrors.BadUserAccessDenied):
+            await (await node(client, "Edge.Network.Learning")).write_value(ua.Variant(True, ua.VariantType.Boolean))
+        net = await node(client, "Edge.Network")
+        with pytest.raises(ua.uaerrors.BadUserAccessDenied):
+            await net.call_method(await node(client, "Edge.Network.SaveCheckpoint"))
+        reasons = [(r["node"], r["accepted"], r["reason"].split(":")[0]) for r in rig.audit()]
+        assert reasons == [
+            ("Edge.Network.Learning", False, "BadUserAccessDenied"),
+            ("Edge.Network.SaveCheckpoint", False, "BadUserAccessDenied"),
+        ]
+
+
+async def test_engineer_checkpoint_without_a_network_is_not_supported(tmp_path: Path) -> None:
+    async with face_rig(tmp_path) as rig, client_for(rig, "erin") as client:
+        await rig.step(1)
+        net = await node(client, "Edge.Network")
+        with pytest.raises(ua.uaerrors.BadNotSupported):
+            await net.call_method(await node(client, "Edge.Network.SaveCheckpoint"))
+        (record,) = rig.audit()
+        assert record["user"] == "erin" and record["reason"].startswith("BadNotSupported")
+
+
+async def test_writes_outside_limits_are_refused(tmp_path: Path) -> None:
+    async with face_rig(tmp_path) as rig, client_for(rig, "otto") as client:
+        await rig.step(1)
+        with pytest.raises(ua.uaerrors.BadOutOfRange):
+            await (await node(client, "Edge.Loops.top.OUT")).write_value(ua.Variant(5.0, ua.VariantType.Double))
+        with pytest.raises(ua.uaerrors.BadOutOfRange):
+            await (await node(client, "Edge.Loops.top.SP")).write_value(ua.Variant(25.0, ua.VariantType.Double))
+        with pytest.raises(ua.uaerrors.BadOutOfRange):  # FAILSAFE is a state, not a command
+            await (await node(client, "Edge.Loops.top.MODE")).write_value(ua.Variant(2, ua.VariantType.Int32))
+        with pytest.raises(ua.uaerrors.BadTypeMismatch):
+            await (await node(client, "Edge.Loops.top.SP")).write_value(ua.Variant("1", ua.VariantType.String))
+        await rig.step(1)
+        lp = rig.app.last_snapshot.loops[0]  # type: ignore[union-attr]
+        assert lp.sp == 0.0 and lp.mode == "AUTO"
+        records = rig.audit()
+        assert [(r["node"], r["accepted"], r["reason"].split(":")[0]) for r in records] == [
+            ("Edge.Loops.top.OUT", False, "BadOutOfRange"),
+            ("Edge.Loops.top.SP", False, "BadOutOfRange"),
+            ("Edge.Loops.top.MODE", False, "BadOutOfRange"),
+            ("Edge.Loops.top.SP", False, "BadTypeMismatch"),
+        ]
+        assert records[0]["new"] == 5.0 and records[0]["old"] == pytest.approx(lp.out, abs=1.0)
+
+
+async def test_untrusted_client_certificate_is_refused_and_lands_in_rejected(tmp_path: Path) -> None:
+    async with face_rig(tmp_path, trust=False) as rig:
+        with pytest.raises(Exception):  # noqa: B017  asyncua closes the channel: the exact error varies
+            async with client_for(rig, "otto"):
+                pass
+        rejected = list(rig.face.pki.rejected.glob("*.der"))
+        assert [p.name.split(" ")[0] for p in rejected] == ["dcs"]
+        # the operator trusts it by moving the file: the next connection is accepted
+        rejected[0].replace(rig.face.pki.trusted / rejected[0].name)
+        async with client_for(rig, "otto") as client:
+            await rig.step(1)
+            assert await (await node(client, "Edge.Health.Sample")).read_value() == 1
+
+
+async def test_wrong_password_is_refused(tmp_path: Path) -> None:
+    async with face_rig(tmp_path) as rig:
+        from face_fixtures import PASSWORDS
+
+        PASSWORDS["mallory"] = "x"
+        try:
+            with pytest.raises(ua.uaerrors.BadUserAccessDenied):
+                async with client_for(rig, "mallory"):
+                    pass
+        finally:
+            del PASSWORDS["mallory"]
+
