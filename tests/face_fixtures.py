@@ -32,8 +32,9 @@ ROLES = {"vera": "viewer", "otto": "operator", "erin": "engineer"}
 
 
 def config_text(tmp_path: Path, face_extra: str = "", faults: str = "[]") -> str:
-    return textwrap.dedent(
-        f"""
+    return (
+        textwrap.dedent(
+            f"""
         sample_period: 1 min
         run: {{audit_file: {tmp_path / "audit.jsonl"}}}
         drivers:
@@ -55,7 +56,10 @@ def config_text(tmp_path: Path, face_extra: str = "", faults: str = "[]") -> str
           pki: {tmp_path / "face-pki"}
           users_file: {tmp_path / "users.txt"}
         """
-    ).lstrip("\n") + textwrap.indent(textwrap.dedent(face_extra).strip("\n"), "  ") + "\n"
+        ).lstrip("\n")
+        + textwrap.indent(textwrap.dedent(face_extra).strip("\n"), "  ")
+        + "\n"
+    )
 
 
 @dataclass

@@ -44,9 +44,7 @@ async def test_browse_and_read_every_loop(tmp_path: Path) -> None:
             assert await (await node(client, f"Edge.Loops.{name}.Ti")).read_value() == pytest.approx(lp.ti)
             rng = await (await node(client, f"Edge.Loops.{name}.PV")).get_child(ua.QualifiedName("EURange", 0))
             assert (await rng.read_value()).High == 20.0
-            eu = await (await node(client, f"Edge.Loops.{name}.PV")).get_child(
-                ua.QualifiedName("EngineeringUnits", 0)
-            )
+            eu = await (await node(client, f"Edge.Loops.{name}.PV")).get_child(ua.QualifiedName("EngineeringUnits", 0))
             assert (await eu.read_value()).DisplayName.Text == "mol%"
         top_pv = await (await node(client, "Edge.Loops.top.PV")).read_data_value()
         assert top_pv.StatusCode.is_good() and top_pv.Value.Value == pytest.approx(snap.loops[0].pv)
@@ -64,9 +62,10 @@ async def test_browse_and_read_every_loop(tmp_path: Path) -> None:
         assert await (await node(client, "Edge.Health.Heartbeat")).read_value() == 2
         alarms = await (await node(client, "Edge.Health.Alarms")).read_value()
         assert any("bottom" in a for a in alarms)
-        assert await (await node(client, "Edge.Health.Drivers.plant.State")).read_value() == snap.health.drivers[
-            "plant"
-        ].state
+        assert (
+            await (await node(client, "Edge.Health.Drivers.plant.State")).read_value()
+            == snap.health.drivers["plant"].state
+        )
         assert await (await node(client, "Edge.Network.State")).read_value() == 0  # NONE: not configured
 
 
@@ -187,4 +186,3 @@ async def test_wrong_password_is_refused(tmp_path: Path) -> None:
                     pass
         finally:
             del PASSWORDS["mallory"]
-

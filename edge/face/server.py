@@ -33,10 +33,10 @@ from typing import TYPE_CHECKING, Any
 from asyncua import Node, Server, ua
 from asyncua.common.instantiate_util import instantiate
 from asyncua.common.structures104 import new_enum
-from asyncua.ua.ua_binary import struct_from_binary
 from asyncua.crypto.permission_rules import PermissionRuleset, User, UserRole
 from asyncua.server.address_space import AttributeService
 from asyncua.server.user_managers import UserManager
+from asyncua.ua.ua_binary import struct_from_binary
 
 from drivers.base import DriverHealth, Quality
 from drivers.opcua_security import Pki, TrustListValidator, create_certificate, parse_security
