@@ -28,7 +28,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from asyncua import Node, Server, ua
 from asyncua.common.instantiate_util import instantiate
@@ -44,11 +44,9 @@ from edge.commands import Command, Kind, Outcome
 from edge.errors import ConfigError
 from edge.face.config import FaceConfig
 from edge.face.shed import ShedWatch
+from edge.face.surface import ControlSurface
 from edge.face.users import ROLES, read_users, verify_password
 from edge.snapshot import LoopSnapshot, Snapshot
-
-if TYPE_CHECKING:
-    from edge.runtime import ControlApp
 
 log = logging.getLogger("edge.face")
 
@@ -179,10 +177,10 @@ class _Attributes(AttributeService):
 
 
 class FaceServer:
-    """The face of one ControlApp (see the module docstring). ``start`` before the run,
+    """The face of one ControlSurface (see the module docstring). ``start`` before the run,
     ``stop`` after it; it is an Observer of the run in between."""
 
-    def __init__(self, app: ControlApp, cfg: FaceConfig, *, version: str = "") -> None:
+    def __init__(self, app: ControlSurface, cfg: FaceConfig, *, version: str = "") -> None:
         self.app = app
         self.cfg = cfg
         self.version = version
@@ -648,7 +646,7 @@ class FaceServer:
             await server.stop()
 
 
-async def start_face(app: ControlApp) -> FaceServer:
+async def start_face(app: ControlSurface) -> FaceServer:
     """The face of ``app`` (its ``cfg.face``), listening and added to its observers."""
     from edge import __version__
 

@@ -16,21 +16,19 @@ that was in AUTO goes back to AUTO (bumpless: the PID starts from the held outpu
 from __future__ import annotations
 
 import logging
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from edge.commands import Command, Kind
 from edge.face.config import FaceConfig, ShedConfig
+from edge.face.surface import ControlSurface
 from edge.snapshot import Snapshot
-
-if TYPE_CHECKING:
-    from edge.runtime import ControlApp
 
 log = logging.getLogger("edge.face")
 SOURCE = "face shed"
 
 
 class ShedWatch:
-    def __init__(self, app: ControlApp, cfg: FaceConfig) -> None:
+    def __init__(self, app: ControlSurface, cfg: FaceConfig) -> None:
         assert cfg.heartbeat is not None
         self.app = app
         self.hb = cfg.heartbeat
