@@ -37,7 +37,7 @@ async def test_browse_and_read_every_loop(tmp_path: Path) -> None:
             lp = snap.loops[i]
             out = await (await node(client, f"Edge.Loops.{name}.OUT")).read_data_value()
             assert out.Value.Value == pytest.approx(lp.out)
-            assert out.SourceTimestamp.timestamp() == pytest.approx(snap.wall_time, abs=1e-3)
+            assert out.SourceTimestamp.timestamp() <= snap.wall_time + 1e-3  # when the edge saw it change
             mode = await (await node(client, f"Edge.Loops.{name}.MODE")).read_value()
             assert MODES[mode] == lp.mode
             assert await (await node(client, f"Edge.Loops.{name}.Kc")).read_value() == pytest.approx(lp.kc)
@@ -59,7 +59,9 @@ async def test_browse_and_read_every_loop(tmp_path: Path) -> None:
         assert [s.Text for s in strings] == list(MODES)
         # health and network
         assert await (await node(client, "Edge.Health.Sample")).read_value() == 2
-        assert await (await node(client, "Edge.Health.Heartbeat")).read_value() == 2
+        heartbeat = await (await node(client, "Edge.Health.Heartbeat")).read_data_value()
+        assert heartbeat.Value.Value == 2  # changes every sample, stamped with the sample's time
+        assert heartbeat.SourceTimestamp.timestamp() == pytest.approx(snap.wall_time, abs=1e-3)
         alarms = await (await node(client, "Edge.Health.Alarms")).read_value()
         assert any("bottom" in a for a in alarms)
         assert (

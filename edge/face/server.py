@@ -204,6 +204,7 @@ class FaceServer:
         self._event = asyncio.Event()
         self._task: asyncio.Task[None] | None = None
         self._pub: list[tuple[ua.NodeId, Callable[[Snapshot], tuple[Any, ua.VariantType, ua.StatusCode | None]]]] = []
+        self._last: dict[ua.NodeId, tuple[Any, int]] = {}  # what each node holds (changed-only publishing)
         self._start_time = datetime.now(UTC)
         self.ns = 0
         self.dcs_heartbeat_node: ua.NodeId | None = None
@@ -588,14 +589,21 @@ class FaceServer:
     # ------------------------------------------------------------ publishing (the face's task)
 
     async def publish(self, snap: Snapshot) -> int:
-        """Write every published value with the sample's UTC time as SourceTimestamp (each
-        sample, changed or not: a client sees how fresh the edge's view is)."""
+        """Write the values (or StatusCodes) that changed since the last sample, stamped with
+        the sample's UTC time as SourceTimestamp: the time the edge saw them change, as OPC UA
+        means it. ``Health.Heartbeat`` and ``Health.Sample`` change every sample, so a client
+        always sees how fresh the edge's view is; an unchanged value costs nothing."""
         server = self._srv()
         when = datetime.fromtimestamp(snap.wall_time or time.time(), UTC)
         aspace = server.iserver.aspace
+        last = self._last
         written = 0
         for nodeid, get in self._pub:
             value, vtype, status = get(snap)
+            key = ("nan" if isinstance(value, float) and value != value else value, status.value if status else 0)
+            if last.get(nodeid) == key:
+                continue
+            last[nodeid] = key
             bad = status is not None and status.is_bad()
             variant = ua.Variant(None, ua.VariantType.Null) if bad else ua.Variant(value, vtype)
             dv = ua.DataValue(variant, status or ua.StatusCode(), when, when)  # type: ignore[arg-type]

@@ -1,0 +1,166 @@
+"""What the face costs a sample: 10 loops at 100 ms on the in-process simulator.
+
+The control sample (``ControlApp.sample``: read, commands, frame, PID, write, alarms,
+Snapshot, observers) is timed without a face and with one; with the face, the time its
+own task spends publishing the Snapshot (every node, each sample) is timed too, because
+it runs on the same event loop and core as the control task. A client subscribed to
+every loop's values (100 ms publishing interval, as a DCS faceplate would) is connected
+during the face run, so the server's notification work is in the measurement.
+
+    python benchmarks/face_cost.py [--samples 600]
+
+Writes benchmarks/results/face_cost.md (medians of one run; the ratio is publish + on_snapshot
+over the sample's work without a face).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from asyncua import Client, ua  # noqa: E402
+
+from edge.build import build_drivers  # noqa: E402
+from edge.clock import SimClock  # noqa: E402
+from edge.config import parse_config  # noqa: E402
+from edge.face.server import NAMESPACE_URI, FaceServer, start_face  # noqa: E402
+from edge.runtime import ControlApp  # noqa: E402
+
+N_LOOPS = 10
+PERIOD = 0.1
+
+
+def config(tmp: Path, face: bool) -> dict[str, Any]:
+    n = N_LOOPS
+    channels = [[{"gain": 1.0, "tau": "2 s", "delay": "0.2 s"} if i == j else None for j in range(n)] for i in range(n)]
+    tags: dict[str, Any] = {}
+    loops = []
+    for i in range(1, n + 1):
+        tags[f"y{i}"] = {"driver": "plant", "address": f"y{i}", "unit": "degC", "limits": [-50, 50]}
+        tags[f"u{i}"] = {"driver": "plant", "address": f"u{i}", "writable": True, "unit": "%", "limits": [-10, 10]}
+        loops.append({"name": f"loop{i}", "pv": f"y{i}", "sp": 1.0, "out": f"u{i}", "kc": 0.5, "ti": "2 s"})
+    cfg: dict[str, Any] = {
+        "sample_period": "100 ms",
+        "drivers": {
+            "plant": {
+                "type": "simulator",
+                "options": {
+                    "plant": {
+                        "model": None,
+                        "channels": channels,
+                        "outputs": [f"y{i}" for i in range(1, n + 1)],
+                        "manipulated": [f"u{i}" for i in range(1, n + 1)],
+                        "disturbances": [],
+                    },
+                    "scenario": "none",
+                },
+            }
+        },
+        "tags": tags,
+        "loops": loops,
+    }
+    if face:
+        cfg["face"] = {"port": 0, "pki": str(tmp / "pki"), "security": ["none"]}
+    return cfg
+
+
+async def run(samples: int, face_on: bool, tmp: Path) -> dict[str, list[float]]:
+    cfg = parse_config(config(tmp, face_on))
+    clock = SimClock()
+    app = ControlApp(cfg, clock, build_drivers(cfg, clock))
+    face: FaceServer | None = await start_face(app) if face_on else None
+    client: Client | None = None
+    times: dict[str, list[float]] = {"sample": [], "publish": []}
+    try:
+        await app.io.activate()
+        if face is not None:
+            client = Client(face.endpoint, timeout=5)
+            await client.connect()
+            ns = await client.get_namespace_index(NAMESPACE_URI)
+            sub = await client.create_subscription(100, _Counter())
+            nodes = [
+                client.get_node(ua.NodeId(f"Edge.Loops.loop{i}.{v}", ns))  # type: ignore[arg-type]
+                for i in range(1, N_LOOPS + 1)
+                for v in ("PV", "SP", "OUT", "MODE")
+            ]
+            await sub.subscribe_data_change(nodes, sampling_interval=100)
+        for k in range(1, samples + 1):
+            deadline = k * PERIOD
+            await clock.sleep_until(deadline)
+            t0 = time.perf_counter()
+            await app.sample(k, deadline)
+            times["sample"].append(time.perf_counter() - t0)
+            if face is not None:
+                before = face.publish_seconds
+                # the face's task publishes on the same loop: let it run, bounded
+                for _ in range(1000):
+                    if face.published_k >= k:
+                        break
+                    await asyncio.sleep(0)
+                times["publish"].append(face.publish_seconds - before)
+                await asyncio.sleep(0.002)  # the server answers the subscription meanwhile
+    finally:
+        if client is not None:
+            await client.disconnect()
+        await app.shutdown()
+        app.observers.close()
+        if face is not None:
+            await face.stop()
+    return times
+
+
+class _Counter:
+    def __init__(self) -> None:
+        self.n = 0
+
+    def datachange_notification(self, node: Any, val: Any, data: Any) -> None:
+        self.n += 1
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--samples", type=int, default=600)
+    args = parser.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        base = asyncio.run(run(args.samples, False, Path(tmp)))
+        with_face = asyncio.run(run(args.samples, True, Path(tmp)))
+    med = statistics.median
+    work = med(base["sample"][50:])
+    work_face = med(with_face["sample"][50:])
+    publish = med(with_face["publish"][50:])
+    cost = (work_face - work) + publish
+    lines = [
+        "# What the face costs a sample (benchmarks/face_cost.py)",
+        "",
+        f"{N_LOOPS} loops, {PERIOD * 1000:.0f} ms sample period, in-process simulator on a SimClock, "
+        f"{args.samples} samples (the first 50 dropped), one client subscribed to PV/SP/OUT/MODE of every "
+        "loop at 100 ms; the face publishes every node each sample. Medians of one run.",
+        "",
+        "| | median |",
+        "|---|---|",
+        f"| sample's work without the face | {work * 1e3:.3f} ms |",
+        f"| sample's work with the face (on_snapshot included) | {work_face * 1e3:.3f} ms |",
+        f"| face task: publishing one Snapshot | {publish * 1e3:.3f} ms |",
+        f"| face cost (extra sample work + publishing) | {cost * 1e3:.3f} ms |",
+        f"| **cost / sample's work** | **{cost / work * 100:.1f} %** |",
+        f"| cost / sample period | {cost / PERIOD * 100:.2f} % |",
+        "",
+        f"Command: `python benchmarks/face_cost.py --samples {args.samples}`",
+    ]
+    text = "\n".join(lines) + "\n"
+    out = ROOT / "benchmarks" / "results" / "face_cost.md"
+    out.write_text(text, encoding="utf-8")
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
