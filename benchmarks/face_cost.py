@@ -92,7 +92,7 @@ async def run(samples: int, face_on: bool, tmp: Path) -> dict[str, list[float]]:
                 for i in range(1, N_LOOPS + 1)
                 for v in ("PV", "SP", "OUT", "MODE")
             ]
-            await sub.subscribe_data_change(nodes, sampling_interval=100)
+            await sub.subscribe_data_change(nodes, sampling_interval=ua.Double(100.0))
         for k in range(1, samples + 1):
             deadline = k * PERIOD
             await clock.sleep_until(deadline)
