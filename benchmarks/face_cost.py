@@ -73,7 +73,7 @@ def config(tmp: Path, face: bool) -> dict[str, Any]:
     return cfg
 
 
-async def run(samples: int, face_on: bool, tmp: Path) -> dict[str, list[float]]:
+async def run(samples: int, face_on: bool, tmp: Path, subscribe: bool = True) -> dict[str, list[float]]:
     cfg = parse_config(config(tmp, face_on))
     clock = SimClock()
     app = ControlApp(cfg, clock, build_drivers(cfg, clock))
@@ -82,7 +82,7 @@ async def run(samples: int, face_on: bool, tmp: Path) -> dict[str, list[float]]:
     times: dict[str, list[float]] = {"sample": [], "publish": []}
     try:
         await app.io.activate()
-        if face is not None:
+        if face is not None and subscribe:
             client = Client(face.endpoint, timeout=5)
             await client.connect()
             ns = await client.get_namespace_index(NAMESPACE_URI)
@@ -107,7 +107,7 @@ async def run(samples: int, face_on: bool, tmp: Path) -> dict[str, list[float]]:
                         break
                     await asyncio.sleep(0)
                 times["publish"].append(face.publish_seconds - before)
-                await asyncio.sleep(0.002)  # the server answers the subscription meanwhile
+            await asyncio.sleep(0.002)  # every run alike: the server answers its client meanwhile
     finally:
         if client is not None:
             await client.disconnect()
@@ -130,29 +130,39 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--samples", type=int, default=600)
     args = parser.parse_args()
+    med = statistics.median
     with tempfile.TemporaryDirectory() as tmp:
         base = asyncio.run(run(args.samples, False, Path(tmp)))
-        with_face = asyncio.run(run(args.samples, True, Path(tmp)))
-    med = statistics.median
+        idle = asyncio.run(run(args.samples, True, Path(tmp) / "idle", subscribe=False))
+        watched = asyncio.run(run(args.samples, True, Path(tmp) / "watched", subscribe=True))
     work = med(base["sample"][50:])
-    work_face = med(with_face["sample"][50:])
-    publish = med(with_face["publish"][50:])
-    cost = (work_face - work) + publish
+    rows = []
+    for name, times in (("face, no client", idle), ("face, a client subscribed to 40 values", watched)):
+        extra = med(times["sample"][50:]) - work
+        publish = med(times["publish"][50:])
+        cost = extra + publish
+        rows.append(
+            f"| {name} | {extra * 1e3:.3f} ms | {publish * 1e3:.3f} ms | {cost * 1e3:.3f} ms | "
+            f"**{cost / work * 100:.0f} %** | {cost / PERIOD * 100:.2f} % |"
+        )
     lines = [
         "# What the face costs a sample (benchmarks/face_cost.py)",
         "",
         f"{N_LOOPS} loops, {PERIOD * 1000:.0f} ms sample period, in-process simulator on a SimClock, "
-        f"{args.samples} samples (the first 50 dropped), one client subscribed to PV/SP/OUT/MODE of every "
-        "loop at 100 ms; the face publishes every node each sample. Medians of one run.",
+        f"{args.samples} samples per run (the first 50 dropped), medians of one run. The subscribed client "
+        "monitors PV, SP, OUT and MODE of every loop (40 values, 100 ms). The face writes only monitored "
+        "values that changed (each write is a notification); other values are answered from the newest "
+        "Snapshot when read.",
         "",
-        "| | median |",
-        "|---|---|",
-        f"| sample's work without the face | {work * 1e3:.3f} ms |",
-        f"| sample's work with the face (on_snapshot included) | {work_face * 1e3:.3f} ms |",
-        f"| face task: publishing one Snapshot | {publish * 1e3:.3f} ms |",
-        f"| face cost (extra sample work + publishing) | {cost * 1e3:.3f} ms |",
-        f"| **cost / sample's work** | **{cost / work * 100:.1f} %** |",
-        f"| cost / sample period | {cost / PERIOD * 100:.2f} % |",
+        f"Sample's work without a face (median): **{work * 1e3:.3f} ms**.",
+        "",
+        "| run | extra sample work | face task publishing | face cost | cost / sample's work | cost / period |",
+        "|---|---|---|---|---|---|",
+        *rows,
+        "",
+        "The extra sample work is the server's own tasks (the client's requests, notifications) running in "
+        "the awaits of the sample; publishing is dominated by asyncua's deepcopy of each notified DataValue "
+        "(asyncua/server/monitored_item_service.py `set_current_datavalue`).",
         "",
         f"Command: `python benchmarks/face_cost.py --samples {args.samples}`",
     ]

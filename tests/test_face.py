@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 from asyncua import ua
-from face_fixtures import client_for, face_rig, node
+from face_fixtures import client_for, face_rig, node, until
 
 from edge.face.server import MODES
 
@@ -188,3 +188,36 @@ async def test_wrong_password_is_refused(tmp_path: Path) -> None:
                     pass
         finally:
             del PASSWORDS["mallory"]
+
+
+class _Changes:
+    def __init__(self) -> None:
+        self.seen: list[tuple[str, object, float]] = []
+
+    def datachange_notification(self, n: object, val: object, data: object) -> None:
+        dv = data.monitored_item.Value  # type: ignore[attr-defined]
+        self.seen.append((str(n), val, dv.SourceTimestamp.timestamp()))
+
+
+async def test_subscription_is_notified_each_sample_with_the_sample_time(tmp_path: Path) -> None:
+    async with face_rig(tmp_path) as rig, client_for(rig, "otto") as client:
+        await rig.step(1)
+        changes = _Changes()
+        sub = await client.create_subscription(20, changes)
+        heartbeat = await node(client, "Edge.Health.Heartbeat")
+        sp = await node(client, "Edge.Loops.top.SP")
+        await sub.subscribe_data_change([heartbeat, sp])
+        await until(lambda: len(changes.seen) >= 2, "the initial values")
+        await (await node(client, "Edge.Loops.top.SP")).write_value(ua.Variant(1.5, ua.VariantType.Double))
+        for _ in range(3):
+            await rig.step(1)
+            k = rig.k
+            await until(lambda k=k: (str(heartbeat), k) in [(n, v) for n, v, _ in changes.seen], "the heartbeat")
+        values = [v for n, v, _ in changes.seen if n == str(heartbeat)]
+        assert values == [1, 2, 3, 4]
+        assert [v for n, v, _ in changes.seen if n == str(sp)] == [0.0, 1.5]  # unchanged values are not re-sent
+        stamp = next(t for n, v, t in changes.seen if n == str(heartbeat) and v == 4)
+        assert stamp == pytest.approx(rig.app.last_snapshot.wall_time, abs=1e-3)  # type: ignore[union-attr]
+        await sub.delete()
+        await rig.step(1)  # no longer monitored: reads are answered from the newest snapshot
+        assert await heartbeat.read_value() == 5

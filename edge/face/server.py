@@ -78,6 +78,16 @@ def _driver(name: str, f: Callable[[DriverHealth], Any]) -> Callable[[Snapshot],
     return lambda s: f(s.health.drivers[name])
 
 
+_Getter = Callable[[Snapshot], tuple[Any, ua.VariantType, ua.StatusCode | None]]
+
+
+def _datavalue(value: Any, vtype: ua.VariantType, status: ua.StatusCode | None, when: datetime) -> ua.DataValue:
+    """A published value: a Bad StatusCode carries a null value, never a number."""
+    bad = status is not None and status.is_bad()
+    variant = ua.Variant(None, ua.VariantType.Null) if bad else ua.Variant(value, vtype)
+    return ua.DataValue(variant, status or ua.StatusCode(), when, when)  # type: ignore[arg-type]
+
+
 def status_of(q: Quality) -> ua.StatusCode:
     return ua.StatusCode(ua.UInt32(_STATUS[q]))
 
@@ -203,7 +213,8 @@ class FaceServer:
         self._server: Server | None = None
         self._event = asyncio.Event()
         self._task: asyncio.Task[None] | None = None
-        self._pub: list[tuple[ua.NodeId, Callable[[Snapshot], tuple[Any, ua.VariantType, ua.StatusCode | None]]]] = []
+        self._pub: list[tuple[ua.NodeId, _Getter]] = []
+        self._attvals: list[Any] | None = None
         self._last: dict[ua.NodeId, tuple[Any, int]] = {}  # what each node holds (changed-only publishing)
         self._start_time = datetime.now(UTC)
         self.ns = 0
@@ -589,27 +600,47 @@ class FaceServer:
     # ------------------------------------------------------------ publishing (the face's task)
 
     async def publish(self, snap: Snapshot) -> int:
-        """Write the values (or StatusCodes) that changed since the last sample, stamped with
-        the sample's UTC time as SourceTimestamp: the time the edge saw them change, as OPC UA
-        means it. ``Health.Heartbeat`` and ``Health.Sample`` change every sample, so a client
-        always sees how fresh the edge's view is; an unchanged value costs nothing."""
+        """Bring the address space up to ``snap``; returns the nodes written.
+
+        A node some client monitors (asyncua keeps a data-change callback on it) is written
+        when its value or StatusCode changed since the last sample, stamped with the
+        sample's UTC time as SourceTimestamp (the time the edge saw it change): the
+        subscription then notifies. Any other node is not written at all: a value callback
+        answers a Read from the newest Snapshot (SourceTimestamp: that sample's time), so a
+        value nobody watches costs nothing per sample. ``Health.Heartbeat`` and
+        ``Health.Sample`` change every sample: a client always sees how fresh the view is.
+        """
         server = self._srv()
         when = datetime.fromtimestamp(snap.wall_time or time.time(), UTC)
         aspace = server.iserver.aspace
         last = self._last
         written = 0
-        for nodeid, get in self._pub:
+        if self._attvals is None:  # asyncua's per-attribute records: stable once the space is built
+            self._attvals = [aspace[nodeid].attributes[ua.AttributeIds.Value] for nodeid, _ in self._pub]
+        for (nodeid, get), attval in zip(self._pub, self._attvals):
+            if not attval.datachange_callbacks:
+                if attval.value_callback is None:  # not (or no longer) monitored: answer reads lazily
+                    aspace.set_attribute_value_callback(nodeid, ua.AttributeIds.Value, self._reader(get))
+                    last.pop(nodeid, None)
+                continue
             value, vtype, status = get(snap)
             key = ("nan" if isinstance(value, float) and value != value else value, status.value if status else 0)
-            if last.get(nodeid) == key:
+            if last.get(nodeid) == key and attval.value_callback is None:
                 continue
             last[nodeid] = key
-            bad = status is not None and status.is_bad()
-            variant = ua.Variant(None, ua.VariantType.Null) if bad else ua.Variant(value, vtype)
-            dv = ua.DataValue(variant, status or ua.StatusCode(), when, when)  # type: ignore[arg-type]
-            await aspace.write_attribute_value(nodeid, ua.AttributeIds.Value, dv)
+            await aspace.write_attribute_value(nodeid, ua.AttributeIds.Value, _datavalue(value, vtype, status, when))
             written += 1
         return written
+
+    def _reader(self, get: _Getter) -> Callable[[ua.NodeId, ua.AttributeIds], ua.DataValue]:
+        def read(nodeid: ua.NodeId, attr: ua.AttributeIds) -> ua.DataValue:
+            snap = self.latest
+            if snap is None:
+                return ua.DataValue(StatusCode=ua.StatusCode(ua.UInt32(ua.StatusCodes.BadWaitingForInitialData)))
+            value, vtype, status = get(snap)
+            return _datavalue(value, vtype, status, datetime.fromtimestamp(snap.wall_time or time.time(), UTC))
+
+        return read
 
     async def _publisher(self) -> None:
         while True:
