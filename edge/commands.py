@@ -42,6 +42,7 @@ class Kind(str, Enum):
     OUTPUT = "output"  # value: float, the MAN output
     NETWORK = "network"  # value: "on" | "frozen" | "off"
     LEARNING = "learning"  # value: True | False
+    TUNING = "tuning"  # value: (name, float), name kc | ti | td (ti, td in seconds)
 
 
 @dataclass(frozen=True)
@@ -83,6 +84,17 @@ class NetworkControl:
         raise NotImplementedError
 
 
+class TuningControl:
+    """What the inbox may do to a loop's PID tunings (implemented by the runtime's wiring)."""
+
+    def get(self, loop: int) -> dict[str, float]:  # kc, ti, td
+        raise NotImplementedError
+
+    def set(self, loop: int, name: str, value: float) -> None:
+        """Change one tuning bumplessly (edge.pid: the integral absorbs the change)."""
+        raise NotImplementedError
+
+
 class CommandInbox:
     """A bounded queue of commands, drained once per sample by the runtime."""
 
@@ -116,6 +128,7 @@ class OperatorState:
         initial_sp: Sequence[float | None],
         network: NetworkControl | None = None,
         audit_file: str | Path | None = None,
+        tunings: TuningControl | None = None,
     ) -> None:
         self.loops = list(loops)
         self.index = {lp.name: i for i, lp in enumerate(self.loops)}
@@ -123,6 +136,7 @@ class OperatorState:
         self.manual_output = [math.nan] * len(self.loops)
         self.local_sp: list[float | None] = list(initial_sp)
         self.network = network
+        self.tunings = tunings
         self.audit_file = Path(audit_file) if audit_file is not None else None
         self.history: deque[Outcome] = deque(maxlen=100)  # the last outcomes, for a face or a test
 
@@ -152,6 +166,8 @@ class OperatorState:
             if not self.manual[i]:
                 self.manual_output[i] = math.nan  # the next MAN starts by holding the output (bumpless)
             return Outcome(c, True, old, c.value)
+        if c.kind is Kind.TUNING:
+            return self._apply_tuning(c, i)
         value = _number(c.value)
         if c.kind is Kind.OUTPUT:
             old_out = self.manual_output[i]
@@ -171,6 +187,24 @@ class OperatorState:
             self.local_sp[i] = value
             return Outcome(c, True, old_sp, value)
         return Outcome(c, False, None, c.value, f"unknown command {c.kind!r}")
+
+    def _apply_tuning(self, c: Command, i: int) -> Outcome:
+        if self.tunings is None:
+            return Outcome(c, False, None, c.value, "tunings cannot be changed here")
+        try:
+            name, raw = c.value
+        except (TypeError, ValueError):
+            return Outcome(c, False, None, c.value, "a tuning is (kc | ti | td, value)")
+        current = self.tunings.get(i)
+        if name not in current:
+            return Outcome(c, False, None, raw, f"unknown tuning {name!r}; use kc, ti or td")
+        old, value = current[name], _number(raw)
+        problem = tuning_problem(name, value, current["kc"])
+        if problem:
+            return Outcome(c, False, old, raw, problem)
+        assert value is not None
+        self.tunings.set(i, name, value)
+        return Outcome(c, True, old, value)
 
     def _apply_network(self, c: Command) -> Outcome:
         if self.network is None:
@@ -275,6 +309,19 @@ class TagCommandSource:
             learn = readings[self.learn_tag].value >= 0.5
             if self._changed(self.learn_tag, learn, False):
                 self.submit(Command(Kind.LEARNING, "network", learn, f"tag {self.learn_tag}"))
+
+
+def tuning_problem(name: str, value: float | None, kc_now: float) -> str:
+    """'' or why ``value`` is not a valid new ``name`` (kc keeps its sign: the sign sets the action)."""
+    if value is None:
+        return "not a finite number"
+    if name == "kc" and (value == 0 or (value > 0) != (kc_now > 0)):
+        return "kc must be non-zero and keep its sign (the sign sets the action)"
+    if name == "ti" and value <= 0:
+        return "ti must be > 0"
+    if name == "td" and value < 0:
+        return "td must be >= 0"
+    return ""
 
 
 def _number(value: Any) -> float | None:

@@ -19,7 +19,7 @@ import math
 import signal
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -37,6 +37,7 @@ from edge.commands import (
     NetworkControl,
     OperatorState,
     TagCommandSource,
+    TuningControl,
 )
 from edge.config import AppConfig
 from edge.controller import ControllerOutput, LoopState, MultiLoopController, NeuralAugment
@@ -158,6 +159,21 @@ class NeuralWiring(NetworkControl):
         self._next_save = t + self.rt.checkpoint_interval
 
 
+class PidTunings(TuningControl):
+    """The inbox's access to the loops' tunings (a face's engineer changes them)."""
+
+    def __init__(self, controller: MultiLoopController) -> None:
+        self.controller = controller
+
+    def get(self, loop: int) -> dict[str, float]:
+        t = self.controller.pids[loop].tunings
+        return {"kc": t.kc, "ti": t.ti, "td": t.td}
+
+    def set(self, loop: int, name: str, value: float) -> None:
+        pid = self.controller.pids[loop]
+        pid.tunings = replace(pid.tunings, **{name: value})
+
+
 class ControlApp:
     """The wiring of one run: drivers, tag I/O, commands, controller, alarms, observers,
     and one sample's logic."""
@@ -197,6 +213,7 @@ class ControlApp:
             [None] * n,
             network=self.wiring,
             audit_file=cfg.run.audit_file,
+            tunings=PidTunings(self.controller),
         )
         rt = cfg.neural_runtime()
         self.tag_commands = TagCommandSource(

@@ -221,3 +221,39 @@ async def test_subscription_is_notified_each_sample_with_the_sample_time(tmp_pat
         await sub.delete()
         await rig.step(1)  # no longer monitored: reads are answered from the newest snapshot
         assert await heartbeat.read_value() == 5
+
+
+async def test_engineer_changes_a_tuning_bumplessly_operator_may_not(tmp_path: Path) -> None:
+    async with face_rig(tmp_path) as rig, client_for(rig, "erin") as erin, client_for(rig, "otto") as otto:
+        await rig.step(1)
+        await (await node(erin, "Edge.Loops.top.SP")).write_value(ua.Variant(1.0, ua.VariantType.Double))
+        await rig.step(4)
+        with pytest.raises(ua.uaerrors.BadUserAccessDenied):
+            await (await node(otto, "Edge.Loops.top.Kc")).write_value(ua.Variant(0.4, ua.VariantType.Double))
+        with pytest.raises(ua.uaerrors.BadOutOfRange):  # the sign of kc sets the action: not from the face
+            await (await node(erin, "Edge.Loops.top.Kc")).write_value(ua.Variant(-0.2, ua.VariantType.Double))
+        with pytest.raises(ua.uaerrors.BadOutOfRange):
+            await (await node(erin, "Edge.Loops.top.Ti")).write_value(ua.Variant(0.0, ua.VariantType.Double))
+        before = rig.app.last_snapshot
+        assert before is not None
+        await (await node(erin, "Edge.Loops.top.Kc")).write_value(ua.Variant(0.4, ua.VariantType.Double))
+        await rig.step(1)
+        lp = rig.app.last_snapshot.loops[0]  # type: ignore[union-attr]
+        assert lp.kc == 0.4 and await (await node(erin, "Edge.Loops.top.Kc")).read_value() == 0.4
+        # bumpless: the integral absorbs the change of Up, so the output moves by the velocity-form PI
+        # increment with the new kc, not by that plus (kc_new - kc_old) * e (the bump, ~0.12 here)
+        e0, e1 = before.loops[0].sp - before.loops[0].pv, lp.sp - lp.pv
+        increment = 0.4 * (e1 - e0) + 0.4 * 60.0 / lp.ti * e1
+        assert lp.out - before.loops[0].out == pytest.approx(increment, abs=0.01)
+        assert abs((0.4 - 0.2) * e0) > 0.1
+        tuning = [
+            (r["user"], r["new"], r["accepted"], r["reason"].split(":")[0])
+            for r in rig.audit()
+            if r["what"] == "tuning"
+        ]
+        assert tuning == [
+            ("otto", 0.4, False, "BadUserAccessDenied"),
+            ("erin", -0.2, False, "BadOutOfRange"),
+            ("erin", 0.0, False, "BadOutOfRange"),
+            ("erin", 0.4, True, ""),
+        ]

@@ -40,7 +40,7 @@ from asyncua.ua.ua_binary import struct_from_binary
 
 from drivers.base import DriverHealth, Quality
 from drivers.opcua_security import Pki, TrustListValidator, create_certificate, parse_security
-from edge.commands import Command, Kind, Outcome
+from edge.commands import Command, Kind, Outcome, tuning_problem
 from edge.errors import ConfigError
 from edge.face.config import FaceConfig
 from edge.face.shed import ShedWatch
@@ -279,6 +279,13 @@ class FaceServer:
         number = float(value)
         if not math.isfinite(number):
             return None, (ua.StatusCodes.BadOutOfRange, "not a finite number")
+        if spec.kind == "tuning":
+            name = spec.path.rsplit(".", 1)[1].lower()
+            assert op.tunings is not None
+            problem = tuning_problem(name, number, op.tunings.get(i)["kc"])
+            if problem:
+                return None, (ua.StatusCodes.BadOutOfRange, problem)
+            return Command(Kind.TUNING, spec.target, (name, number), "face", user, spec.path), None
         if spec.kind == "output":
             lo, hi = limits.out_limits
             if not lo <= number <= hi:
@@ -304,13 +311,20 @@ class FaceServer:
         lp = next((x for x in snap.loops if x.name == spec.target), None)
         if lp is None:
             return None
+        if spec.kind == "tuning":
+            return getattr(lp, spec.path.rsplit(".", 1)[1].lower())
         return {"setpoint": lp.sp, "mode": lp.mode, "output": lp.out}.get(spec.kind)
 
     def audit_refusal(self, user: User, spec: WriteSpec | None, wv: ua.WriteValue, why: str) -> None:
         new = wv.Value.Value.Value if wv.Value is not None and wv.Value.Value is not None else None
-        kind = {"setpoint": Kind.SETPOINT, "mode": Kind.MODE, "output": Kind.OUTPUT, "learning": Kind.LEARNING}.get(
-            spec.kind if spec is not None else "", Kind.NETWORK
-        )
+        kinds = {
+            "setpoint": Kind.SETPOINT,
+            "mode": Kind.MODE,
+            "output": Kind.OUTPUT,
+            "learning": Kind.LEARNING,
+            "tuning": Kind.TUNING,
+        }
+        kind = kinds.get(spec.kind if spec is not None else "", Kind.NETWORK)
         node = spec.path if spec is not None else str(wv.NodeId.Identifier)
         target = spec.target if spec is not None else node
         command = Command(kind, target, new, "face", user.name, node)
@@ -522,9 +536,10 @@ class FaceServer:
             await self._var(obj, f"{p}.SPQuality", "SPQuality", "", S, _loop(i, lambda lp: lp.sp_quality.name))
             await self._var(obj, f"{p}.OutLow", "OutLow", out_range[0], D, None)
             await self._var(obj, f"{p}.OutHigh", "OutHigh", out_range[1], D, None)
-            await self._var(obj, f"{p}.Kc", "Kc", 0.0, D, _loop(i, lambda lp: lp.kc))
-            await self._var(obj, f"{p}.Ti", "Ti", 0.0, D, _loop(i, lambda lp: lp.ti))
-            await self._var(obj, f"{p}.Td", "Td", 0.0, D, _loop(i, lambda lp: lp.td))
+            for name in ("Kc", "Ti", "Td"):
+                tuning = await self._var(obj, f"{p}.{name}", name, 0.0, D, _loop(i, operator.attrgetter(name.lower())))
+                await tuning.set_writable(True)
+                self._writable(tuning, f"{p}.{name}", "tuning", lc.name, "engineer", D)
             await self._var(obj, f"{p}.Shed", "Shed", False, B, self._shed_now)
         # the network
         p = f"{ROOT}.Network"

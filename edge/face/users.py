@@ -6,7 +6,7 @@ File format (one user a line, ``#`` comments)::
 
 Roles (``ROLES``, each includes the one before): ``viewer`` reads; ``operator`` also
 writes SP, MODE, the manual OUT, the network on/off and the DCS heartbeat; ``engineer``
-also learning on/off and the checkpoint method. ``edge face adduser FILE NAME --role R``
+also the tunings, learning on/off and the checkpoint method. ``edge face adduser FILE NAME --role R``
 adds or replaces a user, the password read from a prompt or from stdin.
 """
 
