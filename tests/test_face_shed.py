@@ -27,6 +27,7 @@ async def test_dcs_heartbeat_stops_loops_shed_then_restore(tmp_path: Path) -> No
             assert await edge_hb.read_value() == rig.k  # and the edge's own counter moves every sample
         snap = rig.app.last_snapshot
         assert snap is not None and [lp.mode for lp in snap.loops] == ["AUTO", "AUTO"]
+        assert await hb.read_value() == 6  # what the DCS wrote, read back
         assert rig.face.shed is not None and not rig.face.shed.shed
         # the DCS stops: after shed_after (3 samples) the loops shed, applied at the next sample
         await rig.step(3)

@@ -592,7 +592,7 @@ class FaceServer:
         )
         await self._var(health, f"{p}.Version", "Version", self.version, S, None)
         await self._var(health, f"{p}.StartTime", "StartTime", self._start_time, ua.VariantType.DateTime, None)
-        dcs = await self._var(health, f"{p}.DcsHeartbeat", "DcsHeartbeat", 0, U32, None)
+        dcs = await self._var(health, f"{p}.DcsHeartbeat", "DcsHeartbeat", 0, U32, self._dcs_heartbeat)
         await dcs.set_writable(True)
         self._writable(dcs, f"{p}.DcsHeartbeat", "heartbeat", "dcs", "operator", U32)
         self.dcs_heartbeat_node = dcs.nodeid
@@ -603,6 +603,10 @@ class FaceServer:
             dobj = await drivers.add_object(_nid(dp, ns), ua.QualifiedName(name, ns))
             await self._var(dobj, f"{dp}.State", "State", "", S, _driver(name, lambda h: h.state))
             await self._var(dobj, f"{dp}.LastError", "LastError", "", S, _driver(name, lambda h: h.last_error or ""))
+
+    def _dcs_heartbeat(self, snap: Snapshot) -> int:
+        value = self.shed.written if self.shed is not None else None
+        return int(value) if isinstance(value, int) else 0
 
     def _shed_now(self, snap: Snapshot) -> bool:
         return self.shed is not None and self.shed.shed

@@ -36,13 +36,13 @@ class ShedWatch:
         self.shed = False
         self.sheds = 0  # how many times the heartbeat was lost
         self._value: Any = None
-        self._written: Any = None  # the latest value the DCS wrote on the face node
+        self.written: Any = None  # the latest value the DCS wrote on the face node (published back)
         self._since: float | None = None  # run time of the last change
         self._before: dict[str, str] = {}  # loop -> requested mode before the shed
 
     def dcs_wrote(self, value: Any) -> None:
         """The DCS wrote the face's heartbeat node (the server task)."""
-        self._written = value
+        self.written = value
 
     def is_shed(self, loop: str) -> bool:
         return self.shed
@@ -53,7 +53,7 @@ class ShedWatch:
             state = snap.tags.get(self.hb.tag)
             value = state.value if state is not None and state.quality.value == "GOOD" else None
         else:
-            value = self._written
+            value = self.written
         changed = value is not None and value != self._value
         if self._since is None or changed:
             self._since = snap.t
