@@ -31,7 +31,7 @@ PASSWORDS = {"vera": "viewer-pw", "otto": "operator-pw", "erin": "engineer-pw"}
 ROLES = {"vera": "viewer", "otto": "operator", "erin": "engineer"}
 
 
-def config_text(tmp_path: Path, face_extra: str = "", faults: str = "[]") -> str:
+def config_text(tmp_path: Path, face_extra: str = "", faults: str = "[]", top_extra: str = "") -> str:
     return (
         textwrap.dedent(
             f"""
@@ -51,6 +51,7 @@ def config_text(tmp_path: Path, face_extra: str = "", faults: str = "[]") -> str
           - {{name: top, pv: y1, sp: 0.0, out: u1, kc: 0.2, ti: 4.44 min}}
           - {{name: bottom, pv: y2, sp: 0.0, out: u2, kc: -0.04, ti: 2.67 min}}
         disturbances: [d]
+        {top_extra}
         face:
           port: 0
           pki: {tmp_path / "face-pki"}
@@ -105,11 +106,13 @@ async def until(cond: Callable[[], Any], what: str, timeout: float = 10.0) -> No
 
 
 @asynccontextmanager
-async def face_rig(tmp_path: Path, face_extra: str = "", faults: str = "[]", trust: bool = True) -> AsyncIterator[Rig]:
+async def face_rig(
+    tmp_path: Path, face_extra: str = "", faults: str = "[]", trust: bool = True, top_extra: str = ""
+) -> AsyncIterator[Rig]:
     for name, pw in PASSWORDS.items():
         add_user(tmp_path / "users.txt", name, ROLES[name], pw)
     path = tmp_path / "cfg.yaml"
-    path.write_text(config_text(tmp_path, face_extra, faults), encoding="utf-8")
+    path.write_text(config_text(tmp_path, face_extra, faults, top_extra), encoding="utf-8")
     cfg = load_config(path)
     clock = SimClock()
     app = ControlApp(cfg, clock, build_drivers(cfg, clock))

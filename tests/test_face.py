@@ -257,3 +257,42 @@ async def test_engineer_changes_a_tuning_bumplessly_operator_may_not(tmp_path: P
             ("erin", 0.0, False, "BadOutOfRange"),
             ("erin", 0.4, True, ""),
         ]
+
+
+async def test_network_switches_and_checkpoint_from_the_face(tmp_path: Path) -> None:
+    checkpoint = tmp_path / "net.npz"
+    neural = f"neural: {{preset: lee-park-2000-ff2, checkpoint: {checkpoint}, checkpoint_interval: 600 min}}"
+    async with (
+        face_rig(tmp_path, top_extra=neural) as rig,
+        client_for(rig, "otto") as otto,
+        client_for(rig, "erin") as erin,
+    ):
+        await rig.step(1)
+        state = await node(otto, "Edge.Network.State")
+        from edge.face.server import NETWORK_STATES
+
+        await (await node(otto, "Edge.Network.Enable")).write_value(ua.Variant(False, ua.VariantType.Boolean))
+        await rig.step(1)
+        assert NETWORK_STATES[await state.read_value()] == "OFF"
+        assert await (await node(otto, "Edge.Network.Enable")).read_value() is False
+        await (await node(otto, "Edge.Network.Enable")).write_value(ua.Variant(True, ua.VariantType.Boolean))
+        await rig.step(1)
+        assert NETWORK_STATES[await state.read_value()] == "LEARNING"
+        await (await node(erin, "Edge.Network.Learning")).write_value(ua.Variant(False, ua.VariantType.Boolean))
+        await rig.step(1)
+        assert NETWORK_STATES[await state.read_value()] == "FROZEN"
+        assert "erin" in await (await node(otto, "Edge.Network.Reason")).read_value()
+        assert len(await (await node(otto, "Edge.Network.Share")).read_value()) == 2
+        assert not checkpoint.exists()
+        net = await node(erin, "Edge.Network")
+        saved = await net.call_method(await node(erin, "Edge.Network.SaveCheckpoint"))
+        assert saved == str(checkpoint) and checkpoint.exists()
+        await rig.step(1)
+        assert await (await node(otto, "Edge.Network.LastCheckpoint")).read_value() == 3 * 60.0
+        records = [(r["user"], r["node"], r["new"], r["accepted"]) for r in rig.audit() if r["source"] == "face"]
+        assert records == [
+            ("otto", "Edge.Network.Enable", "OFF", True),
+            ("otto", "Edge.Network.Enable", "LEARNING", True),
+            ("erin", "Edge.Network.Learning", "FROZEN", True),
+            ("erin", "Edge.Network.SaveCheckpoint", "save checkpoint", True),
+        ]
