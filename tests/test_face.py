@@ -198,6 +198,9 @@ class _Changes:
         dv = data.monitored_item.Value  # type: ignore[attr-defined]
         self.seen.append((str(n), val, dv.SourceTimestamp.timestamp()))
 
+    def has(self, name: str, value: object) -> bool:
+        return any(n == name and v == value for n, v, _ in self.seen)
+
 
 async def test_subscription_is_notified_each_sample_with_the_sample_time(tmp_path: Path) -> None:
     async with face_rig(tmp_path) as rig, client_for(rig, "otto") as client:
@@ -211,8 +214,7 @@ async def test_subscription_is_notified_each_sample_with_the_sample_time(tmp_pat
         await (await node(client, "Edge.Loops.top.SP")).write_value(ua.Variant(1.5, ua.VariantType.Double))
         for _ in range(3):
             await rig.step(1)
-            k = rig.k
-            await until(lambda k=k: (str(heartbeat), k) in [(n, v) for n, v, _ in changes.seen], "the heartbeat")
+            await until(lambda: changes.has(str(heartbeat), rig.k), "the heartbeat")
         values = [v for n, v, _ in changes.seen if n == str(heartbeat)]
         assert values == [1, 2, 3, 4]
         assert [v for n, v, _ in changes.seen if n == str(sp)] == [0.0, 1.5]  # unchanged values are not re-sent
