@@ -7,10 +7,14 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-from asyncua import ua
-from face_fixtures import client_for, face_rig, node, until
+from asyncua import Client, ua
+from face_fixtures import client_for, config_text, face_rig, node, until
 
-from edge.face.server import MODES
+from edge.build import build_drivers
+from edge.clock import SimClock
+from edge.config import load_config
+from edge.face.server import MODES, start_face
+from edge.runtime import ControlApp
 
 LOOP_CHILDREN = {
     "PV", "SP", "OUT", "OUT_P", "OUT_I", "OUT_D", "OUT_N", "MODE", "RequestedMode", "FailsafeReason",
@@ -298,3 +302,29 @@ async def test_network_switches_and_checkpoint_from_the_face(tmp_path: Path) -> 
             ("erin", "Edge.Network.Learning", "FROZEN", True),
             ("erin", "Edge.Network.SaveCheckpoint", "save checkpoint", True),
         ]
+
+
+async def test_security_none_only_by_name_with_a_warning_and_anonymous_reads_only(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    text = config_text(tmp_path).replace(f"  users_file: {tmp_path / 'users.txt'}\n", "  security: [none]\n")
+    (tmp_path / "cfg.yaml").write_text(text, encoding="utf-8")
+    cfg = load_config(tmp_path / "cfg.yaml")
+    clock = SimClock()
+    app = ControlApp(cfg, clock, build_drivers(cfg, clock))
+    with caplog.at_level("WARNING", logger="edge.face"):
+        face = await start_face(app)
+    try:
+        assert any("security 'none'" in r.getMessage() for r in caplog.records)
+        assert not (tmp_path / "face-pki").exists()  # no certificate needed, none made
+        client = Client(face.endpoint, timeout=5)
+        await client.connect()
+        try:
+            ns = await client.get_namespace_index("urn:edge-controller:face")
+            sp = client.get_node(ua.NodeId("Edge.Loops.top.SP", ns))  # type: ignore[arg-type]
+            with pytest.raises(ua.uaerrors.BadUserAccessDenied):  # anonymous: a viewer
+                await sp.write_value(ua.Variant(1.0, ua.VariantType.Double))
+        finally:
+            await client.disconnect()
+    finally:
+        await face.stop()
