@@ -462,6 +462,12 @@ def _check_face(cfg: AppConfig, p: _Problems) -> None:
     hb = cfg.face.heartbeat
     if hb is not None and hb.tag is not None and hb.tag not in cfg.tags:
         p.add(("face", "heartbeat", "tag"), f"tag {hb.tag!r} is used but not defined under 'tags'")
+    if hb is not None and hb.write_tag is not None:
+        tag = cfg.tags.get(hb.write_tag)
+        if tag is None or not tag.writable:
+            p.add(("face", "heartbeat", "write_tag"), f"tag {hb.write_tag!r} must be defined with 'writable: true'")
+        elif hb.write_tag in {lp.out for lp in cfg.loops}:
+            p.add(("face", "heartbeat", "write_tag"), f"tag {hb.write_tag!r} is a loop's output")
     if not _is_loopback(cfg.face.host):
         import logging
 

@@ -238,6 +238,7 @@ class ControlApp:
         self.stats: SchedulerStats | None = None
         self.last_snapshot: Snapshot | None = None
         self.handed_back: set[str] = set()  # output tags the edge does not write (a shed face hands them back)
+        self.extra_outputs: dict[str, float] = {}  # written with the loops' outputs (a face's heartbeat tag)
         self.metrics_port: int | None = None
 
     # ------------------------------------------------------------ one sample
@@ -275,6 +276,7 @@ class ControlApp:
             self.wiring.maybe_save(t)
         await self.io.write_outputs(
             {loop.out: float(out.u[i]) for i, loop in enumerate(self.loops) if loop.out not in self.handed_back}
+            | self.extra_outputs
         )
         reasons = [
             (extras.reasons[i] or "output not finite or outside limits") if s is LoopState.FAILSAFE else ""

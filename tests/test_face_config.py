@@ -45,6 +45,8 @@ def test_no_face_block_no_face(tmp_path: Path) -> None:
         ("heartbeat: {source: tag, tag: missing}", "tag 'missing' is used but not defined"),
         ("shed: {top: {on_shed: value}}", "needs a finite 'value'"),
         ("password: secret", "unknown key"),
+        ("heartbeat: {write_tag: u1}", "is a loop's output"),
+        ("heartbeat: {write_tag: y1}", "must be defined with 'writable: true'"),
     ],
 )
 def test_face_config_errors_are_located(tmp_path: Path, extra: str, message: str) -> None:

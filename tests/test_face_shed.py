@@ -3,11 +3,18 @@ written by a client, or a tag) that stops -> the loops shed; it resumes -> they 
 
 from __future__ import annotations
 
+import textwrap
 from pathlib import Path
 
 import pytest
 from asyncua import ua
 from face_fixtures import client_for, face_rig, node
+
+from edge.build import build_drivers
+from edge.clock import SimClock
+from edge.config import load_config
+from edge.face.server import start_face
+from edge.runtime import ControlApp
 
 SHED = """
 heartbeat: {source: node, shed_after: 3 min}
@@ -68,3 +75,50 @@ async def test_hand_back_stops_writing_the_output(tmp_path: Path) -> None:
         top = rig.app.last_snapshot.loops[0]  # type: ignore[union-attr]
         assert top.mode == "MAN" and top.out == pytest.approx(0.7)  # the edge's view moves
         assert float(plant.u[0]) == written  # but the output is the DCS's: not written
+
+
+async def test_the_edge_writes_its_counter_to_a_dcs_tag(tmp_path: Path) -> None:
+    """``heartbeat.write_tag``: the sample counter goes out through a driver with the outputs."""
+    text = """
+    sample_period: 1 min
+    drivers:
+      plant:
+        type: simulator
+        options:
+          scenario: none
+          plant:
+            model: null
+            outputs: [y1]
+            manipulated: [u1, hb]
+            disturbances: []
+            channels: [[{gain: 1.0, tau: 5 min, delay: 1 min}, null]]
+    tags:
+      y1: {driver: plant, address: y1, limits: [-20, 20]}
+      u1: {driver: plant, address: u1, writable: true, limits: [-5, 5]}
+      hb: {driver: plant, address: hb, writable: true, limits: [0, 9]}
+    loops:
+      - {name: top, pv: y1, sp: 0.0, out: u1, kc: 0.2, ti: 4 min}
+    face:
+      port: 0
+      security: [none]
+      heartbeat: {write_tag: hb, shed_after: 60 min}
+    """
+    (tmp_path / "cfg.yaml").write_text(textwrap.dedent(text), encoding="utf-8")
+    cfg = load_config(tmp_path / "cfg.yaml")
+    clock = SimClock()
+    app = ControlApp(cfg, clock, build_drivers(cfg, clock))
+    face = await start_face(app)
+    plant = app.drivers["plant"].host  # type: ignore[attr-defined]
+    seen = []
+    try:
+        await app.io.activate()
+        for k in range(1, 13):
+            await clock.sleep_until(k * 60.0)
+            await app.sample(k, k * 60.0)
+            seen.append(float(plant.u[1]))
+    finally:
+        await app.shutdown()
+        app.observers.close()
+        await face.stop()
+    # sample 1 writes nothing yet; then the counter, wrapping below the tag's upper limit 9
+    assert seen == [0.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0, 0.0, 1.0, 2.0]

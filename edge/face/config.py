@@ -58,7 +58,9 @@ class HeartbeatConfig(StrictModel):
     source: Literal["node", "tag"] = "node"
     tag: str | None = Field(default=None, description="source 'tag': the tag holding the DCS's counter")
     shed_after: Duration = Field(default=10.0, description="unchanged this long: the loops shed")
-    write_tag: str | None = Field(default=None, description="reserved: a DCS tag the edge writes its counter to")
+    write_tag: str | None = Field(
+        default=None, description="a writable tag the edge writes its own counter to each sample (0, 1, ... wrapping)"
+    )
 
     @field_validator("shed_after")
     @classmethod
@@ -71,8 +73,6 @@ class HeartbeatConfig(StrictModel):
     def _tag_given(self) -> HeartbeatConfig:
         if self.source == "tag" and self.tag is None:
             raise ValueError("source 'tag' needs 'tag'")
-        if self.write_tag is not None:
-            raise ValueError("write_tag is not implemented yet; the edge's heartbeat is the face node Health.Heartbeat")
         return self
 
 

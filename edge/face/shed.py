@@ -39,6 +39,9 @@ class ShedWatch:
         self.written: Any = None  # the latest value the DCS wrote on the face node (published back)
         self._since: float | None = None  # run time of the last change
         self._before: dict[str, str] = {}  # loop -> requested mode before the shed
+        limits = app.cfg.tags[self.hb.write_tag].limits if self.hb.write_tag is not None else None
+        # the counter wraps below the tag's upper limit (and below 2**15: any register holds it)
+        self._wrap = max(2, min(2**15, int(limits[1]) + 1 if limits is not None else 2**15))
 
     def dcs_wrote(self, value: Any) -> None:
         """The DCS wrote the face's heartbeat node (the server task)."""
@@ -48,6 +51,8 @@ class ShedWatch:
         return self.shed
 
     def observe(self, snap: Snapshot) -> None:
+        if self.hb.write_tag is not None:  # the edge's own counter, written with the next sample's outputs
+            self.app.extra_outputs[self.hb.write_tag] = float((snap.k + 1) % self._wrap)
         if self.hb.source == "tag":
             assert self.hb.tag is not None
             state = snap.tags.get(self.hb.tag)

@@ -22,6 +22,7 @@ class ControlSurface(Protocol):
     inbox: CommandInbox
     operator: OperatorState
     handed_back: set[str]  # output tags the runtime does not write
+    extra_outputs: dict[str, float]  # tags the runtime writes with the loops' outputs
 
     @property
     def loops(self) -> Sequence[LoopConfig]: ...
