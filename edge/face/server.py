@@ -10,6 +10,8 @@
   answered at once: a role that may not write the node -> BadUserAccessDenied (asyncua's
   permission ruleset, per node); a manual OUT outside the limits or a MODE that is not
   AUTO/MAN -> BadOutOfRange; a remote SP -> BadNotWritable. Every write is one audit line.
+* Who may write what: edge.face.access (asyncua's user manager, permission ruleset and
+  attribute service).
 * Security: asyncua's policies, its certificate generation and TrustStore /
   CertificateValidator through ``drivers.opcua_security`` (refused client certificates
   land in ``pki/rejected/certs``); users from the hash file (edge.face.users).
@@ -25,7 +27,6 @@ import math
 import operator
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -33,19 +34,16 @@ from typing import Any
 from asyncua import Node, Server, ua
 from asyncua.common.instantiate_util import instantiate
 from asyncua.common.structures104 import new_enum
-from asyncua.crypto.permission_rules import PermissionRuleset, User, UserRole
-from asyncua.server.address_space import AttributeService
-from asyncua.server.user_managers import UserManager
-from asyncua.ua.ua_binary import struct_from_binary
+from asyncua.crypto.permission_rules import User
 
 from drivers.base import DriverHealth, Quality
 from drivers.opcua_security import Pki, TrustListValidator, create_certificate, parse_security
 from edge.commands import Command, Kind, Outcome, tuning_problem
 from edge.errors import ConfigError
+from edge.face.access import Attributes, Rules, Users, WriteSpec
 from edge.face.config import FaceConfig
 from edge.face.shed import ShedWatch
 from edge.face.surface import ControlSurface
-from edge.face.users import ROLES, read_users, verify_password
 from edge.snapshot import LoopSnapshot, Snapshot
 
 log = logging.getLogger("edge.face")
@@ -90,100 +88,6 @@ def _datavalue(value: Any, vtype: ua.VariantType, status: ua.StatusCode | None, 
 
 def status_of(q: Quality) -> ua.StatusCode:
     return ua.StatusCode(ua.UInt32(_STATUS[q]))
-
-
-@dataclass
-class FaceUser(User):
-    """asyncua's User with the face's role (viewer / operator / engineer)."""
-
-    face_role: str = "viewer"
-
-
-@dataclass(frozen=True)
-class WriteSpec:
-    """A writable node: what it commands and the least role allowed to write it."""
-
-    path: str
-    kind: str  # setpoint | mode | output | network | learning | heartbeat
-    target: str  # a loop name, or 'network' / 'dcs'
-    role: str
-    variant: ua.VariantType
-
-
-class _Users(UserManager):
-    """Name + password against the hash file; without a file, anonymous viewers only."""
-
-    def __init__(self, users_file: str | None) -> None:
-        self.users = read_users(users_file) if users_file is not None else None
-
-    def get_user(
-        self, iserver: Any, username: str | None = None, password: str | None = None, certificate: Any = None
-    ) -> User | None:
-        if self.users is None:
-            return FaceUser(role=UserRole.User, name="anonymous", face_role="viewer")
-        entry = self.users.get(username or "")
-        if entry is None or password is None or not verify_password(password, entry.hash):
-            log.warning("face: login refused for user %r", username)
-            return None
-        return FaceUser(role=UserRole.User, name=entry.name, face_role=entry.role)
-
-
-def _role_of(user: User | None) -> str | None:
-    if user is None:
-        return None
-    if user.role is UserRole.Admin:
-        return "engineer"
-    return getattr(user, "face_role", None)
-
-
-def _allows(role: str | None, needed: str) -> bool:
-    return role is not None and ROLES.index(role) >= ROLES.index(needed)
-
-
-class _Rules(PermissionRuleset):
-    """asyncua's per-request hook, deciding per node: a Write to a node beyond the user's
-    role, or a Call of a method beyond it, is refused (BadUserAccessDenied) and audited."""
-
-    def __init__(self, face: FaceServer) -> None:
-        self.face = face
-
-    def check_validity(self, user: User, action_type_id: ua.NodeId, body: Any) -> bool:
-        role = _role_of(user)
-        if role is None:
-            return False
-        if action_type_id == _nid(ua.ObjectIds.WriteRequest_Encoding_DefaultBinary):
-            ok = True
-            params = struct_from_binary(ua.WriteParameters, body.copy())  # asyncua decodes the original later
-            for wv in params.NodesToWrite:
-                spec = self.face.writes.get(wv.NodeId)
-                needed = spec.role if spec is not None else "engineer"
-                if not _allows(role, needed):
-                    ok = False
-                    self.face.audit_refusal(user, spec, wv, f"BadUserAccessDenied: {role} may not write this")
-            return ok
-        if action_type_id == _nid(ua.ObjectIds.CallRequest_Encoding_DefaultBinary):
-            if not _allows(role, "engineer"):
-                for call in struct_from_binary(ua.CallParameters, body.copy()).MethodsToCall:
-                    self.face.audit_call(user, call.MethodId, False, f"BadUserAccessDenied: {role} may not call this")
-                return False
-            self.face.caller = user.name or "-"
-        return True
-
-
-_ADMIN = User(role=UserRole.Admin)  # asyncua's default: the server's own writes
-
-
-class _Attributes(AttributeService):
-    """Client writes to the face's nodes become commands; the server's own writes pass."""
-
-    def __init__(self, aspace: Any, face: FaceServer) -> None:
-        super().__init__(aspace)
-        self.face = face
-
-    async def write(self, params: ua.WriteParameters, user: User = _ADMIN) -> list[ua.StatusCode]:
-        if user.role is UserRole.Admin:
-            return await super().write(params, user)
-        return [self.face.client_write(user, wv) for wv in params.NodesToWrite]
 
 
 class FaceServer:
@@ -440,7 +344,7 @@ class FaceServer:
         server.set_endpoint(self.endpoint)
         server.set_server_name("edge-controller face")
         await server.set_application_uri(APPLICATION_URI)
-        server.set_security_policy([s.server_type() for s in self.security], permission_ruleset=_Rules(self))  # type: ignore[arg-type]
+        server.set_security_policy([s.server_type() for s in self.security], permission_ruleset=Rules(self))  # type: ignore[arg-type]
         if any(not s.insecure for s in self.security):
             self.pki.create()
             cert, key = self.pki.own_pair("face")
@@ -451,12 +355,12 @@ class FaceServer:
             self.validator = TrustListValidator(self.pki, peer="client")
             await self.validator.load()
             server.set_certificate_validator(self.validator)
-        users = _Users(self.cfg.users_file)
+        users = Users(self.cfg.users_file)
         server.iserver.set_user_manager(users)
         server.set_identity_tokens(
             [ua.UserNameIdentityToken] if users.users is not None else [ua.AnonymousIdentityToken]
         )
-        server.iserver.attribute_service = _Attributes(server.iserver.aspace, self)
+        server.iserver.attribute_service = Attributes(server.iserver.aspace, self)
         self.ns = await server.register_namespace(NAMESPACE_URI)
         await self._address_space(server)
         return server
