@@ -69,8 +69,9 @@ def _extra_command_hooks() -> list[Callable[[Any], None]]:
     from edge.cli_certs import add_certs_commands
     from edge.cli_sim import add_sim_commands
     from edge.cli_train import add_train_commands
+    from edge.face.cli import add_face_commands
 
-    return [add_sim_commands, add_train_commands, add_certs_commands]
+    return [add_sim_commands, add_train_commands, add_certs_commands, add_face_commands]
 
 
 def cmd_validate(args: argparse.Namespace) -> int:

@@ -19,7 +19,7 @@ import math
 import signal
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -37,6 +37,7 @@ from edge.commands import (
     NetworkControl,
     OperatorState,
     TagCommandSource,
+    TuningControl,
 )
 from edge.config import AppConfig
 from edge.controller import ControllerOutput, LoopState, MultiLoopController, NeuralAugment
@@ -161,6 +162,21 @@ class NeuralWiring(NetworkControl):
         self._next_save = t + self.rt.checkpoint_interval
 
 
+class PidTunings(TuningControl):
+    """The inbox's access to the loops' tunings (a face's engineer changes them)."""
+
+    def __init__(self, controller: MultiLoopController) -> None:
+        self.controller = controller
+
+    def get(self, loop: int) -> dict[str, float]:
+        t = self.controller.pids[loop].tunings
+        return {"kc": t.kc, "ti": t.ti, "td": t.td}
+
+    def set(self, loop: int, name: str, value: float) -> None:
+        pid = self.controller.pids[loop]
+        pid.tunings = replace(pid.tunings, **{name: value})
+
+
 class ControlApp:
     """The wiring of one run: drivers, tag I/O, commands, controller, alarms, observers,
     and one sample's logic."""
@@ -206,6 +222,7 @@ class ControlApp:
             [None] * n,
             network=self.wiring,
             audit_file=cfg.run.audit_file,
+            tunings=PidTunings(self.controller),
         )
         rt = cfg.neural_runtime()
         self.tag_commands = TagCommandSource(
@@ -229,6 +246,8 @@ class ControlApp:
         self._t0: float | None = None
         self.stats: SchedulerStats | None = None
         self.last_snapshot: Snapshot | None = None
+        self.handed_back: set[str] = set()  # output tags the edge does not write (a shed face hands them back)
+        self.extra_outputs: dict[str, float] = {}  # written with the loops' outputs (a face's heartbeat tag)
         self.metrics_port: int | None = None
 
     # ------------------------------------------------------------ one sample
@@ -264,8 +283,8 @@ class ControlApp:
         out = self.controller.update(frame)
         if self.wiring is not None:
             self.wiring.maybe_save(t)
-        written = {loop.out: float(out.u[i]) for i, loop in enumerate(self.loops)}
-        await self.io.write_outputs(written)
+        written = {loop.out: float(out.u[i]) for i, loop in enumerate(self.loops) if loop.out not in self.handed_back}
+        await self.io.write_outputs(written | self.extra_outputs)
         self.frozen.note_outputs(written, deadline)
         reasons = [
             (extras.reasons[i] or "output not finite or outside limits") if s is LoopState.FAILSAFE else ""
@@ -477,7 +496,12 @@ async def run_async(
             loop.add_signal_handler(sig, stop.set)
     for obs in observers:
         app.observers.add(obs)
+    face = None
     try:
+        if cfg.face is not None:  # before the drivers start: a port in use fails the run before any I/O
+            from edge.face.server import start_face
+
+            face = await start_face(app)
         if cfg.run.metrics_port is not None:
             metrics, app.metrics_port = serve_metrics(cfg.run.metrics_host, cfg.run.metrics_port)
             app.observers.add(metrics)
@@ -519,6 +543,8 @@ async def run_async(
                 app.wiring.maybe_save(clock.now() - (app._t0 or 0.0), final=True)
             app.observers.close()
     finally:
+        if face is not None:
+            await face.stop()
         if handle_signals:
             for sig in (signal.SIGINT, signal.SIGTERM):
                 loop.remove_signal_handler(sig)
