@@ -325,7 +325,27 @@ sys.exit(asyncio.run(_serve(server, args)))
 """
 
 
-class ServerProcess:
+class _PeerProcess:
+    """A plant server or node in its own process, stopped by its PID."""
+
+    proc: subprocess.Popen[str] | None = None
+
+    def kill(self) -> None:
+        if self.proc is not None:
+            os.kill(self.proc.pid, signal.SIGKILL)
+            self.proc.wait(10)
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(10)
+
+
+class ServerProcess(_PeerProcess):
     """``edge sim serve --protocol modbus --lockstep`` in its own process, its writes
     appended to a JSON-lines file as they arrive (the record survives SIGKILL)."""
 
@@ -346,20 +366,6 @@ class ServerProcess:
             if line.startswith("serving plant"):
                 return
         raise RuntimeError("plant server not ready in time")
-
-    def kill(self) -> None:
-        if self.proc is not None:
-            os.kill(self.proc.pid, signal.SIGKILL)
-            self.proc.wait(10)
-
-    def stop(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(10)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(10)
 
     def writes(self) -> list[tuple[float, str, float]]:
         if not self.log.exists():
@@ -707,7 +713,7 @@ WB_DBC = ROOT / "config" / "woodberry.dbc"
 CAN_FAULTS = ("peer down at start", "peer killed, back after {outage:g} s")
 
 
-class NodeProcess:
+class NodeProcess(_PeerProcess):
     """``edge sim serve --protocol can --lockstep`` (the plant node and its python-can-remote
     bridge) in its own process: started, waited for by its 'ready:' line, killed by PID."""
 
@@ -736,20 +742,6 @@ class NodeProcess:
                 self.url, self.port = found.group(0), int(found.group(1))
                 return
         raise RuntimeError("plant node not ready in time")
-
-    def kill(self) -> None:
-        if self.proc is not None:
-            os.kill(self.proc.pid, signal.SIGKILL)
-            self.proc.wait(10)
-
-    def stop(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(10)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(10)
 
 
 class BusTap:
