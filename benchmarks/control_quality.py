@@ -9,13 +9,15 @@ Seeds. Three disjoint sets, fixed here and printed in the report:
 
 * training: the 900-min training pattern, seed 0 (``training_pattern`` draws from its own
   seed stream; ``edge train``'s default pattern seed 1 is also training, never a test);
-* validation: test scenarios with seeds 1-3 (every earlier choice of preset, rate and
-  option in docs/NEURAL.md was made on these; this benchmark reports them separately);
-* test: test scenarios with seeds 4000-4019 (20 per kind), first run for this report;
+* validation: test scenarios with seeds 1-8 (every choice of preset, rate and option in
+  docs/NEURAL.md was made on these: 1-3 up to the third round, 1-8 from the fourth; this
+  benchmark reports them separately);
+* test: test scenarios with seeds 5000-5019 (20 per kind), first run for this report;
 * retired test sets, never used again: 2000-2019 (used once before one change made on validation
   seeds; that run is kept in benchmarks/results/control_quality_first_test_run.md) and 3000-3019
   (used once for the report before the performance guard, the derived learning delays and the
-  BPP's start-up rule, all chosen on validation seeds; git history of control_quality.md);
+  BPP's start-up rule, all chosen on validation seeds; git history of control_quality.md) and
+  4000-4019 (the third evaluation's report, before the fourth round);
 * smoke (``--quick`` only): seeds 900-901, so a smoke run never looks at a test seed.
 
 Test scenarios (600 min each, ``sim.scenarios``): servo (random setpoint steps), regulatory
@@ -71,9 +73,10 @@ CONFIG = ROOT / "config" / "woodberry-neural.yaml"
 DEFAULT_PRESET = "lee-park-2000-ff2"
 LITERAL_PRESET = "lee-park-2000"
 TRAINING_SEED = 0
-VALIDATION_SEEDS = [1, 2, 3]
-TEST_SEEDS = list(range(4000, 4020))
-RETIRED_TEST_SEEDS = list(range(2000, 2020)) + list(range(3000, 3020))  # looked at once: never a test set again
+VALIDATION_SEEDS = list(range(1, 9))  # 1-3 until the fourth round, 4-8 added then
+TEST_SEEDS = list(range(5000, 5020))
+# looked at once each (first, second and third evaluations): never a test set again
+RETIRED_TEST_SEEDS = list(range(2000, 2020)) + list(range(3000, 3020)) + list(range(4000, 4020))
 SMOKE_SEEDS = [900, 901]
 KINDS = ("servo", "regulatory", "mixed")
 WINDOW = 900 * 60.0  # one training-pattern cycle
@@ -753,7 +756,7 @@ def main(argv: Sequence[str] | None = None) -> Report:
         f"Seeds: training pattern seed {TRAINING_SEED} (adaptation windows: {TRAINING_SEED + 1}); validation test "
         f"seeds {VALIDATION_SEEDS} (all earlier choices were made there); **test seeds {TEST_SEEDS[0]}-"
         f"{TEST_SEEDS[-1]}** ({len(args.seeds)} used per kind{', NOT in this --quick run: smoke seeds ' + str(SMOKE_SEEDS) if args.quick else ''}), first run for this report (retired, never used again: "
-        f"{RETIRED_TEST_SEEDS[0]}-{RETIRED_TEST_SEEDS[19]} and {RETIRED_TEST_SEEDS[20]}-{RETIRED_TEST_SEEDS[-1]}). Every number below is a "
+        f"{', '.join(f'{RETIRED_TEST_SEEDS[i]}-{RETIRED_TEST_SEEDS[i + 19]}' for i in range(0, len(RETIRED_TEST_SEEDS), 20))}). Every number below is a "
         "ratio of ISE to PI alone on the same plant and scenario, per output; tables give the mean over the test "
         "seeds, the worst test and the 10-90 % spread.\n",
     )
