@@ -14,7 +14,16 @@ from typing import Protocol
 
 
 class Clock(Protocol):
-    """What the scheduler and drivers need: the time now and a way to wait for a deadline."""
+    """What the scheduler and drivers need: the time now and a way to wait for a deadline.
+
+    ``waits_instantly`` says that ``sleep_until`` returns without waiting any real time
+    (simulated time jumping to the deadline): there is nothing to interrupt, so the
+    scheduler need not race the wait against its stop event (a task per sample, 12 us of
+    a fast simulated sample's ~300). The scheduler asks the clock this, never its class.
+    """
+
+    @property
+    def waits_instantly(self) -> bool: ...
 
     def now(self) -> float: ...
 
@@ -23,6 +32,10 @@ class Clock(Protocol):
 
 class WallClock:
     """Monotonic wall time in seconds; ``sleep_until`` waits for an absolute deadline."""
+
+    @property
+    def waits_instantly(self) -> bool:
+        return False
 
     def now(self) -> float:
         return time.monotonic()
@@ -50,6 +63,11 @@ class SimClock:
         self._now = float(start)
         self.speed = speed or None
         self._wall0: float | None = None  # wall time at which simulated time was _now (speed mode)
+
+    @property
+    def waits_instantly(self) -> bool:
+        """As fast as possible (no ``speed``): a wait is a jump, no real time passes."""
+        return not self.speed
 
     def now(self) -> float:
         if self.speed and self._wall0 is not None:

@@ -16,7 +16,7 @@ from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from edge.clock import Clock, SimClock
+from edge.clock import Clock
 
 
 @dataclass
@@ -105,9 +105,10 @@ class Scheduler:
     async def _wait(self, deadline: float, stopped: asyncio.Future[Any]) -> None:
         """Until ``deadline`` or ``stop``, whichever comes first: a SIGTERM between samples
         ends the run at once (its safe outputs written then), not up to a period later. A
-        deadline already due, or the simulated clock as fast as possible, does not wait:
-        nothing to interrupt (and no task per sample: 12 us of its ~300)."""
-        if (isinstance(self.clock, SimClock) and not self.clock.speed) or self.clock.now() >= deadline:
+        deadline already due, or a clock whose waits take no real time (``waits_instantly``:
+        the simulated clock as fast as possible), does not wait: nothing to interrupt (and
+        no task per sample: 12 us of its ~300)."""
+        if self.clock.waits_instantly or self.clock.now() >= deadline:
             await self.clock.sleep_until(deadline)
             return
         sleep = asyncio.ensure_future(self.clock.sleep_until(deadline))

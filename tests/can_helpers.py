@@ -24,6 +24,8 @@ WB_DBC = ROOT / "config" / "woodberry.dbc"
 class ManualClock:
     """The runtime clock, set by the test (the driver stamps receipts with it)."""
 
+    waits_instantly = True  # sleep_until only moves the time the test set
+
     def __init__(self, t: float = 0.0) -> None:
         self.t = t
 

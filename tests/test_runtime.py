@@ -309,6 +309,51 @@ def test_stop_ends_the_wait_for_the_next_deadline() -> None:
     asyncio.run(main())
 
 
+def test_the_scheduler_asks_the_clock_whether_its_waits_take_real_time() -> None:
+    """The stop-aware wait (a task racing the stop event) is skipped by the clock's
+    ``waits_instantly`` alone, never by its class: a clock that is no SimClock but waits
+    instantly is awaited in the scheduler's own task, and one that waits for real (a
+    SimClock with a ``speed`` among them) still has its wait ended by ``stop``."""
+
+    class Instant:
+        waits_instantly = True
+
+        def __init__(self) -> None:
+            self.t = 0.0
+            self.tasks: set[asyncio.Task[object] | None] = set()
+
+        def now(self) -> float:
+            return self.t
+
+        async def sleep_until(self, deadline: float) -> None:
+            self.tasks.add(asyncio.current_task())
+            self.t = max(self.t, deadline)
+
+    async def nothing(k: int, deadline: float) -> None:
+        pass
+
+    async def instant() -> None:
+        clock = Instant()
+        stats = await Scheduler(clock, 1.0, nothing, periods=5).run()
+        assert stats.samples == 5 and clock.tasks == {asyncio.current_task()}, clock.tasks
+
+    asyncio.run(instant())
+    assert SimClock().waits_instantly and not SimClock(speed=1e-6).waits_instantly
+
+    stop = asyncio.Event()
+
+    async def then_stop(k: int, deadline: float) -> None:
+        asyncio.get_running_loop().call_soon(stop.set)
+
+    async def slow() -> None:  # 3600 s of simulated period at 1e-6 x real time: the wait is ended by stop
+        stats = await asyncio.wait_for(
+            Scheduler(SimClock(speed=1e-6), 3600.0, then_stop, periods=3, stop=stop).run(), 20.0
+        )
+        assert stats.samples == 1
+
+    asyncio.run(slow())
+
+
 def test_a_sample_woken_periods_late_is_stamped_with_its_own_time() -> None:
     """A controller stopped (SIGSTOP) across deadlines wakes with the old deadline's sample
     still to run: it runs once, on the latest deadline due (its trend row stamped with the
