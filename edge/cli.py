@@ -115,12 +115,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         f"max lateness {result.stats.max_lateness * 1000:.1f} ms"
     )
     for name, value in result.ise.items():
-        good = result.good_samples.get(name, 0)
-        if good == 0:
-            print(f"ISE {name}: n/a (no sample with a good {name} and setpoint)")
-        else:
-            partial = "" if good == result.samples else f" over {good} of {result.samples} samples"
-            print(f"ISE {name}: {value:.4f}  ({cfg.tags[name].unit or 'EU'}^2 min){partial}")
+        print(ise_line(name, value, result.ise_coverage()[name], cfg.tags[name].unit or "EU"))
     if result.network is not None:
         net = result.network
         print(
@@ -140,6 +135,22 @@ def cmd_run(args: argparse.Namespace) -> int:
             print(f"edge: driver {name!r} never reached its device: {reason}", file=sys.stderr)
         return EXIT_RUNTIME
     return EXIT_OK
+
+
+def ise_line(name: str, value: float, coverage: dict[str, Any], unit: str) -> str:
+    """One summary line: the ISE, the samples it covers of those run, and, when it does not
+    cover the whole run with the loop controlling, that it is no result of the scenario
+    (a second run against a plant server that had already served its scenario once printed
+    "ISE y1: 0.0054" over a plant that never moved, 93 of its 100 samples in fail-safe)."""
+    good, of, failsafe = coverage["good"], coverage["of"], coverage["failsafe"]
+    if good == 0:
+        return f"ISE {name}: n/a (no sample with a good {name} and setpoint, of {of} run)"
+    line = f"ISE {name}: {value:.4f}  ({unit}^2 min) over {good} of {of} samples"
+    if failsafe:
+        line += f", its loop in fail-safe for {failsafe}"
+    if not coverage["complete"]:
+        line += ": partial, not a result of the scenario"
+    return line
 
 
 COMMANDS = {"run": cmd_run, "validate": cmd_validate}

@@ -5,10 +5,12 @@ The plant comes from a configuration that uses the in-process ``simulator`` driv
 plant behind Modbus is exactly the one the simulator driver runs. The server binds a
 loopback address only; anything else is refused before a socket is opened.
 
-It runs until SIGINT / SIGTERM, until the configured duration has been simulated (then
-it lingers until the client has been quiet for ``--linger`` seconds, so the client's
-last write and its shutdown write are still answered), or until no request arrived for
-``--idle-exit`` seconds: never unbounded.
+It runs until SIGINT / SIGTERM, until the configured duration has been simulated, or
+until no request arrived for ``--idle-exit`` seconds: never unbounded. After the duration
+a lockstep server exits ``--linger`` seconds after its last sample (the controller's last
+write and its shutdown write come within milliseconds; a later controller's requests do
+not keep a plant alive that will never advance again: it finds no server and says so);
+a real-time server exits once its client has been quiet for ``--linger`` seconds.
 """
 
 from __future__ import annotations
@@ -64,7 +66,8 @@ def add_sim_commands(subparsers: Any) -> None:
         "--linger",
         type=_positive,
         default=2.0,
-        help="after the duration: exit once the client has been quiet this many seconds",
+        help="after the duration: lockstep: exit this many seconds after the last sample, whatever the clients do "
+        "(default 2); real time: exit once the client has been quiet this many seconds",
     )
     serve.add_argument(
         "--idle-exit",
@@ -144,13 +147,19 @@ async def _serve(server: Any, args: argparse.Namespace) -> int:
                 )
                 print(server.map.describe(), flush=True)
             reason = await wait_until_done(
-                stop, lambda: server.last_request, lambda: server.finished, args.linger, args.idle_exit
+                stop,
+                lambda: server.last_request,
+                lambda: server.finished,
+                args.linger,
+                args.idle_exit,
+                lockstep=server.lockstep,
             )
         finally:
             await server.close()
     print(
         f"server exit ({reason}): {server.k} samples served, plant time {server.time / 60:g} min, "
-        f"{len(server.writes)} output writes, {server.rejected_writes} refused",
+        f"{len(server.writes)} output writes, {server.rejected_writes} refused"
+        + (f"; {server.late_reads} reads after the scenario refused" if getattr(server, "late_reads", 0) else ""),
         flush=True,
     )
     return 0

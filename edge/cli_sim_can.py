@@ -90,7 +90,13 @@ async def serve_can(args: argparse.Namespace) -> int:
                 flush=True,
             )
             reason = await wait_until_done(
-                stop, lambda: node.last_command, lambda: node.finished, args.linger, args.idle_exit, "command"
+                stop,
+                lambda: node.last_command,
+                lambda: node.finished,
+                args.linger,
+                args.idle_exit,
+                "command",
+                lockstep=node.lockstep is not None,
             )
         finally:
             await node.close()

@@ -71,6 +71,26 @@ class RunResult:
     drivers: dict[str, dict[str, Any]] = field(default_factory=dict)
     never_connected: list[str] = field(default_factory=list)  # drivers that never reached their device
     trend_error: str | None = None  # why the trend files stopped (a full disk), None if complete
+    failsafe_by_pv: dict[str, int] = field(
+        default_factory=dict
+    )  # per controlled variable: its loop's fail-safe samples
+
+    def ise_coverage(self) -> dict[str, dict[str, Any]]:
+        """How much of the run each ISE covers: its good samples (PV and SP usable) of the
+        samples run, and the samples its loop spent in fail-safe. ``complete`` only when it
+        covers every sample run with the loop controlling; otherwise the ISE measures some
+        samples of the run (a plant server that had already served its scenario, an outage),
+        not the scenario, and must not be read as its result."""
+        out: dict[str, dict[str, Any]] = {}
+        for pv in self.ise:
+            good, failsafe = self.good_samples.get(pv, 0), self.failsafe_by_pv.get(pv, 0)
+            out[pv] = {
+                "good": good,
+                "of": self.samples,
+                "failsafe": failsafe,
+                "complete": self.samples > 0 and good == self.samples and failsafe == 0,
+            }
+        return out
 
 
 def choose_clock(cfg: AppConfig, speed: float | None) -> Clock:
@@ -568,6 +588,7 @@ async def run_async(
         },
         failsafe_samples={lp.name: int(n) for lp, n in zip(cfg.loops, app._failsafe_samples)},
         good_samples={pv: int(n) for pv, n in zip(app.pv_names, app._good)},
+        failsafe_by_pv={lp.pv: int(n) for lp, n in zip(cfg.loops, app._failsafe_samples)},
         network=_network_summary(app),
         drivers={name: {"state": h.state, "last_error": h.last_error, **h.counters} for name, h in health.items()},
         never_connected=[name for name, h in health.items() if h.counters.get("connects", 1) == 0],
@@ -605,6 +626,7 @@ def _write_outputs(app: ControlApp, trend: TrendWriter, result: RunResult, out_d
         "ise": result.ise,
         "ise_units": "EU^2 min",
         "good_samples": result.good_samples,
+        "ise_coverage": result.ise_coverage(),
         "overruns": result.stats.overruns,
         "skipped_samples": result.stats.skipped,
         "max_lateness_s": result.stats.max_lateness,

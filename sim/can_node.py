@@ -29,6 +29,13 @@ A command with an input outside the plant's declared limits is refused whole (th
 database's range is wider than the plant's), before its counter is looked at, so it
 does not take the writer's place in the sequence.
 
+In lockstep, once the scenario is served (``max_samples``), the node sends its last
+sample once (``State`` finished) and then falls silent: the plant will never advance
+again, so a controller that joins then gets no frame, its receive timeouts make the
+values BAD at its first samples and its loops fail safe, rather than control a frozen
+plant. Commands are still taken (the safe outputs of the controller that ran the
+scenario); ``edge sim serve`` exits ``--linger`` seconds after the last sample.
+
 Across processes: python-can's ``virtual`` bus lives in one process. With
 ``bridge=(host, port)`` the node also runs a python-can-remote server (a websocket
 bridge; loopback addresses only) that puts every client on the node's virtual channel,
@@ -345,6 +352,8 @@ class PlantCanNode:
         while True:
             due += codec.cycle_time
             await asyncio.sleep(max(0.0, due - loop.time()))
+            if self.lockstep is not None and self.host.finished:
+                return  # the scenario is served: silent, so a late controller times out at once
             if self.lockstep is not None and "K" in codec.signals:
                 self.send_all()  # in lockstep a K frame always follows its whole sample
             else:

@@ -31,7 +31,13 @@ What the server accepts (each refusal is a Modbus exception, logged, counted in
   register of a float32) answers ILLEGAL_ADDRESS;
 * U finite and within the plant's declared ``input_limits``, else ILLEGAL_VALUE;
 * a request for another unit id answers GATEWAY_NO_RESPONSE (logged once per id),
-  never a traceback.
+  never a traceback;
+* in lockstep, once the scenario is served (``max_samples``), every read answers
+  DEVICE_FAILURE (counted in ``late_reads``, logged once per client): the plant will
+  never advance again, and a controller that connects then must fail safe at its first
+  sample rather than control a frozen plant. Writes are still taken (the safe outputs of
+  the controller that ran the scenario). ``edge sim serve`` then exits ``--linger``
+  seconds after the last sample.
 
 pymodbus's ``action`` callback is not told which client sent a request, so the server
 installs its own connection handler (a ``ServerRequestHandler`` subclass): it answers
@@ -360,7 +366,8 @@ class PlantModbusServer(_LoopbackServer):
         self._holding = [0] * self.map.size("holding")
         self.writes: deque[tuple[int, str, float]] = deque(maxlen=100_000)  # (k, name, value) as written
         self.refusals: Counter[str] = Counter()  # refused write requests by exception name
-        self._refused_peers: set[tuple[Peer | None, ExcCodes]] = set()
+        self.late_reads = 0  # reads refused because the scenario was served (lockstep)
+        self._refused_peers: set[tuple[Peer | None, ExcCodes | str]] = set()
         self.advanced = asyncio.Event()  # set on every advance (for waiting clients in tests / CLI)
         self._ticker: asyncio.Task[None] | None = None
         self.last_request = time.monotonic()  # of the last client request (idle detection)
@@ -436,6 +443,8 @@ class PlantModbusServer(_LoopbackServer):
         """pymodbus calls this on every access, before it answers: serve our registers and
         take the client's writes."""
         self.last_request = time.monotonic()
+        if self.lockstep and self.finished and fc in (FC_READ_INPUT, FC_READ_HOLDING) and values is None:
+            return self._refuse_read_finished(_PEER.get())
         if fc == FC_READ_INPUT and values is None:
             registers[0 : len(self._inputs)] = self._inputs
         elif fc == FC_READ_HOLDING and values is None:
@@ -443,6 +452,23 @@ class PlantModbusServer(_LoopbackServer):
         elif fc in (FC_WRITE_REGISTER, FC_WRITE_REGISTERS, FC_READ_WRITE) and values is not None:
             return self._take_write(address, [int(v) for v in values], _PEER.get())
         return None
+
+    def _refuse_read_finished(self, peer: Peer | None) -> ExcCodes:
+        """A lockstep plant that has served its scenario never advances again: a read then
+        answers DEVICE_FAILURE (the plant is out of service), so a controller that comes
+        late fails safe at its first sample with that reason instead of controlling a
+        frozen plant (logged once per client). Writes are still taken: the controller that
+        ran the scenario writes its safe outputs after the last sample."""
+        if (peer, "finished") not in self._refused_peers:
+            self._refused_peers.add((peer, "finished"))
+            log.warning(
+                "read from %s refused with DEVICE_FAILURE: the scenario is served (%d samples); "
+                "start a new server for another run",
+                _peer_text(peer),
+                self.k,
+            )
+        self.late_reads += 1
+        return ExcCodes.DEVICE_FAILURE
 
     def _refuse(self, code: ExcCodes, peer: Peer | None, why: str) -> ExcCodes:
         """Count and log a refused write (a client refused for the first time: WARNING, then DEBUG)."""

@@ -34,6 +34,12 @@ refused node is applied, to the node or to the plant):
   a U written with a StatusCode that is not Good (OPC UA allows it; asyncua would store
   a null value) is ``BadWriteNotSupported``.
 
+In lockstep, once the scenario is served (``max_samples``), every node reports
+``BadOutOfService``: the plant will never advance again, and a controller that connects
+then fails safe at its first sample with that reason rather than control a frozen plant.
+Writes are still taken (the safe outputs of the controller that ran the scenario);
+``edge sim serve`` exits ``--linger`` seconds after the last sample.
+
 The checks run in asyncua's PreWrite callback, which takes the refused nodes out of the
 request before the address space applies it; PostWrite puts their StatusCodes back in
 place, so the client gets one result per node as it asked.
@@ -160,6 +166,10 @@ def read_users_file(path: Path) -> dict[str, str]:
     return users
 
 
+#: every value's status once a lockstep plant has served its scenario (it never advances again)
+_OUT_OF_SERVICE = ua.StatusCode(ua.UInt32(ua.StatusCodes.BadOutOfService))
+
+
 class PlantOpcUaServer:
     """A PlantHost served as OPC UA variables (see the module docstring)."""
 
@@ -268,8 +278,9 @@ class PlantOpcUaServer:
             return
         now: Any = datetime.now(UTC)  # asyncua's DateTime alias
         values = self.plant_host.values()
+        served = self.lockstep and self.finished
         for signal, node in self._nodes.items():
-            status = self.statuses.get(signal)
+            status = _OUT_OF_SERVICE if served else self.statuses.get(signal)
             if signal == "k":
                 variant = ua.Variant(int(self.forced.get("k", values["k"])), ua.VariantType.UInt32)
             else:
