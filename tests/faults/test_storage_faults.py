@@ -8,7 +8,9 @@ from proc_harness import Controller, fsize_limit, sim_config
 
 
 def test_a_full_disk_stops_the_trend_with_one_line_and_the_control_goes_on(tmp_path: Path) -> None:
-    ctl = Controller(sim_config(tmp_path), tmp_path / "out", preexec=fsize_limit(1000))
+    ctl = Controller(
+        sim_config(tmp_path), tmp_path / "out", preexec=fsize_limit(2000)
+    )  # summary.json (~1.1 kB) fits, the trend does not
     rc, stdout, stderr = ctl.finish()
     assert rc == 0, stderr
     assert "Traceback" not in stderr, stderr
