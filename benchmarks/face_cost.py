@@ -23,6 +23,7 @@ import tempfile
 import time
 from pathlib import Path
 from typing import Any
+from unittest import mock
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -32,6 +33,7 @@ from asyncua import Client, ua  # noqa: E402
 from edge.build import build_drivers  # noqa: E402
 from edge.clock import SimClock  # noqa: E402
 from edge.config import parse_config  # noqa: E402
+from edge.face import server as face_server  # noqa: E402
 from edge.face.server import NAMESPACE_URI, FaceServer, start_face  # noqa: E402
 from edge.runtime import ControlApp  # noqa: E402
 
@@ -73,8 +75,11 @@ def config(tmp: Path, face: bool) -> dict[str, Any]:
     return cfg
 
 
-async def run(samples: int, face_on: bool, tmp: Path, subscribe: bool = True) -> dict[str, list[float]]:
+async def run(
+    samples: int, face_on: bool, tmp: Path, subscribe: bool = True, interval_ms: float = 100.0
+) -> dict[str, list[float]]:
     cfg = parse_config(config(tmp, face_on))
+    tmp.mkdir(parents=True, exist_ok=True)
     clock = SimClock()
     app = ControlApp(cfg, clock, build_drivers(cfg, clock))
     face: FaceServer | None = await start_face(app) if face_on else None
@@ -86,13 +91,13 @@ async def run(samples: int, face_on: bool, tmp: Path, subscribe: bool = True) ->
             client = Client(face.endpoint, timeout=5)
             await client.connect()
             ns = await client.get_namespace_index(NAMESPACE_URI)
-            sub = await client.create_subscription(100, _Counter())
+            sub = await client.create_subscription(interval_ms, _Counter())
             nodes = [
                 client.get_node(ua.NodeId(f"Edge.Loops.loop{i}.{v}", ns))  # type: ignore[arg-type]
                 for i in range(1, N_LOOPS + 1)
                 for v in ("PV", "SP", "OUT", "MODE")
             ]
-            await sub.subscribe_data_change(nodes, sampling_interval=ua.Double(100.0))
+            await sub.subscribe_data_change(nodes, sampling_interval=ua.Double(interval_ms))
         for k in range(1, samples + 1):
             deadline = k * PERIOD
             await clock.sleep_until(deadline)
@@ -134,35 +139,55 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         base = asyncio.run(run(args.samples, False, Path(tmp)))
         idle = asyncio.run(run(args.samples, True, Path(tmp) / "idle", subscribe=False))
+        with mock.patch.object(face_server, "PublishedValue", ua.DataValue):  # before: asyncua deep-copies each
+            copied = asyncio.run(run(args.samples, True, Path(tmp) / "copied", subscribe=True))
         watched = asyncio.run(run(args.samples, True, Path(tmp) / "watched", subscribe=True))
+        faceplate = asyncio.run(run(args.samples, True, Path(tmp) / "faceplate", subscribe=True, interval_ms=1000))
     work = med(base["sample"][50:])
     rows = []
-    for name, times in (("face, no client", idle), ("face, a client subscribed to 40 values", watched)):
+    runs = (
+        ("face, no client", idle),
+        ("face, a client subscribed to 40 values, each notified value deep-copied by asyncua (before)", copied),
+        ("face, a client subscribed to 40 values (PublishedValue: no copy)", watched),
+        ("face, a client subscribed to the 40 values at 1 s (a faceplate): written at that interval", faceplate),
+    )
+    for name, times in runs:
         extra = med(times["sample"][50:]) - work
         publish = med(times["publish"][50:])
+        publish_mean = statistics.fmean(times["publish"][50:])  # a write at the interval comes in bursts
         cost = extra + publish
         rows.append(
-            f"| {name} | {extra * 1e3:.3f} ms | {publish * 1e3:.3f} ms | {cost * 1e3:.3f} ms | "
-            f"**{cost / work * 100:.0f} %** | {cost / PERIOD * 100:.2f} % |"
+            f"| {name} | {extra * 1e3:.3f} ms | {publish * 1e3:.3f} ms ({publish_mean * 1e3:.3f} ms) | "
+            f"{cost * 1e3:.3f} ms | **{cost / work * 100:.0f} %** | {cost / PERIOD * 100:.2f} % |"
         )
     lines = [
         "# What the face costs a sample (benchmarks/face_cost.py)",
         "",
         f"{N_LOOPS} loops, {PERIOD * 1000:.0f} ms sample period, in-process simulator on a SimClock, "
         f"{args.samples} samples per run (the first 50 dropped), medians of one run. The subscribed client "
-        "monitors PV, SP, OUT and MODE of every loop (40 values, 100 ms). The face writes only monitored "
-        "values that changed (each write is a notification); other values are answered from the newest "
-        "Snapshot when read.",
+        "monitors PV, SP, OUT and MODE of every loop (40 values, 100 ms unless said). The face writes only "
+        "monitored values that changed, at most once per the fastest interval of their subscribers (each "
+        "write is a notification); other values are answered from the newest Snapshot when read.",
         "",
         f"Sample's work without a face (median): **{work * 1e3:.3f} ms**.",
         "",
-        "| run | extra sample work | face task publishing | face cost | cost / sample's work | cost / period |",
+        "| run | extra sample work | face task publishing (mean) | face cost | cost / sample's work | cost / period |",
         "|---|---|---|---|---|---|",
         *rows,
         "",
-        "The extra sample work is the server's own tasks (the client's requests, notifications) running in "
-        "the awaits of the sample; publishing is dominated by asyncua's deepcopy of each notified DataValue "
-        "(asyncua/server/monitored_item_service.py `set_current_datavalue`).",
+        "The extra sample work is the server's own tasks (the client's requests, the publish responses) and "
+        "the in-process client's decoding, running in the awaits of the sample. Before (the second row, the "
+        "same run with plain DataValues), publishing was dominated by asyncua's deepcopy of each notified "
+        "DataValue (asyncua/server/monitored_item_service.py `set_current_datavalue`); the face now publishes "
+        "`PublishedValue`s (edge/face/server.py), built afresh per write and never changed, which answer "
+        "deepcopy with themselves. What remains (cProfile of `publish`): about 20 notified values per sample "
+        "(PV and OUT of every loop change every sample), each through asyncua's write path "
+        "(`write_attribute_value` -> `datachange_callback`, about 70 % of publishing; a third of publishing is "
+        "asyncua building each `MonitoredItemNotification`, whose default DataValue guesses its Variant's "
+        "type through a failing enum lookup), the rest the face's pass over its nodes and its values. "
+        "The goal (< 10 % of the sample's work) is out of reach while a subscriber wants 20 changed values "
+        "every sample: asyncua's per-notification path alone is about 70 % of the sample's work. A subscriber "
+        "at 1 s over 100 ms samples gets each node written every tenth sample (last row).",
         "",
         f"Command: `python benchmarks/face_cost.py --samples {args.samples}`",
     ]

@@ -328,3 +328,78 @@ async def test_security_none_only_by_name_with_a_warning_and_anonymous_reads_onl
             await client.disconnect()
     finally:
         await face.stop()
+
+
+def test_published_values_are_not_deep_copied_and_encode_as_plain_datavalues() -> None:
+    """asyncua deep-copies every notified DataValue in case its writer changes it later;
+    the face's values are built afresh per write and never changed, so they answer
+    deepcopy with themselves (85 % of the face's publishing time before,
+    benchmarks/results/face_cost.md), and a notification carrying one is the same bytes
+    as with a plain DataValue (a Bad one too: null value, the StatusCode kept)."""
+    import copy
+    from datetime import UTC, datetime
+
+    from asyncua.common.utils import Buffer
+    from asyncua.ua.ua_binary import struct_from_binary, struct_to_binary
+
+    from edge.face.server import _datavalue
+
+    when = datetime(2026, 12, 14, 9, 0, 0, 250000, tzinfo=UTC)
+    for value, vtype, status in (
+        (1.5, ua.VariantType.Double, None),
+        ([0.25, 0.5], ua.VariantType.Double, None),
+        (2.0, ua.VariantType.Double, ua.StatusCode(ua.UInt32(ua.StatusCodes.Bad))),
+    ):
+        published = _datavalue(value, vtype, status, when)
+        assert copy.deepcopy(published) is published
+        bad = status is not None
+        plain = ua.DataValue(
+            ua.Variant(None, ua.VariantType.Null) if bad else ua.Variant(value, vtype),
+            status or ua.StatusCode(),
+            when,  # type: ignore[arg-type]
+            when,  # type: ignore[arg-type]
+        )
+        wire = struct_to_binary(ua.MonitoredItemNotification(ClientHandle=7, Value=published))
+        assert wire == struct_to_binary(ua.MonitoredItemNotification(ClientHandle=7, Value=plain))
+        back = struct_from_binary(ua.MonitoredItemNotification, Buffer(wire)).Value
+        assert back.SourceTimestamp == when and back.StatusCode.is_bad() == bad
+        assert back.Value.Value == (None if bad else value)
+
+
+async def test_a_node_is_written_at_its_fastest_subscribers_interval(tmp_path: Path) -> None:
+    """A faceplate subscribed at 3 min over 1-min samples needs the heartbeat written every
+    third sample, the newest value each time (asyncua notifies on each write, delivers at
+    the interval); a second client at 20 ms on the same node makes it every sample again,
+    and that client is notified of each sample."""
+    async with face_rig(tmp_path) as rig, client_for(rig, "vera") as slow, client_for(rig, "otto") as fast:
+        aspace = rig.face._srv().iserver.aspace
+        nodeid = ua.NodeId("Edge.Health.Heartbeat", rig.face.ns)  # type: ignore[arg-type]
+
+        def held() -> int:
+            return aspace.read_attribute_value(nodeid, ua.AttributeIds.Value).Value.Value  # type: ignore[no-any-return]
+
+        await rig.step(1)
+        sub = await slow.create_subscription(180_000, _Changes())
+        await sub.subscribe_data_change([await node(slow, "Edge.Health.Heartbeat")])
+        assert rig.face.intervals.interval(nodeid) == 180.0
+        seen = []
+        for _ in range(7):
+            await rig.step(1)
+            seen.append(held())
+        assert seen == [2, 2, 2, 5, 5, 5, 8], seen  # samples 2..8: written at 2 (new item), 5, 8
+
+        changes = _Changes()
+        sub2 = await fast.create_subscription(20, changes)
+        heartbeat = await node(fast, "Edge.Health.Heartbeat")
+        await sub2.subscribe_data_change([heartbeat])
+        assert rig.face.intervals.interval(nodeid) == pytest.approx(0.02)
+        for _ in range(3):
+            await rig.step(1)
+            assert held() == rig.k
+            await until(lambda: changes.has(str(heartbeat), rig.k), f"heartbeat {rig.k} at the fast client")
+        await sub2.delete()  # a whole subscription: asyncua sends no item Delete; the next sample notices
+        await rig.step(1)
+        assert rig.face.intervals.interval(nodeid) == 180.0  # the slow one again
+        written = held()
+        await rig.step(1)
+        assert held() == written  # not due yet

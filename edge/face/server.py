@@ -42,6 +42,7 @@ from edge.commands import Command, Kind, Outcome, tuning_problem
 from edge.errors import ConfigError
 from edge.face.access import Attributes, Rules, Users, WriteSpec
 from edge.face.config import FaceConfig
+from edge.face.intervals import MonitoredIntervals
 from edge.face.shed import ShedWatch
 from edge.face.surface import ControlSurface
 from edge.snapshot import LoopSnapshot, Snapshot
@@ -79,15 +80,39 @@ def _driver(name: str, f: Callable[[DriverHealth], Any]) -> Callable[[Snapshot],
 _Getter = Callable[[Snapshot], tuple[Any, ua.VariantType, ua.StatusCode | None]]
 
 
+class PublishedValue(ua.DataValue):
+    """A DataValue the face publishes: built afresh for each write and never changed after,
+    so it answers ``copy.deepcopy`` with itself.
+
+    asyncua's monitored items deep-copy every notified value
+    (``MonitoredItemValues.set_current_datavalue``) in case the writer changes it in place
+    later; the face never does (a new DataValue, Variant and list per write, nothing
+    written by clients: their writes become commands), and the generic deepcopy of a
+    DataValue was ~85 % of the face's publishing time with one client watching 40 values
+    (benchmarks/results/face_cost.md). Encoding is unchanged: asyncua serialises a
+    notification's value by its field type, DataValue, and a subclass without fields of
+    its own has the same ones.
+    """
+
+    __slots__ = ()
+
+    def __deepcopy__(self, memo: dict[int, Any]) -> PublishedValue:
+        return self
+
+
 def _datavalue(value: Any, vtype: ua.VariantType, status: ua.StatusCode | None, when: datetime) -> ua.DataValue:
     """A published value: a Bad StatusCode carries a null value, never a number."""
     bad = status is not None and status.is_bad()
     variant = ua.Variant(None, ua.VariantType.Null) if bad else ua.Variant(value, vtype)
-    return ua.DataValue(variant, status or ua.StatusCode(), when, when)  # type: ignore[arg-type]
+    return PublishedValue(variant, status or ua.StatusCode(), when, when)  # type: ignore[arg-type]
+
+
+#: one StatusCode per quality, shared by every published value (never changed in place)
+_STATUS_CODES = {q: ua.StatusCode(ua.UInt32(code)) for q, code in _STATUS.items()}
 
 
 def status_of(q: Quality) -> ua.StatusCode:
-    return ua.StatusCode(ua.UInt32(_STATUS[q]))
+    return _STATUS_CODES[q]
 
 
 class FaceServer:
@@ -120,6 +145,9 @@ class FaceServer:
         self._pub: list[tuple[ua.NodeId, _Getter]] = []
         self._attvals: list[Any] | None = None
         self._last: dict[ua.NodeId, tuple[Any, int]] = {}  # what each node holds (changed-only publishing)
+        self._due: dict[ua.NodeId, float] = {}  # run time from which a monitored node may be written again
+        self.intervals = MonitoredIntervals()
+        self._intervals_seen = -1
         self._start_time = datetime.now(UTC)
         self.ns = 0
         self.dcs_heartbeat_node: ua.NodeId | None = None
@@ -361,6 +389,7 @@ class FaceServer:
             [ua.UserNameIdentityToken] if users.users is not None else [ua.AnonymousIdentityToken]
         )
         server.iserver.attribute_service = Attributes(server.iserver.aspace, self)
+        self.intervals.attach(server)
         self.ns = await server.register_namespace(NAMESPACE_URI)
         await self._address_space(server)
         return server
@@ -526,17 +555,26 @@ class FaceServer:
         """Bring the address space up to ``snap``; returns the nodes written.
 
         A node some client monitors (asyncua keeps a data-change callback on it) is written
-        when its value or StatusCode changed since the last sample, stamped with the
-        sample's UTC time as SourceTimestamp (the time the edge saw it change): the
-        subscription then notifies. Any other node is not written at all: a value callback
-        answers a Read from the newest Snapshot (SourceTimestamp: that sample's time), so a
-        value nobody watches costs nothing per sample. ``Health.Heartbeat`` and
-        ``Health.Sample`` change every sample: a client always sees how fresh the view is.
+        when its value or StatusCode differs from what it holds and the fastest interval of
+        its monitored items (edge.face.intervals) has passed since its last write, stamped
+        with the sample's UTC time as SourceTimestamp (the time the edge saw it): the
+        subscription then notifies. So a subscriber sees the newest value at each of its
+        intervals (a faceplate at 1 s over 100 ms samples costs a tenth of the writes), and
+        every change when its interval is the sample period or shorter. Any other node is
+        not written at all: a value callback answers a Read from the newest Snapshot
+        (SourceTimestamp: that sample's time), so a value nobody watches costs nothing per
+        sample. ``Health.Heartbeat`` and ``Health.Sample`` change every sample: a client
+        always sees how fresh the view is.
         """
         server = self._srv()
         when = datetime.fromtimestamp(snap.wall_time or time.time(), UTC)
         aspace = server.iserver.aspace
-        last = self._last
+        last, due, intervals = self._last, self._due, self.intervals
+        intervals.refresh()
+        if intervals.version != self._intervals_seen:  # a subscriber came, went or changed: due at once
+            self._intervals_seen = intervals.version
+            due.clear()
+        now = snap.t
         written = 0
         if self._attvals is None:  # asyncua's per-attribute records: stable once the space is built
             self._attvals = [aspace[nodeid].attributes[ua.AttributeIds.Value] for nodeid, _ in self._pub]
@@ -545,12 +583,19 @@ class FaceServer:
                 if attval.value_callback is None:  # not (or no longer) monitored: answer reads lazily
                     aspace.set_attribute_value_callback(nodeid, ua.AttributeIds.Value, self._reader(get))
                     last.pop(nodeid, None)
+                    due.pop(nodeid, None)
                 continue
+            fresh = attval.value_callback is not None  # just monitored: it holds no written value yet
+            if not fresh and now < due.get(nodeid, now):
+                continue  # written less than its fastest subscriber's interval ago
             value, vtype, status = get(snap)
             key = ("nan" if isinstance(value, float) and value != value else value, status.value if status else 0)
-            if last.get(nodeid) == key and attval.value_callback is None:
+            if last.get(nodeid) == key and not fresh:
                 continue
             last[nodeid] = key
+            interval = intervals.interval(nodeid)
+            if interval > 0:
+                due[nodeid] = now + interval - 1e-9  # a sample at exactly the interval is due
             await aspace.write_attribute_value(nodeid, ua.AttributeIds.Value, _datavalue(value, vtype, status, when))
             written += 1
         return written
