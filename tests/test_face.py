@@ -333,7 +333,7 @@ async def test_security_none_only_by_name_with_a_warning_and_anonymous_reads_onl
 def test_published_values_are_not_deep_copied_and_encode_as_plain_datavalues() -> None:
     """asyncua deep-copies every notified DataValue in case its writer changes it later;
     the face's values are built afresh per write and never changed, so they answer
-    deepcopy with themselves (85 % of the face's publishing time before,
+    deepcopy with themselves (~70 % of the face's publishing time before,
     benchmarks/results/face_cost.md), and a notification carrying one is the same bytes
     as with a plain DataValue (a Bad one too: null value, the StatusCode kept)."""
     import copy

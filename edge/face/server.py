@@ -88,7 +88,7 @@ class PublishedValue(ua.DataValue):
     (``MonitoredItemValues.set_current_datavalue``) in case the writer changes it in place
     later; the face never does (a new DataValue, Variant and list per write, nothing
     written by clients: their writes become commands), and the generic deepcopy of a
-    DataValue was ~85 % of the face's publishing time with one client watching 40 values
+    DataValue was ~70 % of the face's publishing time with one client watching 40 values
     (benchmarks/results/face_cost.md). Encoding is unchanged: asyncua serialises a
     notification's value by its field type, DataValue, and a subclass without fields of
     its own has the same ones.
