@@ -78,6 +78,10 @@ TEST_SEEDS = list(range(5000, 5020))
 # looked at once each (first, second and third evaluations): never a test set again
 RETIRED_TEST_SEEDS = list(range(2000, 2020)) + list(range(3000, 3020)) + list(range(4000, 4020))
 SMOKE_SEEDS = [900, 901]
+# the training pattern of the adaptation windows: a seed no choice has seen (training patterns draw
+# from their own seed stream; the fourth round's choices used patterns 2-3, benchmarks/choices/adapt.py;
+# pattern 1, the earlier rounds' window pattern, was looked at)
+ADAPT_PATTERN_SEED = 5000
 KINDS = ("servo", "regulatory", "mixed")
 WINDOW = 900 * 60.0  # one training-pattern cycle
 
@@ -518,16 +522,20 @@ def adaptation_section(rep: Report, args: argparse.Namespace, wb: dict[str, Any]
         "## Adaptation: the plant changes mid-run (Wood-Berry, 1 min)\n",
         f"Window 0 is the nominal plant; at {WINDOW / 60:.0f} min (`PlantChange`, `plant.changes` in YAML) every "
         f"gain / delay is multiplied as stated and stays so for {args.adapt_windows} windows of 900 min (the training "
-        f"pattern, seed {TRAINING_SEED + 1}: not the pattern the network was trained on). Per window: ISE ratio to PI "
+        f"pattern with seed {ADAPT_PATTERN_SEED}, a seed no choice has seen: the choices were made on patterns 2-3 "
+        "and other changes, benchmarks/choices/adapt.py). Per window: ISE ratio to PI "
         f"alone on the same changed plant and window. learning = the trained default learning on at the runtime rate "
-        f"({rate_scale:g} x); frozen = the same network frozen; retrained = a network trained {args.retrain_cycles} "
+        f"({rate_scale:g} x) with its plant-change detector (`neural.adapt`, on by default: when the closed-loop error "
+        "departs from what the recorded responses predict it learns at `adapt.rate_scale` x the training rate for "
+        "`adapt.duration`); learning, detector off = the same at the runtime rate only; frozen = the same network "
+        f"frozen; retrained = a network trained {args.retrain_cycles} "
         "cycles on the changed plant from fresh weights, then frozen (what learning should approach).\n",
     )
     fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharex=True)
     for ci, (gain, delay) in enumerate(((1.3, 0.7), (0.7, 1.0))):
         change = PlantChange(WINDOW, gain=gain, delay=delay)
         windows = args.adapt_windows + 1
-        pattern = case.pattern(TRAINING_SEED + 1)
+        pattern = case.pattern(ADAPT_PATTERN_SEED)
 
         def windows_of(
             aug: NeuralController, change: PlantChange = change, windows: int = windows, pattern: Scenario = pattern
@@ -536,6 +544,10 @@ def adaptation_section(rep: Report, args: argparse.Namespace, wb: dict[str, Any]
             return r.ise / r.ise_pi, aug
 
         learn, learned = windows_of(fresh_copy(trained, True, rate_scale))
+        plain = fresh_copy(trained, True, rate_scale)
+        if plain.adapt is not None:
+            plain.adapt.cfg = plain.adapt.cfg.model_copy(update={"enabled": False})
+        learn_plain, _ = windows_of(plain)
         frozen, _ = windows_of(fresh_copy(trained, False))
         changed = PlantOptions(gain_scale=gain, delay_scale=delay)
         base = pi_baseline(changed, case.loops, dt=case.dt)
@@ -552,6 +564,7 @@ def adaptation_section(rep: Report, args: argparse.Namespace, wb: dict[str, Any]
             [
                 str(w),
                 f3(learn[w]),
+                f3(learn_plain[w]),
                 f3(frozen[w]),
                 f3(retrained[w]),
                 " / ".join(f"{(a / b - 1) * 100:+.0f} %" for a, b in zip(learn[w], frozen[w], strict=True)),
@@ -560,7 +573,10 @@ def adaptation_section(rep: Report, args: argparse.Namespace, wb: dict[str, Any]
         ]
         rep.add(
             f"### gains x{gain:g}, delays x{delay:g}\n",
-            table(rows, ["window", "learning", "frozen", "retrained", "learning vs frozen (y1 / y2)"]),
+            table(
+                rows,
+                ["window", "learning", "learning, detector off", "frozen", "retrained", "learning vs frozen (y1 / y2)"],
+            ),
             "",
         )
         worst = learn[1:].max()
@@ -569,8 +585,15 @@ def adaptation_section(rep: Report, args: argparse.Namespace, wb: dict[str, Any]
             f"gains x{gain:g} delays x{delay:g}: window {args.adapt_windows} learning/frozen {f2(last)} "
             f"(target <= 0.85), worst window {worst:.3f} x PI (bound 1.1), retrained {f3(retrained[-1])}"
         )
+        detector = learned.adapt
+        said = (
+            f"plant-change detections {detector.detections} (last: {detector.reason})"
+            if detector is not None
+            else "no detector"
+        )
         rep.add(
-            f"Worst learning window after the change: {worst:.3f} x PI; supervisor rollbacks {learned.rollbacks}.\n"
+            f"Worst learning window after the change: {worst:.3f} x PI; supervisor rollbacks {learned.rollbacks}; "
+            f"{said}.\n"
         )
         # servo tests on the changed plant: the network after the windows (frozen) vs DMC with the nominal model
         if DMC is not None:
@@ -753,7 +776,7 @@ def main(argv: Sequence[str] | None = None) -> Report:
     rep.add(
         "# Control quality of the Lee & Park neural controller\n",
         f"Command (reproduces every table and plot here): `{command}`\n",
-        f"Seeds: training pattern seed {TRAINING_SEED} (adaptation windows: {TRAINING_SEED + 1}); validation test "
+        f"Seeds: training pattern seed {TRAINING_SEED} (adaptation windows: pattern {ADAPT_PATTERN_SEED}); validation test "
         f"seeds {VALIDATION_SEEDS} (all earlier choices were made there); **test seeds {TEST_SEEDS[0]}-"
         f"{TEST_SEEDS[-1]}** ({len(args.seeds)} used per kind{', NOT in this --quick run: smoke seeds ' + str(SMOKE_SEEDS) if args.quick else ''}), first run for this report (retired, never used again: "
         f"{', '.join(f'{RETIRED_TEST_SEEDS[i]}-{RETIRED_TEST_SEEDS[i + 19]}' for i in range(0, len(RETIRED_TEST_SEEDS), 20))}). Every number below is a "

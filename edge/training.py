@@ -182,6 +182,53 @@ def pi_pulse_responses(
     return out
 
 
+class _UnStep:
+    """A network stand-in whose output steps from zero to ``size`` on one loop at one sample."""
+
+    def __init__(self, n_loops: int, loop: int, at: int, size: float) -> None:
+        self.n, self.loop, self.at, self.size, self.k = n_loops, loop, at, size, 0
+
+    def step(self, inputs: object) -> np.ndarray:
+        un = np.zeros(self.n)
+        if self.k >= self.at:
+            un[self.loop] = self.size
+        self.k += 1
+        return un
+
+
+def pi_un_step_responses(
+    plant: PlantOptions | FOPDTMatrix, loops: PILoops, *, dt: float | None = None, duration: float = 300 * MIN
+) -> np.ndarray:
+    """PI-only closed-loop error responses e = r - y to a unit step of each loop's Un
+    (loops x loops x samples): entry [i, l, m] is loop i's error m + 1 samples after Un_l
+    stepped (index 0 is the first sample whose measurement the step can have moved), for
+    the plant-change detector (``edge.neural.adapt``): a bump test of the PI output bias,
+    here on the simulator (measured with a small step, scaled to one)."""
+    proto = _plant(plant, dt)
+    n = _loop_count(loops, proto.dt)
+    sp, d = _names(proto, n)
+    length = max(2, int(round(duration / proto.dt)))
+    at, size = 1, 1e-3
+    out = np.zeros((n, n, length))
+    for j in range(n):
+        p = copy.deepcopy(proto)
+        p.reset()
+        sc = servo_step(sp, d, loop=0, size=0.0, duration=(length + at + 2) * proto.dt)
+        traj = simulate(p, loops.controller(_UnStep(n, j, at, size)), sc, length + at + 1)
+        out[:, j, :] = (traj.r - traj.y)[at + 1 : at + 1 + length, :n].T / size
+    return out
+
+
+def adapt_responses(
+    plant: PlantOptions | FOPDTMatrix, loops: PILoops, *, dt: float | None = None, duration: float = 300 * MIN
+) -> np.ndarray:
+    """What the plant-change detector predicts the closed-loop error with: the PI-only error
+    responses to unit steps of every setpoint and disturbance (``pi_step_responses``) and of
+    every loop's Un (``pi_un_step_responses``), loops x inputs x samples."""
+    steps = pi_step_responses(plant, loops, dt=dt, duration=duration)
+    return np.concatenate([steps, pi_un_step_responses(plant, loops, dt=dt, duration=duration)], axis=1)
+
+
 def estimate_dead_times(
     plant: PlantOptions | FOPDTMatrix,
     n_loops: int,
@@ -292,6 +339,9 @@ def train(
     guard = net.perf_guard
     if baseline and guard is not None and guard.responses is None:
         guard.set_responses(pi_step_responses(p, loops, duration=guard.cfg.response_time), "simulator")
+    adapt = net.adapt
+    if baseline and adapt is not None and adapt.cfg.enabled and adapt.responses is None:
+        adapt.set_responses(adapt_responses(p, loops, duration=adapt.cfg.response_time), "simulator")
     if baseline and net.safe and net.cfg.credit == "response" and net.credit_responses is None:
         net.set_credit_responses(pi_pulse_responses(p, loops, horizon=net.cfg.credit_horizon), "simulator")
     # on the simulator the network may be worse than PI while it learns: the guard waits

@@ -39,6 +39,7 @@ from enum import Enum
 import numpy as np
 
 from edge.controller import NeuralInputs
+from edge.neural.adapt import ChangeDetector
 from edge.neural.bpp import BPP
 from edge.neural.config import NeuralConfig, NeuralSetupError
 from edge.neural.guard import PerformanceGuard
@@ -64,6 +65,8 @@ class NeuralStatus:
     updates: int
     rollbacks: int
     last_ratio: tuple[float, ...] | None
+    rate_factor: float = 1.0  # learning rate x this now (the plant-change boost, adapt.py)
+    adapt_reason: str = ""  # why the rate is what it is (the change detector's last decision)
 
 
 def _vector(value: float | list[float], n: int, name: str) -> np.ndarray:
@@ -153,6 +156,8 @@ class NeuralController:
         ratio = self.dt / cfg.eta_period
         # the learning rate is per eta_period: same learning per unit of time at any sample period
         self.eta_sample = cfg.eta * ratio
+        # the training rate: a plant-change boost of a reduced runtime rate never exceeds it
+        self.eta_train = cfg.eta * ratio
         self.decay_keep = (1.0 - cfg.weight_decay) ** ratio if self.safe else 1.0
         # hidden-layer decay per input column (+ bias column): groups may decay differently
         self._decay_w1: float | np.ndarray = self.decay_keep
@@ -165,6 +170,8 @@ class NeuralController:
         # network off when it does worse than PI alone would (guard.py); training suspends it
         self.perf_guard = PerformanceGuard(cfg.guard, n_loops, n_disturbances, dt) if self.safe else None
         self.guard_suspended = False
+        # plant-change detector (adapt.py): raises the learning rate for a while after a change
+        self.adapt = ChangeDetector(cfg.adapt, n_loops, n_disturbances, dt) if self.safe else None
         self.fingerprint = cfg.fingerprint(n_loops, n_disturbances, self.dt)
         self.good_w1, self.good_w2 = self.net.get_weights()
         self._err = np.zeros(n_loops)  # T - O of the last sample
@@ -227,7 +234,11 @@ class NeuralController:
             self._good_run = 0
             self._have_prev = False
             self.bpp.reset()
+            if self.adapt is not None:
+                self.adapt.restart()
             return None
+        if self.adapt is not None and self.adapt.active:
+            self._watch_plant(inputs)
         if self._input_fault:
             self.bpp.push(inputs.y, inputs.u_prev, inputs.r, inputs.r_next, inputs.d)
             self._good_run += 1
@@ -252,6 +263,30 @@ class NeuralController:
                 log.info("learning held: not every loop is in AUTO")
         return self._act(pushed=False, inputs=inputs)
 
+    def _watch_plant(self, inputs: NeuralInputs) -> None:
+        """Feed the plant-change detector one sample (every state: off, Un is zero)."""
+        assert self.adapt is not None
+        if not inputs.all_auto:
+            # a loop in MAN (or the first sample): the PI-only prediction starts afresh
+            self.adapt.restart()
+        self.adapt.observe(inputs.r, inputs.y, inputs.d, inputs.un_prev)
+
+    def learning_rate(self) -> float:
+        """The learning rate per sample now: the runtime rate, or during a plant-change boost
+        ``adapt.rate_scale`` x the training rate (never above it: rate_scale <= 1), whichever
+        is higher."""
+        rate = self.eta_sample
+        if self.adapt is not None and self.adapt.boost_left > 0:
+            rate = max(rate, self.adapt.cfg.rate_scale * self.eta_train)
+        return rate
+
+    def set_adapt_responses(self, responses: object, source: str) -> None:
+        """PI-only closed-loop error responses to unit steps of every setpoint, disturbance
+        and loop's Un (loops x inputs x samples), for the plant-change detector."""
+        if self.adapt is None:
+            raise ValueError("the literal scheme has no plant-change detector")
+        self.adapt.set_responses(responses, source)
+
     def _learn(self, inputs: NeuralInputs) -> None:
         # T(k) - O(k-1) = Un(k-1) + Up(k-1) + Ud(k-1) - O(k-1); = Up + Ud when Un was applied as computed
         err = np.add(inputs.un_prev, inputs.up_prev, out=self._err)
@@ -261,6 +296,7 @@ class NeuralController:
             self.net.descend(self.eta_sample, err)
             self.updates += 1
             return
+        eta = self.learning_rate()
         if self.credit_responses is not None:
             self._learn_by_response(err)
             return
@@ -275,17 +311,17 @@ class NeuralController:
             for j, (d, mask) in enumerate(self._delay_groups):
                 rows[j, :-1] = self._recent[-1 - d]
                 np.multiply(err, mask, out=errs[j])
-            norm = self.net.descend_rows(self.eta_sample, rows, errs, clip=self.cfg.grad_clip)
+            norm = self.net.descend_rows(eta, rows, errs, clip=self.cfg.grad_clip)
         else:
             if self._delay:
                 # gradient at the inputs of k-1-delay, with today's weights
                 self.net.forward(self._recent[-1 - self._delay])
-            norm = self.net.descend(self.eta_sample, err, clip=self.cfg.grad_clip)
+            norm = self.net.descend(eta, err, clip=self.cfg.grad_clip)
         if self.decay_keep != 1.0 or self.cfg.decay_by_signal:
             self.net.w1 *= self._decay_w1
             self.net.w2 *= self.decay_keep
         # |w| <= weight_max after every update
-        self._guard.after_step(self.eta_sample * min(norm, self.cfg.grad_clip) if math.isfinite(norm) else math.inf)
+        self._guard.after_step(eta * min(norm, self.cfg.grad_clip) if math.isfinite(norm) else math.inf)
         self.updates += 1
 
     def set_credit_responses(self, responses: object, source: str) -> None:
@@ -326,11 +362,12 @@ class NeuralController:
         np.minimum(g, self._err_clip, out=g)
         np.maximum(g, -self._err_clip, out=g)
         self.net.forward(self._credit_x[0])
-        norm = self.net.descend(self.eta_sample, g, clip=self.cfg.grad_clip)
+        eta = self.learning_rate()
+        norm = self.net.descend(eta, g, clip=self.cfg.grad_clip)
         if self.decay_keep != 1.0 or self.cfg.decay_by_signal:
             self.net.w1 *= self._decay_w1
             self.net.w2 *= self.decay_keep
-        self._guard.after_step(self.eta_sample * min(norm, self.cfg.grad_clip) if math.isfinite(norm) else math.inf)
+        self._guard.after_step(eta * min(norm, self.cfg.grad_clip) if math.isfinite(norm) else math.inf)
         self.updates += 1
 
     def _act(self, *, pushed: bool, inputs: NeuralInputs) -> np.ndarray | None:
@@ -454,6 +491,8 @@ class NeuralController:
         self._guard.measure()
         if self.perf_guard is not None:
             self.perf_guard.restart()
+        if self.adapt is not None:
+            self.adapt.restart()
         if self.supervisor is not None:
             self._window_start.clear()
             self._window_start.append(self.net.get_weights())
@@ -462,4 +501,6 @@ class NeuralController:
     def status(self) -> NeuralStatus:
         learning_now = self.state is NeuralState.LEARNING and not self._held and not self._input_fault
         ratio = None if self.last_ratio is None else tuple(float(v) for v in self.last_ratio)
-        return NeuralStatus(self.state, self.reason, learning_now, self.updates, self.rollbacks, ratio)
+        factor = self.learning_rate() / self.eta_sample if self.eta_sample > 0 else 1.0
+        adapt = "" if self.adapt is None else (self.adapt.reason if self.adapt.active else "no recorded responses")
+        return NeuralStatus(self.state, self.reason, learning_now, self.updates, self.rollbacks, ratio, factor, adapt)

@@ -64,6 +64,9 @@ def _arrays(augment: NeuralController, fingerprint: str) -> dict[str, np.ndarray
     if guard is not None and guard.responses is not None:
         # the PI-only step responses the guard predicts with (recorded by train())
         arrays["guard_responses"] = guard.responses
+    if augment.adapt is not None and augment.adapt.responses is not None:
+        # the plant-change detector's recorded step responses (setpoints, disturbances, Un)
+        arrays["adapt_responses"] = augment.adapt.responses
     if augment.credit_responses is not None:
         # stored normalised and sign-flipped; loading undoes the flip (the norm is 1 already)
         arrays["credit_responses"] = -augment.credit_responses
@@ -140,6 +143,7 @@ def _check_compatible(
     expected.pop("meta")
     expected.pop("guard_responses", None)  # optional, checked when loaded
     expected.pop("credit_responses", None)
+    expected.pop("adapt_responses", None)
     for key, ref in expected.items():
         if key not in arrays:
             if key in _OPTIONAL:
@@ -218,6 +222,11 @@ def load_checkpoint(path: str | Path, augment: NeuralController, fingerprint: st
             augment.set_credit_responses(arrays["credit_responses"], "checkpoint")
         except ValueError as exc:
             log.warning("%s: checkpoint credit responses ignored (%s); the learning delay is used", path, exc)
+    if "adapt_responses" in arrays and augment.adapt is not None and augment.adapt.responses is None:
+        try:
+            augment.adapt.set_responses(arrays["adapt_responses"], "checkpoint")
+        except ValueError as exc:
+            log.warning("%s: checkpoint adapt responses ignored (%s); the plant-change detector is inactive", path, exc)
     augment.mark_discontinuity()
     log.info(
         "loaded checkpoint %s (%d updates, saved in state %s: %s)",

@@ -214,6 +214,52 @@ class GuardConfig(StrictModel):
     )
 
 
+class AdaptConfig(StrictModel):
+    """Plant-change detector and learning-rate boost (see adapt.py).
+
+    ``responses`` come from commissioning: the guard's PI-only step responses plus each
+    loop's PI-only error response to a step of its Un (``edge.training`` records both on the
+    simulator; the checkpoint carries them). Without them the detector does nothing.
+    ``enabled: false`` switches it off: learning then stays at the runtime rate.
+    """
+
+    enabled: bool = True
+    threshold: float = Field(
+        default=0.05,
+        gt=0,
+        description="a plant change is detected when a loop's residual ISE (actual error minus the error the "
+        "recorded responses predict) exceeds this fraction of the PI-only ISE of the window's steps",
+    )
+    rate_scale: float = Field(
+        default=1.0,
+        gt=0,
+        le=1,
+        description="learning rate after a detection, as a fraction of the training rate (the runtime's "
+        "learning_rate_scale when that is higher): never above the rate the supervisor saw in training",
+    )
+    duration: Duration = Field(default=4500 * 60.0, description="how long the boosted rate lasts after a detection")
+    window: Duration = Field(default=300 * 60.0, description="rolling window of the residual")
+    check_every: Duration = Field(default=10 * 60.0, description="how often the window is judged")
+    hold_off: Duration = Field(
+        default=300 * 60.0, description="no verdict this long after a (re)start (the unknown history flushes)"
+    )
+    rest_d: float | list[float] = Field(
+        default=0.0, description="measured disturbances at rest: a D away from it at the first sample is a step"
+    )
+    response_time: Duration = Field(default=300 * 60.0, description="length of the recorded step responses")
+
+    @model_validator(mode="after")
+    def _durations(self) -> AdaptConfig:
+        for name in ("duration", "window", "check_every", "response_time"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"adapt.{name} must be > 0")
+        if self.hold_off < 0:
+            raise ValueError("adapt.hold_off must be >= 0")
+        if self.window < self.check_every:
+            raise ValueError("adapt.window must be at least adapt.check_every")
+        return self
+
+
 class NeuralConfig(StrictModel):
     """The ``neural:`` block. The defaults are the ``lee-park-2000-safe`` preset."""
 
@@ -279,6 +325,7 @@ class NeuralConfig(StrictModel):
     error_clip: float = Field(default=1.0, gt=0, description="bound on |T-O|/alpha per output (safe scheme)")
     supervisor: SupervisorConfig = Field(default_factory=SupervisorConfig)
     guard: GuardConfig = Field(default_factory=GuardConfig)
+    adapt: AdaptConfig = Field(default_factory=AdaptConfig)
 
     @model_validator(mode="before")
     @classmethod

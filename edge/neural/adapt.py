@@ -1,0 +1,192 @@
+"""Plant-change detector: learn faster for a while when the plant no longer matches its bump tests.
+
+After training, online learning runs at a fraction of the training rate
+(``learning_rate_scale``): at the full rate the network refits itself to the latest pattern
+and ordinary tests get worse. After a plant change that small rate is too slow to adapt.
+This detector tells the two situations apart from data the controller already has.
+
+For a linear plant under linear PI loops the closed-loop error is a superposition of
+responses to every step of a setpoint, a measured disturbance *and the network's own output
+Un*: e_i(k) = sum_j sum_k0 s_j(k0) h_ij(k - k0). The responses h_ij are PI-only closed-loop
+error responses to unit steps, recorded at commissioning (``edge.training.pi_step_responses``
+for setpoints and disturbances, ``edge.training.pi_un_step_responses`` for each loop's Un;
+``train`` records them on the simulator and the checkpoint carries them). On the plant they
+were recorded on, the prediction is exact whatever the network does and whatever the
+setpoints and disturbances do, so the residual e - e_pred is zero: the test is scale-free and
+scenario-free, unlike comparing the ISE with a baseline. When the plant's gains, time
+constants or delays change, the residual grows with the change.
+
+Every ``check_every`` the detector judges a rolling ``window``: the mismatch of loop i is
+its residual ISE divided by the ISE the window's setpoint and disturbance steps would cost PI
+alone if each were isolated (the guard's scale, sum c_ij s_j^2). When a loop's mismatch
+exceeds ``threshold``, the network learns at ``rate_scale`` x the training rate (at most the
+training rate the supervisor saw; never below the runtime rate) for ``duration``, then relaxes
+to the runtime rate. One boost per detection: the detector re-arms only once the mismatch has fallen below
+half the threshold (the plant matches its bump tests again, e.g. after they were re-recorded).
+Every transition is logged on ``edge.neural`` and shown in ``status`` (``rate_factor``,
+``adapt_reason``).
+
+What it cannot know: measurement noise and unmeasured disturbances also raise the residual
+(a false detection costs a period of faster learning, bounded by the training rate and the
+supervisor, never safety); saturating PI outputs make the prediction approximate; after a
+(re)start the unknown history makes the prediction wrong until it has flushed, so no verdict
+is given for ``hold_off``.
+
+Pure logic, no clock: O(loops x response length) per sample.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from edge.neural.config import AdaptConfig
+
+log = logging.getLogger("edge.neural")
+
+
+@dataclass(frozen=True)
+class AdaptVerdict:
+    """The detector's judgement of one window (at a block end)."""
+
+    mismatch: np.ndarray  # per loop; NaN where the window had no excitation
+    fired: bool
+    reason: str
+
+
+class ChangeDetector:
+    """Residual of the recorded-response prediction of the closed-loop error; a learning-rate boost."""
+
+    def __init__(self, cfg: AdaptConfig, n_loops: int, n_disturbances: int, dt: float) -> None:
+        self.cfg = cfg
+        self.n_loops, self.n_dist = n_loops, n_disturbances
+        self.n_exc = 2 * n_loops + n_disturbances  # setpoints, disturbances, then each loop's Un
+        self.dt_min = dt / 60.0
+        self.block = max(1, int(round(cfg.check_every / dt)))
+        self.n_blocks = max(1, int(round(cfg.window / cfg.check_every)))
+        self.hold_blocks = int(round(cfg.hold_off / cfg.check_every))
+        self.boost_samples = max(1, int(round(cfg.duration / dt)))
+        self.responses: np.ndarray | None = None
+        self.source = "none"
+        self.length = 2
+        self._unit_ise = np.zeros((n_loops, n_loops + n_disturbances))
+        self._rest_d = np.broadcast_to(np.asarray(cfg.rest_d, dtype=float), (n_disturbances,)).copy()
+        self.last_mismatch: np.ndarray | None = None
+        self.detections = 0
+        self.boost_left = 0  # samples of boosted learning still to come
+        self.armed = True
+        self.reason = "no change detected"
+        self.restart()
+
+    # -- commissioning data ---------------------------------------------------------------
+    def set_responses(self, responses: object, source: str) -> None:
+        """PI-only error responses to unit steps: loops x (setpoints + disturbances + Un) x samples."""
+        try:
+            h = np.asarray(responses, dtype=float)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"adapt responses are not a table of numbers: {exc}") from exc
+        if h.ndim != 3 or h.shape[:2] != (self.n_loops, self.n_exc) or h.shape[2] < 2 or not np.all(np.isfinite(h)):
+            raise ValueError(
+                f"adapt responses must be {self.n_loops} loops x {self.n_exc} inputs (setpoints, disturbances, "
+                f"Un) x samples of finite values, got shape {h.shape}"
+            )
+        self.responses = h.copy()
+        self.length = h.shape[2]
+        self.source = source
+        self._unit_ise = (h[:, : self.n_loops + self.n_dist] ** 2).sum(axis=2) * self.dt_min
+        self.restart()
+
+    @property
+    def active(self) -> bool:
+        return self.cfg.enabled and self.responses is not None
+
+    # -- running --------------------------------------------------------------------------
+    def restart(self) -> None:
+        """Start the prediction afresh (after a start, MAN, bad inputs); the boost state is
+        about the plant and is kept."""
+        self._pred = np.zeros((self.n_loops, self.length))
+        self._pos = 0
+        self._last: np.ndarray | None = None
+        self._blocks = np.zeros((self.n_blocks, self.n_loops))  # residual ISE per block
+        self._exc_blocks = np.zeros((self.n_blocks, self.n_loops + self.n_dist))  # squared steps per input
+        self._cur_res = np.zeros(self.n_loops)
+        self._cur_exc = np.zeros(self.n_loops + self.n_dist)
+        self._in_block = 0
+        self._n_done = 0
+
+    def observe(self, r: np.ndarray, y: np.ndarray, d: np.ndarray, un_prev: np.ndarray) -> AdaptVerdict | None:
+        """Account one sample: setpoints r, measurements y, disturbances d and the Un applied
+        at the previous sample (zeros when the network was off). A verdict at block ends."""
+        if self.boost_left > 0:
+            self.boost_left -= 1
+            if self.boost_left == 0:
+                self.reason = f"learning-rate boost ended after {self.cfg.duration / 60:g} min: runtime rate again"
+                log.info("adapt: %s", self.reason)
+        if not self.active:
+            return None
+        assert self.responses is not None
+        n = self.n_loops
+        sig = np.concatenate([r[:n], d, un_prev[:n]])
+        if self._last is None:
+            # at rest at the first sample: Y at the setpoint, D at rest_d, no network output
+            self._last = np.concatenate([y[:n], self._rest_d, np.zeros(n)])
+        steps = sig - self._last
+        self._last = sig
+        if np.any(steps):
+            self._cur_exc += steps[: n + self.n_dist] ** 2
+            add = np.tensordot(steps, self.responses, axes=(0, 1))  # loops x length, from now on
+            head = self.length - self._pos
+            self._pred[:, self._pos :] += add[:, :head]
+            self._pred[:, : self._pos] += add[:, head:]
+        e_pred = self._pred[:, self._pos].copy()
+        self._pred[:, self._pos] = 0.0
+        self._pos = (self._pos + 1) % self.length
+        res = (r[:n] - y[:n]) - e_pred
+        self._cur_res += res * res * self.dt_min
+        self._in_block += 1
+        if self._in_block < self.block:
+            return None
+        slot = self._n_done % self.n_blocks
+        self._blocks[slot] = self._cur_res
+        self._exc_blocks[slot] = self._cur_exc
+        self._n_done += 1
+        self._cur_res = np.zeros(n)
+        self._cur_exc = np.zeros(n + self.n_dist)
+        self._in_block = 0
+        return self._judge()
+
+    def _judge(self) -> AdaptVerdict | None:
+        if self._n_done <= self.hold_blocks:
+            return None
+        k = min(self._n_done, self.n_blocks)
+        residual = self._blocks[:k].sum(axis=0)
+        isolated = self._unit_ise @ self._exc_blocks[:k].sum(axis=0)
+        judged = isolated > 0.0
+        if not np.any(judged):
+            return None
+        mismatch = np.where(judged, residual / np.where(judged, isolated, 1.0), np.nan)
+        self.last_mismatch = mismatch
+        over = judged & (mismatch > self.cfg.threshold)
+        if self.armed and np.any(over):
+            self.armed = False
+            self.detections += 1
+            self.boost_left = self.boost_samples
+            text = ", ".join(f"loop {i + 1} {mismatch[i]:.3g}" for i in np.flatnonzero(over))
+            self.reason = (
+                f"plant differs from its recorded responses (residual / PI step ISE: {text} > "
+                f"{self.cfg.threshold:g}): learning at {self.cfg.rate_scale:g} x the training rate for "
+                f"{self.cfg.duration / 60:g} min"
+            )
+            log.warning("adapt: %s", self.reason)
+            return AdaptVerdict(mismatch, True, self.reason)
+        if not self.armed and self.boost_left == 0 and np.all(~judged | (mismatch < 0.5 * self.cfg.threshold)):
+            self.armed = True
+            self.reason = "plant matches its recorded responses again: detector re-armed"
+            log.info("adapt: %s", self.reason)
+        return AdaptVerdict(mismatch, False, "")
+
+    # -- persistence ----------------------------------------------------------------------
+    def responses_array(self) -> np.ndarray | None:
+        return None if self.responses is None else self.responses.copy()

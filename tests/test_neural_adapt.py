@@ -1,0 +1,152 @@
+"""The plant-change detector (edge/neural/adapt.py): the recorded responses predict the
+closed-loop error with the network acting, a changed plant is detected, the learning rate is
+raised (never above the training rate) for a while and relaxes, it is visible and
+off-switchable, and its responses travel in the checkpoint."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from edge.neural import NeuralConfig, NeuralController
+from edge.neural.checkpoint import load_checkpoint, save_checkpoint
+from edge.training import adapt_responses, pi_un_step_responses, wood_berry_loops
+from sim.closed_loop import simulate
+from sim.plant import PlantChange
+from sim.plant_config import PlantOptions
+from sim.scenarios import mixed_test
+
+DT = 60.0
+FAST = {"window": "120 min", "check_every": "10 min", "hold_off": "0 min", "duration": "200 min"}
+
+
+@pytest.fixture(scope="module")
+def responses() -> np.ndarray:
+    return adapt_responses(PlantOptions(), wood_berry_loops(DT), dt=DT)
+
+
+def _acting_net(responses: np.ndarray, learning: bool = False, **adapt: Any) -> NeuralController:
+    """A network with fixed, clearly non-zero weights (a feed-forward on r1 and d) and the
+    detector's responses; learning at a third of the training rate as ``edge run`` does."""
+    cfg = NeuralConfig.preset_config("lee-park-2000-ff2", adapt={**FAST, **adapt})
+    net = NeuralController(cfg, 2, 1, DT)
+    net.set_adapt_responses(responses, "test")
+    net.net.w1[...] = 0.0
+    net.net.w2[...] = 0.0
+    width = net.bpp.row_width
+    net.net.w1[0, : net.bpp.n_inputs : width] = 0.05
+    net.net.w1[1, 4 : net.bpp.n_inputs : width] = 0.05
+    net.net.w2[0, 0] = 0.1
+    net.net.w2[1, 1] = -0.1
+    net.eta_sample /= 3.0
+    net.mark_discontinuity()
+    if not learning:
+        net.freeze("test")
+    return net
+
+
+def _run(net: NeuralController, changes: list[PlantChange], steps: int = 600) -> Any:
+    plant = PlantOptions().build(DT)
+    if changes:
+        from sim.plant import FOPDTMatrix
+
+        plant = FOPDTMatrix(
+            plant.nominal, DT, output_names=plant.output_names, input_names=plant.input_names, changes=changes
+        )
+    sc = mixed_test(["r_y1", "r_y2"], ["d"], seed=5, dt=DT)
+    return simulate(plant, wood_berry_loops(DT).controller(net), sc, steps)  # type: ignore[arg-type]
+
+
+def test_un_step_responses_are_the_closed_loop_error_after_a_step_of_un() -> None:
+    """Index 0 is the first sample after the step; u1 -> y1 has a 1-min delay, so loop 1's
+    error moves from index 1 on, down (Un1 > 0 raises y1), and the PI brings it back."""
+    h = pi_un_step_responses(PlantOptions(), wood_berry_loops(DT), dt=DT, duration=200 * DT)
+    assert h.shape == (2, 2, 200)
+    assert h[0, 0, 0] == pytest.approx(0.0, abs=1e-9) and h[0, 0, 1] < 0
+    assert abs(h[0, 0, -1]) < 1e-3 * np.abs(h[0, 0]).max()  # the integral action removes it
+    assert h[1, 0, :6].max() == pytest.approx(0.0, abs=1e-9)  # u1 -> y2: 7 min dead time
+
+
+def test_prediction_is_exact_on_the_recorded_plant_so_nothing_is_detected(responses: np.ndarray) -> None:
+    """With the network acting, the recorded responses predict the error: the residual is
+    tiny against the threshold and the rate stays the runtime rate."""
+    net = _acting_net(responses)
+    traj = _run(net, [])
+    assert np.abs(traj.un).max() > 0.02  # the network did act
+    assert net.adapt is not None and net.adapt.last_mismatch is not None
+    assert np.nanmax(net.adapt.last_mismatch) < 1e-3
+    assert net.adapt.detections == 0 and net.status.rate_factor == 1.0
+
+
+def test_a_changed_plant_raises_the_rate_to_the_training_rate_then_it_relaxes(
+    responses: np.ndarray, caplog: pytest.LogCaptureFixture
+) -> None:
+    net = _acting_net(responses, learning=True)
+    runtime = net.eta_sample
+    with caplog.at_level(logging.INFO, logger="edge.neural"):
+        _run(net, [PlantChange(0.0, gain=1.3, delay=0.7)], steps=150)
+    assert net.adapt is not None and net.adapt.detections == 1
+    assert net.learning_rate() == pytest.approx(net.eta_train) and net.eta_train == pytest.approx(3 * runtime)
+    status = net.status
+    assert (
+        status.rate_factor == pytest.approx(3.0) and "plant differs from its recorded responses" in status.adapt_reason
+    )
+    assert any("learning at 1 x the training rate" in r.message for r in caplog.records)
+    # after `duration` (200 min) the rate is the runtime rate again, and one detection only
+    with caplog.at_level(logging.INFO, logger="edge.neural"):
+        _run(net, [PlantChange(0.0, gain=1.3, delay=0.7)], steps=300)
+    assert net.learning_rate() == pytest.approx(runtime) and net.adapt.detections == 1
+    assert "boost ended" in net.status.adapt_reason
+
+
+def test_rate_scale_sets_the_boosted_rate_and_enabled_false_switches_it_off(responses: np.ndarray) -> None:
+    half = _acting_net(responses, learning=True, rate_scale=0.5)
+    _run(half, [PlantChange(0.0, gain=1.3, delay=0.7)], steps=150)
+    assert half.learning_rate() == pytest.approx(0.5 * half.eta_train)
+    off = _acting_net(responses, learning=True, enabled=False)
+    _run(off, [PlantChange(0.0, gain=1.3, delay=0.7)], steps=150)
+    assert off.adapt is not None and off.adapt.detections == 0 and not off.adapt.active
+    assert off.learning_rate() == off.eta_sample
+
+
+def test_bad_adapt_settings_are_config_errors_naming_the_key() -> None:
+    from tests.test_neural_presets import _errors
+
+    for key, value in (("rate_scale", 2), ("threshold", 0), ("duration", "0 min"), ("window", "5 min")):
+        text = _errors(2, 1, {"preset": "lee-park-2000-ff2", "adapt": {key: value}})
+        assert "neural.adapt" in text and "Traceback" not in text, text
+    with pytest.raises(ValueError, match="adapt responses"):
+        NeuralController(NeuralConfig.preset_config("lee-park-2000-ff2"), 2, 1, DT).set_adapt_responses(
+            np.zeros((2, 3, 10)), "test"
+        )
+
+
+def test_checkpoint_carries_the_adapt_responses_and_old_checkpoints_load(responses: np.ndarray, tmp_path: Path) -> None:
+    net = _acting_net(responses)
+    path = tmp_path / "n.npz"
+    save_checkpoint(path, net)
+    fresh = NeuralController(NeuralConfig.preset_config("lee-park-2000-ff2"), 2, 1, DT)
+    assert load_checkpoint(path, fresh)
+    assert fresh.adapt is not None and fresh.adapt.source == "checkpoint" and fresh.adapt.active
+    np.testing.assert_array_equal(fresh.adapt.responses, responses)  # type: ignore[arg-type]
+    # a checkpoint written before the detector existed: loads, detector inactive and says so
+    with np.load(path, allow_pickle=False) as data:
+        old = {k: data[k] for k in data.files if k != "adapt_responses"}
+    np.savez(tmp_path / "old.npz", **old)  # type: ignore[arg-type]
+    older = NeuralController(NeuralConfig.preset_config("lee-park-2000-ff2"), 2, 1, DT)
+    assert load_checkpoint(tmp_path / "old.npz", older)
+    assert older.adapt is not None and not older.adapt.active
+    assert older.status.adapt_reason == "no recorded responses"
+
+
+def test_train_records_the_adapt_responses() -> None:
+    from edge.training import train
+
+    res = train(PlantOptions(), wood_berry_loops(DT), NeuralConfig.preset_config("lee-park-2000-ff2"), 1, dt=DT)
+    aug = res.augment
+    assert aug is not None and aug.adapt is not None and aug.adapt.source == "simulator"
+    assert aug.adapt.responses is not None and aug.adapt.responses.shape == (2, 5, 300)
