@@ -78,8 +78,40 @@ def test_prediction_is_exact_on_the_recorded_plant_so_nothing_is_detected(respon
     traj = _run(net, [])
     assert np.abs(traj.un).max() > 0.02  # the network did act
     assert net.adapt is not None and net.adapt.last_mismatch is not None
-    assert np.nanmax(net.adapt.last_mismatch) < 1e-3
+    assert np.nanmax(net.adapt.last_mismatch) < 1e-6
     assert net.adapt.detections == 0 and net.status.rate_factor == 1.0
+
+
+def test_switching_the_network_off_and_on_is_no_step_of_un(responses: np.ndarray) -> None:
+    """The controller hands Un to / from the integrators without a bump, so the detector
+    must not count the switch as a step of Un (it did: a false residual of ~4 %)."""
+    net = _acting_net(responses)
+    plant = PlantOptions().build(DT)
+    ctl = wood_berry_loops(DT).controller(net)
+    sc = mixed_test(["r_y1", "r_y2"], ["d"], seed=5, dt=DT)
+    worst = 0.0
+    for part, (steps, action) in enumerate(((200, None), (150, net.disable), (250, net.enable))):
+        if action is not None:
+            action("test")
+        traj = simulate(plant, ctl, sc, steps, t0=sum((200, 150, 250)[:part]) * DT)  # type: ignore[arg-type]
+        assert net.adapt is not None and net.adapt.last_mismatch is not None
+        worst = max(worst, float(np.nanmax(net.adapt.last_mismatch)))
+        assert traj.network_on.any() == (part != 1)
+    assert worst < 1e-6 and net.adapt.detections == 0
+
+
+def test_the_noise_floor_is_subtracted(responses: np.ndarray) -> None:
+    """Measurement noise raises the residual; ``noise_floor`` (about the noise variance)
+    removes what noise alone gives."""
+    sc = mixed_test(["r_y1", "r_y2"], ["d"], seed=5, dt=DT)
+    found = []
+    for floor in (0.0, 0.05**2):
+        net = _acting_net(responses, noise_floor=floor)
+        noisy = PlantOptions(noise_std=0.05, seed=3).build(DT)
+        simulate(noisy, wood_berry_loops(DT).controller(net), sc, 600)  # type: ignore[arg-type]
+        assert net.adapt is not None and net.adapt.last_mismatch is not None
+        found.append(float(np.nanmax(net.adapt.last_mismatch)))
+    assert found[0] > 0.01 and found[1] < 0.5 * found[0]
 
 
 def test_a_changed_plant_raises_the_rate_to_the_training_rate_then_it_relaxes(

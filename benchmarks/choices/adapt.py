@@ -52,7 +52,7 @@ from benchmarks.control_quality import (
 from edge.neural import NeuralController
 from edge.training import pi_baseline, train
 from sim.plant import PlantChange, wood_berry_channels
-from sim.plant_config import PlantOptions
+from sim.plant_config import PlantChangeSpec, PlantOptions
 
 OUT = Path(__file__).resolve().parents[1] / "results" / "choices_adapt.md"
 CHANGES: dict[str, dict[str, float]] = {
@@ -61,6 +61,8 @@ CHANGES: dict[str, dict[str, float]] = {
     "time constants x1.3": {"tau": 1.3},
 }
 PATTERN_SEEDS = (2, 3)
+THRESHOLDS = (0.005, 0.01, 0.02, 0.05)  # adapt.threshold candidates
+NOISE = (0.01, 0.03)  # measurement noise (std, mol%) on the nominal plant: what raises the residual there
 BOOSTS = (0.66, 1.0)  # adapt.rate_scale: the rate after a detection, x the training rate
 RUNTIME_RATES = (0.33, 0.1)  # neural.learning_rate_scale: the rate of ordinary operation
 
@@ -69,8 +71,9 @@ def with_adapt(aug: NeuralController, enabled: bool, boost: float | None = None)
     """The network with its detector on or off (and another boosted rate), nothing else changed."""
     a = copy.deepcopy(aug)
     assert a.adapt is not None
-    cfg = a.adapt.cfg.model_copy(update={"enabled": enabled, **({"rate_scale": boost} if boost is not None else {})})
-    a.adapt.cfg = cfg
+    a.adapt.reconfigure(
+        a.adapt.cfg.model_copy(update={"enabled": enabled, **({"rate_scale": boost} if boost is not None else {})})
+    )
     return a
 
 
@@ -88,8 +91,17 @@ def largest_mismatch(case: Case, aug: NeuralController, kw: dict[str, float], ki
         return v
 
     a.adapt._judge = watch  # type: ignore[method-assign]
-    changes = [PlantChange(0.0, **kw)] if kw else []
-    run(case.loops.controller(a), case.build(changes), case.scenario(kind, seed))
+    kw = dict(kw)
+    noise = kw.pop("noise", 0.0)
+    floor = kw.pop("floor", 0.0)
+    if floor:
+        a.adapt.reconfigure(a.adapt.cfg.model_copy(update={"noise_floor": floor}))
+    if noise:  # measured noise (seeded per test) on the nominal or the changed plant
+        spec = [PlantChangeSpec(at=0.0, **kw)] if kw else []
+        plant = PlantOptions(noise_std=noise, seed=seed, changes=spec).build(case.dt)
+    else:
+        plant = case.build([PlantChange(0.0, **kw)] if kw else [])
+    run(case.loops.controller(a), plant, case.scenario(kind, seed))
     return max(seen) if seen else float("nan")
 
 
@@ -149,21 +161,25 @@ def main(argv: Sequence[str] | None = None) -> None:
 
     # (1) the detector's mismatch: nominal (false detections) and changed plants
     rows = []
-    for name, kw in [("nominal", {}), *changes.items()]:
+    plants: list[tuple[str, dict[str, float]]] = [("nominal", {})]
+    plants += [(f"nominal, noise {v:g}", {"noise": v}) for v in NOISE]
+    # the floor a commissioning engineer would set: the noise variance (residual ISE per minute)
+    plants += [(f"nominal, noise {v:g}, noise_floor {v * v:g}", {"noise": v, "floor": v * v}) for v in NOISE]
+    plants += list(changes.items())
+    v = NOISE[0]
+    plants += [
+        (f"{k}, noise {v:g}, noise_floor {v * v:g}", {**kw, "noise": v, "floor": v * v}) for k, kw in changes.items()
+    ]
+    for name, kw in plants:
         for kind in case.kinds():
             m = np.array([largest_mismatch(case, trained, kw, kind, s) for s in seeds])
             rows.append(
-                [
-                    name,
-                    kind,
-                    f"{np.nanmin(m):.3g}",
-                    f"{np.nanmax(m):.3g}",
-                    f"{int(np.sum(m > acfg.threshold))} / {len(m)}",
-                ]
+                [name, kind, f"{np.nanmin(m):.3g}", f"{np.nanmax(m):.3g}"]
+                + [f"{int(np.sum(m > t))} / {len(m)}" for t in THRESHOLDS]
             )
     md += [
         "## 1. Detector: largest mismatch per test (residual ISE / PI-only ISE of the steps), frozen network\n",
-        table(rows, ["plant", "test", "smallest", "largest", f"tests detected (> {acfg.threshold:g})"]),
+        table(rows, ["plant", "test", "smallest", "largest"] + [f"detected at {t:g}" for t in THRESHOLDS]),
         "",
     ]
     print("\n".join(md), flush=True)

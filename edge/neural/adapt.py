@@ -27,10 +27,11 @@ Every transition is logged on ``edge.neural`` and shown in ``status`` (``rate_fa
 ``adapt_reason``).
 
 What it cannot know: measurement noise and unmeasured disturbances also raise the residual
-(a false detection costs a period of faster learning, bounded by the training rate and the
+(``noise_floor``, the residual ISE per minute noise alone gives, is subtracted; a false detection costs a period of faster learning, bounded by the training rate and the
 supervisor, never safety); saturating PI outputs make the prediction approximate; after a
 (re)start the unknown history makes the prediction wrong until it has flushed, so no verdict
-is given for ``hold_off``.
+is given for ``hold_off``. When the network goes on or off, Un is handed to or from the PI
+integrators without a bump (edge.controller), so that change of Un is no step.
 
 Pure logic, no clock: O(loops x response length) per sample.
 """
@@ -42,7 +43,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from edge.neural.config import AdaptConfig
+from edge.neural.config import AdaptConfig, NeuralSetupError
 
 log = logging.getLogger("edge.neural")
 
@@ -60,24 +61,36 @@ class ChangeDetector:
     """Residual of the recorded-response prediction of the closed-loop error; a learning-rate boost."""
 
     def __init__(self, cfg: AdaptConfig, n_loops: int, n_disturbances: int, dt: float) -> None:
-        self.cfg = cfg
         self.n_loops, self.n_dist = n_loops, n_disturbances
         self.n_exc = 2 * n_loops + n_disturbances  # setpoints, disturbances, then each loop's Un
+        self.dt = dt
         self.dt_min = dt / 60.0
-        self.block = max(1, int(round(cfg.check_every / dt)))
-        self.n_blocks = max(1, int(round(cfg.window / cfg.check_every)))
-        self.hold_blocks = int(round(cfg.hold_off / cfg.check_every))
-        self.boost_samples = max(1, int(round(cfg.duration / dt)))
         self.responses: np.ndarray | None = None
         self.source = "none"
         self.length = 2
         self._unit_ise = np.zeros((n_loops, n_loops + n_disturbances))
-        self._rest_d = np.broadcast_to(np.asarray(cfg.rest_d, dtype=float), (n_disturbances,)).copy()
         self.last_mismatch: np.ndarray | None = None
         self.detections = 0
         self.boost_left = 0  # samples of boosted learning still to come
         self.armed = True
         self.reason = "no change detected"
+        self.reconfigure(cfg)
+
+    def reconfigure(self, cfg: AdaptConfig) -> None:
+        """Take new settings (e.g. another threshold or noise floor); the prediction restarts."""
+        n, dt = self.n_loops, self.dt
+        self.cfg = cfg
+        self.block = max(1, int(round(cfg.check_every / dt)))
+        self.n_blocks = max(1, int(round(cfg.window / cfg.check_every)))
+        self.hold_blocks = int(round(cfg.hold_off / cfg.check_every))
+        self.boost_samples = max(1, int(round(cfg.duration / dt)))
+        vectors = []
+        for key, value, size in (("rest_d", cfg.rest_d, self.n_dist), ("noise_floor", cfg.noise_floor, n)):
+            try:
+                vectors.append(np.broadcast_to(np.asarray(value, dtype=float), (size,)).copy())
+            except ValueError:
+                raise NeuralSetupError(f"adapt.{key}", f"adapt.{key} needs one value or {size}") from None
+        self._rest_d, self._floor = vectors
         self.restart()
 
     # -- commissioning data ---------------------------------------------------------------
@@ -133,6 +146,11 @@ class ChangeDetector:
             # at rest at the first sample: Y at the setpoint, D at rest_d, no network output
             self._last = np.concatenate([y[:n], self._rest_d, np.zeros(n)])
         steps = sig - self._last
+        if bool(np.any(sig[-n:])) != bool(np.any(self._last[-n:])):
+            # the network went on or off: the controller hands Un to / from the PI integrators
+            # without a bump, so U did not step (a network acting from its first sample is the
+            # plant at rest with that Un)
+            steps[-n:] = 0.0
         self._last = sig
         if np.any(steps):
             self._cur_exc += steps[: n + self.n_dist] ** 2
@@ -161,7 +179,8 @@ class ChangeDetector:
         if self._n_done <= self.hold_blocks:
             return None
         k = min(self._n_done, self.n_blocks)
-        residual = self._blocks[:k].sum(axis=0)
+        # what measurement noise alone gives over the judged blocks is no evidence of a change
+        residual = np.maximum(self._blocks[:k].sum(axis=0) - self._floor * k * self.block * self.dt_min, 0.0)
         isolated = self._unit_ise @ self._exc_blocks[:k].sum(axis=0)
         judged = isolated > 0.0
         if not np.any(judged):

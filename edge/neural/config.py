@@ -246,6 +246,11 @@ class AdaptConfig(StrictModel):
     rest_d: float | list[float] = Field(
         default=0.0, description="measured disturbances at rest: a D away from it at the first sample is a step"
     )
+    noise_floor: float | list[float] = Field(
+        default=0.0,
+        description="residual ISE per minute that measurement noise alone gives (one value or one per loop; "
+        "about the noise variance), subtracted before the comparison",
+    )
     response_time: Duration = Field(default=300 * 60.0, description="length of the recorded step responses")
 
     @model_validator(mode="after")
@@ -257,6 +262,9 @@ class AdaptConfig(StrictModel):
             raise ValueError("adapt.hold_off must be >= 0")
         if self.window < self.check_every:
             raise ValueError("adapt.window must be at least adapt.check_every")
+        floors = self.noise_floor if isinstance(self.noise_floor, list) else [self.noise_floor]
+        if not floors or any(not v >= 0 for v in floors):
+            raise ValueError("adapt.noise_floor must be >= 0 (one value or one per loop)")
         return self
 
 
