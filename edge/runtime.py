@@ -592,6 +592,9 @@ def _network_summary(app: ControlApp) -> dict[str, Any] | None:
         "rollbacks": st.rollbacks,
         "checkpoint": app.wiring.rt.checkpoint,
         "loaded_checkpoint": app.wiring.loaded,
+        # the plant-change detector: learning rate x this at the end, and why (docs/NEURAL.md)
+        "learning_rate_factor": st.rate_factor,
+        "adapt": st.adapt_reason,
     }
 
 
