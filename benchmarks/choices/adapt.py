@@ -97,7 +97,7 @@ def largest_mismatch(case: Case, aug: NeuralController, kw: dict[str, float], ki
     if floor:
         a.adapt.reconfigure(a.adapt.cfg.model_copy(update={"noise_floor": floor}))
     if noise:  # measured noise (seeded per test) on the nominal or the changed plant
-        spec = [PlantChangeSpec(at="0 s", **kw)] if kw else []
+        spec = [PlantChangeSpec.model_validate({"at": "0 s", **kw})] if kw else []
         plant = PlantOptions(noise_std=noise, seed=seed, changes=spec).build(case.dt)
     else:
         plant = case.build([PlantChange(0.0, **kw)] if kw else [])
