@@ -114,7 +114,7 @@ def test_the_noise_floor_is_subtracted(responses: np.ndarray) -> None:
     assert found[0] > 0.01 and found[1] < 0.5 * found[0]
 
 
-def test_a_changed_plant_raises_the_rate_to_the_training_rate_then_it_relaxes(
+def test_a_changed_plant_raises_the_rate_then_it_relaxes(
     responses: np.ndarray, caplog: pytest.LogCaptureFixture
 ) -> None:
     net = _acting_net(responses, learning=True)
@@ -122,12 +122,12 @@ def test_a_changed_plant_raises_the_rate_to_the_training_rate_then_it_relaxes(
     with caplog.at_level(logging.INFO, logger="edge.neural"):
         _run(net, [PlantChange(0.0, gain=1.3, delay=0.7)], steps=150)
     assert net.adapt is not None and net.adapt.detections == 1
-    assert net.learning_rate() == pytest.approx(net.eta_train) and net.eta_train == pytest.approx(3 * runtime)
+    # the default boosted rate: 0.66 x the training rate, about twice the runtime rate of 1/3 here
+    assert net.learning_rate() == pytest.approx(0.66 * net.eta_train) and net.eta_train == pytest.approx(3 * runtime)
     status = net.status
-    assert (
-        status.rate_factor == pytest.approx(3.0) and "plant differs from its recorded responses" in status.adapt_reason
-    )
-    assert any("learning at 1 x the training rate" in r.message for r in caplog.records)
+    assert status.rate_factor == pytest.approx(1.98)
+    assert "plant differs from its recorded responses" in status.adapt_reason
+    assert any("learning at 0.66 x the training rate" in r.message for r in caplog.records)
     # after `duration` (200 min) the rate is the runtime rate again, and one detection only
     with caplog.at_level(logging.INFO, logger="edge.neural"):
         _run(net, [PlantChange(0.0, gain=1.3, delay=0.7)], steps=300)
@@ -136,9 +136,12 @@ def test_a_changed_plant_raises_the_rate_to_the_training_rate_then_it_relaxes(
 
 
 def test_rate_scale_sets_the_boosted_rate_and_enabled_false_switches_it_off(responses: np.ndarray) -> None:
-    half = _acting_net(responses, learning=True, rate_scale=0.5)
-    _run(half, [PlantChange(0.0, gain=1.3, delay=0.7)], steps=150)
-    assert half.learning_rate() == pytest.approx(0.5 * half.eta_train)
+    full = _acting_net(responses, learning=True, rate_scale=1.0)
+    _run(full, [PlantChange(0.0, gain=1.3, delay=0.7)], steps=150)
+    assert full.learning_rate() == pytest.approx(full.eta_train)  # never above the training rate
+    low = _acting_net(responses, learning=True, rate_scale=0.1)  # below the runtime rate: the runtime rate
+    _run(low, [PlantChange(0.0, gain=1.3, delay=0.7)], steps=150)
+    assert low.adapt is not None and low.adapt.detections == 1 and low.learning_rate() == low.eta_sample
     off = _acting_net(responses, learning=True, enabled=False)
     _run(off, [PlantChange(0.0, gain=1.3, delay=0.7)], steps=150)
     assert off.adapt is not None and off.adapt.detections == 0 and not off.adapt.active

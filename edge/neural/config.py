@@ -231,7 +231,7 @@ class AdaptConfig(StrictModel):
         "recorded responses predict) exceeds this fraction of the PI-only ISE of the window's steps",
     )
     rate_scale: float = Field(
-        default=1.0,
+        default=0.66,  # chosen on training patterns 2-3 and other changes (docs/NEURAL.md, "Adaptation")
         gt=0,
         le=1,
         description="learning rate after a detection, as a fraction of the training rate (the runtime's "
