@@ -40,6 +40,7 @@ from benchmarks.control_quality import (
     WINDOW,
     Case,
     Controllers,
+    _Recorder,
     evaluate,
     f3,
     fresh_copy,
@@ -124,6 +125,38 @@ def windows_of(
         pattern=case.pattern(seed),
     )
     return r.ise / r.ise_pi, aug
+
+
+def cost(case: Case, trained: NeuralController, n: int = 10000, cycles: int = 20) -> list[str]:
+    """Per-sample cost of the detector (medians, the same recorded inputs, alternating) and
+    the training time with and without it."""
+    rec = _Recorder(fresh_copy(trained, True, 0.33))
+    run(case.loops.controller(rec), case.build(), case.pattern(2))
+    inputs = rec.seen
+    nets = {
+        "detector on": fresh_copy(trained, True, 0.33),
+        "detector off": with_adapt(fresh_copy(trained, True, 0.33), False),
+    }
+    samples: dict[str, list[float]] = {k: [] for k in nets}
+    for k in range(n):
+        for name, a in nets.items():
+            t = time.perf_counter_ns()
+            a.step(inputs[k % len(inputs)])
+            samples[name].append((time.perf_counter_ns() - t) / 1e3)
+    walls: dict[str, float] = {}
+    for name, enabled in (("detector on", True), ("detector off", False)):
+        cfg = case.config(DEFAULT_PRESET, pi_baseline(case.plant, case.loops, dt=case.dt), adapt={"enabled": enabled})
+        t = time.perf_counter()
+        train(case.plant, case.loops, cfg, cycles, dt=case.dt, pattern=case.pattern())
+        walls[name] = time.perf_counter() - t
+    return [
+        "## 5. Cost\n",
+        table(
+            [[k, f"{np.median(v):.1f}", f"{walls[k]:.1f}"] for k, v in samples.items()],
+            ["network", "neural step, median us", f"training {cycles} cycles, s (recording included)"],
+        ),
+        "",
+    ]
 
 
 def parse(argv: Sequence[str] | None) -> argparse.Namespace:
@@ -277,8 +310,9 @@ def main(argv: Sequence[str] | None = None) -> None:
         "## 4. Ordinary tests (no plant change), validation seeds\n",
         table(rows, ["controller", "test", "mean", "worst"]),
         "",
-        f"Wall time: {time.perf_counter() - t0:.0f} s.\n",
     ]
+    md += cost(case, trained)
+    md.append(f"Wall time: {time.perf_counter() - t0:.0f} s.\n")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text("\n".join(md) + "\n", encoding="utf-8")
     print("\n".join(md[-12:]))

@@ -107,6 +107,8 @@ class ChangeDetector:
             )
         self.responses = h.copy()
         self.length = h.shape[2]
+        # inputs x (loops * samples): one matrix product adds a sample's steps to the prediction
+        self._resp2 = np.ascontiguousarray(h.transpose(1, 0, 2).reshape(self.n_exc, -1))
         self.source = source
         self._unit_ise = (h[:, : self.n_loops + self.n_dist] ** 2).sum(axis=2) * self.dt_min
         self.restart()
@@ -119,13 +121,15 @@ class ChangeDetector:
     def restart(self) -> None:
         """Start the prediction afresh (after a start, MAN, bad inputs); the boost state is
         about the plant and is kept."""
-        self._pred = np.zeros((self.n_loops, self.length))
+        # predicted future errors, the current sample at column _pos; twice the response length,
+        # so a step's whole response is one contiguous slice (shifted back when _pos reaches it)
+        self._pred = np.zeros((self.n_loops, 2 * self.length))
         self._pos = 0
-        self._last: np.ndarray | None = None
+        self._last: list[float] | None = None
         self._blocks = np.zeros((self.n_blocks, self.n_loops))  # residual ISE per block
         self._exc_blocks = np.zeros((self.n_blocks, self.n_loops + self.n_dist))  # squared steps per input
-        self._cur_res = np.zeros(self.n_loops)
-        self._cur_exc = np.zeros(self.n_loops + self.n_dist)
+        self._cur_res = [0.0] * self.n_loops
+        self._cur_exc = [0.0] * (self.n_loops + self.n_dist)
         self._in_block = 0
         self._n_done = 0
 
@@ -140,29 +144,40 @@ class ChangeDetector:
         if not self.active:
             return None
         assert self.responses is not None
-        n = self.n_loops
-        sig = np.concatenate([r[:n], d, un_prev[:n]])
-        if self._last is None:
+        n, m, length = self.n_loops, self.n_dist, self.length
+        # the per-sample arithmetic on 5-odd numbers in plain floats: numpy costs more than it
+        # (the guard's choice too); numpy only for the response matrix
+        rs = r[:n].tolist()
+        ys = y[:n].tolist()
+        uns = un_prev[:n].tolist()
+        sig = rs + d.tolist() + uns
+        last = self._last
+        if last is None:
             # at rest at the first sample: Y at the setpoint, D at rest_d, no network output
-            self._last = np.concatenate([y[:n], self._rest_d, np.zeros(n)])
-        steps = sig - self._last
-        if bool(np.any(sig[-n:])) != bool(np.any(self._last[-n:])):
+            last = ys + self._rest_d.tolist() + [0.0] * n
+        steps = [a - b for a, b in zip(sig, last)]
+        if any(uns) != any(last[n + m :]):
             # the network went on or off: the controller hands Un to / from the PI integrators
             # without a bump, so U did not step (a network acting from its first sample is the
             # plant at rest with that Un)
-            steps[-n:] = 0.0
+            steps[n + m :] = [0.0] * n
         self._last = sig
-        if np.any(steps):
-            self._cur_exc += steps[: n + self.n_dist] ** 2
-            add = np.tensordot(steps, self.responses, axes=(0, 1))  # loops x length, from now on
-            head = self.length - self._pos
-            self._pred[:, self._pos :] += add[:, :head]
-            self._pred[:, : self._pos] += add[:, head:]
-        e_pred = self._pred[:, self._pos].copy()
-        self._pred[:, self._pos] = 0.0
-        self._pos = (self._pos + 1) % self.length
-        res = (r[:n] - y[:n]) - e_pred
-        self._cur_res += res * res * self.dt_min
+        pos = self._pos
+        if pos == length:  # shift the second half back: the ring's wrap, once per response length
+            self._pred[:, :length] = self._pred[:, length:]
+            self._pred[:, length:] = 0.0
+            pos = 0
+        if any(steps):
+            exc = self._cur_exc
+            for j in range(n + m):
+                exc[j] += steps[j] * steps[j]
+            self._pred[:, pos : pos + length] += (np.array(steps) @ self._resp2).reshape(n, length)
+        e_pred = self._pred[:, pos].tolist()
+        self._pos = pos + 1
+        cur, dtm = self._cur_res, self.dt_min
+        for i in range(n):
+            res = rs[i] - ys[i] - e_pred[i]
+            cur[i] += res * res * dtm
         self._in_block += 1
         if self._in_block < self.block:
             return None
@@ -170,8 +185,8 @@ class ChangeDetector:
         self._blocks[slot] = self._cur_res
         self._exc_blocks[slot] = self._cur_exc
         self._n_done += 1
-        self._cur_res = np.zeros(n)
-        self._cur_exc = np.zeros(n + self.n_dist)
+        self._cur_res = [0.0] * n
+        self._cur_exc = [0.0] * (n + self.n_dist)
         self._in_block = 0
         return self._judge()
 
