@@ -51,7 +51,7 @@ from benchmarks.control_quality import (
     wood_berry,
 )
 from edge.neural import NeuralController
-from edge.training import pi_baseline, train
+from edge.training import pi_baseline, pi_pulse_responses, train
 from sim.plant import PlantChange, wood_berry_channels
 from sim.plant_config import PlantChangeSpec, PlantOptions
 
@@ -127,6 +127,47 @@ def windows_of(
     return r.ise / r.ise_pi, aug
 
 
+def causes(
+    case: Case,
+    trained: NeuralController,
+    changes: dict[str, dict[str, float]],
+    pattern_seeds: Sequence[int],
+    windows: int,
+) -> list[str]:
+    """Learning from window 0 at fixed rates (x the training rate), with the credit responses
+    re-recorded on the changed plant (an oracle: a unit could only estimate them) and without
+    weight decay; the detector off throughout. Last window vs frozen, %."""
+    rows = []
+    for cname, kw in changes.items():
+        changed = case.build([PlantChange(0.0, **kw)])
+        h_new = pi_pulse_responses(changed, case.loops, horizon=trained.cfg.credit_horizon)
+        for seed in pattern_seeds:
+            frozen, _ = windows_of(case, with_adapt(fresh_copy(trained, False), False), kw, seed, windows)
+            row = [cname, str(seed)]
+            first = []
+            for scale, oracle, no_decay in ((0.33, False, False), (1.0, False, False), (3.0, False, False),
+                                            (1.0, True, False), (1.0, False, True)):  # fmt: skip
+                a = with_adapt(fresh_copy(trained, True, scale), False)
+                if oracle:
+                    a.set_credit_responses(h_new, "changed plant (oracle)")
+                if no_decay:
+                    a.decay_keep, a._decay_w1 = 1.0, 1.0
+                w, _ = windows_of(case, a, kw, seed, windows)
+                gain = (w[-1] / frozen[-1] - 1) * 100
+                row.append(f"{gain[0]:+.0f} / {gain[1]:+.0f} ({a.rollbacks} rb)")
+                first.append(w[0].max())
+            row.append(f"{frozen[0].max():.3f}; " + ", ".join(f"{v:.2f}" for v in first[:3]))
+            rows.append(row)
+    head = ["change", "pattern", "0.33", "1.0", "3.0", "1.0, credit re-recorded (oracle)", "1.0, no decay"]
+    return [
+        "## 0. Why learning gains little: fixed rates from window 0, detector off\n",
+        "Last window vs frozen, % `y1 / y2` (supervisor rollbacks); last column: window 0 (nominal plant, a new "
+        "pattern), worst output x PI: frozen; at 0.33, 1.0, 3.0.\n",
+        table(rows, head + ["window 0: frozen; 0.33, 1.0, 3.0"]),
+        "",
+    ]
+
+
 def cost(case: Case, trained: NeuralController, n: int = 10000, cycles: int = 20) -> list[str]:
     """Per-sample cost of the detector (medians, the same recorded inputs, alternating) and
     the training time with and without it."""
@@ -146,9 +187,9 @@ def cost(case: Case, trained: NeuralController, n: int = 10000, cycles: int = 20
     walls: dict[str, float] = {}
     for name, enabled in (("detector on", True), ("detector off", False)):
         cfg = case.config(DEFAULT_PRESET, pi_baseline(case.plant, case.loops, dt=case.dt), adapt={"enabled": enabled})
-        t = time.perf_counter()
+        start = time.perf_counter()
         train(case.plant, case.loops, cfg, cycles, dt=case.dt, pattern=case.pattern())
-        walls[name] = time.perf_counter() - t
+        walls[name] = time.perf_counter() - start
     return [
         "## 5. Cost\n",
         table(
@@ -191,6 +232,9 @@ def main(argv: Sequence[str] | None = None) -> None:
         f"training patterns {list(pattern_seeds)}; tests on validation seeds {seeds}. Ratios ISE / PI alone, "
         "`y1 / y2`.\n",
     ]
+
+    # (0) why learning gains little: rates, oracle credit responses, no decay (detector off)
+    md += causes(case, trained, changes, pattern_seeds, args.windows)
 
     # (1) the detector's mismatch: nominal (false detections) and changed plants
     rows = []
