@@ -75,3 +75,7 @@ neural:
   # held-out tests stay within 0.01 of the frozen network (the full rate refits it to the
   # recent pattern: servo y1 0.39 -> 0.45)
   learning_rate_scale: 0.33
+  # after a plant change (gains, time constants, delays) the preset's detector sees the error depart
+  # from what the recorded bump-test responses predict and learns at adapt.rate_scale (0.66) x the
+  # training rate for adapt.duration (4500 min), logged and in status; `adapt: {enabled: false}`
+  # keeps learning at learning_rate_scale (docs/NEURAL.md, "Adaptation")
