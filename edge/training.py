@@ -162,24 +162,43 @@ class _Pulse:
 
 
 def pi_pulse_responses(
-    plant: PlantOptions | FOPDTMatrix, loops: PILoops, *, dt: float | None = None, horizon: float = 30 * MIN
+    plant: PlantOptions | FOPDTMatrix,
+    loops: PILoops,
+    *,
+    dt: float | None = None,
+    horizon: float = 30 * MIN,
+    full: bool = False,
 ) -> np.ndarray:
-    """Each loop's PI-only closed-loop response of Up + Ud to a unit pulse of its own Un
-    (loops x samples), for the neural controller's ``credit: response``: a bump test of the
-    PI output bias, here on the simulator (measured with a small pulse, scaled to one)."""
+    """The PI-only closed-loop responses of Up + Ud to a unit pulse of Un, for the neural
+    controller's credit: each loop's to its own Un (loops x samples, ``credit: response``),
+    or with ``full`` the whole matrix, entry [i, j] loop i's Up + Ud after a pulse of Un_j
+    (loops x loops x samples, ``credit: coupled``). A bump test of the PI output bias, here
+    on the simulator (measured with a small pulse, scaled to one)."""
     proto = _plant(plant, dt)
     n = _loop_count(loops, proto.dt)
     sp, d = _names(proto, n)
     length = max(2, int(round(horizon / proto.dt)))
     at, size = 1, 1e-3
-    out = np.zeros((n, length))
-    for i in range(n):
+    out = np.zeros((n, n, length))
+    for j in range(n):
         p = copy.deepcopy(proto)
         p.reset()
         sc = servo_step(sp, d, loop=0, size=0.0, duration=(length + at + 1) * proto.dt)
-        traj = simulate(p, loops.controller(_Pulse(n, i, at, size)), sc, length + at)
-        out[i] = (traj.up + traj.ud)[at : at + length, i] / size
-    return out
+        traj = simulate(p, loops.controller(_Pulse(n, j, at, size)), sc, length + at)
+        out[:, j, :] = (traj.up + traj.ud)[at : at + length, :n].T / size
+    return out if full else out[np.arange(n), np.arange(n)]
+
+
+def pi_action_energy(plant: FOPDTMatrix, loops: PILoops, pattern: Scenario) -> np.ndarray:
+    """Each loop's sum of (Up + Ud)^2 over one cycle of ``pattern``, PI alone: the scale of
+    each loop's error in ``credit: coupled`` (for a P action, Kc_i^2 x the PI-only ISE of
+    loop i, so weighting by its inverse makes the credit descend sum_i ISE_i / ISE_PI,i)."""
+    p = _plant(plant, None)
+    n = _loop_count(loops, p.dt)
+    p.reset()
+    traj = simulate(p, loops.controller(), pattern, int(round(pattern.duration / p.dt)))
+    act = (traj.up + traj.ud)[:, :n]
+    return np.asarray((act * act).sum(axis=0), dtype=float)
 
 
 def estimate_dead_times(
@@ -294,6 +313,9 @@ def train(
         guard.set_responses(pi_step_responses(p, loops, duration=guard.cfg.response_time), "simulator")
     if baseline and net.safe and net.cfg.credit == "response" and net.credit_responses is None:
         net.set_credit_responses(pi_pulse_responses(p, loops, horizon=net.cfg.credit_horizon), "simulator")
+    if baseline and net.safe and net.cfg.credit == "coupled" and net.credit_matrix is None:
+        matrix = pi_pulse_responses(p, loops, horizon=net.cfg.credit_horizon, full=True)
+        net.set_credit_responses(matrix, "simulator", energy=pi_action_energy(p, loops, scenario))
     # on the simulator the network may be worse than PI while it learns: the guard waits
     suspended, net.guard_suspended = net.guard_suspended, True
     ctl = loops.controller(net)

@@ -193,6 +193,11 @@ class NeuralController:
         # credit "response": each loop's error filtered through its own closed-loop pulse
         # response (set_credit_responses); None until recorded (the learning delay is used)
         self.credit_responses: np.ndarray | None = None
+        # credit "coupled": the whole matrix (samples x loops i x loops j, normalised, see
+        # set_credit_responses) and what it was made from (raw responses, P + D energies)
+        self.credit_matrix: np.ndarray | None = None
+        self.credit_raw: np.ndarray | None = None
+        self.credit_energy: np.ndarray | None = None
         self.credit_source = "none"
         self._credit_len = max(2, int(round(cfg.credit_horizon / self.dt)))
         self._credit_x: deque[np.ndarray] = deque(maxlen=self._credit_len)
@@ -288,21 +293,49 @@ class NeuralController:
         self._guard.after_step(self.eta_sample * min(norm, self.cfg.grad_clip) if math.isfinite(norm) else math.inf)
         self.updates += 1
 
-    def set_credit_responses(self, responses: object, source: str) -> None:
-        """Each loop's PI-only closed-loop response of Up + Ud to a unit pulse of its own Un
-        (loops x samples, from a commissioning bump test; ``edge.training.pi_pulse_responses``
-        records it on the simulator). Stored sign-flipped and normalised to unit length, so
-        the credited error has the size of Up + Ud and the learning rate keeps its meaning."""
+    def set_credit_responses(self, responses: object, source: str, energy: object = None) -> None:
+        """The PI-only closed-loop responses of Up + Ud to a unit pulse of Un, from a
+        commissioning bump test (``edge.training.pi_pulse_responses`` records them on the
+        simulator). Either each loop's own response (loops x samples: ``credit: response``)
+        or the whole matrix (loops i x loops j x samples, Un_j -> Up_i + Ud_i: ``credit:
+        coupled``) with ``energy``, each loop's PI-only sum of (Up + Ud)^2 on the training
+        pattern (``edge.training.pi_action_energy``).
+
+        Diagonal: stored sign-flipped and normalised to unit length, so the credited error
+        has the size of Up + Ud and the learning rate keeps its meaning. Matrix: the step for
+        Un_j is the gradient of sum_i sum_k (Up_i + Ud_i)^2 / E_i (for a PI-only P action,
+        sum_i ISE_i / ISE_PI,i: the benchmark's metric, scale-free), rescaled per output by
+        sqrt(E_j) / ||column j||, a positive factor per output (still a descent direction) that
+        makes it the diagonal rule exactly when the off-diagonal responses are zero."""
         h = np.asarray(responses, dtype=float)
-        if h.shape != (self.n_loops, self._credit_len) or not np.all(np.isfinite(h)):
+        n, length = self.n_loops, self._credit_len
+        if h.shape not in ((n, length), (n, n, length)) or not np.all(np.isfinite(h)):
             raise ValueError(
-                f"credit responses must be {self.n_loops} loops x {self._credit_len} samples of finite values, "
-                f"got shape {h.shape}"
+                f"credit responses must be {n} loops x {length} samples (or {n} x {n} x {length}) of finite "
+                f"values, got shape {h.shape}"
             )
-        norms = np.sqrt((h * h).sum(axis=1))
-        if np.any(norms == 0):
-            raise ValueError("credit responses: a loop's P + D action does not answer its own Un")
-        self.credit_responses = -h / norms[:, None]
+        if h.ndim == 3:
+            e = np.asarray(energy, dtype=float) if energy is not None else None
+            if e is None or e.shape != (n,) or not np.all(np.isfinite(e)) or np.any(e <= 0):
+                raise ValueError(f"a credit response matrix needs {n} positive finite P + D energies, got {energy!r}")
+            own = np.sqrt((h[np.arange(n), np.arange(n)] ** 2).sum(axis=1))
+            if np.any(own == 0):
+                raise ValueError("credit responses: a loop's P + D action does not answer its own Un")
+            # column norms of H_ij / sqrt(E_i) over outputs i and samples
+            col = np.sqrt(((h * h).sum(axis=2) / e[:, None]).sum(axis=0))
+            eff = -h * (np.sqrt(e)[None, :] / (e[:, None] * col[None, :]))[:, :, None]
+            self.credit_matrix = np.ascontiguousarray(eff.transpose(2, 0, 1))  # samples x i x j
+            self.credit_raw = h.copy()
+            self.credit_energy = e.copy()
+            self.credit_responses = -h[np.arange(n), np.arange(n)] / own[:, None]
+        else:
+            norms = np.sqrt((h * h).sum(axis=1))
+            if np.any(norms == 0):
+                raise ValueError("credit responses: a loop's P + D action does not answer its own Un")
+            self.credit_responses = -h / norms[:, None]
+            self.credit_matrix = None
+            self.credit_raw = None
+            self.credit_energy = None
         self.credit_source = source
         self._credit_x.clear()
         self._credit_count = 0
@@ -321,8 +354,16 @@ class NeuralController:
         if self._credit_count < n or len(self._credit_x) < n:
             return
         # g_i = sum_tau R_i(tau) e_i(tau samples after the credited inputs); the ring's oldest is at pos
-        r, e = self.credit_responses, self._credit_e
-        g = (r[:, : n - pos] * e[pos:].T).sum(axis=1) + (r[:, n - pos :] * e[:pos].T).sum(axis=1)
+        e = self._credit_e
+        if self.credit_matrix is not None:
+            # g_j = sum_m sum_i M[m, i, j] e_i(m): every loop's error through the whole matrix
+            m = self.credit_matrix
+            g = np.tensordot(e[pos:], m[: n - pos], axes=([0, 1], [0, 1]))
+            if pos:
+                g += np.tensordot(e[:pos], m[n - pos :], axes=([0, 1], [0, 1]))
+        else:
+            r = self.credit_responses
+            g = (r[:, : n - pos] * e[pos:].T).sum(axis=1) + (r[:, n - pos :] * e[:pos].T).sum(axis=1)
         np.minimum(g, self._err_clip, out=g)
         np.maximum(g, -self._err_clip, out=g)
         self.net.forward(self._credit_x[0])

@@ -67,6 +67,10 @@ def _arrays(augment: NeuralController, fingerprint: str) -> dict[str, np.ndarray
     if augment.credit_responses is not None:
         # stored normalised and sign-flipped; loading undoes the flip (the norm is 1 already)
         arrays["credit_responses"] = -augment.credit_responses
+    if augment.credit_raw is not None and augment.credit_energy is not None:
+        # credit "coupled": the recorded matrix and the P + D energies it is weighted with
+        arrays["credit_matrix"] = augment.credit_raw
+        arrays["credit_energy"] = augment.credit_energy
     if augment.supervisor is not None:
         arrays.update({f"sup_{k}": v for k, v in augment.supervisor.state().items()})
     return arrays
@@ -140,6 +144,8 @@ def _check_compatible(
     expected.pop("meta")
     expected.pop("guard_responses", None)  # optional, checked when loaded
     expected.pop("credit_responses", None)
+    expected.pop("credit_matrix", None)
+    expected.pop("credit_energy", None)
     for key, ref in expected.items():
         if key not in arrays:
             if key in _OPTIONAL:
@@ -213,6 +219,18 @@ def load_checkpoint(path: str | Path, augment: NeuralController, fingerprint: st
             guard.set_responses(arrays["guard_responses"], "checkpoint")
         except ValueError as exc:
             log.warning("%s: checkpoint guard responses ignored (%s); the performance guard is inactive", path, exc)
+    coupled = augment.cfg.credit == "coupled"
+    if coupled and "credit_matrix" in arrays and augment.safe and augment.credit_responses is None:
+        try:
+            augment.set_credit_responses(arrays["credit_matrix"], "checkpoint", energy=arrays.get("credit_energy"))
+        except ValueError as exc:
+            log.warning("%s: checkpoint credit matrix ignored (%s)", path, exc)
+    elif coupled and "credit_responses" in arrays:
+        log.warning(
+            "%s: credit 'coupled' but the checkpoint has only each loop's own pulse response (made with "
+            "credit 'response'): credited loop by loop; retrain to record the matrix",
+            path,
+        )
     if "credit_responses" in arrays and augment.safe and augment.credit_responses is None:
         try:
             augment.set_credit_responses(arrays["credit_responses"], "checkpoint")

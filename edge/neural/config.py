@@ -256,11 +256,14 @@ class NeuralConfig(StrictModel):
         "(the loop's dead time: the error cannot have been caused by newer inputs); one, one per loop, "
         "'1 sample', or 'dead_time' (each loop's entry of dead_times, one sample where it has none)",
     )
-    credit: Literal["delay", "response"] = Field(
+    credit: Literal["delay", "response", "coupled"] = Field(
         default="delay",
         description="safe scheme: how a loop's error is credited to past inputs: 'delay' (to the inputs of "
-        "learn_delay before) or 'response' (to the inputs of credit_horizon before, the error filtered through "
-        "the loop's own PI-only closed-loop pulse response, recorded at commissioning; 'delay' until recorded)",
+        "learn_delay before), 'response' (to the inputs of credit_horizon before, the error filtered through "
+        "the loop's own PI-only closed-loop pulse response, recorded at commissioning; 'delay' until recorded) "
+        "or 'coupled' (every loop's error through the whole pulse-response matrix, each loop's error weighted "
+        "by its PI-only P + D energy on the training pattern, so the step descends sum_i ISE_i / ISE_PI,i; "
+        "'response' with the diagonal, or 'delay', until recorded)",
     )
     credit_horizon: Duration = Field(default=30 * 60.0, description="length of the credit pulse responses")
     dead_times: list[Duration | None] | None = Field(

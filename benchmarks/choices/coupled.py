@@ -1,0 +1,161 @@
+"""Choices of the fourth round's "coupled" topic (issue 12): how the neural controller's
+error is credited on strongly coupled columns. Validation seeds only (1-8), training
+pattern seed 0; never a test seed.
+
+    nice -n 10 python benchmarks/choices/coupled.py                 # every variant, every column
+    python benchmarks/choices/coupled.py --plants ogunnaike-ray --variants response,coupled
+
+For each column (Wood-Berry 1 min, Ogunnaike-Ray, Vinante-Luyben, from their config/ YAMLs)
+and each credit variant it trains the default preset (``lee-park-2000-ff2`` plus what the
+YAML sets) for ``--cycles`` cycles of the training pattern, then runs the frozen network
+with its performance guard on (the product's default) on the validation seeds of every test
+kind the column has. Ratios are ISE / PI-alone ISE per output; the table gives the mean,
+the worst test and how many tests have any output above 1.0. Writes
+benchmarks/results/choices_coupled.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+
+from benchmarks.control_quality import (
+    DEFAULT_PRESET,
+    GUARD_TRIPS,
+    VALIDATION_SEEDS,
+    Case,
+    Controllers,
+    _Recorder,
+    evaluate,
+    fresh_copy,
+    from_config,
+    net,
+    run,
+    wood_berry,
+)
+from edge.neural import NeuralController
+from edge.training import pi_baseline, train
+
+OUT = Path(__file__).resolve().parents[1] / "results" / "choices_coupled.md"
+PLANTS = ("wood-berry-1min", "ogunnaike-ray", "vinante-luyben")
+# what each variant sets beside the preset (and the YAML)
+VARIANTS: dict[str, dict[str, Any]] = {
+    "response": {"credit": "response"},  # the preset before this round: each loop's own pulse response
+    "coupled": {"credit": "coupled"},  # the whole matrix, errors weighted by the PI-only P + D energy
+}
+
+
+def case_of(name: str) -> Case:
+    return wood_berry(60.0) if name == "wood-berry-1min" else from_config(name)
+
+
+def f3(v: np.ndarray) -> str:
+    return " / ".join(f"{x:.3f}" for x in v)
+
+
+def learning_step_us(case: Case, aug: NeuralController, n: int = 3000) -> float:
+    """Median cost of one learning step (network acting and learning, credit included) on
+    inputs recorded from the training pattern."""
+    rec = _Recorder(fresh_copy(aug, True))
+    run(case.loops.controller(rec), case.build(), case.pattern())
+    a = fresh_copy(aug, True)
+    t = np.empty(min(n, len(rec.seen)))
+    for k in range(len(t)):
+        t0 = time.perf_counter_ns()
+        a.step(rec.seen[k])
+        t[k] = time.perf_counter_ns() - t0
+    return float(np.median(t)) / 1e3
+
+
+def run_variant(case: Case, variant: str, cycles: int, seeds: Sequence[int]) -> dict[str, Any]:
+    base = pi_baseline(case.plant, case.loops, dt=case.dt)
+    cfg = case.config(DEFAULT_PRESET, base, **VARIANTS[variant])
+    t0 = time.perf_counter()
+    res = train(case.plant, case.loops, cfg, cycles, dt=case.dt, pattern=case.pattern())
+    wall = time.perf_counter() - t0
+    controllers: Controllers = {variant: lambda: case.loops.controller(fresh_copy(net(res), False))}
+    GUARD_TRIPS.clear()
+    ratios, _, _ = evaluate(case, controllers, seeds)
+    trips = GUARD_TRIPS.get((case.name, variant), 0)
+    ratio_curve = np.array([c.ratio for c in res.cycles])
+    cost = learning_step_us(case, net(res))
+    return {
+        "ratios": ratios[variant],
+        "train_s": wall,
+        "rollbacks": net(res).rollbacks,
+        "state": net(res).state.value,
+        "worst_cycle": float(ratio_curve.max()) if len(ratio_curve) else float("nan"),
+        "last_cycle": ratio_curve[-1] if len(ratio_curve) else np.array([]),
+        "trips": trips,
+        "cost": cost,
+    }
+
+
+def parse(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--plants", default=",".join(PLANTS), help="columns to run (comma-separated)")
+    ap.add_argument("--variants", default=",".join(VARIANTS), help="credit variants (comma-separated)")
+    ap.add_argument("--cycles", type=int, default=110, help="training cycles of 900 min")
+    ap.add_argument("--seeds", type=int, default=len(VALIDATION_SEEDS), help="validation seeds per kind (1-8)")
+    ap.add_argument("--out", type=Path, default=OUT)
+    args = ap.parse_args(argv)
+    args.plants = [p for p in args.plants.split(",") if p]
+    args.variants = [v for v in args.variants.split(",") if v]
+    for v in args.variants:
+        if v not in VARIANTS:
+            ap.error(f"unknown variant {v!r} (known: {', '.join(VARIANTS)})")
+    for p in args.plants:
+        if p not in PLANTS:
+            ap.error(f"unknown plant {p!r} (known: {', '.join(PLANTS)})")
+    return args
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    args = parse(argv)
+    seeds = VALIDATION_SEEDS[: args.seeds]
+    t0 = time.perf_counter()
+    lines = [
+        "# Choices, fourth round: credit on coupled columns (validation seeds only)\n",
+        f"Command: `nice -n 10 python benchmarks/choices/coupled.py {' '.join(sys.argv[1:])}`".rstrip() + "\n",
+        f"Validation seeds {seeds}, training pattern seed 0, {args.cycles} cycles; frozen network, guard on. "
+        "Ratios ISE / PI-alone ISE per output (`y1 / y2 / ...`): mean over the seeds, worst test, tests with "
+        "any output above 1.0.\n",
+    ]
+    for plant in args.plants:
+        case = case_of(plant)
+        lines.append(f"## {plant}\n")
+        rows = [
+            "| variant | test | mean | worst | tests > 1.0 |",
+            "|---|---|---|---|---|",
+        ]
+        notes = []
+        for variant in args.variants:
+            r = run_variant(case, variant, args.cycles, seeds)
+            for kind, arr in r["ratios"].items():
+                over = int(np.sum(np.any(arr > 1.0, axis=1)))
+                rows.append(
+                    f"| {variant} | {kind} | {f3(arr.mean(axis=0))} | {f3(arr.max(axis=0))} | {over} / {len(arr)} |"
+                )
+            notes.append(
+                f"- {variant}: training {r['train_s']:.1f} s, {r['rollbacks']} rollbacks, final state {r['state']}, "
+                f"worst training cycle {r['worst_cycle']:.3f} x PI, last {f3(r['last_cycle'])}; guard tripped in "
+                f"{r['trips']} tests; learning step {r['cost']:.1f} us (median)"
+            )
+            print(plant, variant, {k: f3(a.mean(axis=0)) for k, a in r["ratios"].items()}, flush=True)
+        lines += rows + [""] + notes + [""]
+    lines.append(f"Wall time {time.perf_counter() - t0:.0f} s.\n")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text("\n".join(lines), encoding="utf-8")
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
