@@ -201,6 +201,17 @@ def pi_action_energy(plant: FOPDTMatrix, loops: PILoops, pattern: Scenario) -> n
     return np.asarray((act * act).sum(axis=0), dtype=float)
 
 
+def pi_u_span(plant: FOPDTMatrix, loops: PILoops, pattern: Scenario) -> np.ndarray:
+    """Each loop's largest |U_j(k) - U_j(0)| over one cycle of ``pattern``, PI alone: how far
+    each actuator has to move for that pattern, the scale of ``output_range: pattern``."""
+    p = _plant(plant, None)
+    n = _loop_count(loops, p.dt)
+    p.reset()
+    traj = simulate(p, loops.controller(), pattern, int(round(pattern.duration / p.dt)))
+    u = traj.u[:, :n]
+    return np.asarray(np.abs(u - u[0]).max(axis=0), dtype=float)
+
+
 def estimate_dead_times(
     plant: PlantOptions | FOPDTMatrix,
     n_loops: int,
@@ -316,6 +327,8 @@ def train(
     if baseline and net.safe and net.cfg.credit == "coupled" and net.credit_matrix is None:
         matrix = pi_pulse_responses(p, loops, horizon=net.cfg.credit_horizon, full=True)
         net.set_credit_responses(matrix, "simulator", energy=pi_action_energy(p, loops, scenario))
+    if baseline and net.safe and net.cfg.output_range == "pattern" and net.u_span is None:
+        net.set_output_range(pi_u_span(p, loops, scenario), "simulator")
     # on the simulator the network may be worse than PI while it learns: the guard waits
     suspended, net.guard_suspended = net.guard_suspended, True
     ctl = loops.controller(net)

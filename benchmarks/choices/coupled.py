@@ -50,6 +50,11 @@ PLANTS = ("wood-berry-1min", "ogunnaike-ray", "vinante-luyben")
 VARIANTS: dict[str, dict[str, Any]] = {
     "response": {"credit": "response"},  # the preset before this round: each loop's own pulse response
     "coupled": {"credit": "coupled"},  # the whole matrix, errors weighted by the PI-only P + D energy
+    # each output's bound from the PI's U span on the training pattern (fraction of it)
+    "response, range 0.6": {"credit": "response", "output_range": "pattern", "output_fraction": 0.6},
+    "coupled, range 0.6": {"credit": "coupled", "output_range": "pattern", "output_fraction": 0.6},
+    "coupled, range 0.3": {"credit": "coupled", "output_range": "pattern", "output_fraction": 0.3},
+    "coupled, range 1.0": {"credit": "coupled", "output_range": "pattern", "output_fraction": 1.0},
 }
 
 
@@ -102,13 +107,13 @@ def run_variant(case: Case, variant: str, cycles: int, seeds: Sequence[int]) -> 
 def parse(argv: Sequence[str] | None = None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--plants", default=",".join(PLANTS), help="columns to run (comma-separated)")
-    ap.add_argument("--variants", default=",".join(VARIANTS), help="credit variants (comma-separated)")
+    ap.add_argument("--variants", default=";".join(VARIANTS), help="variants (';'-separated)")
     ap.add_argument("--cycles", type=int, default=110, help="training cycles of 900 min")
     ap.add_argument("--seeds", type=int, default=len(VALIDATION_SEEDS), help="validation seeds per kind (1-8)")
     ap.add_argument("--out", type=Path, default=OUT)
     args = ap.parse_args(argv)
     args.plants = [p for p in args.plants.split(",") if p]
-    args.variants = [v for v in args.variants.split(",") if v]
+    args.variants = [v.strip() for v in args.variants.split(";") if v.strip()]
     for v in args.variants:
         if v not in VARIANTS:
             ap.error(f"unknown variant {v!r} (known: {', '.join(VARIANTS)})")

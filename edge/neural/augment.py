@@ -161,6 +161,11 @@ class NeuralController:
             rates = [by_group.get(g, cfg.weight_decay) for g in self.bpp.column_groups()]
             self._decay_w1 = (1.0 - np.array(rates + [cfg.weight_decay])) ** ratio
         self._err_clip = cfg.error_clip * self.alpha  # |T - O| <= error_clip * alpha per output
+        # output_range "pattern": the bound per output from recorded data (set_output_range);
+        # the error is scaled so a step moves the output as far in units of its bound as with alpha
+        self.alpha_configured = self.alpha.copy()
+        self.output_range_source = "configuration"
+        self._out_scale: np.ndarray | None = None
         self.supervisor = Supervisor(cfg.supervisor, n_loops, n_disturbances, dt) if self.safe else None
         # network off when it does worse than PI alone would (guard.py); training suspends it
         self.perf_guard = PerformanceGuard(cfg.guard, n_loops, n_disturbances, dt) if self.safe else None
@@ -198,6 +203,7 @@ class NeuralController:
         self.credit_matrix: np.ndarray | None = None
         self.credit_raw: np.ndarray | None = None
         self.credit_energy: np.ndarray | None = None
+        self.u_span: np.ndarray | None = None  # output_range "pattern": the recorded U spans
         self.credit_source = "none"
         self._credit_len = max(2, int(round(cfg.credit_horizon / self.dt)))
         self._credit_x: deque[np.ndarray] = deque(maxlen=self._credit_len)
@@ -271,6 +277,8 @@ class NeuralController:
             return
         np.minimum(err, self._err_clip, out=err)  # |T - O| <= error_clip * alpha
         np.maximum(err, -self._err_clip, out=err)
+        if self._out_scale is not None:
+            err *= self._out_scale
         if self._delay and len(self._recent) <= self._delay:
             return  # not enough history yet to know which inputs caused this error
         if self._delay_groups:
@@ -340,6 +348,25 @@ class NeuralController:
         self._credit_x.clear()
         self._credit_count = 0
 
+    def set_output_range(self, span: object, source: str) -> None:
+        """``output_range: pattern``: each output's bound becomes ``output_fraction`` x the U
+        span PI alone needs on the training pattern (``edge.training.pi_u_span``), so a loop
+        whose actuator moves 50 x another's gets a network output of that range, not one
+        alpha for all. Outputs, error clip and the supervisor's saturation test follow; the
+        learning error of output j is scaled by (alpha_j / bound_j)^2, which keeps a step's
+        effect in units of the bound what it was with the configured alpha (the output moves
+        as bound^2 x error)."""
+        s = np.asarray(span, dtype=float)
+        if s.shape != (self.n_loops,) or not np.all(np.isfinite(s)) or np.any(s <= 0):
+            raise ValueError(f"output range needs {self.n_loops} positive finite U spans, got {span!r}")
+        bound = self.cfg.output_fraction * s
+        self.alpha[...] = bound
+        self.net.alpha[...] = bound
+        self._err_clip = self.cfg.error_clip * self.alpha
+        self._out_scale = (self.alpha_configured / bound) ** 2
+        self.u_span = s.copy()
+        self.output_range_source = source
+
     def _learn_by_response(self, err: np.ndarray) -> None:
         """Credit the inputs of ``credit_horizon`` ago with what the loop's P + D action did
         over the horizon since, weighted by how the loop's own PI answers a pulse of its Un
@@ -366,6 +393,8 @@ class NeuralController:
             g = (r[:, : n - pos] * e[pos:].T).sum(axis=1) + (r[:, n - pos :] * e[:pos].T).sum(axis=1)
         np.minimum(g, self._err_clip, out=g)
         np.maximum(g, -self._err_clip, out=g)
+        if self._out_scale is not None:
+            g *= self._out_scale
         self.net.forward(self._credit_x[0])
         norm = self.net.descend(self.eta_sample, g, clip=self.cfg.grad_clip)
         if self.decay_keep != 1.0 or self.cfg.decay_by_signal:

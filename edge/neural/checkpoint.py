@@ -71,6 +71,8 @@ def _arrays(augment: NeuralController, fingerprint: str) -> dict[str, np.ndarray
         # credit "coupled": the recorded matrix and the P + D energies it is weighted with
         arrays["credit_matrix"] = augment.credit_raw
         arrays["credit_energy"] = augment.credit_energy
+    if augment.u_span is not None:
+        arrays["u_span"] = augment.u_span  # output_range "pattern": the bounds' recorded U spans
     if augment.supervisor is not None:
         arrays.update({f"sup_{k}": v for k, v in augment.supervisor.state().items()})
     return arrays
@@ -146,6 +148,14 @@ def _check_compatible(
     expected.pop("credit_responses", None)
     expected.pop("credit_matrix", None)
     expected.pop("credit_energy", None)
+    expected.pop("u_span", None)
+    if augment.cfg.output_range == "pattern" and augment.safe:
+        # the weights mean nothing without the bounds they were trained with
+        span = arrays.get("u_span")
+        if span is None:
+            raise CheckpointError(f"{path}: output_range 'pattern' but the checkpoint has no recorded U spans")
+        if span.shape != (augment.n_loops,) or not np.all(np.isfinite(span)) or np.any(span <= 0):
+            raise CheckpointError(f"{path}: u_span has shape {span.shape} or values not positive and finite")
     for key, ref in expected.items():
         if key not in arrays:
             if key in _OPTIONAL:
@@ -219,6 +229,8 @@ def load_checkpoint(path: str | Path, augment: NeuralController, fingerprint: st
             guard.set_responses(arrays["guard_responses"], "checkpoint")
         except ValueError as exc:
             log.warning("%s: checkpoint guard responses ignored (%s); the performance guard is inactive", path, exc)
+    if augment.cfg.output_range == "pattern" and augment.safe:
+        augment.set_output_range(arrays["u_span"], "checkpoint")  # checked in _check_compatible
     coupled = augment.cfg.credit == "coupled"
     if coupled and "credit_matrix" in arrays and augment.safe and augment.credit_responses is None:
         try:

@@ -266,6 +266,15 @@ class NeuralConfig(StrictModel):
         "'response' with the diagonal, or 'delay', until recorded)",
     )
     credit_horizon: Duration = Field(default=30 * 60.0, description="length of the credit pulse responses")
+    output_range: Literal["alpha", "pattern"] = Field(
+        default="alpha",
+        description="safe scheme: each output's bound: 'alpha' (as configured) or 'pattern' (output_fraction "
+        "x the largest |U_j - U_j(0)| PI alone needs on the training pattern, recorded by `edge train` and "
+        "carried by the checkpoint; alpha until recorded), the learning step kept the same in units of the bound",
+    )
+    output_fraction: float = Field(
+        default=0.6, gt=0, le=10, description="output_range 'pattern': the bound as a fraction of the PI's U span"
+    )
     dead_times: list[Duration | None] | None = Field(
         default=None,
         description="each loop's dead time (OUT -> PV), None where unknown; the configuration layer fills it "
@@ -390,6 +399,8 @@ class NeuralConfig(StrictModel):
             "n_disturbances": n_disturbances,
             "dt": dt,
         }
+        if self.output_range != "alpha":  # only then: earlier fingerprints stay
+            meaning["output_range"] = [self.output_range, self.output_fraction]
         if self.lag_times is not None or self.lag_ages is not None:  # only then: uniform-lag fingerprints stay
             meaning["lag_offsets"] = self.lag_offsets(dt)
         text = json.dumps(meaning, sort_keys=True, default=str)
