@@ -327,7 +327,7 @@ def train(
     if baseline and net.safe and net.cfg.credit == "coupled" and net.credit_matrix is None:
         matrix = pi_pulse_responses(p, loops, horizon=net.cfg.credit_horizon, full=True)
         net.set_credit_responses(matrix, "simulator", energy=pi_action_energy(p, loops, scenario))
-    if baseline and net.safe and net.cfg.output_range == "pattern" and net.u_span is None:
+    if baseline and net.safe and net.cfg.output_range != "alpha" and net.u_span is None:
         net.set_output_range(pi_u_span(p, loops, scenario), "simulator")
     # on the simulator the network may be worse than PI while it learns: the guard waits
     suspended, net.guard_suspended = net.guard_suspended, True

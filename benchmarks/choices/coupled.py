@@ -55,6 +55,23 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "coupled, range 0.6": {"credit": "coupled", "output_range": "pattern", "output_fraction": 0.6},
     "coupled, range 0.3": {"credit": "coupled", "output_range": "pattern", "output_fraction": 0.3},
     "coupled, range 1.0": {"credit": "coupled", "output_range": "pattern", "output_fraction": 1.0},
+    # the same bound, never below the configured alpha
+    "response, wider 0.6": {"credit": "response", "output_range": "wider", "output_fraction": 0.6},
+    "coupled, wider 0.6": {"credit": "coupled", "output_range": "wider", "output_fraction": 0.6},
+    "coupled, wider 0.4": {"credit": "coupled", "output_range": "wider", "output_fraction": 0.4},
+    "coupled, wider 1.0": {"credit": "coupled", "output_range": "wider", "output_fraction": 1.0},
+    "coupled, wider 0.6, 60 min": {
+        "credit": "coupled",
+        "output_range": "wider",
+        "output_fraction": 0.6,
+        "credit_horizon": "60 min",
+    },
+    "coupled, wider 0.6, 120 min": {
+        "credit": "coupled",
+        "output_range": "wider",
+        "output_fraction": 0.6,
+        "credit_horizon": "120 min",
+    },
 }
 
 

@@ -350,7 +350,8 @@ class NeuralController:
 
     def set_output_range(self, span: object, source: str) -> None:
         """``output_range: pattern``: each output's bound becomes ``output_fraction`` x the U
-        span PI alone needs on the training pattern (``edge.training.pi_u_span``), so a loop
+        span PI alone needs on the training pattern (``edge.training.pi_u_span``; with
+        ``wider``, never less than the configured alpha), so a loop
         whose actuator moves 50 x another's gets a network output of that range, not one
         alpha for all. Outputs, error clip and the supervisor's saturation test follow; the
         learning error of output j is scaled by (alpha_j / bound_j)^2, which keeps a step's
@@ -360,6 +361,8 @@ class NeuralController:
         if s.shape != (self.n_loops,) or not np.all(np.isfinite(s)) or np.any(s <= 0):
             raise ValueError(f"output range needs {self.n_loops} positive finite U spans, got {span!r}")
         bound = self.cfg.output_fraction * s
+        if self.cfg.output_range == "wider":
+            bound = np.maximum(bound, self.alpha_configured)
         self.alpha[...] = bound
         self.net.alpha[...] = bound
         self._err_clip = self.cfg.error_clip * self.alpha

@@ -149,7 +149,7 @@ def _check_compatible(
     expected.pop("credit_matrix", None)
     expected.pop("credit_energy", None)
     expected.pop("u_span", None)
-    if augment.cfg.output_range == "pattern" and augment.safe:
+    if augment.cfg.output_range != "alpha" and augment.safe:
         # the weights mean nothing without the bounds they were trained with
         span = arrays.get("u_span")
         if span is None:
@@ -229,7 +229,7 @@ def load_checkpoint(path: str | Path, augment: NeuralController, fingerprint: st
             guard.set_responses(arrays["guard_responses"], "checkpoint")
         except ValueError as exc:
             log.warning("%s: checkpoint guard responses ignored (%s); the performance guard is inactive", path, exc)
-    if augment.cfg.output_range == "pattern" and augment.safe:
+    if augment.cfg.output_range != "alpha" and augment.safe:
         augment.set_output_range(arrays["u_span"], "checkpoint")  # checked in _check_compatible
     coupled = augment.cfg.credit == "coupled"
     if coupled and "credit_matrix" in arrays and augment.safe and augment.credit_responses is None:

@@ -266,11 +266,12 @@ class NeuralConfig(StrictModel):
         "'response' with the diagonal, or 'delay', until recorded)",
     )
     credit_horizon: Duration = Field(default=30 * 60.0, description="length of the credit pulse responses")
-    output_range: Literal["alpha", "pattern"] = Field(
+    output_range: Literal["alpha", "pattern", "wider"] = Field(
         default="alpha",
-        description="safe scheme: each output's bound: 'alpha' (as configured) or 'pattern' (output_fraction "
+        description="safe scheme: each output's bound: 'alpha' (as configured), 'pattern' (output_fraction "
         "x the largest |U_j - U_j(0)| PI alone needs on the training pattern, recorded by `edge train` and "
-        "carried by the checkpoint; alpha until recorded), the learning step kept the same in units of the bound",
+        "carried by the checkpoint; alpha until recorded) or 'wider' (the larger of the two, alpha a floor); "
+        "the learning step is kept the same in units of the bound",
     )
     output_fraction: float = Field(
         default=0.6, gt=0, le=10, description="output_range 'pattern': the bound as a fraction of the PI's U span"
