@@ -97,11 +97,18 @@ loops:
 
 disturbances: [d1, d2]
 
-# The default preset with nothing of this column in the neural block: eta_period, lag ages,
-# alpha and spans are the preset's own; the learning delays come from the loops' dead_time
-# (docs/NEURAL.md, "Other plants"). The performance guard is on (the default).
+# The default preset with no number of this column in the neural block: eta_period, lag ages,
+# alpha, output bounds (from the recorded U spans) and spans are the preset's own; the learning
+# delays come from the loops' dead_time (docs/NEURAL.md, "Other plants"); the one setting beside
+# the preset is the credit rule. The performance guard is on (the default).
 neural:
   preset: lee-park-2000-ff2
+  # every loop's error credited through the whole recorded pulse-response matrix (no plant
+  # number: `edge train` records the matrix and each loop's PI-only P + D energy). Chosen
+  # because `edge train` measures that loop 1's own P + D action sees 9-23 % of what Un1 does
+  # (Un1 and Un2 move y3 35-46 x their own outputs): loop-by-loop credit is then not a descent
+  # direction (docs/NEURAL.md, fourth round; validation seeds 1-8)
+  credit: coupled
   checkpoint: runs/ogunnaike-ray-neural.npz
   checkpoint_interval: 60 min
   learning_rate_scale: 0.33

@@ -158,8 +158,32 @@ def cmd_train(args: argparse.Namespace) -> int:
             f"ISE {name}: cycle 1 {first.ise[i]:.3f} -> cycle {last.cycle} {last.ise[i]:.3f} "
             f"(PI alone {last.ise_pi[i]:.3f}, ratio {last.ratio[i]:.2f})"
         )
+    _report_credit(augment, result, names)
     print(f"weights saved to {checkpoint}; learning curve in {out_dir}/learning_curve.csv and .png")
     return 0
+
+
+def _report_credit(augment, result, names) -> None:
+    """The recorded data the network learns and acts with: its output bounds and, from the
+    pulse-response matrix, how much of each Un_j's effect its own loop sees (docs/NEURAL.md)."""
+    from edge.training import own_shares, pi_action_energy, pi_pulse_responses
+
+    if not augment.safe:
+        return
+    bounds = " / ".join(f"{a:.3g}" for a in augment.alpha)
+    print(f"network output bounds {bounds} ({augment.cfg.output_range}, {augment.output_range_source})")
+    if augment.credit_raw is not None and augment.credit_energy is not None:
+        h, e = augment.credit_raw, augment.credit_energy
+    else:
+        plant, loops = result.plant, result.loops
+        if plant is None or loops is None or result.pattern is None:
+            return
+        h = pi_pulse_responses(plant, loops, horizon=augment.cfg.credit_horizon, full=True)
+        e = pi_action_energy(plant, loops, result.pattern)
+    shares = own_shares(h, e)
+    text = " / ".join(f"{name} {v:.2f}" for name, v in zip(names, shares))
+    # far below 0.5: learning loop by loop does not see most of what that Un does (credit: coupled)
+    print(f"credit {augment.cfg.credit}; own loop's share of each Un's effect: {text}")
 
 
 def _report_dead_times(cfg, plant_opts) -> None:

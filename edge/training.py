@@ -201,6 +201,15 @@ def pi_action_energy(plant: FOPDTMatrix, loops: PILoops, pattern: Scenario) -> n
     return np.asarray((act * act).sum(axis=0), dtype=float)
 
 
+def own_shares(matrix: np.ndarray, energy: np.ndarray) -> np.ndarray:
+    """For each Un_j, the share of its weighted effect (sum over samples of H_ij^2 / E_i,
+    the weights of ``credit: coupled``) that lands on its own loop: near 1, learning loop by
+    loop sees what Un_j does; far below 0.5, most of it goes to other loops and only
+    ``credit: coupled`` credits it (Ogunnaike-Ray: 0.09 / 0.35 / 0.98)."""
+    w = (matrix * matrix).sum(axis=2) / np.asarray(energy, dtype=float)[:, None]
+    return np.asarray(np.diag(w) / w.sum(axis=0), dtype=float)
+
+
 def pi_u_span(plant: FOPDTMatrix, loops: PILoops, pattern: Scenario) -> np.ndarray:
     """Each loop's largest |U_j(k) - U_j(0)| over one cycle of ``pattern``, PI alone: how far
     each actuator has to move for that pattern, the scale of ``output_range: pattern``."""
@@ -269,6 +278,8 @@ class TrainResult:
     augment: NeuralController | None = None
     controller: MultiLoopController | None = None
     plant: FOPDTMatrix | None = None
+    loops: PILoops | None = None
+    pattern: Scenario | None = None
     wall_seconds: float = 0.0
 
     @property
@@ -337,7 +348,7 @@ def train(
     periodic = not np.any(p._noise > 0)
     last_pi: np.ndarray | None = None
     settled = False
-    result = TrainResult(augment=net, controller=ctl, plant=p)
+    result = TrainResult(augment=net, controller=ctl, plant=p, loops=loops, pattern=scenario)
     for c in range(cycles):
         t_cycle = time.perf_counter()
         traj = simulate(p, ctl, scenario, steps)

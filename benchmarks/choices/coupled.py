@@ -48,8 +48,10 @@ OUT = Path(__file__).resolve().parents[1] / "results" / "choices_coupled.md"
 PLANTS = ("wood-berry-1min", "ogunnaike-ray", "vinante-luyben")
 # what each variant sets beside the preset (and the YAML)
 VARIANTS: dict[str, dict[str, Any]] = {
-    "response": {"credit": "response"},  # the preset before this round: each loop's own pulse response
-    "coupled": {"credit": "coupled"},  # the whole matrix, errors weighted by the PI-only P + D energy
+    # the preset before this round: each loop's own pulse response, one alpha
+    "response": {"credit": "response", "output_range": "alpha"},
+    # the whole matrix, errors weighted by the PI-only P + D energy, one alpha
+    "coupled": {"credit": "coupled", "output_range": "alpha"},
     # each output's bound from the PI's U span on the training pattern (fraction of it)
     "response, range 0.6": {"credit": "response", "output_range": "pattern", "output_fraction": 0.6},
     "coupled, range 0.6": {"credit": "coupled", "output_range": "pattern", "output_fraction": 0.6},
@@ -73,6 +75,11 @@ VARIANTS: dict[str, dict[str, Any]] = {
         "credit_horizon": "120 min",
     },
 }
+
+
+# what runs without --variants: every variant on the 3 x 3 column, the main ones on the others
+MAIN = ["response", "coupled", "response, range 0.6", "response, wider 0.6", "coupled, wider 0.6"]
+DEFAULT_VARIANTS = {"wood-berry-1min": MAIN, "vinante-luyben": MAIN, "ogunnaike-ray": list(VARIANTS)}
 
 
 def case_of(name: str) -> Case:
@@ -124,7 +131,7 @@ def run_variant(case: Case, variant: str, cycles: int, seeds: Sequence[int]) -> 
 def parse(argv: Sequence[str] | None = None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--plants", default=",".join(PLANTS), help="columns to run (comma-separated)")
-    ap.add_argument("--variants", default=";".join(VARIANTS), help="variants (';'-separated)")
+    ap.add_argument("--variants", default="", help="variants (';'-separated; default: DEFAULT_VARIANTS)")
     ap.add_argument("--cycles", type=int, default=110, help="training cycles of 900 min")
     ap.add_argument("--seeds", type=int, default=len(VALIDATION_SEEDS), help="validation seeds per kind (1-8)")
     ap.add_argument("--out", type=Path, default=OUT)
@@ -159,7 +166,7 @@ def main(argv: Sequence[str] | None = None) -> None:
             "|---|---|---|---|---|",
         ]
         notes = []
-        for variant in args.variants:
+        for variant in args.variants or DEFAULT_VARIANTS[plant]:
             r = run_variant(case, variant, args.cycles, seeds)
             for kind, arr in r["ratios"].items():
                 over = int(np.sum(np.any(arr > 1.0, axis=1)))

@@ -95,6 +95,11 @@ PRESETS: dict[str, dict[str, Any]] = {
         # by the configuration layer as dead_times) less one sample, one sample where none is
         "credit": "response",
         "credit_horizon": "90 min",
+        # each output's bound 0.6 x the U span the PI needs on the training pattern (recorded by
+        # `edge train`), never below alpha: a loop whose actuator must move 30 x another's gets
+        # the range for it (docs/NEURAL.md, fourth round); alpha until recorded
+        "output_range": "wider",
+        "output_fraction": 0.6,
         "learn_delay": "dead_time",
         "weight_decay": 2e-5,
         "decay_by_signal": {"r": 3e-4},
