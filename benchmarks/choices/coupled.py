@@ -46,6 +46,7 @@ from edge.training import pi_baseline, train
 
 OUT = Path(__file__).resolve().parents[1] / "results" / "choices_coupled.md"
 PLANTS = ("wood-berry-1min", "ogunnaike-ray", "vinante-luyben")
+EXTRA_PLANTS = ("wood-berry-3min",)  # only when asked for: the paper's period
 # what each variant sets beside the preset (and the YAML)
 VARIANTS: dict[str, dict[str, Any]] = {
     # the preset before this round: each loop's own pulse response, one alpha
@@ -79,11 +80,18 @@ VARIANTS: dict[str, dict[str, Any]] = {
 
 # what runs without --variants: every variant on the 3 x 3 column, the main ones on the others
 MAIN = ["response", "coupled", "response, range 0.6", "response, wider 0.6", "coupled, wider 0.6"]
-DEFAULT_VARIANTS = {"wood-berry-1min": MAIN, "vinante-luyben": MAIN, "ogunnaike-ray": list(VARIANTS)}
+DEFAULT_VARIANTS = {
+    "wood-berry-1min": MAIN,
+    "vinante-luyben": MAIN,
+    "ogunnaike-ray": list(VARIANTS),
+    "wood-berry-3min": ["response", "response, wider 0.6"],
+}
 
 
 def case_of(name: str) -> Case:
-    return wood_berry(60.0) if name == "wood-berry-1min" else from_config(name)
+    if name.startswith("wood-berry-"):
+        return wood_berry(60.0 * float(name.removeprefix("wood-berry-").removesuffix("min")))
+    return from_config(name)
 
 
 def f3(v: np.ndarray) -> str:
@@ -142,8 +150,8 @@ def parse(argv: Sequence[str] | None = None) -> argparse.Namespace:
         if v not in VARIANTS:
             ap.error(f"unknown variant {v!r} (known: {', '.join(VARIANTS)})")
     for p in args.plants:
-        if p not in PLANTS:
-            ap.error(f"unknown plant {p!r} (known: {', '.join(PLANTS)})")
+        if p not in PLANTS + EXTRA_PLANTS:
+            ap.error(f"unknown plant {p!r} (known: {', '.join(PLANTS + EXTRA_PLANTS)})")
     return args
 
 
