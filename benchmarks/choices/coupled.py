@@ -161,7 +161,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     t0 = time.perf_counter()
     lines = [
         "# Choices, fourth round: credit on coupled columns (validation seeds only)\n",
-        f"Command: `nice -n 10 python benchmarks/choices/coupled.py {' '.join(sys.argv[1:])}`".rstrip() + "\n",
+        "Command: `" + " ".join(["nice -n 10 python benchmarks/choices/coupled.py", *sys.argv[1:]]) + "`\n",
         f"Validation seeds {seeds}, training pattern seed 0, {args.cycles} cycles; frozen network, guard on. "
         "Ratios ISE / PI-alone ISE per output (`y1 / y2 / ...`): mean over the seeds, worst test, tests with "
         "any output above 1.0.\n",
