@@ -41,8 +41,8 @@ from benchmarks.control_quality import (
     run,
     wood_berry,
 )
-from edge.neural import NeuralController
-from edge.training import pi_baseline, train
+from edge.neural import NeuralConfig, NeuralController
+from edge.training import pi_action_energy, pi_baseline, pi_pulse_responses, train
 
 OUT = Path(__file__).resolve().parents[1] / "results" / "choices_coupled.md"
 PLANTS = ("wood-berry-1min", "ogunnaike-ray", "vinante-luyben")
@@ -76,6 +76,16 @@ VARIANTS: dict[str, dict[str, Any]] = {
         "credit_horizon": "120 min",
     },
 }
+# experiments on the coupled credit, not options of the product: the recorded matrix altered
+# before training (see ``prepared``), or a longer training; each on top of "coupled, wider 0.6"
+EXPERIMENTS: dict[str, dict[str, Any]] = {
+    "coupled, own-response scaling": {"alter": "own"},  # cross terms at their full weight
+    "coupled, average with diagonal": {"alter": "average"},
+    "coupled, energies from response norms": {"alter": "norm-energy"},  # E_i = sum_j ||H_ij||^2
+    "coupled, range 0.6, 330 cycles": {"cycles": 330, "settings": VARIANTS["coupled, range 0.6"]},
+}
+for _name in EXPERIMENTS:
+    VARIANTS[_name] = EXPERIMENTS[_name].get("settings", VARIANTS["coupled, wider 0.6"])
 
 
 # what runs without --variants: every variant on the 3 x 3 column, the main ones on the others
@@ -112,11 +122,39 @@ def learning_step_us(case: Case, aug: NeuralController, n: int = 3000) -> float:
     return float(np.median(t)) / 1e3
 
 
+def prepared(case: Case, cfg: NeuralConfig, alter: str) -> NeuralController:
+    """A fresh network whose coupled credit matrix is altered before training (experiments)."""
+    p = case.build()
+    aug = NeuralController(cfg, case.n_loops, case.n_dist, case.dt)
+    h = pi_pulse_responses(p, case.loops, horizon=cfg.credit_horizon, full=True)
+    e = pi_action_energy(p, case.loops, case.pattern())
+    if alter == "norm-energy":
+        e = (h * h).sum(axis=(1, 2))
+    aug.set_credit_responses(h, "simulator", energy=e)
+    m, n = aug.credit_matrix, case.n_loops
+    assert m is not None and aug.credit_responses is not None
+    idx = np.arange(n)
+    if alter == "own":
+        # the own loop's term exactly the diagonal rule, the others at their relative weight
+        own = np.sqrt((h[idx, idx] ** 2).sum(axis=1))
+        aug.credit_matrix = np.ascontiguousarray(
+            (-h * (e[None, :] / (e[:, None] * own[None, :]))[:, :, None]).transpose(2, 0, 1)
+        )
+    elif alter == "average":
+        diag = np.zeros_like(m)
+        diag[:, idx, idx] = aug.credit_responses.T
+        aug.credit_matrix = 0.5 * (m + diag)
+    return aug
+
+
 def run_variant(case: Case, variant: str, cycles: int, seeds: Sequence[int]) -> dict[str, Any]:
     base = pi_baseline(case.plant, case.loops, dt=case.dt)
     cfg = case.config(DEFAULT_PRESET, base, **VARIANTS[variant])
+    exp = EXPERIMENTS.get(variant, {})
+    cycles = int(exp.get("cycles", cycles))
+    aug = prepared(case, cfg, exp["alter"]) if "alter" in exp else None
     t0 = time.perf_counter()
-    res = train(case.plant, case.loops, cfg, cycles, dt=case.dt, pattern=case.pattern())
+    res = train(case.plant, case.loops, cfg, cycles, dt=case.dt, pattern=case.pattern(), augment=aug)
     wall = time.perf_counter() - t0
     controllers: Controllers = {variant: lambda: case.loops.controller(fresh_copy(net(res), False))}
     GUARD_TRIPS.clear()
@@ -127,6 +165,7 @@ def run_variant(case: Case, variant: str, cycles: int, seeds: Sequence[int]) -> 
     return {
         "ratios": ratios[variant],
         "train_s": wall,
+        "cycles": len(res.cycles),
         "rollbacks": net(res).rollbacks,
         "state": net(res).state.value,
         "worst_cycle": float(ratio_curve.max()) if len(ratio_curve) else float("nan"),
@@ -182,7 +221,7 @@ def main(argv: Sequence[str] | None = None) -> None:
                     f"| {variant} | {kind} | {f3(arr.mean(axis=0))} | {f3(arr.max(axis=0))} | {over} / {len(arr)} |"
                 )
             notes.append(
-                f"- {variant}: training {r['train_s']:.1f} s, {r['rollbacks']} rollbacks, final state {r['state']}, "
+                f"- {variant}: training {r['cycles']} cycles {r['train_s']:.1f} s, {r['rollbacks']} rollbacks, final state {r['state']}, "
                 f"worst training cycle {r['worst_cycle']:.3f} x PI, last {f3(r['last_cycle'])}; guard tripped in "
                 f"{r['trips']} tests; learning step {r['cost']:.1f} us (median)"
             )
