@@ -177,10 +177,17 @@ def test_train_records_matrix_energies_and_spans_and_the_checkpoint_carries_them
         assert load_checkpoint(tmp_path / "old.npz", again)
     assert again.credit_matrix is None and again.credit_responses is not None
     assert "only each loop's own pulse response" in caplog.text
-    # a checkpoint without the spans its bounds were made from is refused
+    # a network that never had its spans recorded (edge run without training) ran with alpha
+    # and loads with alpha; recorded spans that are not usable are refused
     arrays = dict(np.load(path))
     del arrays["u_span"]
     np.savez(tmp_path / "nospan.npz", **arrays)  # type: ignore[arg-type]
+    plain = NeuralController(cfg, 2, 1, DT)
+    assert load_checkpoint(tmp_path / "nospan.npz", plain)
+    np.testing.assert_array_equal(plain.alpha, [0.2, 0.2])
+    assert plain.output_range_source == "configuration"
+    arrays["u_span"] = np.array([1.0, -1.0])
+    np.savez(tmp_path / "badspan.npz", **arrays)  # type: ignore[arg-type]
     with caplog.at_level(logging.WARNING, logger="edge.neural"):
-        assert not load_checkpoint(tmp_path / "nospan.npz", NeuralController(cfg, 2, 1, DT))
-    assert "no recorded U spans" in caplog.text
+        assert not load_checkpoint(tmp_path / "badspan.npz", NeuralController(cfg, 2, 1, DT))
+    assert "u_span" in caplog.text

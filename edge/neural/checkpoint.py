@@ -134,6 +134,10 @@ def read_checkpoint(path: str | Path) -> tuple[dict, dict[str, np.ndarray]]:
     return meta, arrays
 
 
+def _usable_span(span: np.ndarray, n_loops: int) -> bool:
+    return span.shape == (n_loops,) and bool(np.all(np.isfinite(span))) and not bool(np.any(span <= 0))
+
+
 def _check_compatible(
     path: Path, augment: NeuralController, fingerprint: str, meta: dict, arrays: dict[str, np.ndarray]
 ) -> None:
@@ -149,13 +153,11 @@ def _check_compatible(
     expected.pop("credit_matrix", None)
     expected.pop("credit_energy", None)
     expected.pop("u_span", None)
-    if augment.cfg.output_range != "alpha" and augment.safe:
-        # the weights mean nothing without the bounds they were trained with
-        span = arrays.get("u_span")
-        if span is None:
-            raise CheckpointError(f"{path}: output_range 'pattern' but the checkpoint has no recorded U spans")
-        if span.shape != (augment.n_loops,) or not np.all(np.isfinite(span)) or np.any(span <= 0):
-            raise CheckpointError(f"{path}: u_span has shape {span.shape} or values not positive and finite")
+    # the bounds the weights were trained with (none recorded: they ran with alpha, and still do)
+    span = arrays.get("u_span")
+    uses_span = augment.cfg.output_range != "alpha" and augment.safe
+    if uses_span and span is not None and not _usable_span(span, augment.n_loops):
+        raise CheckpointError(f"{path}: u_span has shape {span.shape} or values not positive and finite")
     for key, ref in expected.items():
         if key not in arrays:
             if key in _OPTIONAL:
@@ -229,7 +231,7 @@ def load_checkpoint(path: str | Path, augment: NeuralController, fingerprint: st
             guard.set_responses(arrays["guard_responses"], "checkpoint")
         except ValueError as exc:
             log.warning("%s: checkpoint guard responses ignored (%s); the performance guard is inactive", path, exc)
-    if augment.cfg.output_range != "alpha" and augment.safe:
+    if augment.cfg.output_range != "alpha" and augment.safe and "u_span" in arrays:
         augment.set_output_range(arrays["u_span"], "checkpoint")  # checked in _check_compatible
     coupled = augment.cfg.credit == "coupled"
     if coupled and "credit_matrix" in arrays and augment.safe and augment.credit_responses is None:
