@@ -142,7 +142,9 @@ def test_output_range_from_the_u_span_keeps_the_step_in_units_of_the_bound() -> 
     ref.net.descend(ref.eta_sample, err)
     np.testing.assert_allclose(p.net.forward(x) / p.alpha, ref.net.forward(x) / ref.alpha, rtol=1e-9)
     with pytest.raises(ValueError, match="output range"):
-        p.set_output_range([1.0, 0.0], "test")
+        p.set_output_range([1.0, -0.1], "test")
+    p.set_output_range([1.0, 0.0], "test")  # a loop the pattern never moved keeps alpha
+    np.testing.assert_allclose(p.alpha, [0.5, 0.2])
 
 
 def test_train_records_matrix_energies_and_spans_and_the_checkpoint_carries_them(

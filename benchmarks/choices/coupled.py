@@ -83,6 +83,10 @@ EXPERIMENTS: dict[str, dict[str, Any]] = {
     "coupled, average with diagonal": {"alter": "average"},
     "coupled, energies from response norms": {"alter": "norm-energy"},  # E_i = sum_j ||H_ij||^2
     "coupled, range 0.6, 330 cycles": {"cycles": 330, "settings": VARIANTS["coupled, range 0.6"]},
+    # a static decoupler from the open-loop bump-test gain matrix K: Un = K^-1 diag(K) V, the
+    # network's output V_j meant to move y_j only (at steady state); credit through V's responses
+    "decoupled V, response": {"decouple": True, "settings": VARIANTS["response, wider 0.6"]},
+    "decoupled V, coupled": {"decouple": True},
 }
 for _name in EXPERIMENTS:
     VARIANTS[_name] = EXPERIMENTS[_name].get("settings", VARIANTS["coupled, wider 0.6"])
@@ -122,6 +126,58 @@ def learning_step_us(case: Case, aug: NeuralController, n: int = 3000) -> float:
     return float(np.median(t)) / 1e3
 
 
+def gain_matrix(case: Case, settle: float = 600 * 60.0) -> np.ndarray:
+    """Open-loop steady-state gains u_j -> y_i from a unit step on each u_j (a bump test)."""
+    n = case.n_loops
+    k = np.zeros((n, n))
+    for j in range(n):
+        p = case.build()
+        p.reset()
+        u = np.zeros(p.n_inputs)
+        u[j] = 1.0
+        for _ in range(int(round(settle / case.dt))):
+            y = p.step(u)
+        k[:, j] = y[:n]
+    return k
+
+
+class Decoupled:
+    """The network's outputs V mapped to Un = D V (D = K^-1 diag K), and the Un(k-1) it is told
+    mapped back, so its target signal stays Up + Ud (an experiment, not a product option)."""
+
+    def __init__(self, aug: NeuralController, d: np.ndarray) -> None:
+        object.__setattr__(self, "aug", aug)
+        object.__setattr__(self, "d", d)
+        object.__setattr__(self, "d_inv", np.linalg.inv(d))
+
+    def step(self, inputs: Any) -> np.ndarray | None:
+        inputs.un_prev = self.d_inv @ inputs.un_prev
+        v = self.aug.step(inputs)
+        return None if v is None else self.d @ v
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.aug, name)
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        setattr(self.aug, name, value)
+
+
+def decoupled(case: Case, cfg: NeuralConfig) -> tuple[NeuralController, np.ndarray]:
+    """A fresh network with its credit and bounds recorded in V (Un = D V)."""
+    k = gain_matrix(case)
+    d = np.linalg.inv(k) @ np.diag(np.diag(k))
+    p = case.build()
+    aug = NeuralController(cfg, case.n_loops, case.n_dist, case.dt)
+    h = np.einsum("ikm,kj->ijm", pi_pulse_responses(p, case.loops, horizon=cfg.credit_horizon, full=True), d)
+    e = pi_action_energy(p, case.loops, case.pattern())
+    n = case.n_loops
+    aug.set_credit_responses(h if cfg.credit == "coupled" else h[np.arange(n), np.arange(n)], "simulator", energy=e)
+    traj = run(case.loops.controller(), case.build(), case.pattern())
+    v = traj.u[:, :n] @ np.linalg.inv(d).T
+    aug.set_output_range(np.abs(v - v[0]).max(axis=0), "simulator")
+    return aug, d
+
+
 def prepared(case: Case, cfg: NeuralConfig, alter: str) -> NeuralController:
     """A fresh network whose coupled credit matrix is altered before training (experiments)."""
     p = case.build()
@@ -153,10 +209,21 @@ def run_variant(case: Case, variant: str, cycles: int, seeds: Sequence[int]) -> 
     exp = EXPERIMENTS.get(variant, {})
     cycles = int(exp.get("cycles", cycles))
     aug = prepared(case, cfg, exp["alter"]) if "alter" in exp else None
+    d = None
+    if exp.get("decouple"):
+        aug, d = decoupled(case, cfg)
     t0 = time.perf_counter()
-    res = train(case.plant, case.loops, cfg, cycles, dt=case.dt, pattern=case.pattern(), augment=aug)
+    wrapped = Decoupled(aug, d) if aug is not None and d is not None else aug
+    res = train(case.plant, case.loops, cfg, cycles, dt=case.dt, pattern=case.pattern(), augment=wrapped)  # type: ignore[arg-type]
     wall = time.perf_counter() - t0
-    controllers: Controllers = {variant: lambda: case.loops.controller(fresh_copy(net(res), False))}
+    if d is not None:
+        res.augment = aug
+
+    def make() -> Any:
+        copy = fresh_copy(net(res), False)
+        return case.loops.controller(Decoupled(copy, d) if d is not None else copy)
+
+    controllers: Controllers = {variant: make}
     GUARD_TRIPS.clear()
     ratios, _, _ = evaluate(case, controllers, seeds)
     trips = GUARD_TRIPS.get((case.name, variant), 0)

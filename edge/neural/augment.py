@@ -358,9 +358,10 @@ class NeuralController:
         effect in units of the bound what it was with the configured alpha (the output moves
         as bound^2 x error)."""
         s = np.asarray(span, dtype=float)
-        if s.shape != (self.n_loops,) or not np.all(np.isfinite(s)) or np.any(s <= 0):
-            raise ValueError(f"output range needs {self.n_loops} positive finite U spans, got {span!r}")
-        bound = self.cfg.output_fraction * s
+        if s.shape != (self.n_loops,) or not np.all(np.isfinite(s)) or np.any(s < 0):
+            raise ValueError(f"output range needs {self.n_loops} finite U spans >= 0, got {span!r}")
+        # a loop the pattern never moved (span 0) keeps alpha: no data, no new bound
+        bound = np.where(s > 0, self.cfg.output_fraction * s, self.alpha_configured)
         if self.cfg.output_range == "wider":
             bound = np.maximum(bound, self.alpha_configured)
         self.alpha[...] = bound

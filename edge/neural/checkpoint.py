@@ -135,7 +135,7 @@ def read_checkpoint(path: str | Path) -> tuple[dict, dict[str, np.ndarray]]:
 
 
 def _usable_span(span: np.ndarray, n_loops: int) -> bool:
-    return span.shape == (n_loops,) and bool(np.all(np.isfinite(span))) and not bool(np.any(span <= 0))
+    return span.shape == (n_loops,) and bool(np.all(np.isfinite(span))) and not bool(np.any(span < 0))
 
 
 def _check_compatible(
@@ -157,7 +157,7 @@ def _check_compatible(
     span = arrays.get("u_span")
     uses_span = augment.cfg.output_range != "alpha" and augment.safe
     if uses_span and span is not None and not _usable_span(span, augment.n_loops):
-        raise CheckpointError(f"{path}: u_span has shape {span.shape} or values not positive and finite")
+        raise CheckpointError(f"{path}: u_span has shape {span.shape} or values not finite and >= 0")
     for key, ref in expected.items():
         if key not in arrays:
             if key in _OPTIONAL:
