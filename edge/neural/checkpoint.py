@@ -70,6 +70,12 @@ def _arrays(augment: NeuralController, fingerprint: str) -> dict[str, np.ndarray
     if augment.credit_responses is not None:
         # stored normalised and sign-flipped; loading undoes the flip (the norm is 1 already)
         arrays["credit_responses"] = -augment.credit_responses
+    if augment.credit_raw is not None and augment.credit_energy is not None:
+        # credit "coupled": the recorded matrix and the P + D energies it is weighted with
+        arrays["credit_matrix"] = augment.credit_raw
+        arrays["credit_energy"] = augment.credit_energy
+    if augment.u_span is not None:
+        arrays["u_span"] = augment.u_span  # output_range "pattern": the bounds' recorded U spans
     if augment.supervisor is not None:
         arrays.update({f"sup_{k}": v for k, v in augment.supervisor.state().items()})
     return arrays
@@ -131,6 +137,10 @@ def read_checkpoint(path: str | Path) -> tuple[dict, dict[str, np.ndarray]]:
     return meta, arrays
 
 
+def _usable_span(span: np.ndarray, n_loops: int) -> bool:
+    return span.shape == (n_loops,) and bool(np.all(np.isfinite(span))) and not bool(np.any(span < 0))
+
+
 def _check_compatible(
     path: Path, augment: NeuralController, fingerprint: str, meta: dict, arrays: dict[str, np.ndarray]
 ) -> None:
@@ -144,6 +154,14 @@ def _check_compatible(
     expected.pop("guard_responses", None)  # optional, checked when loaded
     expected.pop("credit_responses", None)
     expected.pop("adapt_responses", None)
+    expected.pop("credit_matrix", None)
+    expected.pop("credit_energy", None)
+    expected.pop("u_span", None)
+    # the bounds the weights were trained with (none recorded: they ran with alpha, and still do)
+    span = arrays.get("u_span")
+    uses_span = augment.cfg.output_range != "alpha" and augment.safe
+    if uses_span and span is not None and not _usable_span(span, augment.n_loops):
+        raise CheckpointError(f"{path}: u_span has shape {span.shape} or values not finite and >= 0")
     for key, ref in expected.items():
         if key not in arrays:
             if key in _OPTIONAL:
@@ -217,6 +235,20 @@ def load_checkpoint(path: str | Path, augment: NeuralController, fingerprint: st
             guard.set_responses(arrays["guard_responses"], "checkpoint")
         except ValueError as exc:
             log.warning("%s: checkpoint guard responses ignored (%s); the performance guard is inactive", path, exc)
+    if augment.cfg.output_range != "alpha" and augment.safe and "u_span" in arrays:
+        augment.set_output_range(arrays["u_span"], "checkpoint")  # checked in _check_compatible
+    coupled = augment.cfg.credit == "coupled"
+    if coupled and "credit_matrix" in arrays and augment.safe and augment.credit_responses is None:
+        try:
+            augment.set_credit_responses(arrays["credit_matrix"], "checkpoint", energy=arrays.get("credit_energy"))
+        except ValueError as exc:
+            log.warning("%s: checkpoint credit matrix ignored (%s)", path, exc)
+    elif coupled and "credit_responses" in arrays:
+        log.warning(
+            "%s: credit 'coupled' but the checkpoint has only each loop's own pulse response (made with "
+            "credit 'response'): credited loop by loop; retrain to record the matrix",
+            path,
+        )
     if "credit_responses" in arrays and augment.safe and augment.credit_responses is None:
         try:
             augment.set_credit_responses(arrays["credit_responses"], "checkpoint")

@@ -95,6 +95,11 @@ PRESETS: dict[str, dict[str, Any]] = {
         # by the configuration layer as dead_times) less one sample, one sample where none is
         "credit": "response",
         "credit_horizon": "90 min",
+        # each output's bound 0.6 x the U span the PI needs on the training pattern (recorded by
+        # `edge train`), never below alpha: a loop whose actuator must move 30 x another's gets
+        # the range for it (docs/NEURAL.md, fourth round); alpha until recorded
+        "output_range": "wider",
+        "output_fraction": 0.6,
         "learn_delay": "dead_time",
         "weight_decay": 2e-5,
         "decay_by_signal": {"r": 3e-4},
@@ -310,13 +315,26 @@ class NeuralConfig(StrictModel):
         "(the loop's dead time: the error cannot have been caused by newer inputs); one, one per loop, "
         "'1 sample', or 'dead_time' (each loop's entry of dead_times, one sample where it has none)",
     )
-    credit: Literal["delay", "response"] = Field(
+    credit: Literal["delay", "response", "coupled"] = Field(
         default="delay",
         description="safe scheme: how a loop's error is credited to past inputs: 'delay' (to the inputs of "
-        "learn_delay before) or 'response' (to the inputs of credit_horizon before, the error filtered through "
-        "the loop's own PI-only closed-loop pulse response, recorded at commissioning; 'delay' until recorded)",
+        "learn_delay before), 'response' (to the inputs of credit_horizon before, the error filtered through "
+        "the loop's own PI-only closed-loop pulse response, recorded at commissioning; 'delay' until recorded) "
+        "or 'coupled' (every loop's error through the whole pulse-response matrix, each loop's error weighted "
+        "by its PI-only P + D energy on the training pattern, so the step descends sum_i ISE_i / ISE_PI,i; "
+        "'response' with the diagonal, or 'delay', until recorded)",
     )
     credit_horizon: Duration = Field(default=30 * 60.0, description="length of the credit pulse responses")
+    output_range: Literal["alpha", "pattern", "wider"] = Field(
+        default="alpha",
+        description="safe scheme: each output's bound: 'alpha' (as configured), 'pattern' (output_fraction "
+        "x the largest |U_j - U_j(0)| PI alone needs on the training pattern, recorded by `edge train` and "
+        "carried by the checkpoint; alpha until recorded) or 'wider' (the larger of the two, alpha a floor); "
+        "the learning step is kept the same in units of the bound",
+    )
+    output_fraction: float = Field(
+        default=0.6, gt=0, le=10, description="output_range 'pattern': the bound as a fraction of the PI's U span"
+    )
     dead_times: list[Duration | None] | None = Field(
         default=None,
         description="each loop's dead time (OUT -> PV), None where unknown; the configuration layer fills it "
@@ -442,6 +460,8 @@ class NeuralConfig(StrictModel):
             "n_disturbances": n_disturbances,
             "dt": dt,
         }
+        if self.output_range != "alpha":  # only then: earlier fingerprints stay
+            meaning["output_range"] = [self.output_range, self.output_fraction]
         if self.lag_times is not None or self.lag_ages is not None:  # only then: uniform-lag fingerprints stay
             meaning["lag_offsets"] = self.lag_offsets(dt)
         text = json.dumps(meaning, sort_keys=True, default=str)
