@@ -138,7 +138,13 @@ class NeuralController:
         if not self.safe:
             center, span = {}, {}  # the paper feeds raw (deviation) values
         self.bpp = BPP(
-            n_loops, n_disturbances, offsets=cfg.lag_offsets(dt), groups=cfg.signals, center=center, span=span
+            n_loops,
+            n_disturbances,
+            offsets=cfg.lag_offsets(dt),
+            groups=cfg.signals,
+            center=center,
+            span=span,
+            dr_gain=cfg.dr_gain_at(dt) if self.safe else 1.0,
         )
         self.net = Network(
             self.bpp.n_inputs,

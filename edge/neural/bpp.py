@@ -12,7 +12,8 @@ the first minutes after a change, sparse ones further back):
     D(k-m)        the measured disturbances
     R(k-m+1)-R(k-m)  (group ``dr``, optional) the announced setpoint change: non-zero only in
                   the sample before a step, so with dense lags it marks how long ago a step
-                  began (a step-onset feature), which setpoint levels only show as a difference
+                  began (a step-onset feature), which setpoint levels only show as a difference;
+                  scaled by its span and multiplied by ``dr_gain``
 
 ``spacing`` keeps the time the network looks back independent of the sample period:
 the paper's three lags at 3 min span 6 min of history, which covers most of the
@@ -62,6 +63,7 @@ class BPP:
         groups: Sequence[str] = PAPER_GROUPS,
         center: dict[str, np.ndarray] | None = None,
         span: dict[str, np.ndarray] | None = None,
+        dr_gain: float = 1.0,
     ) -> None:
         if lags < 1:
             raise ValueError("lags must be >= 1")
@@ -97,6 +99,8 @@ class BPP:
                 pos += self.widths[g]
         if self.row_width == 0:
             raise ValueError("the selected BPP signal groups are empty")
+        if not (np.isfinite(dr_gain) and dr_gain > 0):
+            raise ValueError(f"BPP dr_gain must be finite and > 0, got {dr_gain}")
         c_row, s_row = [], []
         for g in self.groups:
             key = "r" if g == "r_next" else g  # the next setpoint is scaled like the setpoint
@@ -104,6 +108,8 @@ class BPP:
             c = np.broadcast_to(np.asarray(c_value, dtype=float), (widths[g],))
             s_value = (span or {}).get(key, (span or {}).get("r", 1.0) if g == "dr" else 1.0)  # dr: own span, else r's
             s = np.broadcast_to(np.asarray(s_value, dtype=float), (widths[g],))
+            if g == "dr":
+                s = s / dr_gain
             if not (np.all(np.isfinite(c)) and np.all(np.isfinite(s)) and np.all(s > 0)):
                 raise ValueError(f"BPP center/span of {key!r} must be finite, spans > 0")
             c_row.append(c)

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 from typing import Annotated, Any, Literal
 
 import numpy as np
@@ -98,6 +99,9 @@ PRESETS: dict[str, dict[str, Any]] = {
         "learn_delay": "dead_time",
         "weight_decay": 2e-5,
         "decay_by_signal": {"r": 3e-4},
+        # the announced change scaled by sqrt(eta_period / dt) (1 at 3 min, sqrt 3 at 1 min): its
+        # path keeps its share of the learning at any sample period (fourth round, validation 1-8)
+        "dr_scale": "period",
     },
 }
 
@@ -117,6 +121,19 @@ def _spacing(value: object) -> object:
 DEAD_TIME = "dead_time"
 
 
+def _spacing_unit(value: object) -> object:
+    """A duration, or 'eta_period' / 'dead_time' (one error message, not one per union member)."""
+    if value in ("eta_period", DEAD_TIME):
+        return value
+    try:
+        seconds = parse_duration(value)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"must be 'eta_period', 'dead_time' or a duration > 0, got {value!r}") from exc
+    if not seconds > 0:
+        raise ValueError(f"must be 'eta_period', 'dead_time' or a duration > 0, got {value!r}")
+    return seconds
+
+
 def _learn_delay(value: object) -> object:
     """A duration, one duration per loop, '1 sample' or 'dead_time'."""
     if value in (ONE_SAMPLE, DEAD_TIME):
@@ -128,6 +145,7 @@ def _learn_delay(value: object) -> object:
 
 
 LagSpacing = Annotated[float | Literal["1 sample", "eta_period"], BeforeValidator(_spacing)]
+LagUnit = Annotated[float | Literal["eta_period", "dead_time"], BeforeValidator(_spacing_unit)]
 LearnDelay = Annotated[float | list[float] | Literal["1 sample", "dead_time"], BeforeValidator(_learn_delay)]
 
 
@@ -230,6 +248,11 @@ class NeuralConfig(StrictModel):
         description="ages of the lags in eta_periods, first 0 (the presets' plant-independent form of "
         "lag_times); overrides lags and lag_spacing",
     )
+    lag_unit: LagUnit = Field(
+        default="eta_period",
+        description="time unit of lag_ages: 'eta_period' (default), 'dead_time' (the largest of the loops' "
+        "dead_times; eta_period where none is declared) or a duration",
+    )
     lag_times: list[Duration] | None = Field(
         default=None,
         description="explicit ages of the lags, first 0 (e.g. dense 1-min lags after a change, sparse "
@@ -248,6 +271,12 @@ class NeuralConfig(StrictModel):
     center: dict[Literal["y", "u", "r", "d"], float | list[float]] = Field(default_factory=dict)
     span: dict[Literal["y", "u", "r", "d", "dr"], float | list[float]] = Field(
         default_factory=dict, description="engineering span per signal; dr (setpoint change) defaults to r's"
+    )
+    dr_scale: float | Literal["period"] = Field(
+        default=1.0,
+        description="safe scheme: gain on the dr input (after its span): a number, or 'period' for "
+        "sqrt(eta_period / sample period), which keeps the step-onset path's share of the learning per unit time "
+        "independent of the sample period (1 at eta_period)",
     )
     # safe scheme
     learn_delay: LearnDelay = Field(
@@ -307,6 +336,8 @@ class NeuralConfig(StrictModel):
         for name, ages in (("lag_times", self.lag_times), ("lag_ages", self.lag_ages)):
             if ages is not None and (not ages or min(ages) != 0):
                 raise ValueError(f"{name} must be non-empty, >= 0 and include 0 (the current sample)")
+        if not isinstance(self.dr_scale, str) and not (math.isfinite(self.dr_scale) and self.dr_scale > 0):
+            raise ValueError("dr_scale must be > 0 (a number or 'period')")
         if self.supervisor.good_ratio > self.supervisor.degrade_ratio:
             raise ValueError("supervisor.good_ratio must not exceed supervisor.degrade_ratio")
         return self
@@ -329,9 +360,33 @@ class NeuralConfig(StrictModel):
         if self.lag_times is not None:
             return sorted({int(round(t / dt)) for t in self.lag_times})
         if self.lag_ages is not None:
-            return sorted({int(round(a * self.eta_period / dt)) for a in self.lag_ages})
+            unit = self.lag_unit_seconds()
+            return sorted({int(round(a * unit / dt)) for a in self.lag_ages})
         step = self.spacing_samples(dt)
         return [n * step for n in range(self.lags)]
+
+    def lag_unit_seconds(self) -> float:
+        """The time unit of ``lag_ages`` in seconds (``lag_unit``)."""
+        if self.lag_unit == "eta_period":
+            return float(self.eta_period)
+        if self.lag_unit == DEAD_TIME:
+            known = [t for t in (self.dead_times or []) if t is not None and t > 0]
+            return float(max(known)) if known else float(self.eta_period)
+        return float(self.lag_unit)
+
+    def dr_gain_at(self, dt: float) -> float:
+        """The gain on the dr input at sample period dt (``dr_scale``).
+
+        Why 'period' is sqrt(eta_period / dt): a setpoint level is an input at every sample, the
+        announced change only in the one sample before a step, whatever the period; so at a
+        period eta_period / n the level path takes part in n times as many learning steps per
+        unit time as at eta_period and the dr path in the same number. A gain g on an input
+        scales its first-layer learning step by g squared, so g = sqrt(n) restores the two paths'
+        ratio the presets were tuned with at eta_period (docs/round4-servo.md).
+        """
+        if self.dr_scale == "period":
+            return math.sqrt(self.eta_period / dt)
+        return float(self.dr_scale)
 
     def n_lags(self, dt: float) -> int:
         return len(self.lag_offsets(dt))
@@ -389,5 +444,8 @@ class NeuralConfig(StrictModel):
         }
         if self.lag_times is not None or self.lag_ages is not None:  # only then: uniform-lag fingerprints stay
             meaning["lag_offsets"] = self.lag_offsets(dt)
+        gain = self.dr_gain_at(dt) if self.scheme == "safe" and "dr" in self.signals else 1.0
+        if gain != 1.0:  # only then: older checkpoints keep their fingerprint
+            meaning["dr_gain"] = round(gain, 12)
         text = json.dumps(meaning, sort_keys=True, default=str)
         return hashlib.sha256(text.encode()).hexdigest()[:16]
