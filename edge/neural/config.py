@@ -134,6 +134,15 @@ def _spacing_unit(value: object) -> object:
     return seconds
 
 
+def _dr_scale(value: object) -> object:
+    """'period' or a finite number > 0 (one error message, not one per union member)."""
+    if value == "period":
+        return value
+    if isinstance(value, bool) or not isinstance(value, int | float) or not (math.isfinite(value) and value > 0):
+        raise ValueError(f"must be 'period' or a number > 0, got {value!r}")
+    return float(value)
+
+
 def _learn_delay(value: object) -> object:
     """A duration, one duration per loop, '1 sample' or 'dead_time'."""
     if value in (ONE_SAMPLE, DEAD_TIME):
@@ -145,6 +154,7 @@ def _learn_delay(value: object) -> object:
 
 
 LagSpacing = Annotated[float | Literal["1 sample", "eta_period"], BeforeValidator(_spacing)]
+DrScale = Annotated[float | Literal["period"], BeforeValidator(_dr_scale)]
 LagUnit = Annotated[float | Literal["eta_period", "dead_time"], BeforeValidator(_spacing_unit)]
 LearnDelay = Annotated[float | list[float] | Literal["1 sample", "dead_time"], BeforeValidator(_learn_delay)]
 
@@ -272,7 +282,7 @@ class NeuralConfig(StrictModel):
     span: dict[Literal["y", "u", "r", "d", "dr"], float | list[float]] = Field(
         default_factory=dict, description="engineering span per signal; dr (setpoint change) defaults to r's"
     )
-    dr_scale: float | Literal["period"] = Field(
+    dr_scale: DrScale = Field(
         default=1.0,
         description="safe scheme: gain on the dr input (after its span): a number, or 'period' for "
         "sqrt(eta_period / sample period), which keeps the step-onset path's share of the learning per unit time "
@@ -336,8 +346,6 @@ class NeuralConfig(StrictModel):
         for name, ages in (("lag_times", self.lag_times), ("lag_ages", self.lag_ages)):
             if ages is not None and (not ages or min(ages) != 0):
                 raise ValueError(f"{name} must be non-empty, >= 0 and include 0 (the current sample)")
-        if not isinstance(self.dr_scale, str) and not (math.isfinite(self.dr_scale) and self.dr_scale > 0):
-            raise ValueError("dr_scale must be > 0 (a number or 'period')")
         if self.supervisor.good_ratio > self.supervisor.degrade_ratio:
             raise ValueError("supervisor.good_ratio must not exceed supervisor.degrade_ratio")
         return self
