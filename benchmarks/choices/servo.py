@@ -73,6 +73,7 @@ VARIANTS: list[Variant] = [
         "rdecay1e-4-eta6", "before, r decay 1e-4, eta 0.006", {**OLD, "decay_by_signal": {"r": 1e-4}, "eta": 0.006}
     ),
     Variant("wdecay0", "before, no decay except 3e-4 on r", {**OLD, "weight_decay": 0.0}, periods=(1.0,)),
+    Variant("ff2-rd1e-4", "ff2, r decay 1e-4", {"decay_by_signal": {"r": 1e-4}}),
     Variant("hidden20", "before, 20 hidden", {**OLD, "hidden": 20}, periods=(1.0,)),
     # input scaling: the step-onset path (dr) against the levels (r)
     Variant("dr2", "dr_scale 2 (any period)", {"dr_scale": 2.0}),
@@ -110,9 +111,9 @@ VARIANTS: list[Variant] = [
         "ff2, `lag_unit: dead_time` (largest declared loop dead time: 3 min on Wood-Berry)",
         {"lag_unit": "dead_time"},
     ),
-    Variant("unit-mean-dt", "ff2, lag unit 2 min (the mean of the loops' dead times)", {"lag_unit": 120.0}),
-    Variant("unit-min-dt", "ff2, lag unit 1 min (the smallest dead time)", {"lag_unit": 60.0}),
-    Variant("unit-4.5", "ff2, lag unit 4.5 min", {"lag_unit": 270.0}),
+    Variant("unit-mean-dt", "ff2, lag unit 2 min (the mean of the loops' dead times)", {"lag_unit": "2 min"}),
+    Variant("unit-min-dt", "ff2, lag unit 1 min (the smallest dead time)", {"lag_unit": "1 min"}),
+    Variant("unit-4.5", "ff2, lag unit 4.5 min", {"lag_unit": "4.5 min"}),
     # the network's initial weights
     Variant("before-seed1", "before, network init seed 1", {**OLD, "seed": 1}),
     Variant("ff2-seed1", "ff2, network init seed 1", {"seed": 1}),
@@ -152,9 +153,11 @@ def run_variant(
     ratios, _, _ = evaluate(case, controllers, seeds)
     worst = max(float(np.max(c.ratio)) for c in res.cycles)
     name = v.name if plant == "wood-berry" else f"{plant}: {v.name}"
-    return Row(
+    row = Row(
         name, case.dt / 60.0, ratios["net"], wall, worst, res.cycles[-1].ratio, trained.rollbacks, trained.state.value
     )
+    row.extra["net"] = trained
+    return row
 
 
 def dead_time_floor(dt_min: float, seeds: Sequence[int]) -> np.ndarray:
@@ -179,6 +182,50 @@ def dead_time_floor(dt_min: float, seeds: Sequence[int]) -> np.ndarray:
                     mask[k + 1 : k + 1 + int(np.floor(dead[i] / dt_min + 1e-9)), i] = True
         shares.append((e2 * mask).sum(axis=0) / e2.sum(axis=0))
     return np.mean(shares, axis=0)
+
+
+def diagnose(trained: Any, dt_min: float, seeds: Sequence[int]) -> list[str]:
+    """Where the servo error of a trained network is, and whether Un is at its bound there."""
+    case = wood_berry(dt_min * 60.0)
+    early = int(round(5.0 / dt_min))  # the first 5 min after a step of the loop's own setpoint
+    ise = np.zeros((2, 2, 2))  # [net / pi, loop, early / later]
+    at_bound_kick, at_bound_all, kicks, samples = np.zeros(2), np.zeros(2), np.zeros(2), 0
+    largest = np.zeros(2)
+    alpha = np.asarray(trained.alpha)
+    for seed in seeds:
+        sc = case.scenario("servo", seed)
+        pi = run(case.loops.controller(), case.build(), sc)
+        nn = run(case.loops.controller(fresh_copy(trained, False)), case.build(), sc)
+        bound = np.abs(nn.un[:, :2]) >= 0.9 * alpha
+        at_bound_all += bound.sum(axis=0)
+        largest = np.maximum(largest, np.abs(nn.un[:, :2]).max(axis=0) / alpha)
+        samples += len(nn.t)
+        change = np.diff(nn.r[:, :2], axis=0)
+        for i in range(2):
+            steps = [k + 1 for k in range(len(change)) if change[k, i] != 0] + [len(nn.t)]
+            for s0, s1 in zip(steps, steps[1:]):
+                for j, tr in enumerate((nn, pi)):
+                    e2 = (tr.r[:, i] - tr.y[:, i]) ** 2
+                    ise[j, i, 0] += e2[s0 : min(s1, s0 + early)].sum()
+                    ise[j, i, 1] += e2[min(s1, s0 + early) : s1].sum()
+                at_bound_kick[i] += bound[s0 - 1 : s0 + 2, i].sum()  # the announcement and the 2 samples after
+                kicks[i] += 3
+    lines = [
+        f"Where the servo error is ({dt_min:g} min, the network of the row named, validation servo tests): "
+        "ISE of each output from the first sample at its own new setpoint to 5 min later, and from then to the "
+        "next own step, network / PI alone; share of samples with |Un| >= 0.9 alpha in the 3 samples from a step's "
+        "announcement vs in all samples.\n",
+        "| output | first 5 min: net / PI (ratio) | later: net / PI (ratio) | share of the net's ISE in the first 5 min "
+        "| \\|Un\\| >= 0.9 alpha: after an own step / overall | largest \\|Un\\| / alpha |",
+        "|---|---|---|---|---|---|",
+    ]
+    for i in range(2):
+        n0, n1, p0, p1 = ise[0, i, 0], ise[0, i, 1], ise[1, i, 0], ise[1, i, 1]
+        lines.append(
+            f"| y{i + 1} | {n0:.1f} / {p0:.1f} ({n0 / p0:.3f}) | {n1:.1f} / {p1:.1f} ({n1 / p1:.3f}) | "
+            f"{n0 / (n0 + n1):.2f} | {at_bound_kick[i] / kicks[i]:.2f} / {at_bound_all[i] / samples:.3f} | {largest[i]:.2f} |"
+        )
+    return lines
 
 
 def f3(v: np.ndarray) -> str:
@@ -224,11 +271,15 @@ def main(argv: Sequence[str] | None = None) -> None:
     if args.other or not args.only:
         for plant in OTHER:
             for v in VARIANTS:
-                if v.name in ("ff2", "unit-deadtime"):
+                if v.name in ("before", "ff2", "unit-deadtime"):
                     row = run_variant(v, 1.0, seeds, 20 if args.quick else None, plant=plant)
                     rows.append(row)
                     print(table([row], {}).splitlines()[-1], flush=True)
     floors = {p: dead_time_floor(p, seeds) for p in (1.0, 3.0)}
+    diag: list[str] = []
+    for r in rows:
+        if r.variant in ("before", "ff2") and r.period == 1.0:
+            diag += [f"**{r.variant}**:\n", *diagnose(r.extra["net"], 1.0, seeds), ""]
     wall = time.perf_counter() - t0
     cmd = "nice -n 10 python benchmarks/choices/servo.py " + " ".join(argv if argv is not None else sys.argv[1:])
     notes = {v.name: v.note for v in chosen}
@@ -245,6 +296,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         + "; ".join(f"{p:g} min {f3(v)}" for p, v in floors.items())
         + ".",
         "",
+        *diag,
         "Other columns (`ogunnaike-ray` mixed/servo/regulatory as its benchmark; `vinante-luyben` servo only): "
         "rows named `plant: variant` above; for `vinante-luyben` only the servo column is a test (the others repeat it).",
         "",
