@@ -54,11 +54,13 @@ class Variant:
     periods: tuple[float, ...] = (1.0, 3.0)
 
 
-OLD = {"dr_scale": 1.0}  # lee-park-2000-ff2 as shipped before this round
+OLD = {"dr_scale": 1.0, "lag_unit": "eta_period"}  # lee-park-2000-ff2 as shipped before this round
 VARIANTS: list[Variant] = [
     Variant("before", "`lee-park-2000-ff2` before this round (`dr_scale` 1), 110 cycles", OLD),
     Variant(
-        "ff2", "**`lee-park-2000-ff2` now**: `dr_scale: period` (sqrt(eta_period / dt): 1.73 at 1 min, 1 at 3 min)"
+        "ff2",
+        "**`lee-park-2000-ff2` now**: `dr_scale: period` (sqrt(eta_period / dt): 1.73 at 1 min, 1 at 3 min), "
+        "`lag_unit: dead_time` (the largest declared loop dead time: 3 min on Wood-Berry)",
     ),
     # what limits servo: training budget
     Variant("before-c220", "before, 220 training cycles", OLD, cycles=220),
@@ -106,11 +108,7 @@ VARIANTS: list[Variant] = [
     ),
     Variant("lags-long", "before, lags up to 10 eta_periods", {**OLD, "lag_ages": LAGS + [8, 9, 10]}, periods=(1.0,)),
     # the lag unit: fixed (eta_period, 3 min) or derived from the loops' declared dead times
-    Variant(
-        "unit-deadtime",
-        "ff2, `lag_unit: dead_time` (largest declared loop dead time: 3 min on Wood-Berry)",
-        {"lag_unit": "dead_time"},
-    ),
+    Variant("unit-eta", "ff2 with the fixed rule `lag_unit: eta_period` (3 min)", {"lag_unit": "eta_period"}),
     Variant("unit-mean-dt", "ff2, lag unit 2 min (the mean of the loops' dead times)", {"lag_unit": "2 min"}),
     Variant("unit-min-dt", "ff2, lag unit 1 min (the smallest dead time)", {"lag_unit": "1 min"}),
     Variant("unit-4.5", "ff2, lag unit 4.5 min", {"lag_unit": "4.5 min"}),
@@ -271,7 +269,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     if args.other or not args.only:
         for plant in OTHER:
             for v in VARIANTS:
-                if v.name in ("before", "ff2", "unit-deadtime"):
+                if v.name in ("before", "ff2", "unit-eta"):
                     row = run_variant(v, 1.0, seeds, 20 if args.quick else None, plant=plant)
                     rows.append(row)
                     print(table([row], {}).splitlines()[-1], flush=True)

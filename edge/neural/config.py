@@ -80,8 +80,9 @@ PRESETS: dict[str, dict[str, Any]] = {
     },
     # lee-park-2000-ff refined for the first moments after a setpoint change (docs/NEURAL.md):
     # R(k+1) replaced by the announced change R(k+1) - R(k) (a step-onset marker), lags a third
-    # of an eta_period apart over the first two and one apart up to seven (at 1 min with the
-    # default eta_period: 0-6 min every minute, then every 3 min up to 21 min), eta 0.004
+    # of a lag unit apart over the first two and one apart up to seven (lag unit = the largest
+    # loop dead time, else eta_period; Wood-Berry at 1 min: 0-6 min every minute, then every
+    # 3 min up to 21 min), eta 0.004
     "lee-park-2000-ff2": {
         **_NETWORK,
         "signals": ["r", "d", "dr"],
@@ -102,6 +103,9 @@ PRESETS: dict[str, dict[str, Any]] = {
         # the announced change scaled by sqrt(eta_period / dt) (1 at 3 min, sqrt 3 at 1 min): its
         # path keeps its share of the learning at any sample period (fourth round, validation 1-8)
         "dr_scale": "period",
+        # lag ages in units of the largest declared loop dead time (eta_period where none is
+        # declared): 3 min on Wood-Berry and Ogunnaike-Ray (= eta_period), 1 min on Vinante-Luyben
+        "lag_unit": "dead_time",
     },
 }
 
