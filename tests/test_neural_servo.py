@@ -84,6 +84,11 @@ def test_lag_unit_dead_time_uses_the_largest_declared_loop_dead_time() -> None:
     # Wood-Berry's loops (1 and 3 min) give the fixed rule's 3 min: the same lags
     wb = parse_config(_ff2_unit({"lag_unit": "dead_time"}, ["1 min", "3 min"])).neural_network()
     assert wb.lag_offsets(60.0) == NeuralConfig.preset_config(FF2).lag_offsets(60.0)
+    # the preset's own rule: Vinante-Luyben's loops (1 and 0.35 min) give lags 0-7 min at 1 min
+    assert NeuralConfig.preset_config(FF2).lag_unit == "dead_time"
+    vl = parse_config(_ff2_unit({}, ["1 min", "0.35 min"])).neural_network()
+    assert vl.lag_offsets(60.0) == list(range(8))
+    assert vl.fingerprint(2, 1, 60.0) != NeuralConfig.preset_config(FF2, lag_unit="eta_period").fingerprint(2, 1, 60.0)
     # no dead time declared: eta_period; a duration is taken as given
     none = parse_config(_ff2_unit({"lag_unit": "dead_time"})).neural_network()
     assert none.lag_unit_seconds() == none.eta_period == 180.0
