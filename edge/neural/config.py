@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 from typing import Annotated, Any, Literal
 
 import numpy as np
@@ -79,8 +80,9 @@ PRESETS: dict[str, dict[str, Any]] = {
     },
     # lee-park-2000-ff refined for the first moments after a setpoint change (docs/NEURAL.md):
     # R(k+1) replaced by the announced change R(k+1) - R(k) (a step-onset marker), lags a third
-    # of an eta_period apart over the first two and one apart up to seven (at 1 min with the
-    # default eta_period: 0-6 min every minute, then every 3 min up to 21 min), eta 0.004
+    # of a lag unit apart over the first two and one apart up to seven (lag unit = the largest
+    # loop dead time, else eta_period; Wood-Berry at 1 min: 0-6 min every minute, then every
+    # 3 min up to 21 min), eta 0.004
     "lee-park-2000-ff2": {
         **_NETWORK,
         "signals": ["r", "d", "dr"],
@@ -103,6 +105,12 @@ PRESETS: dict[str, dict[str, Any]] = {
         "learn_delay": "dead_time",
         "weight_decay": 2e-5,
         "decay_by_signal": {"r": 3e-4},
+        # the announced change scaled by sqrt(eta_period / dt) (1 at 3 min, sqrt 3 at 1 min): its
+        # path keeps its share of the learning at any sample period (fourth round, validation 1-8)
+        "dr_scale": "period",
+        # lag ages in units of the largest declared loop dead time (eta_period where none is
+        # declared): 3 min on Wood-Berry and Ogunnaike-Ray (= eta_period), 1 min on Vinante-Luyben
+        "lag_unit": "dead_time",
     },
 }
 
@@ -122,6 +130,28 @@ def _spacing(value: object) -> object:
 DEAD_TIME = "dead_time"
 
 
+def _spacing_unit(value: object) -> object:
+    """A duration, or 'eta_period' / 'dead_time' (one error message, not one per union member)."""
+    if value in ("eta_period", DEAD_TIME):
+        return value
+    try:
+        seconds = parse_duration(value)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"must be 'eta_period', 'dead_time' or a duration > 0, got {value!r}") from exc
+    if not seconds > 0:
+        raise ValueError(f"must be 'eta_period', 'dead_time' or a duration > 0, got {value!r}")
+    return seconds
+
+
+def _dr_scale(value: object) -> object:
+    """'period' or a finite number > 0 (one error message, not one per union member)."""
+    if value == "period":
+        return value
+    if isinstance(value, bool) or not isinstance(value, int | float) or not (math.isfinite(value) and value > 0):
+        raise ValueError(f"must be 'period' or a number > 0, got {value!r}")
+    return float(value)
+
+
 def _learn_delay(value: object) -> object:
     """A duration, one duration per loop, '1 sample' or 'dead_time'."""
     if value in (ONE_SAMPLE, DEAD_TIME):
@@ -133,6 +163,8 @@ def _learn_delay(value: object) -> object:
 
 
 LagSpacing = Annotated[float | Literal["1 sample", "eta_period"], BeforeValidator(_spacing)]
+DrScale = Annotated[float | Literal["period"], BeforeValidator(_dr_scale)]
+LagUnit = Annotated[float | Literal["eta_period", "dead_time"], BeforeValidator(_spacing_unit)]
 LearnDelay = Annotated[float | list[float] | Literal["1 sample", "dead_time"], BeforeValidator(_learn_delay)]
 
 
@@ -289,6 +321,11 @@ class NeuralConfig(StrictModel):
         description="ages of the lags in eta_periods, first 0 (the presets' plant-independent form of "
         "lag_times); overrides lags and lag_spacing",
     )
+    lag_unit: LagUnit = Field(
+        default="eta_period",
+        description="time unit of lag_ages: 'eta_period' (default), 'dead_time' (the largest of the loops' "
+        "dead_times; eta_period where none is declared) or a duration",
+    )
     lag_times: list[Duration] | None = Field(
         default=None,
         description="explicit ages of the lags, first 0 (e.g. dense 1-min lags after a change, sparse "
@@ -307,6 +344,12 @@ class NeuralConfig(StrictModel):
     center: dict[Literal["y", "u", "r", "d"], float | list[float]] = Field(default_factory=dict)
     span: dict[Literal["y", "u", "r", "d", "dr"], float | list[float]] = Field(
         default_factory=dict, description="engineering span per signal; dr (setpoint change) defaults to r's"
+    )
+    dr_scale: DrScale = Field(
+        default=1.0,
+        description="safe scheme: gain on the dr input (after its span): a number, or 'period' for "
+        "sqrt(eta_period / sample period), which keeps the step-onset path's share of the learning per unit time "
+        "independent of the sample period (1 at eta_period)",
     )
     # safe scheme
     learn_delay: LearnDelay = Field(
@@ -402,9 +445,33 @@ class NeuralConfig(StrictModel):
         if self.lag_times is not None:
             return sorted({int(round(t / dt)) for t in self.lag_times})
         if self.lag_ages is not None:
-            return sorted({int(round(a * self.eta_period / dt)) for a in self.lag_ages})
+            unit = self.lag_unit_seconds()
+            return sorted({int(round(a * unit / dt)) for a in self.lag_ages})
         step = self.spacing_samples(dt)
         return [n * step for n in range(self.lags)]
+
+    def lag_unit_seconds(self) -> float:
+        """The time unit of ``lag_ages`` in seconds (``lag_unit``)."""
+        if self.lag_unit == "eta_period":
+            return float(self.eta_period)
+        if self.lag_unit == DEAD_TIME:
+            known = [t for t in (self.dead_times or []) if t is not None and t > 0]
+            return float(max(known)) if known else float(self.eta_period)
+        return float(self.lag_unit)
+
+    def dr_gain_at(self, dt: float) -> float:
+        """The gain on the dr input at sample period dt (``dr_scale``).
+
+        Why 'period' is sqrt(eta_period / dt): a setpoint level is an input at every sample, the
+        announced change only in the one sample before a step, whatever the period; so at a
+        period eta_period / n the level path takes part in n times as many learning steps per
+        unit time as at eta_period and the dr path in the same number. A gain g on an input
+        scales its first-layer learning step by g squared, so g = sqrt(n) restores the two paths'
+        ratio the presets were tuned with at eta_period (docs/round4-servo.md).
+        """
+        if self.dr_scale == "period":
+            return math.sqrt(self.eta_period / dt)
+        return float(self.dr_scale)
 
     def n_lags(self, dt: float) -> int:
         return len(self.lag_offsets(dt))
@@ -464,5 +531,8 @@ class NeuralConfig(StrictModel):
             meaning["output_range"] = [self.output_range, self.output_fraction]
         if self.lag_times is not None or self.lag_ages is not None:  # only then: uniform-lag fingerprints stay
             meaning["lag_offsets"] = self.lag_offsets(dt)
+        gain = self.dr_gain_at(dt) if self.scheme == "safe" and "dr" in self.signals else 1.0
+        if gain != 1.0:  # only then: older checkpoints keep their fingerprint
+            meaning["dr_gain"] = round(gain, 12)
         text = json.dumps(meaning, sort_keys=True, default=str)
         return hashlib.sha256(text.encode()).hexdigest()[:16]
