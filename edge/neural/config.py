@@ -467,7 +467,7 @@ class NeuralConfig(StrictModel):
         period eta_period / n the level path takes part in n times as many learning steps per
         unit time as at eta_period and the dr path in the same number. A gain g on an input
         scales its first-layer learning step by g squared, so g = sqrt(n) restores the two paths'
-        ratio the presets were tuned with at eta_period (docs/round4-servo.md).
+        ratio the presets were tuned with at eta_period (docs/neural/round4-servo.md).
         """
         if self.dr_scale == "period":
             return math.sqrt(self.eta_period / dt)
