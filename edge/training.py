@@ -38,7 +38,7 @@ from edge.controller import FailSafe, MultiLoopController, NeuralAugment
 from edge.neural.augment import NeuralController
 from edge.neural.config import NeuralConfig
 from edge.pid import PID, Tunings
-from sim.closed_loop import simulate
+from sim.closed_loop import Trajectory, simulate
 from sim.plant import FOPDTMatrix
 from sim.plant_config import PlantOptions
 from sim.scenarios import MIN, Scenario, disturbance_step, servo_step, training_pattern
@@ -147,18 +147,44 @@ def pi_step_responses(
     return out
 
 
-class _Pulse:
-    """A network stand-in that adds one small pulse to one loop's output at one sample."""
+class _UnBump:
+    """A network stand-in whose output on one loop is ``size`` at sample ``at`` only (a
+    pulse) or from ``at`` on (a step), zero elsewhere: a bump test of a PI output bias."""
 
-    def __init__(self, n_loops: int, loop: int, at: int, size: float) -> None:
-        self.n, self.loop, self.at, self.size, self.k = n_loops, loop, at, size, 0
+    def __init__(self, n_loops: int, loop: int, at: int, size: float, *, step: bool) -> None:
+        self.n, self.loop, self.at, self.size, self.is_step, self.k = n_loops, loop, at, size, step, 0
 
     def step(self, inputs: object) -> np.ndarray:
         un = np.zeros(self.n)
-        if self.k == self.at:
+        if self.k == self.at or (self.is_step and self.k > self.at):
             un[self.loop] = self.size
         self.k += 1
         return un
+
+
+_BUMP_AT, _BUMP = 1, 1e-3  # the bump's sample and size (linear plant: scaled to one)
+
+
+def _bump_each_un(proto: FOPDTMatrix, loops: PILoops, samples: int, *, step: bool) -> list[Trajectory]:
+    """One PI-only closed-loop run per loop, with a bump of size 1e-3 (scaled to one by the
+    callers) on that loop's Un at sample 1 and everything else at rest."""
+    n = _loop_count(loops, proto.dt)
+    sp, d = _names(proto, n)
+    runs = []
+    for j in range(n):
+        p = copy.deepcopy(proto)
+        p.reset()
+        sc = servo_step(sp, d, loop=0, size=0.0, duration=(samples + 1) * proto.dt)
+        runs.append(simulate(p, loops.controller(_UnBump(n, j, _BUMP_AT, _BUMP, step=step)), sc, samples))
+    return runs
+
+
+def _pi_alone(plant: FOPDTMatrix, loops: PILoops, pattern: Scenario) -> tuple[Trajectory, int]:
+    """PI alone over one cycle of ``pattern`` (and the number of loops)."""
+    p = _plant(plant, None)
+    n = _loop_count(loops, p.dt)
+    p.reset()
+    return simulate(p, loops.controller(), pattern, int(round(pattern.duration / p.dt))), n
 
 
 def pi_pulse_responses(
@@ -175,17 +201,12 @@ def pi_pulse_responses(
     (loops x loops x samples, ``credit: coupled``). A bump test of the PI output bias, here
     on the simulator (measured with a small pulse, scaled to one)."""
     proto = _plant(plant, dt)
-    n = _loop_count(loops, proto.dt)
-    sp, d = _names(proto, n)
     length = max(2, int(round(horizon / proto.dt)))
-    at, size = 1, 1e-3
+    runs = _bump_each_un(proto, loops, length + _BUMP_AT, step=False)
+    n = len(runs)
     out = np.zeros((n, n, length))
-    for j in range(n):
-        p = copy.deepcopy(proto)
-        p.reset()
-        sc = servo_step(sp, d, loop=0, size=0.0, duration=(length + at + 1) * proto.dt)
-        traj = simulate(p, loops.controller(_Pulse(n, j, at, size)), sc, length + at)
-        out[:, j, :] = (traj.up + traj.ud)[at : at + length, :n].T / size
+    for j, traj in enumerate(runs):
+        out[:, j, :] = (traj.up + traj.ud)[_BUMP_AT : _BUMP_AT + length, :n].T / _BUMP
     return out if full else out[np.arange(n), np.arange(n)]
 
 
@@ -193,10 +214,7 @@ def pi_action_energy(plant: FOPDTMatrix, loops: PILoops, pattern: Scenario) -> n
     """Each loop's sum of (Up + Ud)^2 over one cycle of ``pattern``, PI alone: the scale of
     each loop's error in ``credit: coupled`` (for a P action, Kc_i^2 x the PI-only ISE of
     loop i, so weighting by its inverse makes the credit descend sum_i ISE_i / ISE_PI,i)."""
-    p = _plant(plant, None)
-    n = _loop_count(loops, p.dt)
-    p.reset()
-    traj = simulate(p, loops.controller(), pattern, int(round(pattern.duration / p.dt)))
+    traj, n = _pi_alone(plant, loops, pattern)
     act = (traj.up + traj.ud)[:, :n]
     return np.asarray((act * act).sum(axis=0), dtype=float)
 
@@ -213,26 +231,9 @@ def own_shares(matrix: np.ndarray, energy: np.ndarray) -> np.ndarray:
 def pi_u_span(plant: FOPDTMatrix, loops: PILoops, pattern: Scenario) -> np.ndarray:
     """Each loop's largest |U_j(k) - U_j(0)| over one cycle of ``pattern``, PI alone: how far
     each actuator has to move for that pattern, the scale of ``output_range: pattern``."""
-    p = _plant(plant, None)
-    n = _loop_count(loops, p.dt)
-    p.reset()
-    traj = simulate(p, loops.controller(), pattern, int(round(pattern.duration / p.dt)))
+    traj, n = _pi_alone(plant, loops, pattern)
     u = traj.u[:, :n]
     return np.asarray(np.abs(u - u[0]).max(axis=0), dtype=float)
-
-
-class _UnStep:
-    """A network stand-in whose output steps from zero to ``size`` on one loop at one sample."""
-
-    def __init__(self, n_loops: int, loop: int, at: int, size: float) -> None:
-        self.n, self.loop, self.at, self.size, self.k = n_loops, loop, at, size, 0
-
-    def step(self, inputs: object) -> np.ndarray:
-        un = np.zeros(self.n)
-        if self.k >= self.at:
-            un[self.loop] = self.size
-        self.k += 1
-        return un
 
 
 def pi_un_step_responses(
@@ -244,17 +245,12 @@ def pi_un_step_responses(
     the plant-change detector (``edge.neural.adapt``): a bump test of the PI output bias,
     here on the simulator (measured with a small step, scaled to one)."""
     proto = _plant(plant, dt)
-    n = _loop_count(loops, proto.dt)
-    sp, d = _names(proto, n)
     length = max(2, int(round(duration / proto.dt)))
-    at, size = 1, 1e-3
+    runs = _bump_each_un(proto, loops, length + _BUMP_AT + 1, step=True)
+    n = len(runs)
     out = np.zeros((n, n, length))
-    for j in range(n):
-        p = copy.deepcopy(proto)
-        p.reset()
-        sc = servo_step(sp, d, loop=0, size=0.0, duration=(length + at + 2) * proto.dt)
-        traj = simulate(p, loops.controller(_UnStep(n, j, at, size)), sc, length + at + 1)
-        out[:, j, :] = (traj.r - traj.y)[at + 1 : at + 1 + length, :n].T / size
+    for j, traj in enumerate(runs):
+        out[:, j, :] = (traj.r - traj.y)[_BUMP_AT + 1 : _BUMP_AT + 1 + length, :n].T / _BUMP
     return out
 
 

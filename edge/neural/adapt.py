@@ -44,6 +44,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from edge.neural.config import AdaptConfig, NeuralSetupError
+from edge.neural.guard import check_step_responses
 
 log = logging.getLogger("edge.neural")
 
@@ -96,15 +97,9 @@ class ChangeDetector:
     # -- commissioning data ---------------------------------------------------------------
     def set_responses(self, responses: object, source: str) -> None:
         """PI-only error responses to unit steps: loops x (setpoints + disturbances + Un) x samples."""
-        try:
-            h = np.asarray(responses, dtype=float)
-        except (TypeError, ValueError) as exc:
-            raise ValueError(f"adapt responses are not a table of numbers: {exc}") from exc
-        if h.ndim != 3 or h.shape[:2] != (self.n_loops, self.n_exc) or h.shape[2] < 2 or not np.all(np.isfinite(h)):
-            raise ValueError(
-                f"adapt responses must be {self.n_loops} loops x {self.n_exc} inputs (setpoints, disturbances, "
-                f"Un) x samples of finite values, got shape {h.shape}"
-            )
+        h = check_step_responses(
+            responses, self.n_loops, self.n_exc, "adapt responses", "inputs (setpoints, disturbances, Un)"
+        )
         self.responses = h.copy()
         self.length = h.shape[2]
         # inputs x (loops * samples): one matrix product adds a sample's steps to the prediction

@@ -51,6 +51,20 @@ import numpy as np
 from edge.neural.config import GuardConfig
 
 
+def check_step_responses(responses: object, n_loops: int, n_inputs: int, what: str, inputs: str) -> np.ndarray:
+    """Recorded PI-only step responses as an array (loops x inputs x samples, finite), or a
+    ValueError that says what was expected (the guard's and the plant-change detector's)."""
+    try:
+        h = np.asarray(responses, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{what} are not a table of numbers: {exc}") from exc
+    if h.ndim != 3 or h.shape[:2] != (n_loops, n_inputs) or h.shape[2] < 2 or not np.all(np.isfinite(h)):
+        raise ValueError(
+            f"{what} must be {n_loops} loops x {n_inputs} {inputs} x samples of finite values, got shape {h.shape}"
+        )
+    return h
+
+
 @dataclass(frozen=True)
 class GuardVerdict:
     trip: bool
@@ -81,21 +95,8 @@ class PerformanceGuard:
         self.restart()
 
     # -- commissioning data ---------------------------------------------------------------
-    def check_responses(self, responses: object) -> np.ndarray:
-        """The responses as an array (loops x inputs x samples, finite), or ValueError."""
-        try:
-            h = np.asarray(responses, dtype=float)
-        except (TypeError, ValueError) as exc:
-            raise ValueError(f"guard responses are not a table of numbers: {exc}") from exc
-        if h.ndim != 3 or h.shape[:2] != (self.n_loops, self.n_exc) or h.shape[2] < 2 or not np.all(np.isfinite(h)):
-            raise ValueError(
-                f"guard responses must be {self.n_loops} loops x {self.n_exc} inputs x samples of finite values, "
-                f"got shape {h.shape}"
-            )
-        return h
-
     def set_responses(self, responses: object, source: str) -> None:
-        h = self.check_responses(responses)
+        h = check_step_responses(responses, self.n_loops, self.n_exc, "guard responses", "inputs")
         if h.shape[2] < self.length:  # shorter than asked: the tail is taken as settled
             h = np.concatenate([h, np.repeat(h[:, :, -1:], self.length - h.shape[2], axis=2)], axis=2)
         self.responses = h[:, :, : self.length].copy()
