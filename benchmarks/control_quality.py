@@ -485,9 +485,11 @@ def other_plant_section(rep: Report, args: argparse.Namespace, name: str) -> dic
     outs = " / ".join(f"y{i + 1}" for i in range(n))
     rep.add(
         f"## {name} ({case.source}), sample period {case.dt / 60:g} min\n",
-        f"{n} loops, {case.n_dist} measured disturbances; default preset `{DEFAULT_PRESET}` with nothing of this "
-        f"plant in the neural block (the preset's lag ages, alpha, spans and credit `{cfg.credit}` over "
-        f"{cfg.credit_horizon / 60:g} min through the pulse responses recorded by `train`; fallback learning delays "
+        f"{n} loops, {case.n_dist} measured disturbances; default preset `{DEFAULT_PRESET}` with no plant number in "
+        f"the neural block (the preset's lag ages in units of the largest loop dead time, output bounds from the "
+        f"recorded U spans, spans, and credit `{cfg.credit}`"
+        f"{' (set in the YAML: a mechanism chosen on validation seeds, docs/NEURAL.md)' if cfg.credit != 'response' else ''}"
+        f" over {cfg.credit_horizon / 60:g} min through the pulse responses recorded by `train`; fallback learning delays "
         f"{cfg.learn_delay_samples(n, case.dt)} samples from the loops' declared `dead_time`). Test amplitudes: setpoints "
         f"{case.sp_amplitude}, disturbances {case.d_amplitude}. Training: pattern seed {TRAINING_SEED} at these "
         f"amplitudes, {args.cycles} cycles ({wall:.1f} s), {net(res).rollbacks} rollbacks, final state "
@@ -712,17 +714,26 @@ class _Recorder:
         return self.aug.step(inputs)
 
 
-def step_cost(case: Case, cfg: NeuralConfig, n: int = 10000) -> dict[str, float]:
+def step_cost(
+    case: Case, cfg: NeuralConfig, n: int = 10000, trained: NeuralController | None = None
+) -> dict[str, float]:
     """Median step cost on inputs recorded from the training pattern (independent random
-    inputs would saturate a network fed with setpoint changes and freeze it)."""
-    rec = _Recorder(NeuralController(cfg, 2, 1, case.dt))
+    inputs would saturate a network fed with setpoint changes and freeze it). With
+    ``trained`` (learning on) the network has what ``train`` recorded, so its credit by
+    response, performance guard and plant-change detector run as in the product; without,
+    a fresh network of ``cfg`` (credit by delay, guard and detector inactive)."""
+
+    def network() -> NeuralController:
+        return fresh_copy(trained, True) if trained is not None else NeuralController(cfg, 2, 1, case.dt)
+
+    rec = _Recorder(network())
     run(case.loops.controller(rec), case.build(), case.pattern())
     inputs = rec.seen
-    aug = NeuralController(cfg, 2, 1, case.dt)
+    aug = network()
     frames = [
         Frame(y=i.y, r=i.r, r_next=i.r_next, d=i.d, y_good=np.ones(2, bool), r_good=np.ones(2, bool)) for i in inputs
     ]
-    ctl = case.loops.controller(NeuralController(cfg, 2, 1, case.dt))
+    ctl = case.loops.controller(network())
 
     def times(step: Callable[[Any], Any], items: Sequence[Any]) -> float:
         t = np.empty(n)
@@ -789,12 +800,14 @@ def main(argv: Sequence[str] | None = None) -> Report:
         others[name] = other_plant_section(rep, args, name)
     notes = adaptation_section(rep, args, wb[1.0], rate_scale)
     robustness_and_long_run(rep, args, wb[1.0])
-    cost = step_cost(wb[1.0]["case"], wb[1.0]["cfg"])
+    cost = step_cost(wb[1.0]["case"], wb[1.0]["cfg"], trained=net(wb[1.0]["default"]))
     rep.add(
         "## Cost\n",
-        f"Default preset at 1 min: neural step {cost['augment']:.1f} us, controller step (2 PI + network) "
-        f"{cost['controller']:.1f} us (medians of 10000 steps; load average at the start {load:.2f}; "
-        "benchmarks/step_cost.py is the dedicated measurement).\n",
+        f"Default preset at 1 min, the trained network learning (credit by response, performance guard and "
+        f"plant-change detector running, as in the product): neural step {cost['augment']:.1f} us, controller "
+        f"step (2 PI + network) {cost['controller']:.1f} us (medians of 10000 steps; load average at the start "
+        f"{load:.2f}). benchmarks/step_cost.py measures fresh networks of each preset (nothing recorded: credit "
+        "by delay, no guard, no detector).\n",
     )
 
     # ---- summary against the targets (test seeds only)
