@@ -246,12 +246,6 @@ class NeuralRuntimeConfig(StrictModel):
         description="edge run learns at this fraction of the training rate (eta); "
         "below 1 a trained network adapts without refitting itself to the latest pattern",
     )
-    learning_at_start: bool = Field(
-        default=True,
-        description="edge run starts the network learning (true) or frozen (false: it acts with its trained weights "
-        "and learns only when an operator, the face or learn_tag unfreezes it); false where learning during "
-        "operation was measured to do worse than the frozen network",
-    )
 
     @field_validator("checkpoint_interval")
     @classmethod

@@ -145,13 +145,6 @@ class NeuralWiring(NetworkControl):
                 )
         elif rt.checkpoint is not None:
             log.info("no checkpoint at %s yet: starting from fresh weights", rt.checkpoint)
-        if not rt.learning_at_start:
-            self.controller.freeze(reason="configuration (neural.learning_at_start: false)")
-            if not self.loaded:
-                log.warning(
-                    "neural.learning_at_start is false and no trained weights were loaded: the network stays at its "
-                    "initial weights (about PI alone) until learning is switched on; run `edge train` first"
-                )
         self._next_save: float | None = None
 
     # NetworkControl: what the command inbox may do

@@ -153,22 +153,3 @@ def test_run_time_learning_rate_scale(tmp_path: Path) -> None:
     data["neural"]["learning_rate_scale"] = 0
     with pytest.raises(ConfigError, match=r"neural\.learning_rate_scale"):
         parse_config(data, source="test")
-
-
-def test_learning_at_start_false_starts_frozen_and_an_operator_can_unfreeze(
-    tmp_path: Path, caplog: pytest.LogCaptureFixture
-) -> None:
-    from edge.runtime import NeuralWiring
-
-    data = _cfg_data(tmp_path / "none.npz")
-    assert NeuralWiring(parse_config(data, source="test")).state() == "LEARNING"  # the default
-    data["neural"]["learning_at_start"] = False
-    with caplog.at_level("WARNING"):
-        wiring = NeuralWiring(parse_config(data, source="test"))
-    assert wiring.state() == "FROZEN"
-    assert "no trained weights were loaded" in caplog.text  # fresh weights frozen: said, not silent
-    wiring.set_learning(True, reason="operator")
-    assert wiring.state() == "LEARNING"
-    data["neural"]["learning_at_start"] = "sometimes"
-    with pytest.raises(ConfigError, match=r"neural\.learning_at_start"):
-        parse_config(data, source="test")
