@@ -112,3 +112,8 @@ neural:
   checkpoint: runs/ogunnaike-ray-neural.npz
   checkpoint_interval: 60 min
   learning_rate_scale: 0.33
+  # edge run starts the trained network frozen: on this column learning during operation, even
+  # at 0.33 x, does worse than the frozen network (validation seeds 1-8: regulatory
+  # 1.20 / 0.75 / 0.84 x PI learning against 0.35 / 0.19 / 0.48 frozen;
+  # benchmarks/choices/runtime.py); an operator, the face or a learn_tag can switch learning on
+  initial_state: frozen

@@ -88,6 +88,9 @@ def cmd_train(args: argparse.Namespace) -> int:
     augment = NeuralController(net_cfg, len(cfg.loops), len(cfg.disturbances), cfg.sample_period)
     if not args.fresh and Path(checkpoint).exists() and load_checkpoint(checkpoint, augment, augment.fingerprint):
         print(f"continuing from {checkpoint}")
+    if augment.state.value != "LEARNING":
+        # neural.initial_state is how `edge run` starts the network; edge train always learns
+        augment.enable(learning=True, reason="edge train")
     pattern = None
     if args.sp_amplitude is not None or args.d_amplitude is not None:
         outs, _, dists = plant_opts.signal_names()

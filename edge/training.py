@@ -35,7 +35,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from edge.controller import FailSafe, MultiLoopController, NeuralAugment
-from edge.neural.augment import NeuralController
+from edge.neural.augment import NeuralController, NeuralState
 from edge.neural.config import NeuralConfig
 from edge.pid import PID, Tunings
 from sim.closed_loop import Trajectory, simulate
@@ -371,6 +371,9 @@ def train(
     scenario = pattern or training_pattern(sp, d, seed=seed, dt=p.dt)
     steps = int(round(scenario.duration / p.dt))
     net = augment or NeuralController(cfg, n, len(d), p.dt)
+    if augment is None and net.state is not NeuralState.LEARNING:
+        # initial_state is how `edge run` starts; a network built here is built to learn
+        net.enable(learning=True, reason="training")
     if baseline and net.supervisor is not None and net.supervisor.baseline is None:
         net.supervisor.set_baseline(pi_baseline(p, loops), "simulator")
     guard = net.perf_guard

@@ -153,3 +153,33 @@ def test_run_time_learning_rate_scale(tmp_path: Path) -> None:
     data["neural"]["learning_rate_scale"] = 0
     with pytest.raises(ConfigError, match=r"neural\.learning_rate_scale"):
         parse_config(data, source="test")
+
+
+def test_edge_train_learns_when_the_yaml_starts_edge_run_frozen(tmp_path: Path) -> None:
+    """`neural.initial_state: frozen` starts `edge run` frozen; `edge train` on the same YAML still
+    trains (it said "3 cycles" and saved before, but learned nothing), and `edge run` starts FROZEN."""
+    data = _cfg_data(tmp_path / "w.npz")
+    data["neural"]["initial_state"] = "frozen"
+    cfg_path = tmp_path / "neural.yaml"
+    cfg_path.write_text(yaml.safe_dump(data))
+    proc = subprocess.run(
+        [sys.executable, "-m", "edge.cli", "train", str(cfg_path), "--cycles", "2", "--out", str(tmp_path / "t")],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert proc.returncode == 0, proc.stderr
+    last = (tmp_path / "t" / "learning_curve.csv").read_text().splitlines()[-1].split(",")
+    # cycle 2 of a learning network is already below PI alone (a frozen untrained one is 1.005 x PI)
+    assert last[0] == "2" and float(last[1]) < 0.95 * float(last[3]) and last[5] == "LEARNING"
+    out = tmp_path / "run"
+    proc = subprocess.run(
+        [sys.executable, "-m", "edge.cli", "run", str(cfg_path), "--scenario", "servo-test:1", "--out", str(out)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert "network: FROZEN" in proc.stdout

@@ -152,3 +152,19 @@ def test_train_gives_the_supervisor_a_simulator_baseline_unless_configured() -> 
     ).augment
     assert kept is not None and kept.supervisor is not None
     assert np.array_equal(kept.supervisor.baseline, np.array(mine)) and kept.supervisor.baseline_source == "config"
+
+
+def test_training_learns_whatever_initial_state_edge_run_starts_in() -> None:
+    """``initial_state: frozen`` (how a YAML asks `edge run` to start) must not make `edge train`
+    train nothing: a network that train builds itself learns; one handed in keeps its state
+    (the adaptation benchmark runs frozen copies through train on purpose)."""
+    loops = wood_berry_loops(60.0)
+    cfg = NeuralConfig.preset_config("lee-park-2000-ff2", initial_state="frozen")
+    built = train(PlantOptions(), loops, cfg, 2, dt=60.0)
+    assert built.augment is not None
+    assert built.augment.state is NeuralState.LEARNING and built.augment.updates > 0
+    handed = copy.deepcopy(built.augment)
+    handed.freeze("test")
+    before = handed.updates
+    again = train(PlantOptions(), loops, cfg, 1, dt=60.0, augment=handed)
+    assert again.augment is handed and handed.state is NeuralState.FROZEN and handed.updates == before
