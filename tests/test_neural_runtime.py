@@ -29,28 +29,20 @@ def _cfg_data(checkpoint: Path) -> dict:
     return data
 
 
+def _edge(*args: str) -> subprocess.CompletedProcess[str]:
+    """`edge ARGS...` as a user runs it (a subprocess from the repository root), checked."""
+    proc = subprocess.run(
+        [sys.executable, "-m", "edge.cli", *args], cwd=ROOT, capture_output=True, text=True, timeout=300
+    )
+    assert proc.returncode == 0, proc.stderr
+    return proc
+
+
 def _train(tmp_path: Path, cycles: int = 3) -> tuple[Path, Path]:
     ckpt = tmp_path / "w.npz"
     cfg_path = tmp_path / "neural.yaml"
     cfg_path.write_text(yaml.safe_dump(_cfg_data(ckpt)))
-    proc = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "edge.cli",
-            "train",
-            str(cfg_path),
-            "--cycles",
-            str(cycles),
-            "--out",
-            str(tmp_path / "train"),
-        ],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert proc.returncode == 0, proc.stderr
+    proc = _edge("train", str(cfg_path), "--cycles", str(cycles), "--out", str(tmp_path / "train"))
     assert f"{cycles} cycles in" in proc.stdout and "weights saved" in proc.stdout
     return ckpt, cfg_path
 
@@ -61,14 +53,7 @@ def test_train_then_run_loads_the_weights(tmp_path: Path) -> None:
     assert curve[0].startswith("cycle,ise_y1,ise_y2,ise_pi_y1,ise_pi_y2") and len(curve) == 4
     assert ckpt.stat().st_size > 1000
     out = tmp_path / "run"
-    proc = subprocess.run(
-        [sys.executable, "-m", "edge.cli", "run", str(cfg_path), "--scenario", "servo-test:1", "--out", str(out)],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert proc.returncode == 0, proc.stderr
+    proc = _edge("run", str(cfg_path), "--scenario", "servo-test:1", "--out", str(out))
     summary = json.loads((out / "summary.json").read_text())
     assert summary["network"]["loaded_checkpoint"] is True
     # the checkpoint carried the plant-change detector's responses; the plant has not changed
@@ -162,24 +147,10 @@ def test_edge_train_learns_when_the_yaml_starts_edge_run_frozen(tmp_path: Path) 
     data["neural"]["initial_state"] = "frozen"
     cfg_path = tmp_path / "neural.yaml"
     cfg_path.write_text(yaml.safe_dump(data))
-    proc = subprocess.run(
-        [sys.executable, "-m", "edge.cli", "train", str(cfg_path), "--cycles", "2", "--out", str(tmp_path / "t")],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert proc.returncode == 0, proc.stderr
+    _edge("train", str(cfg_path), "--cycles", "2", "--out", str(tmp_path / "t"))
     last = (tmp_path / "t" / "learning_curve.csv").read_text().splitlines()[-1].split(",")
     # cycle 2 of a learning network is already below PI alone (a frozen untrained one is 1.005 x PI)
     assert last[0] == "2" and float(last[1]) < 0.95 * float(last[3]) and last[5] == "LEARNING"
     out = tmp_path / "run"
-    proc = subprocess.run(
-        [sys.executable, "-m", "edge.cli", "run", str(cfg_path), "--scenario", "servo-test:1", "--out", str(out)],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert proc.returncode == 0, proc.stderr
+    proc = _edge("run", str(cfg_path), "--scenario", "servo-test:1", "--out", str(out))
     assert "network: FROZEN" in proc.stdout
