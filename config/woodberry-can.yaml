@@ -38,7 +38,9 @@ drivers:
         WB_SetpointsNext: {counter: Alive, crc: CRC}
         WB_Status: {counter: Alive, crc: CRC}
         WB_Command: {counter: Alive, crc: CRC}
-      sync: {message: WB_Status, signal: K, timeout: 2 s}
+      # each read waits for the sample that answers this sample's command: K changed and
+      # CmdAlive echoing WB_Command's alive counter (a late answer is UNCERTAIN: 'late sample')
+      sync: {message: WB_Status, signal: K, echo: CmdAlive, timeout: 2 s}
 
 # max_age 3 min: on the simulated clock a sample is 1 min, far longer than the 100 ms
 # GenMsgCycleTime the default (3 cycles) would use.

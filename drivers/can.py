@@ -107,9 +107,11 @@ class _Tx:
         self.lock = threading.Lock()
         #: payloads of the frames sent last: a recording's echo is told from another node's frame by them
         self.recent: collections.deque[bytes] = collections.deque(maxlen=64)
+        self.last_count: int | None = None  # the alive counter of the frame encoded last
 
     def frame(self, can: Any, advance: bool = True) -> Any:
         with self.lock:
+            self.last_count = self.codec.next_count
             data = self.codec.encode(self.values, advance)
         self.recent.append(data)
         return can.Message(
@@ -119,6 +121,7 @@ class _Tx:
     def refresh(self, msg: Any) -> None:
         """Periodic task's modifier: the latest values, next counter, new CRC, each frame."""
         with self.lock:
+            self.last_count = self.codec.next_count
             data = self.codec.encode(self.values)
         msg.data[:] = data
         self.recent.append(data)
@@ -167,6 +170,12 @@ class CanDriver(PushedDriver):
         self._bad_after: dict[str, float | None] = {}
         self._sync_value: float | None = None
         self._sync_consumed: float | None = None
+        self._sync_echo: float | None = None  # the echo signal of the latest sync frame
+        self._expect_echo: int | None = (
+            None  # the alive counter of our last command (None: not sent since the bus opened)
+        )
+        self._sync_good: float | None = None  # the sync value of the last sample that answered our command
+        self._commands_since = 0  # commands sent since that sample
         self._sync_event = asyncio.Event()
         self._sent: dict[str, float] = {}
         self._sent_at: dict[str, float] = {}  # message -> monotonic time of our last frame
@@ -183,6 +192,7 @@ class CanDriver(PushedDriver):
             "crc_errors": 0,
             "alive_errors": 0,
             "sync_timeouts": 0,
+            "late_samples": 0,
             "foreign_frames": 0,
             "send_errors": 0,
             "bus_errors": 0,
@@ -316,7 +326,10 @@ class CanDriver(PushedDriver):
         self._seen.clear()
         for alive in self._alive.values():
             alive.reset()
-        self._sync_value = self._sync_consumed = None  # after a (re)connect the first sync frame counts
+        # after a (re)connect the first sync frame counts, whatever command it answers (logged when read)
+        self._sync_value = self._sync_consumed = self._sync_echo = self._sync_good = None
+        self._expect_echo = None
+        self._commands_since = 0
         for tx in self._tx.values():
             if tx.task is not None:  # restart periodic transmission after a reconnect
                 tx.task = None
@@ -425,7 +438,9 @@ class CanDriver(PushedDriver):
                     self.publish(name, values[signal], quality, status)
         if plan.sync is not None and plan.sync[0] == msg.arbitration_id and plan.sync[1] in values:
             self._sync_value = values[plan.sync[1]]
-            if self._sync_value != self._sync_consumed:
+            if plan.sync_echo is not None:
+                self._sync_echo = values.get(plan.sync_echo[0])
+            if self._sync_ready():
                 self._sync_event.set()
 
     def _is_echo(self, msg: Any) -> bool:
@@ -472,10 +487,13 @@ class CanDriver(PushedDriver):
         missed = ""
         if self._plan is not None and self._plan.sync is not None and self.opts.sync is not None:
             had_sample = self._sync_value is not None
-            if not await self._wait_sync(self.opts.sync.timeout) and had_sample and self._bus is not None:
+            missed = await self._wait_sync(self.opts.sync.timeout)
+            if missed and not (had_sample and self._bus is not None):
+                missed = ""  # nothing received yet, or the bus is down: those readings say so themselves
+            elif missed.startswith("late"):
+                self._health.counters["late_samples"] += 1
+            elif missed:
                 self._health.counters["sync_timeouts"] += 1
-                sync = self.opts.sync
-                missed = f"no new sample: {sync.message}.{sync.signal} unchanged after {_ms(sync.timeout)}"
         now = self.clock.now()
         out: dict[str, Reading] = {}
         for name in tags:
@@ -498,31 +516,61 @@ class CanDriver(PushedDriver):
             out[name] = reading
         return out
 
-    async def _wait_sync(self, timeout: float) -> bool:
-        """Wait (at most ``timeout`` in all) for the sync signal to change since the previous
-        read. True if it did change. A bus that is down is waited for only if the supervisor's
-        next reopen attempt falls within the timeout (a node restarted in lockstep is then
-        back in this very sample); otherwise its reads are BAD at once (waiting the whole
-        timeout every sample made a 900-sample simulated run with the node down last 30 min)."""
+    def _sync_ready(self) -> bool:
+        """The latest sync frame is a new sample and, with ``echo``, the answer to our last
+        command (before the first command since the bus opened, any new sample: the anchor)."""
+        if self._sync_value is None or self._sync_value == self._sync_consumed:
+            return False
+        return self._expect_echo is None or self._sync_echo == self._expect_echo
+
+    async def _wait_sync(self, timeout: float) -> str:
+        """Wait (at most ``timeout`` in all) for the sample that answers the last command: the
+        sync signal changed since the previous read and, with ``echo``, it echoes our last
+        command's alive counter. '' if it came, else why not ('no new sample: ...', 'late
+        sample: ...'). A bus that is down is waited for only if the supervisor's next reopen
+        attempt falls within the timeout (a node restarted in lockstep is then back in this
+        very sample); otherwise its reads are BAD at once (waiting the whole timeout every
+        sample made a 900-sample simulated run with the node down last 30 min)."""
         loop = asyncio.get_running_loop()
         deadline = loop.time() + timeout
         try:
             if self._bus is None:
                 due = self._next_open_at
                 if due is None or due > deadline:
-                    return False
+                    return self._sync_verdict(timeout)
                 self._attempt_done.clear()
                 await asyncio.wait_for(self._attempt_done.wait(), timeout=timeout)
                 if self._bus is None:
-                    return False
-            if self._sync_value is None or self._sync_value == self._sync_consumed:
+                    return self._sync_verdict(timeout)
+            while not self._sync_ready() and loop.time() < deadline:  # bounded by the deadline
                 self._sync_event.clear()
                 await asyncio.wait_for(self._sync_event.wait(), timeout=max(0.0, deadline - loop.time()))
         except TimeoutError:
             pass
-        changed = self._sync_value is not None and self._sync_value != self._sync_consumed
-        self._sync_consumed = self._sync_value
-        return changed
+        return self._sync_verdict(timeout)
+
+    def _sync_verdict(self, timeout: float) -> str:
+        """Consume the latest sync frame; '' if it is the sample awaited, else the reason."""
+        sync = self.opts.sync
+        assert sync is not None
+        where = f"{sync.message}.{sync.signal}"
+        ready, value = self._sync_ready(), self._sync_value
+        changed = value is not None and value != self._sync_consumed
+        self._sync_consumed = value
+        if ready:
+            if self._sync_good is None and value is not None:
+                log.info("can %s: lockstep anchored at %s %g", self.name, where, value)
+            self._sync_good, self._commands_since = value, 0
+            return ""
+        if not changed:
+            return f"no new sample: {where} unchanged after {_ms(timeout)}"
+        expected = "" if self._sync_good is None else f", expected {self._sync_good + self._commands_since:g}"
+        assert self.plan.sync_echo is not None  # without echo a changed value is always ready
+        echo, command = self.plan.sync_echo
+        return (
+            f"late sample: {where} {value:g}{expected} ({sync.message}.{echo} "
+            f"{_fmt(self._sync_echo)}, not {command}'s last alive counter {self._expect_echo})"
+        )
 
     def _as_sent(self, name: str, now: float) -> Reading:
         """An output read back: CAN has no read of a sent frame, so this is the value as sent."""
@@ -566,6 +614,9 @@ class CanDriver(PushedDriver):
                 self._contested.discard(message)
             if sent:
                 self._sent_at[message] = time.monotonic()
+                if plan.sync_echo is not None and plan.sync_echo[1] == message:
+                    self._expect_echo = tx.last_count  # the next read waits for the sample answering it
+                    self._commands_since += 1
                 if contested:  # sent, but another node sends this message too
                     reason = (
                         f"contested: {message} also sent by another node "
@@ -702,6 +753,10 @@ async def _stop_task(task: Any) -> None:
     thread = getattr(task, "thread", None)
     if thread is not None and thread is not threading.current_thread():
         await asyncio.to_thread(thread.join, 2.0)
+
+
+def _fmt(value: float | None) -> str:
+    return "none" if value is None else f"{value:g}"
 
 
 def _ms(seconds: float) -> str:

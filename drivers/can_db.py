@@ -67,10 +67,17 @@ class SyncOptions(StrictModel):
     For a node that answers every command with a new sample (the lockstep plant node
     sends its sample counter ``K`` last): the read then sees that sample, and a
     hardware-in-the-loop run is deterministic. The wait is bounded by ``timeout``; after
-    it the read answers from the cache as usual (old values go STALE, then BAD)."""
+    it the read answers from the cache as usual (old values go STALE, then BAD).
+
+    ``echo`` (optional): a signal of the same message in which the node echoes the alive
+    counter of the command it answers (``WB_Status.CmdAlive``). A read then waits for the
+    sample that answers the command frame this driver sent last: a changed ``signal`` is
+    not enough, since a node that answers late (the previous command's sample arriving
+    after the next command) changes it too, to an older sample."""
 
     message: str
     signal: str
+    echo: str | None = None
     timeout: Duration = 2.0
 
 
@@ -210,6 +217,11 @@ class MessageCodec:
         self._next_count = 0
 
     @property
+    def next_count(self) -> int:
+        """The alive counter the next encoded frame carries."""
+        return self._next_count
+
+    @property
     def multiplexed(self) -> bool:
         return bool(self.message.is_multiplexed())
 
@@ -266,6 +278,7 @@ class Plan:
     tx_tags: dict[str, dict[str, str]] = field(default_factory=dict)  # message -> signal -> tag
     address: dict[str, CanAddress] = field(default_factory=dict)  # tag -> address
     sync: tuple[int, str] | None = None  # frame id and signal of the sync option
+    sync_echo: tuple[str, str] | None = None  # the sync message's echo signal, and the command message it echoes
 
 
 def resolve(options: CanOptions, tags: Sequence[Any]) -> Plan:
@@ -362,6 +375,20 @@ def resolve(options: CanOptions, tags: Sequence[Any]) -> Plan:
             plan.rx[m.frame_id] = MessageCodec(m, options.e2e.get(m.name))
             plan.rx_tags.setdefault(m.frame_id, {})
         plan.sync = (m.frame_id, options.sync.signal)
+        if options.sync.echo is not None:
+            if options.sync.echo not in sigs:
+                raise ValueError(
+                    f"sync: echo {options.sync.echo!r} is not in {m.name}{_suggest(options.sync.echo, sigs)}"
+                )
+            if options.tx == "periodic":
+                raise ValueError("sync: echo needs tx: on_write (one command frame per sample)")
+            counted = [c.name for c in plan.tx.values() if c.counter is not None]
+            if len(counted) != 1:
+                raise ValueError(
+                    "sync: echo needs exactly one sent message with an e2e alive counter (the command it echoes), "
+                    f"got {len(counted)}{': ' + ', '.join(counted) if counted else ''}"
+                )
+            plan.sync_echo = (options.sync.echo, counted[0])
     return plan
 
 

@@ -6,7 +6,9 @@ sender is its node (``Plant`` in config/woodberry.dbc) and receives every messag
 lists it as a receiver. A database signal serves the plant signal of the same name,
 case-insensitively, with ``_Next`` for ``.next`` (``Y1`` is ``y1``, ``R1_Next`` is
 ``r1.next``, ``K`` the sample counter); a signal named ``State`` carries 0 waiting,
-1 running, 2 finished; signals named ``Alive`` and ``CRC`` are the end-to-end counter and
+1 running, 2 finished; one named ``CmdAlive`` the alive counter of the last command the
+plant took (in lockstep: the command this sample answers, so the driver's ``sync.echo``
+tells a late answer from the current one); signals named ``Alive`` and ``CRC`` are the end-to-end counter and
 CRC-8 SAE J1850 (``drivers.can_e2e``, the same code as the controller's driver).
 
 Timing: every sent message repeats at its ``GenMsgCycleTime`` (in lockstep the message
@@ -62,6 +64,8 @@ STATE_WAITING, STATE_RUNNING, STATE_FINISHED = 0, 1, 2
 
 #: seconds without an accepted command after which any counter starts a new writer session
 RESYNC_IDLE = 1.0
+#: the plant name of the signal that echoes the last command's alive counter
+CMD_ALIVE = "cmdalive"
 
 
 class CommandSequence:
@@ -170,7 +174,7 @@ class PlantCanNode:
         self.record = record
         self.tx: list[MessageCodec] = []
         self.rx: dict[int, MessageCodec] = {}
-        known = {*host.readable, "k", "state"}
+        known = {*host.readable, "k", "state", CMD_ALIVE}
         for m in db.messages:
             if node in m.senders:
                 codec = MessageCodec(m, _e2e(m))
@@ -194,6 +198,7 @@ class PlantCanNode:
         self._alive = {fid: CommandSequence(c.modulus) for fid, c in self.rx.items() if c.counter}
         self.state = STATE_WAITING
         self.commands = 0
+        self.command_alive = 0  # the alive counter of the last command taken (echoed as CmdAlive)
         self.rejected = 0
         self.frames_sent = 0
         self.last_command = time.monotonic()
@@ -219,6 +224,8 @@ class PlantCanNode:
         name = plant_name(signal)
         if name == "state":
             return float(self.state)
+        if name == CMD_ALIVE:
+            return float(self.command_alive)
         return self.host.value(name)
 
     def _send(self, codec: MessageCodec) -> None:
@@ -280,6 +287,8 @@ class PlantCanNode:
             self.host.set_input(name, v)
         written = list(inputs)
         self.commands += 1
+        if codec.counter is not None:
+            self.command_alive = int(values[codec.counter])
         self.last_command = time.monotonic()
         if self.state == STATE_WAITING:
             self.state = STATE_RUNNING

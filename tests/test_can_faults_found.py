@@ -46,7 +46,7 @@ async def test_a_sync_wait_that_times_out_makes_the_previous_sample_uncertain() 
     await d.activate()
     try:
         peer.send("WB_Measurements", {"Y1": 1.0, "Y2": 0, "Alive": 0, "CRC": 0})
-        peer.send("WB_Status", {"K": 1, "State": 1, "Alive": 0, "CRC": 0})
+        peer.send("WB_Status", {"K": 1, "State": 1, "CmdAlive": 0, "Alive": 0, "CRC": 0})
         r = await d.read(["y1", "k"])
         assert r["y1"].quality is Quality.GOOD and r["k"].value == 1, r
         peer.send("WB_Measurements", {"Y1": 1.0, "Y2": 0, "Alive": 1, "CRC": 0})  # a repeat, K unchanged
@@ -55,7 +55,7 @@ async def test_a_sync_wait_that_times_out_makes_the_previous_sample_uncertain() 
         assert r["y1"].quality is Quality.UNCERTAIN and r["k"].quality is Quality.UNCERTAIN, r
         assert r["y1"].status == "no new sample: WB_Status.K unchanged after 50 ms", r
         assert d.health().counters["sync_timeouts"] == 1
-        peer.send("WB_Status", {"K": 2, "State": 1, "Alive": 1, "CRC": 0})
+        peer.send("WB_Status", {"K": 2, "State": 1, "CmdAlive": 0, "Alive": 1, "CRC": 0})
         r = await d.read(["y1", "k"])
         assert r["y1"].quality is Quality.GOOD and r["k"].value == 2, r
     finally:
@@ -153,7 +153,9 @@ async def test_activate_waits_for_a_first_frame_of_every_cyclic_message() -> Non
     chan = channel()
     peer = Peer(chan, WB_DBC)
     status = peer.db.get_message_by_name("WB_Status")  # type: ignore[union-attr]
-    frame = can.Message(arbitration_id=status.frame_id, data=status.encode({"K": 7, "State": 1, "Alive": 0, "CRC": 0}))
+    frame = can.Message(
+        arbitration_id=status.frame_id, data=status.encode({"K": 7, "State": 1, "CmdAlive": 0, "Alive": 0, "CRC": 0})
+    )
     frame.is_extended_id = False
     task = peer.bus.send_periodic(frame, 0.45)  # WB_Status's GenMsgCycleTime is 500 ms
     d = _wb([tag("k", "WB_Status", "K")], WallClock(), channel=chan)
