@@ -8,7 +8,9 @@ Counterparts, all on 127.0.0.1 (python-can-remote bridges, loopback only):
   bus carried (the writes at the device);
 * ``FaultNode``: the same ``PlantCanNode`` in this process (its bridge on an ephemeral
   port) with faults on its own frames: silent, its frames spaced out (slow), a bad CRC or
-  a repeated / skipped alive counter for one sample, values sent as given (outside the
+  a repeated / skipped alive counter for one sample, every lockstep answer sent late (each
+  sample's frames, encoded as they were at the command, only ``late`` seconds after it:
+  more than a period late, the previous command's sample arrives after the next command), values sent as given (outside the
   database's range, outside the tag's limits, a jump, frozen), the plant stalled (the node
   answers, K stops), one command corrupted on arrival. Its ``applied`` list holds every
   command the plant took (the writes at the device);
@@ -74,6 +76,7 @@ CAN_FAULTS = (
     "peer silent {outage:g} s, real time",
     "peer slow 0.8x max_age, real time",
     "peer slow 1.5x max_age, real time",
+    "peer answers 1.5 samples late",
     "bad CRC on one read",
     "alive counter repeated on one read",
     "alive counter skipped on one read",
@@ -249,6 +252,8 @@ class FaultNode(PlantCanNode):
             self.lockstep.on_stall = self._hit
         self.silent = False
         self.gap: float | None = None  # slow: the node's frames only every `gap` seconds
+        self.late: float | None = None  # lockstep: each answer sent `late` seconds after its command, no repeats
+        self._flushing = False
         self.faulty: dict[str, str] = {}  # message -> "crc" | "repeat" | "skip"
         self.forced: dict[str, float] = {}  # signal -> sent instead of the plant's value, unchecked
         self.corrupt_commands = 0  # the next n commands arrive with a wrong CRC
@@ -285,6 +290,31 @@ class FaultNode(PlantCanNode):
                 self.send_all()  # the latest values, late
             finally:
                 self._gate_open = False
+
+    def send_all(self) -> None:
+        """With ``late``: an answer is taken as it is now (the sample, the echoed command) and
+        sent ``late`` seconds later, in order; the repeats meanwhile are withheld (a slow node
+        is slow in everything)."""
+        if self.late is None or self._flushing:
+            super().send_all()
+            return
+        if self._answering:
+            self._hit()
+            sample = [
+                (codec, {s: self._value(s) for s in codec.signals if s not in (codec.counter, codec.crc)})
+                for codec in self.tx
+            ]
+            asyncio.get_running_loop().call_later(self.late, self._send_late, sample)
+
+    def _send_late(self, sample: list[tuple[Any, dict[str, float]]]) -> None:
+        import can
+
+        if self._bus is None:
+            return
+        for codec, values in sample:
+            frame = can.Message(arbitration_id=codec.frame_id, data=codec.encode(values), is_extended_id=False)
+            self._bus.send(frame)
+            self.frames_sent += 1
 
     def _send(self, codec: Any) -> None:
         import can
@@ -502,6 +532,8 @@ async def _node_fault(
         seq = next(iter(node._alive.values()))  # WB_Command's counter as the node accepts it
         if fault.startswith("peer silent"):
             node.silent = True
+        elif fault.startswith("peer answers"):
+            node.late = 1.5 * PERIOD_WALL
         elif fault.startswith("peer slow"):
             node.slow((0.8 if "0.8x" in fault else 1.5) * max_age_wall)
         elif fault.startswith("bad CRC"):
@@ -528,6 +560,7 @@ async def _node_fault(
     def clear() -> None:
         node.silent = False
         node.slow(None)
+        node.late = None
         node.faulty.clear()
         node.forced.clear()
         if node.lockstep is not None:
@@ -569,6 +602,8 @@ async def _node_fault(
         notes.append(f"real-time node, no sync; max_age {MAX_AGE_SAMPLES * period:g} s")
     if counters.get("sync_timeouts"):
         notes.append(f"{counters['sync_timeouts']} sync timeouts")
+    if counters.get("late_samples"):
+        notes.append(f"{counters['late_samples']} late samples")
     hit = node.hit if intruder is None else (intruder.sent[0][0] if intruder.sent else None)
     fault_k = tape.first_read_after(hit) if hit is not None else K + 1
     end_k = tape.first_after(tape.marks["end"]) if "end" in tape.marks else None

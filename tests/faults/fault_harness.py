@@ -446,6 +446,7 @@ class Outcome:
     note: str = ""
     samples: int = 0
     reasons: set[str] = field(default_factory=set)  # fail-safe reasons from the fault's sample on
+    auto_during: int = 0  # loop-samples in AUTO during the fault after its fail-safe began (acted on as good)
 
     def row(self) -> str:
         det = "-" if self.detection is None else str(self.detection)
@@ -542,6 +543,7 @@ def analyse(
         note=note,
         samples=len(rows),
         reasons={x for r in rows if r.k >= fault_k for x in r.reasons if x},
+        auto_during=sum(m == "AUTO" for r in during if fs and r.k > fs[0] for m in r.modes),
     )
 
 

@@ -49,6 +49,16 @@ async def test_a_silent_node_without_sync_goes_stale_within_max_age(tmp_path: Pa
     assert any("stale: no update for" in r for r in o.reasons), o.reasons
 
 
+async def test_a_node_answering_more_than_a_sample_late_never_passes_an_old_sample_as_good(tmp_path: Path) -> None:
+    """Each answer 1.5 samples late: the previous command's sample arrives after the next
+    command, K has changed, but CmdAlive says it answers the previous command."""
+    o = await can_fault("peer answers 1.5 samples late", "wall", tmp_path, **QUICK)
+    _check_held_and_bumpless(o)
+    assert o.auto_during == 0, o.row()  # before the echo check: 4 loop-samples acted on late samples as good
+    assert any(r.startswith("pv y1 uncertain: late sample: WB_Status.K") for r in o.reasons), o.reasons
+    assert "late samples" in o.note, o.note
+
+
 async def test_a_frame_failing_its_crc_fails_safe(tmp_path: Path) -> None:
     o = await can_fault("bad CRC on one read", "wall", tmp_path, **QUICK)
     _check_held_and_bumpless(o)
