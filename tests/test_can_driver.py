@@ -418,3 +418,100 @@ def test_tag_limits_default_to_the_signal_range_from_the_database() -> None:
     assert cfg.tags["y1"].limits == (-80.0, 80.0)
     assert cfg.tags["y2"].limits == (-159.0, 161.0)
     assert cfg.tags["u1"].limits == (-1.9, 1.9)
+
+
+# ---------------------------------------------------------------- lockstep: the sample that answers the command
+
+E2E = {"counter": "Alive", "crc": "CRC"}
+
+
+def _echo_driver(chan: str, **sync: object) -> CanDriver:
+    return make_driver(
+        [
+            tag("y1", "WB_Measurements", "Y1", max_age=10.0),
+            tag("k", "WB_Status", "K", max_age=10.0),
+            tag("u1", "WB_Command", "U1", writable=True),
+            tag("u2", "WB_Command", "U2", writable=True),
+        ],
+        ManualClock(0.0),
+        database=str(WB_DBC),
+        channel=chan,
+        e2e={"WB_Command": E2E},
+        sync={"message": "WB_Status", "signal": "K", "echo": "CmdAlive", "timeout": "300 ms", **sync},
+    )
+
+
+async def test_sync_echo_takes_only_the_sample_that_answers_the_last_command() -> None:
+    """K changing is not enough: a node that answers late changes K to the previous command's
+    sample. With ``echo`` a read waits (within the timeout) for the sample whose CmdAlive is
+    the alive counter of the command sent last; a changed K with another CmdAlive is
+    UNCERTAIN 'late sample' (late_samples), and the right one arriving later in the same
+    wait is taken. A node that restarted (K back to 0) or skipped a sample answers our
+    command all the same: GOOD."""
+    chan = channel()
+    d = _echo_driver(chan)
+    peer = Peer(chan, WB_DBC)
+    alive = iter(range(1000))
+
+    def sample(k: int, echo: int) -> None:  # the node's answer: its values, then K (last)
+        peer.send("WB_Measurements", {"Y1": k / 10, "Y2": 0, "Alive": 0, "CRC": 0})
+        peer.send("WB_Status", {"K": k, "State": 1, "CmdAlive": echo, "Alive": next(alive) % 16, "CRC": 0})
+
+    async def command() -> int:  # one write; the alive counter its frame carried
+        before = len(peer.of("WB_Command"))
+        assert all(r.accepted for r in (await d.write({"u1": 0.5, "u2": 0.25})).values())
+        await wait_for(lambda: len(peer.of("WB_Command")) > before, what="the command frame")
+        return int(peer.decoded("WB_Command")[-1]["Alive"])
+
+    await d.activate()
+    try:
+        sample(5, 0)  # before the first command: any new K anchors
+        r = await d.read(["y1", "k"])
+        assert r["k"].quality is Quality.GOOD and r["k"].value == 5, r
+        a0 = await command()
+        sample(6, a0)  # answered at once
+        r = await d.read(["y1", "k"])
+        assert r["y1"].quality is Quality.GOOD and r["y1"].value == pytest.approx(0.6), r
+        a1 = await command()  # this answer is late: nothing within the timeout
+        r = await d.read(["y1", "k"])
+        assert r["y1"].quality is Quality.UNCERTAIN and r["y1"].status.startswith("no new sample"), r
+        a2 = await command()
+        sample(7, a1)  # the previous command's sample, after the next command: K changed
+        r = await d.read(["y1", "k"])
+        assert r["y1"].quality is Quality.UNCERTAIN, r
+        assert r["y1"].status == (
+            f"late sample: WB_Status.K 7, expected 8 (WB_Status.CmdAlive {a1}, not WB_Command's last alive counter {a2})"
+        ), r
+        assert d.health().counters["late_samples"] == 1 and d.health().counters["sync_timeouts"] == 1
+        a3 = await command()
+        sample(8, a2)  # late again, and then the right one within the same wait
+        asyncio.get_running_loop().call_later(0.05, sample, 9, a3)
+        r = await d.read(["y1", "k"])
+        assert r["y1"].quality is Quality.GOOD and r["y1"].value == pytest.approx(0.9) and r["k"].value == 9, r
+        a4 = await command()
+        sample(0, a4)  # the node restarted (K back to 0) and answered our command
+        r = await d.read(["y1", "k"])
+        assert r["k"].quality is Quality.GOOD and r["k"].value == 0, r
+        a5 = await command()
+        sample(2, a5)  # it skipped a sample, but this is the answer to our command
+        r = await d.read(["y1", "k"])
+        assert r["k"].quality is Quality.GOOD and r["k"].value == 2, r
+        assert d.health().counters["late_samples"] == 1 and d.health().counters["sync_timeouts"] == 1
+    finally:
+        await d.close()
+        peer.close()
+
+
+def test_sync_echo_config_errors() -> None:
+    chan = channel()
+    with pytest.raises(ConfigError, match=r"echo 'CmdAlve' is not in WB_Status.*CmdAlive"):
+        _echo_driver(chan, echo="CmdAlve").configure()
+    with pytest.raises(ConfigError, match="echo needs tx: on_write"):
+        make_driver(
+            [tag("u1", "WB_Command", "U1", writable=True)],
+            database=str(WB_DBC),
+            channel=chan,
+            tx="periodic",
+            e2e={"WB_Command": E2E},
+            sync={"message": "WB_Status", "signal": "K", "echo": "CmdAlive"},
+        )
