@@ -15,6 +15,10 @@ whose sync signal did not change within ``sync.timeout`` makes every received va
 UNCERTAIN ('no new sample'): the node did not answer the last command (it refused it, is
 silent or slow), so the cache holds the previous sample's values, however fresh its
 repeated frames are.
+With ``sync.echo`` (a signal in which the node echoes the alive counter of the command
+it answers) a read waits for the sample that answers the command sent last: a changed
+sync signal is not enough, since a node answering late changes it to an older sample.
+One that echoes another command is UNCERTAIN ('late sample', counted ``late_samples``).
 
 Second writer: CAN frames carry no sender, so the driver also receives its own transmit
 ids; such a frame it did not send (not its own echo in a recording) is another node on
