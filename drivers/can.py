@@ -564,6 +564,14 @@ class CanDriver(PushedDriver):
         if ready:
             if self._sync_good is None and value is not None:
                 log.info("can %s: lockstep anchored at %s %g", self.name, where, value)
+            elif self._sync_good is not None and value is not None and value < self._sync_good:
+                log.warning(
+                    "can %s: %s went back %g -> %g (the node restarted?): re-anchored",
+                    self.name,
+                    where,
+                    self._sync_good,
+                    value,
+                )
             self._sync_good, self._commands_since = value, 0
             return ""
         if not changed:

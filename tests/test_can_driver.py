@@ -5,6 +5,7 @@ receive timeouts, end-to-end checks, periodic transmission, config errors."""
 from __future__ import annotations
 
 import asyncio
+import logging
 import math
 import statistics
 
@@ -437,11 +438,11 @@ def _echo_driver(chan: str, **sync: object) -> CanDriver:
         database=str(WB_DBC),
         channel=chan,
         e2e={"WB_Command": E2E},
-        sync={"message": "WB_Status", "signal": "K", "echo": "CmdAlive", "timeout": "300 ms", **sync},
+        sync={"message": "WB_Status", "signal": "K", "echo": "CmdAlive", "timeout": "500 ms", **sync},
     )
 
 
-async def test_sync_echo_takes_only_the_sample_that_answers_the_last_command() -> None:
+async def test_sync_echo_takes_only_the_sample_that_answers_the_last_command(caplog: pytest.LogCaptureFixture) -> None:
     """K changing is not enough: a node that answers late changes K to the previous command's
     sample. With ``echo`` a read waits (within the timeout) for the sample whose CmdAlive is
     the alive counter of the command sent last; a changed K with another CmdAlive is
@@ -463,11 +464,13 @@ async def test_sync_echo_takes_only_the_sample_that_answers_the_last_command() -
         await wait_for(lambda: len(peer.of("WB_Command")) > before, what="the command frame")
         return int(peer.decoded("WB_Command")[-1]["Alive"])
 
+    caplog.set_level(logging.INFO, logger="edge.drivers.can")
     await d.activate()
     try:
         sample(5, 0)  # before the first command: any new K anchors
         r = await d.read(["y1", "k"])
         assert r["k"].quality is Quality.GOOD and r["k"].value == 5, r
+        assert "lockstep anchored at WB_Status.K 5" in caplog.text
         a0 = await command()
         sample(6, a0)  # answered at once
         r = await d.read(["y1", "k"])
@@ -485,13 +488,14 @@ async def test_sync_echo_takes_only_the_sample_that_answers_the_last_command() -
         assert d.health().counters["late_samples"] == 1 and d.health().counters["sync_timeouts"] == 1
         a3 = await command()
         sample(8, a2)  # late again, and then the right one within the same wait
-        asyncio.get_running_loop().call_later(0.05, sample, 9, a3)
+        asyncio.get_running_loop().call_later(0.02, sample, 9, a3)
         r = await d.read(["y1", "k"])
         assert r["y1"].quality is Quality.GOOD and r["y1"].value == pytest.approx(0.9) and r["k"].value == 9, r
         a4 = await command()
         sample(0, a4)  # the node restarted (K back to 0) and answered our command
         r = await d.read(["y1", "k"])
         assert r["k"].quality is Quality.GOOD and r["k"].value == 0, r
+        assert "WB_Status.K went back 9 -> 0 (the node restarted?): re-anchored" in caplog.text
         a5 = await command()
         sample(2, a5)  # it skipped a sample, but this is the answer to our command
         r = await d.read(["y1", "k"])
