@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 import yaml
 from can_helpers import WB_DBC, wait_for
+from procs import stop_process
 
 from drivers.base import Quality, TagBinding
 from drivers.can import CanDriver, CanOptions
@@ -84,14 +85,7 @@ class NodeProcess:
     def stop(self) -> int | None:
         if self.proc is None:
             return None
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(timeout=10)
-        return self.proc.returncode
+        return stop_process(self.proc)
 
 
 def sim_config() -> AppConfig:

@@ -26,6 +26,7 @@ import numpy as np
 import pytest
 import yaml
 from conftest import ROOT
+from procs import stop_process
 
 from edge.cli import ise_line
 from edge.cli_serve import wait_until_done
@@ -77,14 +78,7 @@ class Serve:
         return self.proc.wait(timeout=timeout)
 
     def stop(self) -> int:
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(timeout=10)
-        return self.proc.returncode
+        return stop_process(self.proc)
 
 
 def controller_config(protocol: str, address: str, tmp_path: Path) -> AppConfig:
