@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import asyncio
 import logging
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
 from pathlib import Path
 from typing import Any
 
@@ -203,10 +205,19 @@ class Commander:
         self.bus.shutdown()
 
 
-async def _node(chan: str) -> PlantCanNode:
+@asynccontextmanager
+async def _node_and_writer(chan: str | None = None) -> AsyncIterator[tuple[PlantCanNode, Commander]]:
+    """The lockstep plant node and a raw writer of WB_Command on one virtual channel, both
+    closed afterwards."""
+    chan = chan or channel()
     node = PlantCanNode(_host(), str(WB_DBC), channel=chan, lockstep=True)
     await node.start()
-    return node
+    ctl = Commander(chan)
+    try:
+        yield node, ctl
+    finally:
+        ctl.close()
+        await node.close()
 
 
 async def test_node_refuses_a_stray_command_out_of_sequence_and_takes_the_writer_s_next() -> None:
@@ -214,33 +225,28 @@ async def test_node_refuses_a_stray_command_out_of_sequence_and_takes_the_writer
     inputs and advance the lockstep plant a sample, unnoticed. Now it is refused and logged;
     the writer's next command is accepted (one stray frame, one refusal)."""
     chan = channel()
-    node = await _node(chan)
-    ctl, intruder = Commander(chan), Commander(chan)
-    try:
-        ctl.send(0.5, counter=3)
-        await wait_for(lambda: node.k == 1, what="the first command")
-        intruder.send(1.5, counter=9)
-        await wait_for(lambda: node.rejected == 1, what="the intruder refused")
-        assert node.k == 1 and node.host.u[0] == pytest.approx(0.5, abs=1e-5)
-        ctl.send(0.25)  # counter 4
-        await wait_for(lambda: node.k == 2, what="the writer's next command")
-        assert node.host.u[0] == pytest.approx(0.25, abs=1e-5) and node.rejected == 1
-        ctl.send(0.3)  # counter 5
-        await wait_for(lambda: node.k == 3, what="the command after")
-        ctl.send(0.3, counter=5)  # replayed
-        await wait_for(lambda: node.rejected == 2, what="the replay refused")
-        assert node.k == 3
-    finally:
-        ctl.close()
-        intruder.close()
-        await node.close()
+    intruder = Commander(chan)
+    async with _node_and_writer(chan) as (node, ctl):
+        try:
+            ctl.send(0.5, counter=3)
+            await wait_for(lambda: node.k == 1, what="the first command")
+            intruder.send(1.5, counter=9)
+            await wait_for(lambda: node.rejected == 1, what="the intruder refused")
+            assert node.k == 1 and node.host.u[0] == pytest.approx(0.5, abs=1e-5)
+            ctl.send(0.25)  # counter 4
+            await wait_for(lambda: node.k == 2, what="the writer's next command")
+            assert node.host.u[0] == pytest.approx(0.25, abs=1e-5) and node.rejected == 1
+            ctl.send(0.3)  # counter 5
+            await wait_for(lambda: node.k == 3, what="the command after")
+            ctl.send(0.3, counter=5)  # replayed
+            await wait_for(lambda: node.rejected == 2, what="the replay refused")
+            assert node.k == 3
+        finally:
+            intruder.close()
 
 
 async def test_node_takes_the_command_after_a_lost_one_without_a_second_refusal() -> None:
-    chan = channel()
-    node = await _node(chan)
-    ctl = Commander(chan)
-    try:
+    async with _node_and_writer() as (node, ctl):
         ctl.send(0.5, counter=0)
         await wait_for(lambda: node.k == 1, what="the first command")
         ctl.send(0.6, crc_ok=False)  # counter 1, corrupted: lost
@@ -248,41 +254,26 @@ async def test_node_takes_the_command_after_a_lost_one_without_a_second_refusal(
         ctl.send(0.7)  # counter 2
         await wait_for(lambda: node.k == 2, what="the next command")
         assert node.rejected == 1 and node.host.u[0] == pytest.approx(0.7, abs=1e-5)
-    finally:
-        ctl.close()
-        await node.close()
 
 
 async def test_node_refuses_a_command_outside_the_plant_s_limits() -> None:
     """WB_Command.U1 may carry +-5 (the database), the plant's u1 is limited to +-1.95: the
     node used to apply 4.0 (the Modbus server refuses it with Illegal Data Value)."""
-    chan = channel()
-    node = await _node(chan)
-    ctl = Commander(chan)
-    try:
+    async with _node_and_writer() as (node, ctl):
         ctl.send(0.5, counter=0)
         await wait_for(lambda: node.k == 1, what="the first command")
         ctl.send(4.0)
         await wait_for(lambda: node.rejected == 1, what="the command refused")
         assert node.k == 1 and node.host.u[0] == pytest.approx(0.5, abs=1e-5)
-    finally:
-        ctl.close()
-        await node.close()
 
 
 async def test_node_ignores_an_extended_frame_with_the_command_s_id() -> None:
-    chan = channel()
-    node = await _node(chan)
-    ctl = Commander(chan)
-    try:
+    async with _node_and_writer() as (node, ctl):
         data = ctl.codec.encode({"U1": 0.5, "U2": 0.0, "Mode": 1})
         ctl.bus.send(can.Message(arbitration_id=ctl.codec.frame_id, data=data, is_extended_id=True))
         ctl.send(0.25)  # the standard one after it: the only command
         await wait_for(lambda: node.k == 1, what="the standard command")
         assert node.commands == 1 and node.host.u[0] == pytest.approx(0.25, abs=1e-5)
-    finally:
-        ctl.close()
-        await node.close()
 
 
 def test_command_sequence_resyncs_on_two_in_a_row_and_after_idle() -> None:
