@@ -71,9 +71,7 @@ class RunResult:
     drivers: dict[str, dict[str, Any]] = field(default_factory=dict)
     never_connected: list[str] = field(default_factory=list)  # drivers that never reached their device
     trend_error: str | None = None  # why the trend files stopped (a full disk), None if complete
-    failsafe_by_pv: dict[str, int] = field(
-        default_factory=dict
-    )  # per controlled variable: its loop's fail-safe samples
+    loop_of_pv: dict[str, str] = field(default_factory=dict)  # controlled variable -> the loop controlling it
 
     def ise_coverage(self) -> dict[str, dict[str, Any]]:
         """How much of the run each ISE covers: its good samples (PV and SP usable) of the
@@ -83,7 +81,8 @@ class RunResult:
         not the scenario, and must not be read as its result."""
         out: dict[str, dict[str, Any]] = {}
         for pv in self.ise:
-            good, failsafe = self.good_samples.get(pv, 0), self.failsafe_by_pv.get(pv, 0)
+            good = self.good_samples.get(pv, 0)
+            failsafe = self.failsafe_samples.get(self.loop_of_pv.get(pv, ""), 0)
             out[pv] = {
                 "good": good,
                 "of": self.samples,
@@ -588,7 +587,7 @@ async def run_async(
         },
         failsafe_samples={lp.name: int(n) for lp, n in zip(cfg.loops, app._failsafe_samples)},
         good_samples={pv: int(n) for pv, n in zip(app.pv_names, app._good)},
-        failsafe_by_pv={lp.pv: int(n) for lp, n in zip(cfg.loops, app._failsafe_samples)},
+        loop_of_pv={lp.pv: lp.name for lp in cfg.loops},
         network=_network_summary(app),
         drivers={name: {"state": h.state, "last_error": h.last_error, **h.counters} for name, h in health.items()},
         never_connected=[name for name, h in health.items() if h.counters.get("connects", 1) == 0],

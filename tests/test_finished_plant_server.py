@@ -114,7 +114,7 @@ async def test_a_second_controller_fails_safe_at_once_and_its_ise_is_no_result(p
     reason = {"modbus": "DEVICE_FAILURE", "opcua": "BadOutOfService", "can": "no data"}[protocol]
     assert any(reason in str(s) for s in second.trend["failsafe_y1"]), set(second.trend["failsafe_y1"])
     for name, cov in second.ise_coverage().items():
-        assert not cov["complete"] and cov["good"] == 0 and cov["of"] == 4, (name, cov)
+        assert not cov["complete"] and cov["good"] == 0 and cov["of"] == 4 and cov["failsafe"] == 4, (name, cov)
 
 
 async def test_a_lockstep_server_exits_after_its_linger_though_a_client_keeps_polling(tmp_path: Path) -> None:
