@@ -12,12 +12,13 @@ Seeds. Three disjoint sets, fixed here and printed in the report:
 * validation: test scenarios with seeds 1-8 (every choice of preset, rate and option in
   docs/NEURAL.md was made on these: 1-3 up to the third round, 1-8 from the fourth; this
   benchmark reports them separately);
-* test: test scenarios with seeds 5000-5019 (20 per kind), first run for this report;
+* test: test scenarios with seeds 6000-6019 (20 per kind), first run for this report;
 * retired test sets, never used again: 2000-2019 (used once before one change made on validation
   seeds; that run is kept in benchmarks/results/control_quality_first_test_run.md) and 3000-3019
   (used once for the report before the performance guard, the derived learning delays and the
-  BPP's start-up rule, all chosen on validation seeds; git history of control_quality.md) and
-  4000-4019 (the third evaluation's report, before the fourth round);
+  BPP's start-up rule, all chosen on validation seeds; git history of control_quality.md),
+  4000-4019 (the third evaluation's report, before the fourth round) and 5000-5019 (the fourth
+  round's report, before the fifth);
 * smoke (``--quick`` only): seeds 900-901, so a smoke run never looks at a test seed.
 
 Test scenarios (600 min each, ``sim.scenarios``): servo (random setpoint steps), regulatory
@@ -74,14 +75,14 @@ DEFAULT_PRESET = "lee-park-2000-ff2"
 LITERAL_PRESET = "lee-park-2000"
 TRAINING_SEED = 0
 VALIDATION_SEEDS = list(range(1, 9))  # 1-3 until the fourth round, 4-8 added then
-TEST_SEEDS = list(range(5000, 5020))
-# looked at once each (first, second and third evaluations): never a test set again
-RETIRED_TEST_SEEDS = list(range(2000, 2020)) + list(range(3000, 3020)) + list(range(4000, 4020))
+TEST_SEEDS = list(range(6000, 6020))
+# looked at once each (first to fourth evaluations): never a test set again
+RETIRED_TEST_SEEDS = [s for first in (2000, 3000, 4000, 5000) for s in range(first, first + 20)]
 SMOKE_SEEDS = [900, 901]
 # the training pattern of the adaptation windows: a seed no choice has seen (training patterns draw
 # from their own seed stream; the fourth round's choices used patterns 2-3, benchmarks/choices/adapt.py;
-# pattern 1, the earlier rounds' window pattern, was looked at)
-ADAPT_PATTERN_SEED = 5000
+# pattern 1, the earlier rounds' window pattern, and 5000, the fourth report's, were looked at)
+ADAPT_PATTERN_SEED = 6000
 KINDS = ("servo", "regulatory", "mixed")
 WINDOW = 900 * 60.0  # one training-pattern cycle
 
