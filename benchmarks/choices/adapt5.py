@@ -33,19 +33,25 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from benchmarks.control_quality import (
     DEFAULT_PRESET,
+    DMC,
     VALIDATION_SEEDS,
     WINDOW,
     Case,
+    Controllers,
+    _Recorder,
+    evaluate,
     f3,
     fresh_copy,
     net,
+    run,
     runtime_rate_scale,
     table,
     wood_berry,
 )
 from edge.neural import NeuralController
+from edge.neural.adapt import ResidualAdapter
 from edge.training import pi_baseline, train
-from sim.plant import PlantChange
+from sim.plant import PlantChange, wood_berry_channels
 from sim.plant_config import PlantOptions
 
 OUT = Path(__file__).resolve().parents[1] / "results" / "choices_adapt5.md"
@@ -60,7 +66,7 @@ BIG_CHANGES: dict[str, dict[str, float]] = {
     "gains x0.6": {"gain": 0.6},
 }
 PATTERN_SEEDS = (2, 3)
-SECTIONS = ("ceiling", "mech", "ordinary", "cost")
+SECTIONS = ("ceiling", "mech", "servo", "ordinary", "cost")
 
 
 def with_adapt(aug: NeuralController, enabled: bool, **update: float) -> NeuralController:
@@ -153,7 +159,10 @@ def ceiling(
                 ins_w = frozen_last(case, ins, kw, seed)
                 best = curve.min(axis=0)
                 row += [pct(ins_w, fr), pct(best, fr)]
-                curves.append([cname, str(seed), f"{rate:g}"] + [pct(curve[min(k, long - 1)], fr) for k in (0, 2, 4, 9, 19, long - 1)])
+                curves.append(
+                    [cname, str(seed), f"{rate:g}"]
+                    + [pct(curve[min(k, long - 1)], fr) for k in (0, 2, 4, 9, 19, long - 1)]
+                )
             nom, _ = fine_tune(case, trained, {}, seed, long, 1.0)
             row.append(pct(frozen_last(case, nom, kw, seed), fr))
             rows.append(row)
@@ -173,9 +182,9 @@ def ceiling(
     return [
         "## 1. Ceiling: what this network reaches on the changed plant\n",
         "Frozen: the window after the change, ISE / PI `y1 / y2`; every other column: % vs frozen "
-        "(negative is better) on the same window of the changed plant. \"In-sample\": fine-tuned offline "
+        '(negative is better) on the same window of the changed plant. "In-sample": fine-tuned offline '
         "on the changed plant on the window pattern itself (the pattern the windows repeat), detector off; "
-        "\"best cycle\": the best cycle of that run, learning on (per output, so an optimistic bound).\n",
+        '"best cycle": the best cycle of that run, learning on (per output, so an optimistic bound).\n',
         table(rows, head),
         "",
         "In-sample learning curves (learning on during the cycle), % vs frozen, cycles 1, 3, 5, 10, 20, last:\n",
@@ -218,8 +227,23 @@ class AdapterNet:
         return norm
 
 
-def with_adapter(aug: NeuralController, mu: float, base_rate: float, always: bool = False) -> NeuralController:
+def without_adapter(aug: NeuralController) -> NeuralController:
+    """The network as round 4 left it: the boost, no residual adapter."""
     a = copy.deepcopy(aug)
+    a.adapter = None
+    return a
+
+
+def with_adapter_rate(aug: NeuralController, rate: float) -> NeuralController:
+    """The product's residual adapter (``neural.adapt.adapter_rate``) at another step."""
+    a = copy.deepcopy(aug)
+    a.adapter = ResidualAdapter(a.n_loops, a.bpp.n_inputs, rate, a.cfg.weight_max)
+    return a
+
+
+def with_adapter(aug: NeuralController, mu: float, base_rate: float, always: bool = False) -> NeuralController:
+    """The experiment's wrapper (before the product had one), on the network without the product's."""
+    a = without_adapter(aug)
     a.net = AdapterNet(a, mu, base_rate, always)  # type: ignore[assignment]
     return a
 
@@ -228,7 +252,7 @@ def with_schedule(aug: NeuralController, start: float, end: float) -> NeuralCont
     """Experiment: during the boost the rate falls linearly from ``start`` to ``end`` x the
     training rate (``end`` may be below the runtime rate: learn, then settle); the runtime
     rate again once it is over."""
-    a = copy.deepcopy(aug)
+    a = without_adapter(aug)
     ad = a.adapt
     assert ad is not None
 
@@ -247,7 +271,7 @@ def with_phases(aug: NeuralController, phases: Sequence[tuple[float, float]]) ->
     """Experiment: after a detection, ``(windows, rate x the training rate)`` phases one after
     the other (a rate may be below the runtime rate, 0 = settle frozen); the runtime rate after."""
     total = sum(w for w, _ in phases) * WINDOW
-    a = with_adapt(aug, True, duration=total)
+    a = with_adapt(without_adapter(aug), True, duration=total)
     ad = a.adapt
     assert ad is not None
 
@@ -289,8 +313,11 @@ MECHS: dict[str, Callable[[NeuralController], NeuralController]] = {
     "schedule 1.0 -> 0.33": lambda a: with_schedule(a, 1.0, 0.33),
     "schedule 1.0 -> 0": lambda a: with_schedule(a, 1.0, 0.0),
     "schedule 0.66 -> 0": lambda a: with_schedule(a, 0.66, 0.0),
-    "default (0.33, then 0.66)": lambda a: a,
-    "0.33, then 1.0": lambda a: with_adapt(a, True, rate_scale=1.0),
+    "round 4 (0.33, then 0.66 x 5 windows)": without_adapter,
+    "0.33, then 1.0": lambda a: with_adapt(without_adapter(a), True, rate_scale=1.0),
+    "new default: round 4 + adapter 0.01": lambda a: a,
+    "round 4 + adapter 0.005": lambda a: with_adapter_rate(a, 0.005),
+    "round 4 + adapter 0.02": lambda a: with_adapter_rate(a, 0.02),
     "adapter mu 0.003, base frozen": lambda a: with_adapter(a, 0.003, 0.0),
     "adapter mu 0.01, base frozen": lambda a: with_adapter(a, 0.01, 0.0),
     "adapter mu 0.03, base frozen": lambda a: with_adapter(a, 0.03, 0.0),
@@ -324,7 +351,15 @@ def mechanisms(
                 res[name] = windows_of(case, a, kw, seed, windows)
                 w = res[name]
                 rows.append(
-                    [cname, str(seed), name, pct(w[5], fr[5]), pct(w[-1], fr[-1]), f"{w[1:].max():.3f}", str(a.rollbacks)]
+                    [
+                        cname,
+                        str(seed),
+                        name,
+                        pct(w[5], fr[5]),
+                        pct(w[-1], fr[-1]),
+                        f"{w[1:].max():.3f}",
+                        str(a.rollbacks),
+                    ]
                 )
             md += [
                 f"### {cname}, pattern {seed}: windows (change at window 1)\n",
@@ -334,9 +369,123 @@ def mechanisms(
             print("\n".join(md[-3:]), flush=True)
     return [
         "## 2. Mechanisms: online learning after the change\n",
-        table(rows, ["change", "pattern", "mechanism", "window 5 vs frozen, %", f"window {windows} vs frozen, %", "worst window x PI", "rollbacks"]),
+        table(
+            rows,
+            [
+                "change",
+                "pattern",
+                "mechanism",
+                "window 5 vs frozen, %",
+                f"window {windows} vs frozen, %",
+                "worst window x PI",
+                "rollbacks",
+            ],
+        ),
         "",
         *md,
+    ]
+
+
+def frozen_maker(case: Case, aug: NeuralController) -> Callable[[], object]:
+    """A maker of PI + a frozen fresh copy of ``aug`` (one per test)."""
+    return lambda: case.loops.controller(fresh_copy(aug, False))
+
+
+def servo_after(
+    case: Case,
+    trained: NeuralController,
+    changes: dict[str, dict[str, float]],
+    seed: int,
+    windows: int,
+    rate: float,
+    seeds: Sequence[int],
+) -> list[str]:
+    """Servo tests on the changed plant (validation seeds) with the networks after the windows of
+    pattern ``seed`` (frozen for the test) against the exact-model DMC that keeps the nominal model."""
+    rows = []
+    for cname, kw in changes.items():
+        after: dict[str, NeuralController] = {"frozen": with_adapt(fresh_copy(trained, False), False)}
+        for name in ("round 4 (0.33, then 0.66 x 5 windows)", "new default: round 4 + adapter 0.01"):
+            a = MECHS[name](fresh_copy(trained, True, rate))
+            windows_of(case, a, kw, seed, windows)
+            after[name] = a
+        servo_case = copy.copy(case)
+        servo_case.n_dist = 0
+        ctls: Controllers = {k: frozen_maker(case, a) for k, a in after.items()}
+        if DMC is not None:
+            ctls["dmc (nominal model)"] = lambda: DMC(wood_berry_channels(), case.dt, 2, u_min=-2.0, u_max=2.0)
+        r, _, _ = evaluate(servo_case, ctls, seeds, [PlantChange(0.0, **kw)])
+        rows += [[cname, k, f3(v["servo"].mean(0)), f3(v["servo"].max(0))] for k, v in r.items()]
+        print(rows[-1], flush=True)
+    return [
+        f"## 3. Servo tests on the changed plant after {windows} windows of pattern {seed} (networks frozen for "
+        "the test), validation seeds\n",
+        table(rows, ["change", "controller", "mean", "worst"]),
+        "",
+    ]
+
+
+def ordinary(case: Case, trained: NeuralController, rate: float, seeds: Sequence[int]) -> list[str]:
+    """No plant change: validation tests (servo, regulatory, mixed) frozen, learning as round 4
+    left it, and with the adapter; then the same on a noisy nominal plant (noise 0.03 with its
+    noise floor: the setting where round 4 saw false detections), where a false boost lets the
+    adapter learn on an unchanged plant."""
+    ctls: Controllers = {
+        "frozen": lambda: case.loops.controller(fresh_copy(trained, False)),
+        "learning, round 4": lambda: case.loops.controller(without_adapter(fresh_copy(trained, True, rate))),
+        "learning, new default (adapter)": lambda: case.loops.controller(fresh_copy(trained, True, rate)),
+    }
+    r, _, _ = evaluate(case, ctls, seeds)
+    rows = [["noiseless", k, kind, f3(v[kind].mean(0)), f3(v[kind].max(0))] for k, v in r.items() for kind in v]
+    noise = 0.03
+    makers: dict[str, Callable[[], NeuralController]] = {
+        "frozen": lambda: fresh_copy(trained, False),
+        "learning, round 4": lambda: without_adapter(fresh_copy(trained, True, rate)),
+        "learning, new default (adapter)": lambda: fresh_copy(trained, True, rate),
+    }
+    for kind in case.kinds():
+        res: dict[str, list[np.ndarray]] = {k: [] for k in makers}
+        boosts: dict[str, int] = dict.fromkeys(makers, 0)
+        for seed in seeds:
+            sc = case.scenario(kind, seed)
+            pi = run(case.loops.controller(), PlantOptions(noise_std=noise, seed=seed).build(case.dt), sc)
+            for k, make in makers.items():
+                a = with_adapt(make(), True, noise_floor=noise * noise)
+                traj = run(case.loops.controller(a), PlantOptions(noise_std=noise, seed=seed).build(case.dt), sc)
+                res[k].append(traj.ise[:2] / pi.ise[:2])
+                assert a.adapt is not None
+                boosts[k] += a.adapt.detections
+        for k, v in res.items():
+            arr = np.array(v)
+            plant = f"noise {noise:g}, floor {noise * noise:g} ({boosts[k]} false detections)"
+            rows.append([plant, k, kind, f3(arr.mean(0)), f3(arr.max(0))])
+    return [
+        "## 4. Ordinary tests (no plant change), validation seeds\n",
+        table(rows, ["plant", "controller", "test", "mean", "worst"]),
+        "",
+    ]
+
+
+def cost(case: Case, trained: NeuralController, kw: dict[str, float], n: int = 10000) -> list[str]:
+    """Per-sample cost (median, the same recorded inputs, alternating) of the network after a
+    detection with its adapter learning vs the same without the adapter."""
+    rec = _Recorder(fresh_copy(trained, True, 1.0))
+    run(case.loops.controller(rec), case.build([PlantChange(0.0, **kw)]), case.pattern(2))
+    inputs = rec.seen
+    nets = {"boost, adapter learning": rec.aug, "boost, no adapter": without_adapter(rec.aug)}
+    samples: dict[str, list[float]] = {k: [] for k in nets}
+    for a in nets.values():
+        assert a.adapt is not None
+        a.adapt.boost_left = 10 * n  # keep the boost on for the measurement
+    for k in range(n):
+        for name, a in nets.items():
+            t = time.perf_counter_ns()
+            a.step(inputs[k % len(inputs)])
+            samples[name].append((time.perf_counter_ns() - t) / 1e3)
+    return [
+        "## 5. Cost per sample (learning, boost active)\n",
+        table([[k, f"{np.median(v):.1f}"] for k, v in samples.items()], ["network", "neural step, median us"]),
+        "",
     ]
 
 
@@ -386,6 +535,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     steps: dict[str, Callable[[], list[str]]] = {
         "ceiling": lambda: ceiling(case, trained, changes, pattern_seeds, args.cycles, args.long),
         "mech": lambda: mechanisms(case, trained, changes, pattern_seeds, args.windows, rate, args.only),
+        "servo": lambda: servo_after(case, trained, changes, pattern_seeds[0], 5, rate, seeds),
+        "ordinary": lambda: ordinary(case, trained, rate, seeds),
+        "cost": lambda: cost(case, trained, next(iter(changes.values()))),
     }
     for name in SECTIONS:
         if name in sections and name in steps:

@@ -33,6 +33,13 @@ supervisor, never safety); saturating PI outputs make the prediction approximate
 is given for ``hold_off``. When the network goes on or off, Un is handed to or from the PI
 integrators without a bump (edge.controller), so that change of Un is no step.
 
+During a boost a ``ResidualAdapter`` (``adapter_rate`` > 0, the default) learns too: a linear
+correction on the network's own inputs added to its output, zero until a detection (so nothing
+changes on the plant the network was trained on), learned by normalised LMS on the same
+credited error as the network's step and frozen when the boost ends. It adds a fast linear path
+to the slow, small-rate network; rates above 0.05 are unstable (the credited error is 90 min
+old: docs/neural/round5-adapt.md).
+
 Pure logic, no clock: O(loops x response length) per sample.
 """
 
@@ -47,6 +54,50 @@ from edge.neural.config import AdaptConfig, NeuralSetupError
 from edge.neural.guard import check_step_responses
 
 log = logging.getLogger("edge.neural")
+
+
+class ResidualAdapter:
+    """Un += A [x, 1], clipped to the output bound; A learns only while the caller says so.
+
+    A linear map on the network's input vector (with a bias) per output: about 2 x 60 numbers
+    for Wood-Berry. Learned by normalised LMS on the credited error g of the network's step,
+    A += rate g [x, 1]^T / |[x, 1]|^2, so ``rate`` is the fraction of g one step moves the
+    output by, whatever the inputs' scale; |A| <= ``limit`` (the network's weight_max)."""
+
+    def __init__(self, n_out: int, n_in: int, rate: float, limit: float) -> None:
+        self.a = np.zeros((n_out, n_in + 1))
+        self.rate, self.limit = float(rate), float(limit)
+        self.updates = 0
+
+    @property
+    def used(self) -> bool:
+        """Has it learned anything (a zero adapter costs nothing per sample)?"""
+        return self.updates > 0
+
+    def apply(self, un: np.ndarray, xb: np.ndarray, bound: np.ndarray) -> np.ndarray:
+        """The network's output ``un`` for inputs ``xb`` = [x, 1] plus the correction, within +-bound."""
+        return np.clip(un + self.a @ xb, -bound, bound)
+
+    def learn(self, g: np.ndarray, xb: np.ndarray) -> None:
+        """One normalised LMS step on the credited error ``g`` of the inputs ``xb``."""
+        norm = float(xb @ xb)
+        if self.rate <= 0 or not norm > 0:
+            return
+        self.a += (self.rate / norm) * np.outer(g, xb)
+        np.clip(self.a, -self.limit, self.limit, out=self.a)
+        self.updates += 1
+
+    def reset(self) -> None:
+        """Back to the network's own output (after a rollback: the adaptation learned is dropped)."""
+        self.a[...] = 0.0
+        self.updates = 0
+
+    def load(self, a: object) -> None:
+        arr = np.asarray(a, dtype=float)
+        if arr.shape != self.a.shape or not np.all(np.isfinite(arr)):
+            raise ValueError(f"adapter weights must be {self.a.shape} finite values, got shape {arr.shape}")
+        self.a[...] = arr
+        self.updates = int(np.any(arr != 0.0))
 
 
 @dataclass(frozen=True)

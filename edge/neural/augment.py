@@ -39,7 +39,7 @@ from enum import Enum
 import numpy as np
 
 from edge.controller import NeuralInputs
-from edge.neural.adapt import ChangeDetector
+from edge.neural.adapt import ChangeDetector, ResidualAdapter
 from edge.neural.bpp import BPP
 from edge.neural.config import NeuralConfig, NeuralSetupError
 from edge.neural.guard import PerformanceGuard
@@ -183,6 +183,13 @@ class NeuralController:
         self.guard_suspended = False
         # plant-change detector (adapt.py): raises the learning rate for a while after a change
         self.adapt = ChangeDetector(cfg.adapt, n_loops, n_disturbances, dt) if self.safe else None
+        # a linear correction learned only during that boost (credit response / coupled)
+        self.adapter = (
+            ResidualAdapter(n_loops, self.bpp.n_inputs, cfg.adapt.adapter_rate, cfg.weight_max)
+            if self.safe and cfg.adapt.adapter_rate > 0
+            else None
+        )
+        self._adapter_out: np.ndarray | None = None
         self.fingerprint = cfg.fingerprint(n_loops, n_disturbances, self.dt)
         self.good_w1, self.good_w2 = self.net.get_weights()
         self._err = np.zeros(n_loops)  # T - O of the last sample
@@ -309,6 +316,8 @@ class NeuralController:
         err = np.add(inputs.un_prev, inputs.up_prev, out=self._err)
         err += inputs.ud_prev
         err -= self.net.out
+        if self._adapter_out is not None:
+            err -= self._adapter_out  # T - O with O the whole output applied: Up + Ud again
         if not self.safe:
             self.net.descend(self.eta_sample, err)
             self.updates += 1
@@ -444,6 +453,8 @@ class NeuralController:
         self.net.forward(self._credit_x[0])
         eta = self.learning_rate()
         norm = self.net.descend(eta, g, clip=self.cfg.grad_clip)
+        if self.adapter is not None and self.adapt is not None and self.adapt.boost_left > 0:
+            self.adapter.learn(g, self.net.xb)  # the same credited error, the same inputs
         if self.decay_keep != 1.0 or self.cfg.decay_by_signal:
             self.net.w1 *= self._decay_w1
             self.net.w2 *= self.decay_keep
@@ -453,6 +464,11 @@ class NeuralController:
     def _act(self, *, pushed: bool, inputs: NeuralInputs) -> np.ndarray | None:
         x = self.bpp.x if pushed else self.bpp.push(inputs.y, inputs.u_prev, inputs.r, inputs.r_next, inputs.d)
         un = self.net.forward(x)
+        self._adapter_out = None
+        if self.adapter is not None and self.adapter.used:
+            total = self.adapter.apply(un, self.net.xb, self.alpha)
+            self._adapter_out = total - un  # what the adapter added: not the network's output O
+            un = total
         if not (math.isfinite(float(un.sum())) and self._guard.finite()):
             self._restore_good()
             self._have_prev = False
@@ -518,6 +534,8 @@ class NeuralController:
 
     def _restore_good(self) -> None:
         self.net.set_weights(self.good_w1, self.good_w2)
+        if self.adapter is not None:
+            self.adapter.reset()
         self._guard.measure()
 
     def _set(self, state: NeuralState, reason: str, level: int = logging.INFO) -> None:

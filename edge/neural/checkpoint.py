@@ -67,6 +67,9 @@ def _arrays(augment: NeuralController, fingerprint: str) -> dict[str, np.ndarray
     if augment.adapt is not None and augment.adapt.responses is not None:
         # the plant-change detector's recorded step responses (setpoints, disturbances, Un)
         arrays["adapt_responses"] = augment.adapt.responses
+    if augment.adapter is not None and augment.adapter.used:
+        # the residual adapter learned after a plant change (adapt.py): part of the weights
+        arrays["adapter"] = augment.adapter.a
     if augment.credit_responses is not None:
         # stored normalised and sign-flipped; loading undoes the flip (the norm is 1 already)
         arrays["credit_responses"] = -augment.credit_responses
@@ -154,6 +157,7 @@ def _check_compatible(
     expected.pop("guard_responses", None)  # optional, checked when loaded
     expected.pop("credit_responses", None)
     expected.pop("adapt_responses", None)
+    expected.pop("adapter", None)  # checked when loaded
     expected.pop("credit_matrix", None)
     expected.pop("credit_energy", None)
     expected.pop("u_span", None)
@@ -259,6 +263,15 @@ def load_checkpoint(path: str | Path, augment: NeuralController, fingerprint: st
             augment.adapt.set_responses(arrays["adapt_responses"], "checkpoint")
         except ValueError as exc:
             log.warning("%s: checkpoint adapt responses ignored (%s); the plant-change detector is inactive", path, exc)
+    if augment.adapter is not None:
+        augment.adapter.reset()
+        if "adapter" in arrays:
+            try:
+                augment.adapter.load(arrays["adapter"])
+            except ValueError as exc:
+                log.warning("%s: checkpoint adapter ignored (%s); the network's own output is used", path, exc)
+    elif "adapter" in arrays and np.any(arrays["adapter"] != 0.0):
+        log.warning("%s: checkpoint has a residual adapter but adapt.adapter_rate is 0: it is not used", path)
     augment.mark_discontinuity()
     log.info(
         "loaded checkpoint %s (%d updates, saved in state %s: %s)",

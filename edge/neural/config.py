@@ -275,6 +275,13 @@ class AdaptConfig(StrictModel):
         "learning_rate_scale when that is higher): never above the rate the supervisor saw in training",
     )
     duration: Duration = Field(default=4500 * 60.0, description="how long the boosted rate lasts after a detection")
+    adapter_rate: float = Field(
+        default=0.01,  # chosen on training patterns 2-3 and other changes (docs/neural/round5-adapt.md)
+        ge=0,
+        le=0.05,  # 0.1 measured unstable (up to 8.6 x PI in a window)
+        description="step of the residual adapter (a linear correction on the network's inputs, normalised "
+        "LMS) learned only during the boost after a detection; 0 switches it off",
+    )
     window: Duration = Field(default=300 * 60.0, description="rolling window of the residual")
     check_every: Duration = Field(default=10 * 60.0, description="how often the window is judged")
     hold_off: Duration = Field(
