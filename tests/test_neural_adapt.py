@@ -151,7 +151,8 @@ def test_rate_scale_sets_the_boosted_rate_and_enabled_false_switches_it_off(resp
 def test_bad_adapt_settings_are_config_errors_naming_the_key() -> None:
     from tests.test_neural_presets import _errors
 
-    for key, value in (("rate_scale", 2), ("threshold", 0), ("duration", "0 min"), ("window", "5 min")):
+    bad = (("rate_scale", 2), ("threshold", 0), ("duration", "0 min"), ("window", "5 min"), ("adapter_rate", 0.2))
+    for key, value in bad + (("adapter_rate", -1),):
         text = _errors(2, 1, {"preset": "lee-park-2000-ff2", "adapt": {key: value}})
         assert "neural.adapt" in text and "Traceback" not in text, text
     with pytest.raises(ValueError, match="adapt responses"):
@@ -185,3 +186,86 @@ def test_train_records_the_adapt_responses() -> None:
     aug = res.augment
     assert aug is not None and aug.adapt is not None and aug.adapt.source == "simulator"
     assert aug.adapt.responses is not None and aug.adapt.responses.shape == (2, 5, 300)
+
+
+# -- the residual adapter (adapt.adapter_rate): learned only during a boost ----------------
+
+
+def _credited_net(responses: np.ndarray, **adapt: Any) -> NeuralController:
+    """The acting network, learning, credited through its recorded pulse responses (the path
+    the adapter learns on, as after `edge train`)."""
+    from edge.training import pi_pulse_responses
+
+    net = _acting_net(responses, learning=True, **adapt)
+    h = pi_pulse_responses(PlantOptions(), wood_berry_loops(DT), horizon=net.cfg.credit_horizon, dt=DT)
+    net.set_credit_responses(h, "test")
+    return net
+
+
+def test_the_adapter_stays_zero_on_the_recorded_plant(responses: np.ndarray) -> None:
+    """No detection, no adapter: the network with it is bit-identical to the one without."""
+    with_it = _credited_net(responses)
+    without = _credited_net(responses, adapter_rate=0.0)
+    assert with_it.adapter is not None and without.adapter is None
+    a, b = _run(with_it, [], steps=400), _run(without, [], steps=400)
+    assert with_it.updates > 0 and with_it.adapter.updates == 0
+    np.testing.assert_array_equal(a.un, b.un)
+
+
+def test_the_adapter_learns_during_the_boost_only_and_adds_to_un(responses: np.ndarray) -> None:
+    net = _credited_net(responses)
+    _run(net, [PlantChange(0.0, gain=1.3, delay=0.7)], steps=300)  # detected, boost of 200 min over
+    assert net.adapt is not None and net.adapt.detections == 1 and net.adapt.boost_left == 0
+    assert net.adapter is not None and net.adapter.updates > 0 and np.abs(net.adapter.a).max() > 0
+    learned, updates = net.adapter.a.copy(), net.adapter.updates
+    _run(net, [PlantChange(0.0, gain=1.3, delay=0.7)], steps=200)  # after the boost: the network learns, A does not
+    np.testing.assert_array_equal(net.adapter.a, learned)
+    assert net.adapter.updates == updates
+    # it acts: Un = the network's output + A [x, 1], within the bound
+    x = net.bpp.x.copy()
+    base = net.net.forward(x).copy()
+    np.testing.assert_allclose(net.adapter.apply(base, net.net.xb, net.alpha), base + learned @ net.net.xb)
+
+
+def test_the_learning_error_is_up_plus_ud_with_the_adapter_acting(responses: np.ndarray) -> None:
+    """T - O with O the whole output applied (network + adapter): the credited error is the PI's
+    P + D action, as without an adapter (counting the adapter's output as error was a defect)."""
+    net = _credited_net(responses)
+    _run(net, [PlantChange(0.0, gain=1.3, delay=0.7)], steps=150)
+    assert net.adapter is not None and net.adapter.used
+    seen: list[tuple[np.ndarray, np.ndarray]] = []
+    step, learn = net.step, net._learn_by_response
+
+    def record_step(inputs: Any) -> Any:
+        seen.append((inputs.up_prev + inputs.ud_prev, np.zeros(2)))
+        return step(inputs)
+
+    def record_learn(err: np.ndarray) -> None:
+        seen[-1][1][...] = err
+        learn(err)
+
+    net.step = record_step  # type: ignore[method-assign]
+    net._learn_by_response = record_learn  # type: ignore[method-assign]
+    _run(net, [PlantChange(0.0, gain=1.3, delay=0.7)], steps=100)
+    pairs = np.array([(a, b) for a, b in seen[5:]])
+    assert np.abs(pairs[:, 0]).max() > 1e-3
+    np.testing.assert_allclose(pairs[:, 1], pairs[:, 0], atol=1e-12)
+
+
+def test_a_rollback_resets_the_adapter_and_the_checkpoint_carries_it(responses: np.ndarray, tmp_path: Path) -> None:
+    net = _credited_net(responses)
+    _run(net, [PlantChange(0.0, gain=1.3, delay=0.7)], steps=300)
+    assert net.adapter is not None and net.adapter.used
+    path = tmp_path / "n.npz"
+    save_checkpoint(path, net)
+    fresh = NeuralController(NeuralConfig.preset_config("lee-park-2000-ff2"), 2, 1, DT)
+    assert load_checkpoint(path, fresh) and fresh.adapter is not None and fresh.adapter.used
+    np.testing.assert_array_equal(fresh.adapter.a, net.adapter.a)
+    # a checkpoint without one (older, or nothing learned yet): the network's own output
+    with np.load(path, allow_pickle=False) as data:
+        old = {k: data[k] for k in data.files if k != "adapter"}
+    np.savez(tmp_path / "old.npz", **old)  # type: ignore[arg-type]
+    older = NeuralController(NeuralConfig.preset_config("lee-park-2000-ff2"), 2, 1, DT)
+    assert load_checkpoint(tmp_path / "old.npz", older) and older.adapter is not None and not older.adapter.used
+    net._restore_good()  # what a supervisor rollback does
+    assert not net.adapter.used and not np.any(net.adapter.a)
