@@ -616,6 +616,7 @@ def _network_summary(app: ControlApp) -> dict[str, Any] | None:
         # the plant-change detector: learning rate x this at the end, and why (docs/NEURAL.md)
         "learning_rate_factor": st.rate_factor,
         "adapt": st.adapt_reason,
+        "adapter_updates": st.adapter_updates,  # the residual adapter learned after a detection
     }
 
 

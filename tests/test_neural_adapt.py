@@ -217,6 +217,7 @@ def test_the_adapter_learns_during_the_boost_only_and_adds_to_un(responses: np.n
     _run(net, [PlantChange(0.0, gain=1.3, delay=0.7)], steps=300)  # detected, boost of 200 min over
     assert net.adapt is not None and net.adapt.detections == 1 and net.adapt.boost_left == 0
     assert net.adapter is not None and net.adapter.updates > 0 and np.abs(net.adapter.a).max() > 0
+    assert net.status.adapter_updates == net.adapter.updates
     learned, updates = net.adapter.a.copy(), net.adapter.updates
     _run(net, [PlantChange(0.0, gain=1.3, delay=0.7)], steps=200)  # after the boost: the network learns, A does not
     np.testing.assert_array_equal(net.adapter.a, learned)

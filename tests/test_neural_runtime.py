@@ -58,6 +58,7 @@ def test_train_then_run_loads_the_weights(tmp_path: Path) -> None:
     assert summary["network"]["loaded_checkpoint"] is True
     # the checkpoint carried the plant-change detector's responses; the plant has not changed
     assert summary["network"]["adapt"] == "no change detected" and summary["network"]["learning_rate_factor"] == 1.0
+    assert summary["network"]["adapter_updates"] == 0
     assert summary["samples"] == 600  # the scenario's length, chosen on the command line
     assert "network: LEARNING" in proc.stdout
 

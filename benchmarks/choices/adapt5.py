@@ -342,6 +342,7 @@ def mechanisms(
     each mechanism's windows; last window and the best window vs the same network frozen."""
     rows, md = [], []
     names = [k for k in MECHS if not only or any(o in k for o in only)]
+    gains: dict[tuple[str, str], list[np.ndarray]] = {}  # (group, mechanism) -> [w5 %, w_last %, worst] rows
     for cname, kw in changes.items():
         for seed in pattern_seeds:
             fr = windows_of(case, with_adapt(fresh_copy(trained, False), False), kw, seed, windows)
@@ -350,6 +351,10 @@ def mechanisms(
                 a = MECHS[name](fresh_copy(trained, True, rate))
                 res[name] = windows_of(case, a, kw, seed, windows)
                 w = res[name]
+                group = "validation changes" if cname in CHANGES else "larger changes"
+                gains.setdefault((group, name), []).append(
+                    np.concatenate([(w[5] / fr[5] - 1) * 100, (w[-1] / fr[-1] - 1) * 100, [w[1:].max()]])
+                )
                 rows.append(
                     [
                         cname,
@@ -367,8 +372,36 @@ def mechanisms(
                 "",
             ]
             print("\n".join(md[-3:]), flush=True)
+    summary = []
+    for (group, name), v in gains.items():
+        arr = np.array(v)
+        summary.append(
+            [
+                group,
+                name,
+                f"{arr[:, 0].mean():+.1f} / {arr[:, 1].mean():+.1f}",
+                f"{arr[:, 0].max():+.0f} / {arr[:, 1].max():+.0f}",
+                f"{arr[:, 2].mean():+.1f} / {arr[:, 3].mean():+.1f}",
+                f"{arr[:, 4].max():.3f}",
+                str(len(v)),
+            ]
+        )
     return [
         "## 2. Mechanisms: online learning after the change\n",
+        "Summary over changes x patterns (mean % vs frozen; negative is better):\n",
+        table(
+            summary,
+            [
+                "changes",
+                "mechanism",
+                "window 5, mean",
+                "window 5, least gain",
+                f"window {windows}, mean",
+                "worst window x PI",
+                "cases",
+            ],
+        ),
+        "",
         table(
             rows,
             [

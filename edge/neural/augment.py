@@ -67,6 +67,7 @@ class NeuralStatus:
     last_ratio: tuple[float, ...] | None
     rate_factor: float = 1.0  # learning rate x this now (the plant-change boost, adapt.py)
     adapt_reason: str = ""  # why the rate is what it is (the change detector's last decision)
+    adapter_updates: int = 0  # steps the residual adapter has learned (0: the network's own output)
 
 
 def _vector(value: float | list[float], n: int, name: str) -> np.ndarray:
@@ -601,4 +602,7 @@ class NeuralController:
         ratio = None if self.last_ratio is None else tuple(float(v) for v in self.last_ratio)
         factor = self.learning_rate() / self.eta_sample if self.eta_sample > 0 else 1.0
         adapt = "" if self.adapt is None else (self.adapt.reason if self.adapt.active else "no recorded responses")
-        return NeuralStatus(self.state, self.reason, learning_now, self.updates, self.rollbacks, ratio, factor, adapt)
+        adapter = 0 if self.adapter is None else self.adapter.updates
+        return NeuralStatus(
+            self.state, self.reason, learning_now, self.updates, self.rollbacks, ratio, factor, adapt, adapter
+        )
