@@ -77,7 +77,11 @@ neural:
   learning_rate_scale: 0.33
   # after a plant change (gains, time constants, delays) the preset's detector sees the error depart
   # from what the recorded bump-test responses predict and learns at adapt.rate_scale (0.66) x the
-  # training rate for adapt.duration (4500 min), logged and in status; meanwhile a linear residual
-  # adapter on the network's inputs learns too (adapt.adapter_rate 0.01; 0 = off; zero, i.e. no effect,
-  # until a detection); `adapt: {enabled: false}` keeps learning at learning_rate_scale
-  # (docs/NEURAL.md, "Adaptation"; docs/neural/round5-adapt.md)
+  # training rate for adapt.duration (4500 min), logged and in status; `adapt: {enabled: false}`
+  # keeps learning at learning_rate_scale (docs/NEURAL.md, "Adaptation").
+  # During that boost a linear residual adapter on the network's inputs learns too (zero, i.e. no
+  # effect, until a detection; 0 = off, the code's default): on Wood-Berry it raised the gain over
+  # the frozen network at window 5 from -4.9 / -6.6 % to -6.0 / -9.9 % (validation changes,
+  # docs/neural/round5-adapt.md)
+  adapt:
+    adapter_rate: 0.01

@@ -196,7 +196,7 @@ def _credited_net(responses: np.ndarray, **adapt: Any) -> NeuralController:
     the adapter learns on, as after `edge train`)."""
     from edge.training import pi_pulse_responses
 
-    net = _acting_net(responses, learning=True, **adapt)
+    net = _acting_net(responses, learning=True, **{"adapter_rate": 0.01, **adapt})
     h = pi_pulse_responses(PlantOptions(), wood_berry_loops(DT), horizon=net.cfg.credit_horizon, dt=DT)
     net.set_credit_responses(h, "test")
     return net
@@ -259,14 +259,17 @@ def test_a_rollback_resets_the_adapter_and_the_checkpoint_carries_it(responses: 
     assert net.adapter is not None and net.adapter.used
     path = tmp_path / "n.npz"
     save_checkpoint(path, net)
-    fresh = NeuralController(NeuralConfig.preset_config("lee-park-2000-ff2"), 2, 1, DT)
+    on = NeuralConfig.preset_config("lee-park-2000-ff2", adapt={"adapter_rate": 0.01})
+    fresh = NeuralController(on, 2, 1, DT)
     assert load_checkpoint(path, fresh) and fresh.adapter is not None and fresh.adapter.used
     np.testing.assert_array_equal(fresh.adapter.a, net.adapter.a)
     # a checkpoint without one (older, or nothing learned yet): the network's own output
     with np.load(path, allow_pickle=False) as data:
         old = {k: data[k] for k in data.files if k != "adapter"}
     np.savez(tmp_path / "old.npz", **old)  # type: ignore[arg-type]
-    older = NeuralController(NeuralConfig.preset_config("lee-park-2000-ff2"), 2, 1, DT)
+    older = NeuralController(on, 2, 1, DT)
     assert load_checkpoint(tmp_path / "old.npz", older) and older.adapter is not None and not older.adapter.used
+    # the code's default is off: no adapter, the checkpoint's is ignored with a warning
+    assert NeuralController(NeuralConfig.preset_config("lee-park-2000-ff2"), 2, 1, DT).adapter is None
     net._restore_good()  # what a supervisor rollback does
     assert not net.adapter.used and not np.any(net.adapter.a)

@@ -42,6 +42,7 @@ from benchmarks.control_quality import (
     evaluate,
     f3,
     fresh_copy,
+    from_config,
     net,
     run,
     runtime_rate_scale,
@@ -66,7 +67,7 @@ BIG_CHANGES: dict[str, dict[str, float]] = {
     "gains x0.6": {"gain": 0.6},
 }
 PATTERN_SEEDS = (2, 3)
-SECTIONS = ("ceiling", "mech", "servo", "ordinary", "cost")
+SECTIONS = ("ceiling", "mech", "servo", "ordinary", "cost", "plants")
 
 
 def with_adapt(aug: NeuralController, enabled: bool, **update: float) -> NeuralController:
@@ -315,7 +316,7 @@ MECHS: dict[str, Callable[[NeuralController], NeuralController]] = {
     "schedule 0.66 -> 0": lambda a: with_schedule(a, 0.66, 0.0),
     "round 4 (0.33, then 0.66 x 5 windows)": without_adapter,
     "0.33, then 1.0": lambda a: with_adapt(without_adapter(a), True, rate_scale=1.0),
-    "new default: round 4 + adapter 0.01": lambda a: a,
+    "woodberry-neural.yaml: round 4 + adapter 0.01": lambda a: a,
     "round 4 + adapter 0.005": lambda a: with_adapter_rate(a, 0.005),
     "round 4 + adapter 0.02": lambda a: with_adapter_rate(a, 0.02),
     "adapter mu 0.003, base frozen": lambda a: with_adapter(a, 0.003, 0.0),
@@ -438,7 +439,7 @@ def servo_after(
     rows = []
     for cname, kw in changes.items():
         after: dict[str, NeuralController] = {"frozen": with_adapt(fresh_copy(trained, False), False)}
-        for name in ("round 4 (0.33, then 0.66 x 5 windows)", "new default: round 4 + adapter 0.01"):
+        for name in ("round 4 (0.33, then 0.66 x 5 windows)", "woodberry-neural.yaml: round 4 + adapter 0.01"):
             a = MECHS[name](fresh_copy(trained, True, rate))
             windows_of(case, a, kw, seed, windows)
             after[name] = a
@@ -466,7 +467,9 @@ def ordinary(case: Case, trained: NeuralController, rate: float, seeds: Sequence
     ctls: Controllers = {
         "frozen": lambda: case.loops.controller(fresh_copy(trained, False)),
         "learning, round 4": lambda: case.loops.controller(without_adapter(fresh_copy(trained, True, rate))),
-        "learning, new default (adapter)": lambda: case.loops.controller(fresh_copy(trained, True, rate)),
+        "learning, woodberry-neural.yaml (adapter 0.01)": lambda: case.loops.controller(
+            fresh_copy(trained, True, rate)
+        ),
     }
     r, _, _ = evaluate(case, ctls, seeds)
     rows = [["noiseless", k, kind, f3(v[kind].mean(0)), f3(v[kind].max(0))] for k, v in r.items() for kind in v]
@@ -474,7 +477,7 @@ def ordinary(case: Case, trained: NeuralController, rate: float, seeds: Sequence
     makers: dict[str, Callable[[], NeuralController]] = {
         "frozen": lambda: fresh_copy(trained, False),
         "learning, round 4": lambda: without_adapter(fresh_copy(trained, True, rate)),
-        "learning, new default (adapter)": lambda: fresh_copy(trained, True, rate),
+        "learning, woodberry-neural.yaml (adapter 0.01)": lambda: fresh_copy(trained, True, rate),
     }
     for kind in case.kinds():
         res: dict[str, list[np.ndarray]] = {k: [] for k in makers}
@@ -495,6 +498,44 @@ def ordinary(case: Case, trained: NeuralController, rate: float, seeds: Sequence
     return [
         "## 4. Ordinary tests (no plant change), validation seeds\n",
         table(rows, ["plant", "controller", "test", "mean", "worst"]),
+        "",
+    ]
+
+
+def plants(cycles: int, rate: float, seeds: Sequence[int]) -> list[str]:
+    """The adapter on the other cases of the preset rule (Wood-Berry 3 min, Ogunnaike-Ray,
+    Vinante-Luyben), no plant change: learning with and without it on the validation tests, the
+    detections and the adapter's updates (it learns only during a boost)."""
+    rows = []
+    for name in ("wood-berry-3min", "ogunnaike-ray", "vinante-luyben"):
+        case = wood_berry(180.0) if name == "wood-berry-3min" else from_config(name)
+        cfg = case.config(DEFAULT_PRESET, pi_baseline(case.plant, case.loops, dt=case.dt))
+        trained = net(train(case.plant, case.loops, cfg, cycles, dt=case.dt, pattern=case.pattern()))
+        made: dict[str, list[NeuralController]] = {"round 4": [], "adapter 0.01": []}
+
+        def maker(
+            key: str, tr: NeuralController = trained, c: Case = case, m: dict[str, list[NeuralController]] = made
+        ) -> Callable[[], object]:
+            def make() -> object:
+                a = fresh_copy(tr, True, rate)
+                a = without_adapter(a) if key == "round 4" else with_adapter_rate(a, 0.01)
+                m[key].append(a)
+                return c.loops.controller(a)
+
+            return make
+
+        r, _, _ = evaluate(case, {k: maker(k) for k in made}, seeds)
+        for kind in case.kinds():
+            a, b = r["round 4"][kind], r["adapter 0.01"][kind]
+            rows.append([name, kind, f3(a.mean(0)), f3(b.mean(0)), f"{np.abs(a - b).max():.1e}"])
+        nets = made["adapter 0.01"]
+        det = sum(x.adapt.detections for x in nets if x.adapt is not None)
+        upd = sum(x.adapter.updates for x in nets if x.adapter is not None)
+        rows.append([name, f"all {len(nets)} tests", f"detections {det}", f"adapter updates {upd}", ""])
+        print(rows[-1], flush=True)
+    return [
+        f"## 6. Other cases, no plant change: learning at the runtime rate, validation seeds ({cycles} training cycles)\n",
+        table(rows, ["case", "test", "round 4, mean", "with the adapter 0.01, mean", "largest difference"]),
         "",
     ]
 
@@ -553,7 +594,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     base = pi_baseline(case.plant, case.loops, dt=case.dt)
     cfg = case.config(DEFAULT_PRESET, base)
     trained = net(train(case.plant, case.loops, cfg, args.cycles, dt=case.dt, pattern=case.pattern()))
-    assert trained.adapt is not None
+    assert trained.adapt is not None and trained.adapter is not None, "config/woodberry-neural.yaml sets the adapter"
     acfg = trained.adapt.cfg
     command = " ".join(["nice -n 10 python benchmarks/choices/adapt5.py", *(argv or sys.argv[1:])])
     md = [
@@ -562,7 +603,8 @@ def main(argv: Sequence[str] | None = None) -> None:
         f"Wood-Berry 1 min, `{DEFAULT_PRESET}` + config/woodberry-neural.yaml, trained {args.cycles} cycles on "
         f"training pattern seed 0. Runtime rate {rate:g} x the training rate. Detector defaults: threshold "
         f"{acfg.threshold:g}, after a detection learning at {acfg.rate_scale:g} x the training rate for "
-        f"{acfg.duration / 60:g} min. Adaptation windows on training patterns {list(pattern_seeds)}; tests on "
+        f"{acfg.duration / 60:g} min, residual adapter step {acfg.adapter_rate:g} (config/woodberry-neural.yaml; "
+        "the code's default is 0). Adaptation windows on training patterns {list(pattern_seeds)}; tests on "
         f"validation seeds {seeds}. Ratios ISE / PI alone, `y1 / y2`.\n",
     ]
     steps: dict[str, Callable[[], list[str]]] = {
@@ -571,6 +613,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         "servo": lambda: servo_after(case, trained, changes, pattern_seeds[0], 5, rate, seeds),
         "ordinary": lambda: ordinary(case, trained, rate, seeds),
         "cost": lambda: cost(case, trained, next(iter(changes.values()))),
+        "plants": lambda: plants(args.cycles, rate, seeds),
     }
     for name in SECTIONS:
         if name in sections and name in steps:

@@ -276,7 +276,10 @@ class AdaptConfig(StrictModel):
     )
     duration: Duration = Field(default=4500 * 60.0, description="how long the boosted rate lasts after a detection")
     adapter_rate: float = Field(
-        default=0.01,  # chosen on training patterns 2-3 and other changes (docs/neural/round5-adapt.md)
+        # off by default: on Ogunnaike-Ray the detector fires on ordinary tests (no change) and the
+        # adapter is then not neutral; config/woodberry-neural.yaml sets 0.01, chosen on training
+        # patterns 2-3 and other changes (docs/neural/round5-adapt.md)
+        default=0.0,
         ge=0,
         le=0.05,  # 0.1 measured unstable (up to 8.6 x PI in a window)
         description="step of the residual adapter (a linear correction on the network's inputs, normalised "
