@@ -273,3 +273,13 @@ def test_a_rollback_resets_the_adapter_and_the_checkpoint_carries_it(responses: 
     assert NeuralController(NeuralConfig.preset_config("lee-park-2000-ff2"), 2, 1, DT).adapter is None
     net._restore_good()  # what a supervisor rollback does
     assert not net.adapter.used and not np.any(net.adapter.a)
+
+
+def test_the_adapter_does_not_learn_at_the_training_rate(responses: np.ndarray) -> None:
+    """In `edge train` the rate is the training rate already: a detection there (e.g. while the
+    network is still wild) raises nothing, so the adapter must not learn either."""
+    net = _credited_net(responses)
+    net.eta_sample = net.eta_train
+    _run(net, [PlantChange(0.0, gain=1.3, delay=0.7)], steps=150)
+    assert net.adapt is not None and net.adapt.detections == 1 and net.adapt.boost_left > 0
+    assert net.adapter is not None and net.adapter.updates == 0

@@ -519,6 +519,8 @@ def plants(cycles: int, rate: float, seeds: Sequence[int]) -> list[str]:
             def make() -> object:
                 a = fresh_copy(tr, True, rate)
                 a = without_adapter(a) if key == "round 4" else with_adapter_rate(a, 0.01)
+                assert a.adapt is not None  # armed, as `edge run` starts from a checkpoint (not the state train left)
+                a.adapt.armed, a.adapt.detections, a.adapt.boost_left = True, 0, 0
                 m[key].append(a)
                 return c.loops.controller(a)
 

@@ -305,6 +305,17 @@ class NeuralController:
             rate = max(rate, self.adapt.cfg.rate_scale * self.eta_train)
         return rate
 
+    def _adapter_learns(self) -> bool:
+        """The residual adapter learns while a plant-change boost raises the learning rate: not
+        when the rate is the training rate anyway (``edge train``, where a detection means nothing)."""
+        ad = self.adapt
+        return (
+            self.adapter is not None
+            and ad is not None
+            and ad.boost_left > 0
+            and ad.cfg.rate_scale * self.eta_train > self.eta_sample
+        )
+
     def set_adapt_responses(self, responses: object, source: str) -> None:
         """PI-only closed-loop error responses to unit steps of every setpoint, disturbance
         and loop's Un (loops x inputs x samples), for the plant-change detector."""
@@ -454,7 +465,8 @@ class NeuralController:
         self.net.forward(self._credit_x[0])
         eta = self.learning_rate()
         norm = self.net.descend(eta, g, clip=self.cfg.grad_clip)
-        if self.adapter is not None and self.adapt is not None and self.adapt.boost_left > 0:
+        if self._adapter_learns():
+            assert self.adapter is not None
             self.adapter.learn(g, self.net.xb)  # the same credited error, the same inputs
         if self.decay_keep != 1.0 or self.cfg.decay_by_signal:
             self.net.w1 *= self._decay_w1
