@@ -7,15 +7,20 @@ uses: adaptation windows on training patterns 2 and 3, the round-4 validation ch
 with delays x0.8, gains x0.8, time constants x1.3; not the report's x1.3 / x0.7 or x0.7), and
 ordinary tests on the validation seeds 1-8. Never a test seed, never a pattern >= 2000.
 
-    nice -n 10 python benchmarks/choices/adapt5.py                       # everything
+    nice -n 10 python benchmarks/choices/adapt5.py --big                 # sections 1-6 (about 10 min)
+    nice -n 10 python benchmarks/choices/adapt5.py --sections detector-or \
+        --out benchmarks/results/choices_adapt5_detector.md              # section 7 (about 1 min)
     python benchmarks/choices/adapt5.py --sections ceiling --quick       # one change, one pattern
 
 Sections: ``ceiling`` - what a network of this architecture can reach on the changed plant at all:
 frozen, retrained from fresh weights on the changed plant, the trained network fine-tuned offline on
 the changed plant (on the training pattern, and in-sample on the window pattern itself, for many
-cycles); ``mech`` - mechanisms for online learning after a detection against the default;
-``ordinary`` - the mechanisms on the nominal plant (validation tests, no change);
-``cost`` - per-sample cost. Writes benchmarks/results/choices_adapt5.md.
+cycles); ``mech`` - mechanisms for online learning after a detection against round 4's boost;
+``servo`` - servo tests on the changed plant after the windows vs the nominal-model DMC;
+``ordinary`` - no change (validation tests, noiseless and noisy); ``cost`` - per-sample cost;
+``plants`` - the adapter on Wood-Berry 3 min, Ogunnaike-Ray, Vinante-Luyben without a change;
+``detector-or`` - why the detector fires on Ogunnaike-Ray's nominal plant.
+Writes benchmarks/results/choices_adapt5.md (``--out``).
 """
 
 from __future__ import annotations
@@ -51,7 +56,7 @@ from benchmarks.control_quality import (
 )
 from edge.neural import NeuralController
 from edge.neural.adapt import ResidualAdapter
-from edge.training import pi_baseline, train
+from edge.training import adapt_responses, pi_baseline, train
 from sim.plant import PlantChange, wood_berry_channels
 from sim.plant_config import PlantOptions
 
@@ -67,7 +72,8 @@ BIG_CHANGES: dict[str, dict[str, float]] = {
     "gains x0.6": {"gain": 0.6},
 }
 PATTERN_SEEDS = (2, 3)
-SECTIONS = ("ceiling", "mech", "servo", "ordinary", "cost", "plants")
+SECTIONS = ("ceiling", "mech", "servo", "ordinary", "cost", "plants", "detector-or")
+DEFAULT_SECTIONS = SECTIONS[:-1]  # detector-or: its own results file
 
 
 def with_adapt(aug: NeuralController, enabled: bool, **update: float) -> NeuralController:
@@ -542,6 +548,50 @@ def plants(cycles: int, rate: float, seeds: Sequence[int]) -> list[str]:
     ]
 
 
+def detector_or(cycles: int, seeds: Sequence[int]) -> list[str]:
+    """Why the detector fires on Ogunnaike-Ray's nominal plant (section 6): its recorded responses
+    (``adapt.response_time``, 300 min) have not settled; the largest mismatch per test (frozen
+    network, detector armed) with 300- and 1200-min responses."""
+    case = from_config("ogunnaike-ray")
+    cfg = case.config(DEFAULT_PRESET, pi_baseline(case.plant, case.loops, dt=case.dt))
+    trained = net(train(case.plant, case.loops, cfg, cycles, dt=case.dt, pattern=case.pattern()))
+    rows = []
+    for minutes in (300, 1200):
+        h = adapt_responses(case.plant.build(case.dt), case.loops, dt=case.dt, duration=minutes * 60.0)
+        tail = float(np.abs(h[:, :, -1]).max() / np.abs(h).max())
+        for kind in case.kinds():
+            worst = []
+            for seed in seeds:
+                a = fresh_copy(trained, False)
+                assert a.adapt is not None
+                a.adapt.reconfigure(a.adapt.cfg.model_copy(update={"response_time": minutes * 60.0}))
+                a.adapt.set_responses(h, "simulator")
+                a.adapt.armed, a.adapt.detections = True, 0
+                seen: list[float] = []
+                judge = a.adapt._judge
+
+                def watch(judge: Callable[[], object] = judge, seen: list[float] = seen) -> object:
+                    v = judge()
+                    m = getattr(v, "mismatch", None)
+                    if m is not None and np.any(np.isfinite(m)):
+                        seen.append(float(np.nanmax(m)))
+                    return v
+
+                a.adapt._judge = watch  # type: ignore[method-assign,assignment]
+                run(case.loops.controller(a), case.build(), case.scenario(kind, seed))
+                worst.append(max(seen) if seen else float("nan"))
+            w = np.array(worst)
+            rows.append(
+                [f"{minutes} min", f"{tail:.2f}", kind, f"{np.nanmax(w):.3g}", f"{int(np.sum(w > 0.05))} / {len(w)}"]
+            )
+        print(rows[-1], flush=True)
+    return [
+        f"## 7. Ogunnaike-Ray, nominal plant: the detector's largest mismatch per test ({cycles} training cycles)\n",
+        table(rows, ["responses", "last sample / peak (settled?)", "test", "largest mismatch", "detected at 0.05"]),
+        "",
+    ]
+
+
 def cost(case: Case, trained: NeuralController, kw: dict[str, float], n: int = 10000) -> list[str]:
     """Per-sample cost (median, the same recorded inputs, alternating) of the network after a
     detection with its adapter learning vs the same without the adapter."""
@@ -571,7 +621,7 @@ def parse(argv: Sequence[str] | None) -> argparse.Namespace:
     ap.add_argument("--cycles", type=int, default=110, help="training cycles of the default network")
     ap.add_argument("--long", type=int, default=40, help="cycles of the offline fine-tuning oracles")
     ap.add_argument("--windows", type=int, default=7, help="windows after the change (the target is window 5)")
-    ap.add_argument("--sections", default=",".join(SECTIONS), help=f"comma-separated subset of {SECTIONS}")
+    ap.add_argument("--sections", default=",".join(DEFAULT_SECTIONS), help=f"comma-separated subset of {SECTIONS}")
     ap.add_argument("--big", action="store_true", help=f"also the larger validation changes {list(BIG_CHANGES)}")
     ap.add_argument("--big-only", action="store_true", help="only the larger validation changes")
     ap.add_argument("--only", nargs="*", default=[], help="mechanisms whose name contains one of these")
@@ -616,6 +666,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         "ordinary": lambda: ordinary(case, trained, rate, seeds),
         "cost": lambda: cost(case, trained, next(iter(changes.values()))),
         "plants": lambda: plants(args.cycles, rate, seeds),
+        "detector-or": lambda: detector_or(args.cycles, seeds),
     }
     for name in SECTIONS:
         if name in sections and name in steps:
