@@ -42,6 +42,7 @@ from edge.controller import NeuralInputs
 from edge.neural.adapt import ChangeDetector
 from edge.neural.bpp import BPP
 from edge.neural.config import NeuralConfig, NeuralSetupError
+from edge.neural.feedforward import FeedForward
 from edge.neural.guard import PerformanceGuard
 from edge.neural.network import Network
 from edge.neural.supervisor import Supervisor, Verdict
@@ -185,6 +186,17 @@ class NeuralController:
         self.adapt = ChangeDetector(cfg.adapt, n_loops, n_disturbances, dt) if self.safe else None
         self.fingerprint = cfg.fingerprint(n_loops, n_disturbances, self.dt)
         self.good_w1, self.good_w2 = self.net.get_weights()
+        # the linear feed-forward path on the announced setpoint change (ff_horizon > 0): its
+        # own bound, a fraction of the network's; learned from the same credited error
+        self.ff: FeedForward | None = None
+        taps = cfg.ff_taps(self.dt) if self.safe and "dr" in cfg.signals else 0
+        if cfg.ff_taps(self.dt) and not taps:
+            raise NeuralSetupError("ff_horizon", "ff_horizon needs the safe scheme and 'dr' in signals")
+        if taps:
+            dr_span = span.get("dr", span.get("r", np.ones(n_loops)))
+            self.ff = FeedForward(n_loops, taps, cfg.ff_bound * self.alpha, 1.0 / dr_span)
+        self.good_ff = self.ff.w.copy() if self.ff is not None else np.zeros((0, 0))
+        self._uf_prev = np.zeros(n_loops)  # Uf(k-1) as computed (part of O(k-1) in T - O)
         self._err = np.zeros(n_loops)  # T - O of the last sample
         self._guard = _WeightGuard(self.net, cfg.weight_max if self.safe else math.inf)
         self.state = NeuralState(cfg.initial_state.upper())
@@ -224,9 +236,12 @@ class NeuralController:
         self._credit_pos = 0
         self._credit_count = 0
         # weights at each supervisor block boundary over the last window (for "last good")
-        self._window_start: deque[tuple[np.ndarray, np.ndarray]] = deque()
+        self._window_start: deque[tuple[np.ndarray, np.ndarray, np.ndarray]] = deque()
         if self.supervisor is not None:
-            self._window_start.append(self.net.get_weights())
+            self._window_start.append(self._weights())
+        # the feed-forward path's tap vectors, aligned with _recent and _credit_x
+        self._recent_phi: deque[np.ndarray] = deque(maxlen=self._delay + 1)
+        self._credit_phi: deque[np.ndarray] = deque(maxlen=self._credit_len)
         log.info(
             "neural controller %s: %d-%d-%d, scheme %s, state %s",
             self.fingerprint,
@@ -251,13 +266,15 @@ class NeuralController:
             self._good_run = 0
             self._have_prev = False
             self.bpp.reset()
+            if self.ff is not None:
+                self.ff.reset()
             if self.adapt is not None:
                 self.adapt.restart()
             return None
         if self.adapt is not None and self.adapt.active:
             self._watch_plant(inputs)
         if self._input_fault:
-            self.bpp.push(inputs.y, inputs.u_prev, inputs.r, inputs.r_next, inputs.d)
+            self._push(inputs)
             self._good_run += 1
             if self._good_run < self.bpp.lags:
                 return None
@@ -266,7 +283,7 @@ class NeuralController:
                 self._set(self._resume_state, f"inputs good for {self._good_run} samples: resumed")
             return self._act(pushed=True, inputs=inputs) if self.state is not NeuralState.OFF else None
         if self.state is NeuralState.OFF:
-            self.bpp.push(inputs.y, inputs.u_prev, inputs.r, inputs.r_next, inputs.d)
+            self._push(inputs)
             self._have_prev = False
             return None
         if self.state is NeuralState.LEARNING and self._have_prev:
@@ -309,6 +326,8 @@ class NeuralController:
         err = np.add(inputs.un_prev, inputs.up_prev, out=self._err)
         err += inputs.ud_prev
         err -= self.net.out
+        if self.ff is not None:
+            err -= self._uf_prev
         if not self.safe:
             self.net.descend(self.eta_sample, err)
             self.updates += 1
@@ -319,6 +338,8 @@ class NeuralController:
             return
         np.minimum(err, self._err_clip, out=err)  # |T - O| <= error_clip * alpha
         np.maximum(err, -self._err_clip, out=err)
+        # the feed-forward path learns from the error before the output-range scaling (see _learn_by_response)
+        raw = err.copy() if self.ff is not None and self._out_scale is not None else err
         if self._out_scale is not None:
             err *= self._out_scale
         if self._delay and len(self._recent) <= self._delay:
@@ -331,14 +352,22 @@ class NeuralController:
                 rows[j, :-1] = self._recent[-1 - d]
                 np.multiply(err, mask, out=errs[j])
             norm = self.net.descend_rows(eta, rows, errs, clip=self.cfg.grad_clip)
+            if self.ff is not None:
+                for d, mask in self._delay_groups:
+                    self.ff.descend(eta * self.cfg.ff_rate, raw * mask, self._recent_phi[-1 - d])
         else:
             if self._delay:
                 # gradient at the inputs of k-1-delay, with today's weights
                 self.net.forward(self._recent[-1 - self._delay])
             norm = self.net.descend(eta, err, clip=self.cfg.grad_clip)
+            if self.ff is not None:
+                phi = self._recent_phi[-1 - self._delay] if self._delay else self.ff.phi
+                self.ff.descend(eta * self.cfg.ff_rate, raw, phi)
         if self.decay_keep != 1.0 or self.cfg.decay_by_signal:
             self.net.w1 *= self._decay_w1
             self.net.w2 *= self.decay_keep
+            if self.ff is not None:
+                self.ff.w *= self.decay_keep
         # |w| <= weight_max after every update
         self._guard.after_step(eta * min(norm, self.cfg.grad_clip) if math.isfinite(norm) else math.inf)
         self.updates += 1
@@ -408,6 +437,8 @@ class NeuralController:
             bound = np.maximum(bound, self.alpha_configured)
         self.alpha[...] = bound
         self.net.alpha[...] = bound
+        if self.ff is not None:
+            self.ff.bound[...] = self.cfg.ff_bound * bound
         self._err_clip = self.cfg.error_clip * self.alpha
         self._out_scale = (self.alpha_configured / bound) ** 2
         self.u_span = s.copy()
@@ -439,21 +470,37 @@ class NeuralController:
             g = (r[:, : n - pos] * e[pos:].T).sum(axis=1) + (r[:, n - pos :] * e[:pos].T).sum(axis=1)
         np.minimum(g, self._err_clip, out=g)
         np.maximum(g, -self._err_clip, out=g)
+        eta = self.learning_rate()
+        if self.ff is not None:
+            # before the output-range scaling: that keeps the network's step in units of its
+            # bound (its output moves as bound^2 x error); the linear path's moves as |phi|^2 x error
+            self.ff.descend(eta * self.cfg.ff_rate, g, self._credit_phi[0])
         if self._out_scale is not None:
             g *= self._out_scale
         self.net.forward(self._credit_x[0])
-        eta = self.learning_rate()
         norm = self.net.descend(eta, g, clip=self.cfg.grad_clip)
         if self.decay_keep != 1.0 or self.cfg.decay_by_signal:
             self.net.w1 *= self._decay_w1
             self.net.w2 *= self.decay_keep
+            if self.ff is not None:
+                self.ff.w *= self.decay_keep
         self._guard.after_step(eta * min(norm, self.cfg.grad_clip) if math.isfinite(norm) else math.inf)
         self.updates += 1
 
     def _act(self, *, pushed: bool, inputs: NeuralInputs) -> np.ndarray | None:
-        x = self.bpp.x if pushed else self.bpp.push(inputs.y, inputs.u_prev, inputs.r, inputs.r_next, inputs.d)
+        if not pushed:
+            self._push(inputs)
+        x = self.bpp.x
         un = self.net.forward(x)
-        if not (math.isfinite(float(un.sum())) and self._guard.finite()):
+        ff = self.ff
+        phi = ff.phi if ff is not None else None
+        if ff is not None:
+            uf = ff.forward(ff.phi)
+            self._uf_prev[...] = uf
+            ok = math.isfinite(float(uf.sum())) and ff.weights_finite()
+        else:
+            ok = True
+        if not (ok and math.isfinite(float(un.sum())) and self._guard.finite()):
             self._restore_good()
             self._have_prev = False
             self._set(
@@ -476,16 +523,22 @@ class NeuralController:
         if self._delay:
             if not self._have_prev:
                 self._recent.clear()  # the sequence of acted samples is broken
+                self._recent_phi.clear()
             self._recent.append(x.copy())
+            if phi is not None:
+                self._recent_phi.append(phi.copy())
         if self.credit_responses is not None:
             # inputs and errors must stay one per sample, aligned: a sample without learning
             # (sequence broken, frozen, learning held) starts both afresh
             if not self._have_prev or self.state is not NeuralState.LEARNING or not inputs.all_auto:
                 self._credit_x.clear()
+                self._credit_phi.clear()
                 self._credit_count = 0
             self._credit_x.append(x.copy())
+            if phi is not None:
+                self._credit_phi.append(phi.copy())
         self._have_prev = True
-        return un.copy()
+        return un + self._uf_prev if ff is not None else un.copy()
 
     def _supervise(self, inputs: NeuralInputs, un: np.ndarray) -> None:
         assert self.supervisor is not None
@@ -495,9 +548,10 @@ class NeuralController:
         if j.verdict is Verdict.GOOD and len(self._window_start) > self.supervisor.n_blocks:
             # the weights that were in use over the whole judged window, not the newest ones:
             # weights changed an hour ago must not be vouched for by a window mostly older
-            w1, w2 = self._window_start[0]
+            w1, w2, wf = self._window_start[0]
             self.good_w1[...] = w1
             self.good_w2[...] = w2
+            self.good_ff[...] = wf
             log.info("supervisor: %s; weights from the start of the window kept as last good", j.reason)
         elif j.verdict is Verdict.DEGRADED:
             self._restore_good()
@@ -512,13 +566,26 @@ class NeuralController:
         if j.verdict in (Verdict.DEGRADED, Verdict.FREEZE):
             self._window_start.clear()
         if j.block_end:
-            self._window_start.append((self.net.w1.copy(), self.net.w2.copy()))
+            self._window_start.append(self._weights())
             while len(self._window_start) > self.supervisor.n_blocks + 1:
                 self._window_start.popleft()
 
     def _restore_good(self) -> None:
         self.net.set_weights(self.good_w1, self.good_w2)
+        if self.ff is not None:
+            self.ff.w[...] = self.good_ff
         self._guard.measure()
+
+    def _weights(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Copies of every learned weight: the network's two layers and the feed-forward path's."""
+        w1, w2 = self.net.get_weights()
+        return w1, w2, self.ff.w.copy() if self.ff is not None else self.good_ff.copy()
+
+    def _push(self, inputs: NeuralInputs) -> None:
+        """Store sample k in the BPP (and the feed-forward path's taps)."""
+        self.bpp.push(inputs.y, inputs.u_prev, inputs.r, inputs.r_next, inputs.d)
+        if self.ff is not None:
+            self.ff.push(inputs.r, inputs.r_next)
 
     def _set(self, state: NeuralState, reason: str, level: int = logging.INFO) -> None:
         old = self.state
@@ -528,7 +595,7 @@ class NeuralController:
         if state is NeuralState.LEARNING and old is not NeuralState.LEARNING and self.supervisor is not None:
             self.supervisor.restart()
             self._window_start.clear()
-            self._window_start.append(self.net.get_weights())
+            self._window_start.append(self._weights())
         log.log(level, "neural %s -> %s: %s", old.value, state.value, reason)
 
     # -- operator ----------------------------------------------------------------------
@@ -575,7 +642,7 @@ class NeuralController:
             self.adapt.restart()
         if self.supervisor is not None:
             self._window_start.clear()
-            self._window_start.append(self.net.get_weights())
+            self._window_start.append(self._weights())
 
     @property
     def status(self) -> NeuralStatus:

@@ -60,6 +60,9 @@ def _arrays(augment: NeuralController, fingerprint: str) -> dict[str, np.ndarray
         "good_w2": augment.good_w2,
     }
     arrays.update({f"bpp_{k}": v for k, v in augment.bpp.state().items()})
+    if augment.ff is not None:
+        # the feed-forward path (ff_horizon > 0; in the fingerprint, so a checkpoint without it is refused)
+        arrays.update({"ff_w": augment.ff.w, "good_ff_w": augment.good_ff, "ff_hist": augment.ff.hist})
     guard = augment.perf_guard
     if guard is not None and guard.responses is not None:
         # the PI-only step responses the guard predicts with (recorded by train())
@@ -173,8 +176,8 @@ def _check_compatible(
             continue
         if arrays[key].shape != np.asarray(ref).shape:
             raise CheckpointError(f"{path}: {key} has shape {arrays[key].shape}, expected {np.asarray(ref).shape}")
-    for key in ("w1", "w2", "good_w1", "good_w2"):
-        if not np.all(np.isfinite(arrays[key])):
+    for key in ("w1", "w2", "good_w1", "good_w2", "ff_w", "good_ff_w", "ff_hist"):
+        if key in expected and not np.all(np.isfinite(arrays[key])):
             raise CheckpointError(f"{path}: {key} holds non-finite weights")
 
 
@@ -223,6 +226,10 @@ def load_checkpoint(path: str | Path, augment: NeuralController, fingerprint: st
     augment.net.set_weights(arrays["w1"], arrays["w2"])
     augment.good_w1[...] = arrays["good_w1"]
     augment.good_w2[...] = arrays["good_w2"]
+    if augment.ff is not None:
+        augment.ff.w[...] = arrays["ff_w"]
+        augment.good_ff[...] = arrays["good_ff_w"]
+        augment.ff.hist[...] = arrays["ff_hist"]
     augment.updates = int(meta.get("updates", 0))
     augment.rollbacks = int(meta.get("rollbacks", 0))
     if baseline is not None and augment.supervisor is not None:

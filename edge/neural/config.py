@@ -351,6 +351,19 @@ class NeuralConfig(StrictModel):
         "sqrt(eta_period / sample period), which keeps the step-onset path's share of the learning per unit time "
         "independent of the sample period (1 at eta_period)",
     )
+    ff_horizon: float = Field(
+        default=0.0,
+        ge=0,
+        le=100,
+        description="safe scheme: a linear feed-forward path on the announced setpoint change beside the network "
+        "(feedforward.py): one tap every sample over this many lag units (lag_unit); 0 (default): no such path",
+    )
+    ff_bound: float = Field(
+        default=1.0, gt=0, le=10, description="the feed-forward path's output bound, a fraction of each output's bound"
+    )
+    ff_rate: float = Field(
+        default=1.0, ge=0, description="the feed-forward path's learning rate, a multiple of the network's per sample"
+    )
     # safe scheme
     learn_delay: LearnDelay = Field(
         default=0.0,
@@ -473,6 +486,13 @@ class NeuralConfig(StrictModel):
             return math.sqrt(self.eta_period / dt)
         return float(self.dr_scale)
 
+    def ff_taps(self, dt: float) -> int:
+        """Taps of the feed-forward path at period dt (0: no path): one per sample over
+        ``ff_horizon`` lag units, the current sample included."""
+        if self.scheme != "safe" or not self.ff_horizon > 0:
+            return 0
+        return int(round(self.ff_horizon * self.lag_unit_seconds() / dt)) + 1
+
     def n_lags(self, dt: float) -> int:
         return len(self.lag_offsets(dt))
 
@@ -534,5 +554,7 @@ class NeuralConfig(StrictModel):
         gain = self.dr_gain_at(dt) if self.scheme == "safe" and "dr" in self.signals else 1.0
         if gain != 1.0:  # only then: older checkpoints keep their fingerprint
             meaning["dr_gain"] = round(gain, 12)
+        if self.ff_taps(dt):  # only then: checkpoints without the path keep their fingerprint
+            meaning["ff"] = [self.ff_taps(dt), self.ff_bound]
         text = json.dumps(meaning, sort_keys=True, default=str)
         return hashlib.sha256(text.encode()).hexdigest()[:16]
