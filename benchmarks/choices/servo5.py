@@ -20,6 +20,7 @@ import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
@@ -28,35 +29,72 @@ from benchmarks.control_quality import VALIDATION_SEEDS
 
 OUT = Path(__file__).resolve().parents[1] / "results" / "choices_servo5.md"
 
+BOTH = (1.0, 3.0)
+ONE = (1.0,)
+
+
+def ff(horizon: float = 2.0, rate: float = 1.0, bound: float = 1.0, decay: float | None = None) -> dict[str, Any]:
+    """Settings of the feed-forward path (decay None: the preset's weight_decay)."""
+    out: dict[str, Any] = {"ff_horizon": horizon, "ff_rate": rate, "ff_bound": bound}
+    if decay is not None:
+        out["ff_decay"] = decay
+    return out
+
+
+BEST = ff(rate=3.0, bound=2.0, decay=0.0)
 VARIANTS: list[Variant] = [
-    Variant("ff2", "`lee-park-2000-ff2` as shipped (round 4), no feed-forward path"),
+    Variant("ff2", "`lee-park-2000-ff2` as shipped (round 4), no feed-forward path", periods=BOTH),
     Variant(
         "h2",
         "linear feed-forward path over 2 lag units (6 min: 7 taps at 1 min, 3 at 3 min), bound 1 x, rate 1 x",
-        {"ff_horizon": 2.0},
+        ff(),
+        periods=BOTH,
     ),
-    # its learning rate (a multiple of the network's per sample)
-    Variant("h2-r3", "h2, rate 3 x", {"ff_horizon": 2.0, "ff_rate": 3.0}),
-    Variant("h2-r10", "h2, rate 10 x", {"ff_horizon": 2.0, "ff_rate": 10.0}),
-    Variant("h2-r30", "h2, rate 30 x", {"ff_horizon": 2.0, "ff_rate": 30.0}),
+    # its learning rate per update (a multiple of eta per eta_period, at any period)
+    *[Variant(f"h2-r{r:g}", f"h2, rate {r:g}", ff(rate=r), periods=ONE) for r in (2.0, 5.0)],
+    Variant("h2-r3", "h2, rate 3", ff(rate=3.0), periods=BOTH),
     # its length
-    Variant("h1", "path over 1 lag unit (3 min)", {"ff_horizon": 1.0}),
-    Variant("h4", "path over 4 lag units (12 min)", {"ff_horizon": 4.0}),
-    Variant("h7", "path over 7 lag units (21 min, as far as the network's lags)", {"ff_horizon": 7.0}),
+    Variant("h1-r3", "path over 1 lag unit (3 min), rate 3", ff(1.0, 3.0), periods=ONE),
+    Variant("h4-r3", "path over 4 lag units (12 min), rate 3", ff(4.0, 3.0), periods=ONE),
+    Variant("h7-r3", "path over 7 lag units (21 min, as far as the network's lags), rate 3", ff(7.0, 3.0), periods=ONE),
     # its bound (a fraction of the network's output bound)
-    Variant("h2-b0.5", "h2, bound 0.5 x", {"ff_horizon": 2.0, "ff_bound": 0.5}),
-    Variant("h2-b2", "h2, bound 2 x", {"ff_horizon": 2.0, "ff_bound": 2.0}),
+    Variant("h2-r3-b0.5", "h2, rate 3, bound 0.5", ff(rate=3.0, bound=0.5), periods=ONE),
+    Variant("h2-r3-b2", "h2, rate 3, bound 2", ff(rate=3.0, bound=2.0), periods=ONE),
+    # its leakage, and the training budget
+    Variant("h2-r3-d0", "h2, rate 3, no weight decay on the path", ff(rate=3.0, decay=0.0), periods=ONE),
+    Variant(
+        "h2-r3-d1e-4", "h2, rate 3, decay 1e-4 (the preset's 2e-5 otherwise)", ff(rate=3.0, decay=1e-4), periods=ONE
+    ),
+    Variant("h2-r3-c220", "h2, rate 3, 220 training cycles", ff(rate=3.0), cycles=220, periods=ONE),
+    # combinations
+    Variant("r1-b2-d0", "h2, rate 1, bound 2, no decay", ff(rate=1.0, bound=2.0, decay=0.0), periods=BOTH),
+    Variant("r3-b2-d0", "**h2, rate 3, bound 2, no decay** (the best on y1 and mixed)", BEST, periods=BOTH),
+    Variant("r5-b2-d0", "h2, rate 5, bound 2, no decay", ff(rate=5.0, bound=2.0, decay=0.0), periods=BOTH),
+    Variant("h7-r3-b2-d0", "path over 7 lag units, rate 3, bound 2, no decay", ff(7.0, 3.0, 2.0, 0.0), periods=ONE),
+    Variant(
+        "r3-b2-d0-nodr",
+        "r3-b2-d0 with the network's `dr` input removed (the path alone sees the announced change)",
+        {**BEST, "signals": ["r", "d"]},
+        periods=ONE,
+    ),
+    Variant("r3-coupled", "h2, rate 3, with `credit: coupled`", {**ff(rate=3.0), "credit": "coupled"}, periods=ONE),
+    Variant("coupled", "ff2 with `credit: coupled`, no path", {"credit": "coupled"}, periods=ONE),
 ]
 
 OTHER = ("vinante-luyben", "ogunnaike-ray")  # the other two columns, at their configs' period (1 min)
+OTHER_VARIANTS = ("ff2", "h2", "r1-b2-d0", "r3-b2-d0", "r5-b2-d0")
 
 
 def main(argv: Sequence[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--only", default="", help="comma-separated variant names (default: all)")
     ap.add_argument("--periods", default="", help="comma-separated sample periods in min (default: each variant's)")
-    ap.add_argument("--other", default="", help="comma-separated variants to run on the other two columns too")
-    ap.add_argument("--diagnose", default="ff2", help="comma-separated variants to diagnose at 1 min")
+    ap.add_argument(
+        "--other",
+        default=",".join(OTHER_VARIANTS),
+        help="comma-separated variants to run on the other two columns too ('' for none)",
+    )
+    ap.add_argument("--diagnose", default="ff2,r3-b2-d0", help="comma-separated variants to diagnose at 1 min")
     ap.add_argument("--quick", action="store_true", help="smoke run: 2 validation seeds, 20 cycles")
     ap.add_argument("--out", type=Path, default=OUT)
     args = ap.parse_args(argv)

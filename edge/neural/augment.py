@@ -189,14 +189,18 @@ class NeuralController:
         # the linear feed-forward path on the announced setpoint change (ff_horizon > 0): its
         # own bound, a fraction of the network's; learned from the same credited error
         self.ff: FeedForward | None = None
-        taps = cfg.ff_taps(self.dt) if self.safe and "dr" in cfg.signals else 0
-        if cfg.ff_taps(self.dt) and not taps:
-            raise NeuralSetupError("ff_horizon", "ff_horizon needs the safe scheme and 'dr' in signals")
+        taps = cfg.ff_taps(self.dt)  # 0 in the literal scheme
         if taps:
             dr_span = span.get("dr", span.get("r", np.ones(n_loops)))
             self.ff = FeedForward(n_loops, taps, cfg.ff_bound * self.alpha, 1.0 / dr_span)
         self.good_ff = self.ff.w.copy() if self.ff is not None else np.zeros((0, 0))
         self._uf_prev = np.zeros(n_loops)  # Uf(k-1) as computed (part of O(k-1) in T - O)
+        # its rate per update is ff_rate x eta per eta_period, at any period: each tap learns once
+        # per setpoint step (a step is at a tap's age in one sample only), so unlike the network's
+        # its updates do not come more often at a shorter period (the reason for dr_scale 'period')
+        self._ff_factor = cfg.ff_rate / ratio
+        ff_decay = cfg.weight_decay if cfg.ff_decay is None else cfg.ff_decay
+        self._ff_keep = (1.0 - ff_decay) ** ratio if self.safe else 1.0
         self._err = np.zeros(n_loops)  # T - O of the last sample
         self._guard = _WeightGuard(self.net, cfg.weight_max if self.safe else math.inf)
         self.state = NeuralState(cfg.initial_state.upper())
@@ -354,7 +358,7 @@ class NeuralController:
             norm = self.net.descend_rows(eta, rows, errs, clip=self.cfg.grad_clip)
             if self.ff is not None:
                 for d, mask in self._delay_groups:
-                    self.ff.descend(eta * self.cfg.ff_rate, raw * mask, self._recent_phi[-1 - d])
+                    self.ff.descend(eta * self._ff_factor, raw * mask, self._recent_phi[-1 - d])
         else:
             if self._delay:
                 # gradient at the inputs of k-1-delay, with today's weights
@@ -362,12 +366,12 @@ class NeuralController:
             norm = self.net.descend(eta, err, clip=self.cfg.grad_clip)
             if self.ff is not None:
                 phi = self._recent_phi[-1 - self._delay] if self._delay else self.ff.phi
-                self.ff.descend(eta * self.cfg.ff_rate, raw, phi)
+                self.ff.descend(eta * self._ff_factor, raw, phi)
         if self.decay_keep != 1.0 or self.cfg.decay_by_signal:
             self.net.w1 *= self._decay_w1
             self.net.w2 *= self.decay_keep
-            if self.ff is not None:
-                self.ff.w *= self.decay_keep
+        if self.ff is not None and self._ff_keep != 1.0:
+            self.ff.w *= self._ff_keep
         # |w| <= weight_max after every update
         self._guard.after_step(eta * min(norm, self.cfg.grad_clip) if math.isfinite(norm) else math.inf)
         self.updates += 1
@@ -474,7 +478,7 @@ class NeuralController:
         if self.ff is not None:
             # before the output-range scaling: that keeps the network's step in units of its
             # bound (its output moves as bound^2 x error); the linear path's moves as |phi|^2 x error
-            self.ff.descend(eta * self.cfg.ff_rate, g, self._credit_phi[0])
+            self.ff.descend(eta * self._ff_factor, g, self._credit_phi[0])
         if self._out_scale is not None:
             g *= self._out_scale
         self.net.forward(self._credit_x[0])
@@ -482,8 +486,8 @@ class NeuralController:
         if self.decay_keep != 1.0 or self.cfg.decay_by_signal:
             self.net.w1 *= self._decay_w1
             self.net.w2 *= self.decay_keep
-            if self.ff is not None:
-                self.ff.w *= self.decay_keep
+        if self.ff is not None and self._ff_keep != 1.0:
+            self.ff.w *= self._ff_keep
         self._guard.after_step(eta * min(norm, self.cfg.grad_clip) if math.isfinite(norm) else math.inf)
         self.updates += 1
 

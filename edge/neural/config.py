@@ -362,7 +362,16 @@ class NeuralConfig(StrictModel):
         default=1.0, gt=0, le=10, description="the feed-forward path's output bound, a fraction of each output's bound"
     )
     ff_rate: float = Field(
-        default=1.0, ge=0, description="the feed-forward path's learning rate, a multiple of the network's per sample"
+        default=1.0,
+        ge=0,
+        description="the feed-forward path's learning rate per update, a multiple of eta (per eta_period) at any "
+        "sample period: each tap learns once per setpoint step",
+    )
+    ff_decay: float | None = Field(
+        default=None,
+        ge=0,
+        lt=1,
+        description="the feed-forward path's weight decay per eta_period (default: weight_decay)",
     )
     # safe scheme
     learn_delay: LearnDelay = Field(
