@@ -22,10 +22,15 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from benchmarks.choices.servo import Row, Variant, dead_time_floor, diagnose, f3, run_variant, table
-from benchmarks.control_quality import VALIDATION_SEEDS
+from benchmarks.control_quality import VALIDATION_SEEDS, wood_berry
+from edge.controller import NeuralInputs
+from edge.neural.augment import NeuralController
+from edge.neural.config import NeuralConfig
 
 OUT = Path(__file__).resolve().parents[1] / "results" / "choices_servo5.md"
 
@@ -85,6 +90,28 @@ OTHER = ("vinante-luyben", "ogunnaike-ray")  # the other two columns, at their c
 OTHER_VARIANTS = ("ff2", "h2", "r1-b2-d0", "r3-b2-d0", "r5-b2-d0")
 
 
+def step_cost(settings: dict[str, Any], samples: int = 20000, repeats: int = 5) -> float:
+    """Median wall time of one ``NeuralController.step`` (learning, credit by response) in us,
+    Wood-Berry at 1 min, a setpoint step every 20 samples (the path learns only after one)."""
+    case = wood_berry(60.0)
+    cfg = NeuralConfig.preset_config("lee-park-2000-ff2", **{**case.network, **settings})
+    rng = np.random.default_rng(0)
+    r = np.cumsum(np.where(np.arange(samples + 1) % 20 == 0, rng.normal(size=(2, samples + 1)), 0.0), axis=1).T
+    times = []
+    for _ in range(repeats):
+        aug = NeuralController(cfg, 2, 1, 60.0)
+        aug.guard_suspended = True
+        aug.set_credit_responses(np.ones((2, aug._credit_len)), "benchmark")
+        z, un = np.zeros(2), np.zeros(2)
+        t0 = time.perf_counter()
+        for k in range(samples):
+            inp = NeuralInputs(z, r[k], r[k + 1], np.zeros(1), z, np.full(2, 0.01), z, un, True, True)
+            out = aug.step(inp)
+            un = out if out is not None else z
+        times.append((time.perf_counter() - t0) / samples * 1e6)
+    return float(np.median(times))
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--only", default="", help="comma-separated variant names (default: all)")
@@ -118,6 +145,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         if r.variant in args.diagnose.split(",") and r.period == 1.0:
             diag += [f"**{r.variant}**:\n", *diagnose(r.extra["net"], 1.0, seeds), ""]
     floors = {p: dead_time_floor(p, seeds) for p in (1.0, 3.0)}
+    cost = {name: step_cost(settings) for name, settings in (("ff2", {}), ("r3-b2-d0", BEST))}
     wall = time.perf_counter() - t0
     cmd = "nice -n 10 python benchmarks/choices/servo5.py " + " ".join(argv if argv is not None else sys.argv[1:])
     notes = {v.name: v.note for v in VARIANTS}
@@ -132,6 +160,9 @@ def main(argv: Sequence[str] | None = None) -> None:
         "Dead-time floor of the servo ratio (round 4's, any causal feed-forward with one sample of preview): "
         + "; ".join(f"{p:g} min {f3(v)}" for p, v in floors.items())
         + ".",
+        "",
+        "Cost of one learning `step` (Wood-Berry, 1 min, credit by response, median of 5 x 20000 samples, "
+        "this run, a shared machine): " + ", ".join(f"{k} {v:.1f} us" for k, v in cost.items()) + ".",
         "",
         *diag,
     ]

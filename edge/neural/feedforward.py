@@ -37,6 +37,7 @@ class FeedForward:
         self.hist = np.zeros((taps, n_loops))  # row m = scaled dR(k-m)
         self.out = np.zeros(n_loops)
         self._dr = np.zeros(n_loops)
+        self._step = np.zeros_like(self.w)
 
     @property
     def phi(self) -> np.ndarray:
@@ -58,13 +59,10 @@ class FeedForward:
         np.maximum(self.out, -self.bound, out=self.out)
         return self.out
 
-    def descend(self, eta: float, error: np.ndarray, phi: np.ndarray) -> float:
-        """W += eta * error phi^T (the LMS step for the error T - O); returns the step's norm."""
-        if not phi.any():
-            return 0.0  # no announced change in the credited window: nothing to learn
-        step = np.multiply.outer(eta * np.asarray(error, dtype=float), phi)
-        self.w += step
-        return float(np.sqrt(np.vdot(step, step)))
+    def descend(self, eta: float, error: np.ndarray, phi: np.ndarray) -> None:
+        """W += eta * error phi^T (the LMS step for the error T - O)."""
+        if phi.any():  # else no announced change in the credited window: nothing to learn
+            self.w += np.multiply.outer(eta * error, phi, out=self._step)
 
     def reset(self) -> None:
         """Forget the history (after a fault or a long OFF period)."""
