@@ -226,7 +226,7 @@ def fresh_copy(aug: NeuralController, learning: bool, rate_scale: float = 1.0, g
     a = copy.deepcopy(aug)
     a.guard_suspended = not guard
     a.eta_sample *= rate_scale
-    a.bpp.reset()
+    a.reset_history()
     a.mark_discontinuity()
     a.enable(learning=learning, reason="benchmark")
     return a

@@ -114,8 +114,9 @@ def test_a_rollback_restores_the_paths_weights_with_the_networks() -> None:
     aug._restore_good()  # what the supervisor and a non-finite output do
     assert not aug.ff.w.any()
     aug.ff.w[0, 0] = np.inf
+    assert aug.step(_inputs([0.0, 0.0], [0.0, 0.0], np.zeros(2))) is not None  # idle taps: Uf is zero
     with np.errstate(invalid="ignore"):  # inf x a zero tap is NaN: what the check must catch
-        out = aug.step(_inputs([0.0, 0.0], [0.0, 0.0], np.zeros(2)))
+        out = aug.step(_inputs([0.0, 0.0], [0.0, 1.0], np.zeros(2)))  # the next announced change finds it
     assert out is None and aug.state.value == "OFF" and np.all(np.isfinite(aug.ff.w))
 
 

@@ -94,9 +94,13 @@ def step_cost(settings: dict[str, Any], samples: int = 20000, repeats: int = 5) 
     """Median wall time of one ``NeuralController.step`` (learning, credit by response) in us,
     Wood-Berry at 1 min, a setpoint step every 20 samples (the path learns only after one)."""
     case = wood_berry(60.0)
-    cfg = NeuralConfig.preset_config("lee-park-2000-ff2", **{**case.network, **settings})
+    # the supervisor off: it would freeze the net on this unjudged pattern and the steps stop learning
+    cfg = NeuralConfig.preset_config(
+        "lee-park-2000-ff2", **{**case.network, **settings, "supervisor": {"enabled": False}}
+    )
     rng = np.random.default_rng(0)
-    r = np.cumsum(np.where(np.arange(samples + 1) % 20 == 0, rng.normal(size=(2, samples + 1)), 0.0), axis=1).T
+    steps = np.where(np.arange(samples + 1) % 20 == 0, rng.normal(scale=0.2, size=(2, samples + 1)), 0.0)
+    r = np.cumsum(steps, axis=1).T
     times = []
     for _ in range(repeats):
         aug = NeuralController(cfg, 2, 1, 60.0)

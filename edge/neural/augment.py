@@ -194,6 +194,7 @@ class NeuralController:
             dr_span = span.get("dr", span.get("r", np.ones(n_loops)))
             self.ff = FeedForward(n_loops, taps, cfg.ff_bound * self.alpha, 1.0 / dr_span)
         self.good_ff = self.ff.w.copy() if self.ff is not None else np.zeros((0, 0))
+        self._phi = self.ff.zero if self.ff is not None else np.zeros(0)  # the taps of the last push
         self._uf_prev = np.zeros(n_loops)  # Uf(k-1) as computed (part of O(k-1) in T - O)
         # its rate per update is ff_rate x eta per eta_period, at any period: each tap learns once
         # per setpoint step (a step is at a tap's age in one sample only), so unlike the network's
@@ -269,9 +270,7 @@ class NeuralController:
                     )
             self._good_run = 0
             self._have_prev = False
-            self.bpp.reset()
-            if self.ff is not None:
-                self.ff.reset()
+            self.reset_history()
             if self.adapt is not None:
                 self.adapt.restart()
             return None
@@ -365,7 +364,7 @@ class NeuralController:
                 self.net.forward(self._recent[-1 - self._delay])
             norm = self.net.descend(eta, err, clip=self.cfg.grad_clip)
             if self.ff is not None:
-                phi = self._recent_phi[-1 - self._delay] if self._delay else self.ff.phi
+                phi = self._recent_phi[-1 - self._delay] if self._delay else self._phi
                 self.ff.descend(eta * self._ff_factor, raw, phi)
         if self.decay_keep != 1.0 or self.cfg.decay_by_signal:
             self.net.w1 *= self._decay_w1
@@ -497,11 +496,11 @@ class NeuralController:
         x = self.bpp.x
         un = self.net.forward(x)
         ff = self.ff
-        phi = ff.phi if ff is not None else None
+        phi = self._phi
         if ff is not None:
-            uf = ff.forward(ff.phi)
+            uf = ff.forward(phi)
             self._uf_prev[...] = uf
-            ok = math.isfinite(float(uf.sum())) and ff.weights_finite()
+            ok = math.isfinite(float(uf.sum()))
         else:
             ok = True
         if not (ok and math.isfinite(float(un.sum())) and self._guard.finite()):
@@ -529,8 +528,8 @@ class NeuralController:
                 self._recent.clear()  # the sequence of acted samples is broken
                 self._recent_phi.clear()
             self._recent.append(x.copy())
-            if phi is not None:
-                self._recent_phi.append(phi.copy())
+            if ff is not None:
+                self._recent_phi.append(phi if phi is ff.zero else phi.copy())
         if self.credit_responses is not None:
             # inputs and errors must stay one per sample, aligned: a sample without learning
             # (sequence broken, frozen, learning held) starts both afresh
@@ -539,8 +538,8 @@ class NeuralController:
                 self._credit_phi.clear()
                 self._credit_count = 0
             self._credit_x.append(x.copy())
-            if phi is not None:
-                self._credit_phi.append(phi.copy())
+            if ff is not None:
+                self._credit_phi.append(phi if phi is ff.zero else phi.copy())
         self._have_prev = True
         return un + self._uf_prev if ff is not None else un.copy()
 
@@ -580,6 +579,14 @@ class NeuralController:
             self.ff.w[...] = self.good_ff
         self._guard.measure()
 
+    def reset_history(self) -> None:
+        """Forget the input history (BPP and the feed-forward path's taps): after a fault, or
+        for a test that starts afresh."""
+        self.bpp.reset()
+        if self.ff is not None:
+            self.ff.reset()
+            self._phi = self.ff.zero
+
     def _weights(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Copies of every learned weight: the network's two layers and the feed-forward path's."""
         w1, w2 = self.net.get_weights()
@@ -589,7 +596,7 @@ class NeuralController:
         """Store sample k in the BPP (and the feed-forward path's taps)."""
         self.bpp.push(inputs.y, inputs.u_prev, inputs.r, inputs.r_next, inputs.d)
         if self.ff is not None:
-            self.ff.push(inputs.r, inputs.r_next)
+            self._phi = self.ff.push(inputs.r, inputs.r_next)
 
     def _set(self, state: NeuralState, reason: str, level: int = logging.INFO) -> None:
         old = self.state

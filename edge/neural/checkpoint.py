@@ -218,7 +218,7 @@ def load_checkpoint(path: str | Path, augment: NeuralController, fingerprint: st
             augment.supervisor.load_state({k[4:]: v for k, v in arrays.items() if k.startswith("sup_")})
     except (KeyError, ValueError) as exc:  # shapes were checked; this is a defect guard
         log.warning("%s: checkpoint state not usable (%s); starting from fresh weights", path, exc)
-        augment.bpp.reset()
+        augment.reset_history()
         if augment.supervisor is not None:
             augment.supervisor.restart()
         return False
@@ -229,7 +229,7 @@ def load_checkpoint(path: str | Path, augment: NeuralController, fingerprint: st
     if augment.ff is not None:
         augment.ff.w[...] = arrays["ff_w"]
         augment.good_ff[...] = arrays["good_ff_w"]
-        augment.ff.hist[...] = arrays["ff_hist"]
+        augment.ff.load_history(arrays["ff_hist"])
     augment.updates = int(meta.get("updates", 0))
     augment.rollbacks = int(meta.get("rollbacks", 0))
     if baseline is not None and augment.supervisor is not None:

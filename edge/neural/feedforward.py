@@ -38,15 +38,29 @@ class FeedForward:
         self.out = np.zeros(n_loops)
         self._dr = np.zeros(n_loops)
         self._step = np.zeros_like(self.w)
+        self.zero = np.zeros(taps * n_loops)  # the tap vector between steps (shared, never written)
+        self._age = taps  # samples since the last announced change: >= taps, every tap is zero
 
     @property
     def phi(self) -> np.ndarray:
         """The current tap vector (a view, valid until the next push)."""
         return self.hist.reshape(-1)
 
+    @property
+    def idle(self) -> bool:
+        """No announced change within the taps: phi is zero, and so is Uf."""
+        return self._age >= self.taps
+
     def push(self, r: np.ndarray, r_next: np.ndarray) -> np.ndarray:
-        """Store sample k's announced change; returns the tap vector (a view)."""
+        """Store sample k's announced change; returns the tap vector (a view, or ``zero``
+        while idle: most samples, so they cost a subtraction and a test)."""
         np.subtract(r_next, r, out=self._dr)
+        if self._dr.any():
+            self._age = 0
+        elif self._age >= self.taps:
+            return self.zero  # the history is all zeros already
+        else:
+            self._age += 1
         self._dr *= self.inv_span
         self.hist[1:] = self.hist[:-1]
         self.hist[0] = self._dr
@@ -54,6 +68,9 @@ class FeedForward:
 
     def forward(self, phi: np.ndarray) -> np.ndarray:
         """Uf for the tap vector phi, clipped to +/- bound (the returned array is reused)."""
+        if phi is self.zero:
+            self.out.fill(0.0)  # non-finite weights are found when the next step reaches them
+            return self.out
         np.dot(self.w, phi, out=self.out)
         np.minimum(self.out, self.bound, out=self.out)
         np.maximum(self.out, -self.bound, out=self.out)
@@ -67,6 +84,13 @@ class FeedForward:
     def reset(self) -> None:
         """Forget the history (after a fault or a long OFF period)."""
         self.hist[:] = 0.0
+        self._age = self.taps
+
+    def load_history(self, hist: np.ndarray) -> None:
+        """Restore a saved history (checkpoint)."""
+        self.hist[...] = hist
+        rows = np.flatnonzero(np.any(self.hist != 0, axis=1))
+        self._age = int(rows[0]) if rows.size else self.taps
 
     def weights_finite(self) -> bool:
         return bool(np.isfinite(self.w.sum()))
