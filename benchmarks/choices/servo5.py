@@ -55,6 +55,7 @@ VARIANTS: list[Variant] = [
         ff(),
         periods=BOTH,
     ),
+    Variant("h2-r0", "h2 with rate 0 (the path present, silent): must be ff2 to the bit", ff(rate=0.0), periods=BOTH),
     # its learning rate per update (a multiple of eta per eta_period, at any period)
     *[Variant(f"h2-r{r:g}", f"h2, rate {r:g}", ff(rate=r), periods=ONE) for r in (2.0, 5.0)],
     Variant("h2-r3", "h2, rate 3", ff(rate=3.0), periods=BOTH),
@@ -87,7 +88,7 @@ VARIANTS: list[Variant] = [
 ]
 
 OTHER = ("vinante-luyben", "ogunnaike-ray")  # the other two columns, at their configs' period (1 min)
-OTHER_VARIANTS = ("ff2", "h2", "r1-b2-d0", "r3-b2-d0", "r5-b2-d0")
+OTHER_VARIANTS = ("ff2", "h2-r0", "h2", "r1-b2-d0", "r3-b2-d0", "r5-b2-d0")
 
 
 def step_cost(settings: dict[str, Any], samples: int = 20000, repeats: int = 5) -> float:
