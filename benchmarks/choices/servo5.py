@@ -16,6 +16,7 @@ mixed), ratio to PI alone. Never a test seed. Writes ``benchmarks/results/choice
 from __future__ import annotations
 
 import argparse
+import copy
 import sys
 import time
 from collections.abc import Sequence
@@ -27,7 +28,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from benchmarks.choices.servo import Row, Variant, dead_time_floor, diagnose, f3, run_variant, table
-from benchmarks.control_quality import VALIDATION_SEEDS, wood_berry
+from benchmarks.control_quality import VALIDATION_SEEDS, evaluate, fresh_copy, wood_berry
 from edge.controller import NeuralInputs
 from edge.neural.augment import NeuralController
 from edge.neural.config import NeuralConfig
@@ -117,6 +118,42 @@ def step_cost(settings: dict[str, Any], samples: int = 20000, repeats: int = 5) 
     return float(np.median(times))
 
 
+PROBE_OUT = OUT.with_name("choices_servo5_probe.md")
+
+
+def probe(seeds: Sequence[int]) -> str:
+    """Is the trained path at an optimum of its r2 -> u2 kick? Train r3-b2-d0 (1 min), then scale
+    groups of its taps by hand and evaluate frozen (servo and mixed, validation seeds)."""
+    case = wood_berry(60.0)
+    row = run_variant(next(v for v in VARIANTS if v.name == "r3-b2-d0"), 1.0, seeds)
+    trained = row.extra["net"]
+    lines = [
+        "| taps scaled | factor | servo | mixed |",
+        "|---|---|---|---|",
+    ]
+    # taps are [dR1, dR2] per age: column 1::2 are loop 2's announced change
+    for what, out, col, factor in [
+        ("none", 0, 0, 1.0),
+        ("dR2 -> u2", 1, 1, 0.7),
+        ("dR2 -> u2", 1, 1, 1.5),
+        ("dR2 -> u2", 1, 1, 2.0),
+        ("dR1 -> u1", 0, 0, 1.3),
+        ("dR2 -> u1 (decoupling)", 0, 1, 1.5),
+        ("dR2 -> u1 (decoupling)", 0, 1, 0.0),
+    ]:
+        aug: NeuralController = copy.deepcopy(trained)
+        assert aug.ff is not None
+        aug.ff.w[out, col::2] *= factor
+
+        def scaled(a: NeuralController = aug) -> Any:
+            return case.loops.controller(fresh_copy(a, False))
+
+        ratios, _, _ = evaluate(case, {"n": scaled}, seeds)
+        r = ratios["n"]
+        lines.append(f"| {what} | {factor:g} | {f3(r['servo'].mean(0))} | {f3(r['mixed'].mean(0))} |")
+    return "\n".join(lines)
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--only", default="", help="comma-separated variant names (default: all)")
@@ -127,9 +164,23 @@ def main(argv: Sequence[str] | None = None) -> None:
         help="comma-separated variants to run on the other two columns too ('' for none)",
     )
     ap.add_argument("--diagnose", default="ff2,r3-b2-d0", help="comma-separated variants to diagnose at 1 min")
+    ap.add_argument("--probe", action="store_true", help="only the hand-scaled taps probe (writes PROBE_OUT)")
     ap.add_argument("--quick", action="store_true", help="smoke run: 2 validation seeds, 20 cycles")
     ap.add_argument("--out", type=Path, default=OUT)
     args = ap.parse_args(argv)
+    if args.probe:
+        t0 = time.perf_counter()
+        found = probe(VALIDATION_SEEDS)
+        PROBE_OUT.write_text(
+            "# Servo, fifth round: the trained path's taps scaled by hand (r3-b2-d0, Wood-Berry 1 min)\n\n"
+            f"Command: `nice -n 10 python benchmarks/choices/servo5.py --probe`; wall time "
+            f"{time.perf_counter() - t0:.0f} s; validation seeds {list(VALIDATION_SEEDS)}, frozen, guard on.\n\n"
+            + found
+            + "\n",
+            encoding="utf-8",
+        )
+        print(found)
+        return
     chosen = [v for v in VARIANTS if not args.only or v.name in args.only.split(",")]
     seeds = VALIDATION_SEEDS[:2] if args.quick else VALIDATION_SEEDS
     cycles = 20 if args.quick else None
