@@ -69,6 +69,14 @@ neural:
   preset: lee-park-2000-ff2
   # no plant numbers here: the preset's learning delay is each loop's declared dead_time
   # (loops above), one sample where a loop declares none (docs/NEURAL.md)
+  # a linear feed-forward path on the announced setpoint change beside the network, with its
+  # own bound (2 x the network's), over 2 lag units (6 min here), learning 3 x the network's
+  # rate per update without decay: servo 0.431 / 0.498 -> 0.309 / 0.427 on validation seeds
+  # (docs/neural/round5-servo.md); 0 turns it off
+  ff_horizon: 2
+  ff_rate: 3
+  ff_bound: 2
+  ff_decay: 0
   checkpoint: runs/woodberry-neural.npz   # loaded by `edge run`, written by `edge train`
   checkpoint_interval: 60 min
   # measured best for `edge run` (docs/NEURAL.md): learn on at a third of the training rate;

@@ -656,7 +656,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         f"training pattern seed 0. Runtime rate {rate:g} x the training rate. Detector defaults: threshold "
         f"{acfg.threshold:g}, after a detection learning at {acfg.rate_scale:g} x the training rate for "
         f"{acfg.duration / 60:g} min, residual adapter step {acfg.adapter_rate:g} (config/woodberry-neural.yaml; "
-        "the code's default is 0). Adaptation windows on training patterns {list(pattern_seeds)}; tests on "
+        f"the code's default is 0). Adaptation windows on training patterns {list(pattern_seeds)}; tests on "
         f"validation seeds {seeds}. Ratios ISE / PI alone, `y1 / y2`.\n",
     ]
     steps: dict[str, Callable[[], list[str]]] = {

@@ -40,16 +40,15 @@ ONE = (1.0,)
 
 
 def ff(horizon: float = 2.0, rate: float = 1.0, bound: float = 1.0, decay: float | None = None) -> dict[str, Any]:
-    """Settings of the feed-forward path (decay None: the preset's weight_decay)."""
-    out: dict[str, Any] = {"ff_horizon": horizon, "ff_rate": rate, "ff_bound": bound}
-    if decay is not None:
-        out["ff_decay"] = decay
-    return out
+    """Settings of the feed-forward path (decay None: the preset's weight_decay). Every key is
+    set, so a variant does not inherit the path config/woodberry-neural.yaml now sets."""
+    return {"ff_horizon": horizon, "ff_rate": rate, "ff_bound": bound, "ff_decay": decay}
 
 
 BEST = ff(rate=3.0, bound=2.0, decay=0.0)
 VARIANTS: list[Variant] = [
-    Variant("ff2", "`lee-park-2000-ff2` as shipped (round 4), no feed-forward path", periods=BOTH),
+    Variant("ff2", "`lee-park-2000-ff2` as shipped (round 4), no feed-forward path", {"ff_horizon": 0}, periods=BOTH),
+    Variant("yaml", "config/woodberry-neural.yaml as shipped now (r3-b2-d0 set there): must be r3-b2-d0", periods=BOTH),
     Variant(
         "h2",
         "linear feed-forward path over 2 lag units (6 min: 7 taps at 1 min, 3 at 3 min), bound 1 x, rate 1 x",
@@ -85,7 +84,7 @@ VARIANTS: list[Variant] = [
         periods=ONE,
     ),
     Variant("r3-coupled", "h2, rate 3, with `credit: coupled`", {**ff(rate=3.0), "credit": "coupled"}, periods=ONE),
-    Variant("coupled", "ff2 with `credit: coupled`, no path", {"credit": "coupled"}, periods=ONE),
+    Variant("coupled", "ff2 with `credit: coupled`, no path", {"ff_horizon": 0, "credit": "coupled"}, periods=ONE),
 ]
 
 OTHER = ("vinante-luyben", "ogunnaike-ray")  # the other two columns, at their configs' period (1 min)
