@@ -38,7 +38,7 @@ def _trained(cfg: NeuralConfig | None = None, n: int = 30) -> NeuralController:
     return aug
 
 
-def test_round_trip_restores_weights_bpp_and_supervisor(tmp_path: Path) -> None:
+def test_round_trip_restores_weights_and_supervisor_not_the_input_history(tmp_path: Path) -> None:
     aug = _trained()
     path = tmp_path / "net.npz"
     save_checkpoint(path, aug)
@@ -48,12 +48,13 @@ def test_round_trip_restores_weights_bpp_and_supervisor(tmp_path: Path) -> None:
     assert load_checkpoint(path, fresh)
     assert np.array_equal(fresh.net.w1, aug.net.w1) and np.array_equal(fresh.net.w2, aug.net.w2)
     assert np.array_equal(fresh.good_w2, aug.good_w2)
-    assert np.array_equal(fresh.bpp.hist, aug.bpp.hist)
+    assert aug.bpp.filled and not fresh.bpp.filled  # the first sample is a plant at rest at its measurement
     assert fresh.supervisor is not None and aug.supervisor is not None
     assert np.array_equal(fresh.supervisor.ise_blocks, aug.supervisor.ise_blocks)
     assert fresh.updates == aug.updates
-    # both act identically from here (the loaded one does not learn from a stale sample first)
+    # both act identically from a new start (the loaded one does not learn from a stale sample first)
     aug.mark_discontinuity()
+    aug.reset_history()
     a = aug.step(_inputs(99, np.zeros(2)))
     b = fresh.step(_inputs(99, np.zeros(2)))
     assert a is not None and b is not None and np.array_equal(a, b)

@@ -133,7 +133,7 @@ def test_the_checkpoint_carries_the_path_and_one_without_it_is_refused(
     assert load_checkpoint(path, other)
     assert other.ff is not None
     np.testing.assert_array_equal(other.ff.w, aug.ff.w)
-    np.testing.assert_array_equal(other.ff.hist, aug.ff.hist)
+    assert np.any(aug.ff.hist) and not np.any(other.ff.hist)  # its taps start afresh, as the BPP's history
     # a checkpoint made without the path (the preset as shipped) is not loaded into one with it
     old_path = tmp_path / "old.npz"
     save_checkpoint(old_path, NeuralController(NeuralConfig.preset_config(FF2, **PLAIN), 2, 1, 60.0))

@@ -62,7 +62,7 @@ def _arrays(augment: NeuralController, fingerprint: str) -> dict[str, np.ndarray
     arrays.update({f"bpp_{k}": v for k, v in augment.bpp.state().items()})
     if augment.ff is not None:
         # the feed-forward path (ff_horizon > 0; in the fingerprint, so a checkpoint without it is refused)
-        arrays.update({"ff_w": augment.ff.w, "good_ff_w": augment.good_ff, "ff_hist": augment.ff.hist})
+        arrays.update({"ff_w": augment.ff.w, "good_ff_w": augment.good_ff})
     guard = augment.perf_guard
     if guard is not None and guard.responses is not None:
         # the PI-only step responses the guard predicts with (recorded by train())
@@ -180,7 +180,7 @@ def _check_compatible(
             continue
         if arrays[key].shape != np.asarray(ref).shape:
             raise CheckpointError(f"{path}: {key} has shape {arrays[key].shape}, expected {np.asarray(ref).shape}")
-    for key in ("w1", "w2", "good_w1", "good_w2", "ff_w", "good_ff_w", "ff_hist"):
+    for key in ("w1", "w2", "good_w1", "good_w2", "ff_w", "good_ff_w"):
         if key in expected and not np.all(np.isfinite(arrays[key])):
             raise CheckpointError(f"{path}: {key} holds non-finite weights")
 
@@ -216,8 +216,14 @@ def load_checkpoint(path: str | Path, augment: NeuralController, fingerprint: st
     except CheckpointError as exc:
         log.warning("%s; starting from fresh weights", exc)
         return False
+    # The input history (BPP, feed-forward taps) is not restored: it belongs to the plant and
+    # the time that wrote the file (`edge train`'s last pattern minutes, or a run up to
+    # checkpoint_interval ago), and a history that does not match the plant now is a step the
+    # plant never took: the network answered it at once and the guard, which takes the first
+    # sample as a plant at rest at its measurement, tripped on the README's own demo. The
+    # first sample is taken as a plant at rest at its measurement, as the guard takes it.
+    augment.reset_history()
     try:
-        augment.bpp.load_state({k[4:]: v for k, v in arrays.items() if k.startswith("bpp_")})
         if augment.supervisor is not None:
             augment.supervisor.load_state({k[4:]: v for k, v in arrays.items() if k.startswith("sup_")})
     except (KeyError, ValueError) as exc:  # shapes were checked; this is a defect guard
@@ -233,7 +239,6 @@ def load_checkpoint(path: str | Path, augment: NeuralController, fingerprint: st
     if augment.ff is not None:
         augment.ff.w[...] = arrays["ff_w"]
         augment.good_ff[...] = arrays["good_ff_w"]
-        augment.ff.load_history(arrays["ff_hist"])
     augment.updates = int(meta.get("updates", 0))
     augment.rollbacks = int(meta.get("rollbacks", 0))
     if baseline is not None and augment.supervisor is not None:

@@ -86,11 +86,5 @@ class FeedForward:
         self.hist[:] = 0.0
         self._age = self.taps
 
-    def load_history(self, hist: np.ndarray) -> None:
-        """Restore a saved history (checkpoint)."""
-        self.hist[...] = hist
-        rows = np.flatnonzero(np.any(self.hist != 0, axis=1))
-        self._age = int(rows[0]) if rows.size else self.taps
-
     def weights_finite(self) -> bool:
         return bool(np.isfinite(self.w.sum()))
