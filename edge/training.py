@@ -96,6 +96,11 @@ def _names(plant: FOPDTMatrix, n_loops: int) -> tuple[list[str], list[str]]:
     return sp, list(d)
 
 
+# size of the setpoint and disturbance bump tests (linear plant: scaled to one); small, so
+# the PI outputs stay inside their limits on every column
+_STEP = 1e-3
+
+
 def pi_baseline(
     plant: PlantOptions | FOPDTMatrix,
     loops: PILoops,
@@ -103,19 +108,24 @@ def pi_baseline(
     dt: float | None = None,
     duration: float = 300 * MIN,
 ) -> list[list[float]]:
-    """PI-only ISE per unit step^2: rows loops, columns setpoints then disturbances."""
+    """PI-only ISE per unit step^2: rows loops, columns setpoints then disturbances.
+
+    Measured with a small step (``_STEP``) and scaled to one, as a bump test is: a unit step
+    can saturate the PI outputs on a column whose outputs have other scales (Ogunnaike-Ray:
+    a unit step of r1 is 10 x the test steps and drives u3 to its limit), and the reference
+    is meant for superposition of steps of any size."""
     proto = _plant(plant, dt)
     n = _loop_count(loops, proto.dt)
     sp, d = _names(proto, n)
     steps = int(round(duration / proto.dt))
     cols: list[np.ndarray] = []
-    scenarios = [servo_step(sp, d, loop=i, size=1.0) for i in range(n)]
-    scenarios += [disturbance_step(sp, d, index=j, size=1.0) for j in range(len(d))]
+    scenarios = [servo_step(sp, d, loop=i, size=_STEP) for i in range(n)]
+    scenarios += [disturbance_step(sp, d, index=j, size=_STEP) for j in range(len(d))]
     for sc in scenarios:
         p = copy.deepcopy(proto)
         p.reset()
         traj = simulate(p, loops.controller(), sc, steps)
-        cols.append(traj.ise)
+        cols.append(traj.ise / (_STEP * _STEP))
     return np.column_stack(cols).tolist()
 
 
@@ -131,19 +141,22 @@ def pi_step_responses(
     Shape (loops, setpoints + disturbances, samples): entry [i, j, k] is loop i's error k
     samples after a unit step of setpoint / disturbance j at sample 0, network off (the
     bump tests of commissioning, here on the simulator; ``pi_baseline`` is their ISE).
+    Measured with a step of ``_STEP`` and scaled to one (a unit step saturates the PI on
+    Ogunnaike-Ray, and the guard superposes these responses for steps of any size: its
+    prediction for loop 1 on servo tests was 12 % low, for loop 3 50 x too high).
     """
     proto = _plant(plant, dt)
     n = _loop_count(loops, proto.dt)
     sp, d = _names(proto, n)
     steps = int(round(duration / proto.dt))
-    scenarios = [servo_step(sp, d, loop=i, size=1.0, duration=duration) for i in range(n)]
-    scenarios += [disturbance_step(sp, d, index=j, size=1.0, duration=duration) for j in range(len(d))]
+    scenarios = [servo_step(sp, d, loop=i, size=_STEP, duration=duration) for i in range(n)]
+    scenarios += [disturbance_step(sp, d, index=j, size=_STEP, duration=duration) for j in range(len(d))]
     out = np.zeros((n, len(scenarios), steps))
     for j, sc in enumerate(scenarios):
         p = copy.deepcopy(proto)
         p.reset()
         traj = simulate(p, loops.controller(), sc, steps)
-        out[:, j, :] = (traj.r - traj.y)[:, :n].T
+        out[:, j, :] = (traj.r - traj.y)[:, :n].T / _STEP
     return out
 
 

@@ -141,3 +141,24 @@ def test_benchmark_evaluation_smoke_on_a_column() -> None:
     assert pi_ise["servo"].shape == (1, 2) and np.all(pi_ise["servo"] > 0)
     s = cq.stats(np.array([[0.5, 2.0], [1.5, 0.5]]))
     assert s["mean"].tolist() == [1.0, 1.25] and s["worst"].tolist() == [1.5, 2.0] and s["over1"] == 2
+
+
+def test_pi_step_responses_are_those_of_the_test_steps_on_ogunnaike_ray() -> None:
+    """The guard superposes the recorded PI-only step responses for steps of any size, so they
+    must be the linear ones: a unit step of r1 drives u3 into its limit on this column (10 x the
+    test steps), and recorded that way it predicted loop 3's error 50 x too large."""
+    from edge.training import pi_baseline, pi_step_responses
+
+    cfg, plant = _column("ogunnaike-ray")
+    loops = PILoops.from_config(cfg)
+    p = plant.build(cfg.sample_period)
+    h = pi_step_responses(p, loops, duration=300 * 60.0)
+    size = 0.1  # a test-sized step of r1: the PI stays inside its output limits
+    p.reset()
+    sp, d = list(p.output_names[:3]), list(p.input_names[3:])
+    traj = simulate(p, loops.controller(), servo_step(sp, d, loop=0, size=size, duration=300 * 60.0), h.shape[2])
+    assert np.abs(traj.u).max() < 20.0
+    np.testing.assert_allclose(h[:, 0, :] * size, (traj.r - traj.y)[:, :3].T, atol=1e-9)
+    # the supervisor's reference per unit step squared is the same linear one
+    ise = np.array(pi_baseline(p, loops))[:, 0]
+    np.testing.assert_allclose(ise * size**2, traj.ise[:3], rtol=1e-6)
