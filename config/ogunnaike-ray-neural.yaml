@@ -99,8 +99,8 @@ disturbances: [d1, d2]
 
 # The default preset with no number of this column in the neural block: eta_period, lag ages,
 # alpha, output bounds (from the recorded U spans) and spans are the preset's own; the learning
-# delays come from the loops' dead_time (docs/NEURAL.md, "Other plants"); the one setting beside
-# the preset is the credit rule. The performance guard is on (the default).
+# delays come from the loops' dead_time (docs/NEURAL.md, "Other plants"); the settings beside
+# the preset are the credit rule and the setpoint spans. The performance guard is on (the default).
 neural:
   preset: lee-park-2000-ff2
   # every loop's error credited through the whole recorded pulse-response matrix (no plant
@@ -109,6 +109,16 @@ neural:
   # (Un1 and Un2 move y3 35-46 x their own outputs): loop-by-loop credit is then not a descent
   # direction (docs/NEURAL.md, fourth round; validation seeds 1-8)
   credit: coupled
+  # ... and decoupled (a damped Gauss-Newton step through the same recorded matrix and
+  # energies; no plant number): Un1 and Un2 both move mostly y3 (their weighted responses
+  # correlate at -0.84), so the plain gradient trades y1 against y3; 3 is the damping chosen on
+  # validation (seeds 1-8, training patterns 0 and 1; docs/neural/round5-coupled.md)
+  credit_decouple: 3.0
+  # the network's setpoint inputs (and the announced change dr, which takes r's span) in the
+  # column's setpoint ranges, the amplitudes `edge train` is given above: with the preset's span
+  # of 1, r1 and r2 (0.1 mole fraction) reached the network 10 x smaller than r3 and learned
+  # 100 x slower, and the network did nothing for servo on y1 / y2 (round 5, validation)
+  span: {r: [0.1, 0.1, 1.0]}
   checkpoint: runs/ogunnaike-ray-neural.npz
   checkpoint_interval: 60 min
   learning_rate_scale: 0.33

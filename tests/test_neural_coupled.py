@@ -120,6 +120,52 @@ def test_coupled_credit_rejects_a_matrix_without_energies_and_bad_options() -> N
         NeuralConfig.preset_config("lee-park-2000-ff2", output_fraction=0.0)
 
 
+def _credited(aug: NeuralController, errors: np.ndarray) -> np.ndarray:
+    assert aug.credit_matrix is not None
+    return np.asarray(np.tensordot(errors, aug.credit_matrix, axes=([0, 1], [0, 1])))
+
+
+def test_decoupled_credit_gives_back_the_pulse_that_caused_the_errors() -> None:
+    """credit_decouple 0: errors caused by a Un pulse u (Up_i(m) = sum_j H_ij(m) u_j) are credited
+    as -sqrt(E_j) ||column j|| u_j, output by output: the pulse itself, however the responses
+    overlap. Plain 'coupled' mixes the outputs there (its credit is the Gram matrix times u)."""
+    rng = np.random.default_rng(3)
+    h = rng.normal(size=(3, 3, 4))
+    h[:, 1] = 0.9 * h[:, 0] + 0.1 * h[:, 1]  # Un1 and Un2 move the loops nearly alike
+    e = np.array([2.0, 0.5, 30.0])
+    u = np.array([0.3, -0.2, 0.05])
+    errors = np.einsum("ijm,j->mi", h, u)
+    col = np.sqrt(((h * h).sum(axis=2) / e[:, None]).sum(axis=0))
+    dec = NeuralController(_cfg(credit="coupled", credit_decouple=0.0), 3, 1, DT)
+    dec.set_credit_responses(h, "test", energy=e)
+    np.testing.assert_allclose(_credited(dec, errors), -np.sqrt(e) * col * u, rtol=1e-9)
+    plain = NeuralController(_cfg(credit="coupled"), 3, 1, DT)
+    plain.set_credit_responses(h, "test", energy=e)
+    g = _credited(plain, errors)
+    assert not np.allclose(g / (-np.sqrt(e) * col * u), g[0] / (-np.sqrt(e[0]) * col[0] * u[0]), rtol=0.05)
+    # a large damping is plain 'coupled'
+    damped = NeuralController(_cfg(credit="coupled", credit_decouple=1e9), 3, 1, DT)
+    damped.set_credit_responses(h, "test", energy=e)
+    np.testing.assert_allclose(_credited(damped, errors), g, rtol=1e-6)
+
+
+def test_decoupled_credit_is_the_diagonal_rule_without_interaction_and_needs_coupled() -> None:
+    """No off-diagonal responses: the decoupling changes nothing, whatever the damping."""
+    matrix = np.zeros((2, 2, 4))
+    matrix[0, 0, 2], matrix[1, 1, 1] = -3.0, -0.5
+    errors = np.array([[0.01, -0.02], [0.03, 0.07], [0.05, 0.04], [0.0, 0.0]])
+    plain = NeuralController(_cfg(credit="coupled"), 2, 1, DT)
+    plain.set_credit_responses(matrix, "test", energy=[4.0, 0.01])
+    for lam in (0.0, 3.0):
+        dec = NeuralController(_cfg(credit="coupled", credit_decouple=lam), 2, 1, DT)
+        dec.set_credit_responses(matrix, "test", energy=[4.0, 0.01])
+        np.testing.assert_allclose(_credited(dec, errors), _credited(plain, errors), rtol=1e-12)
+    with pytest.raises(ValidationError, match="credit_decouple needs credit 'coupled'"):
+        NeuralConfig.preset_config("lee-park-2000-ff2", credit_decouple=1.0)
+    with pytest.raises(ValidationError, match="credit_decouple"):
+        NeuralConfig.preset_config("lee-park-2000-ff2", credit="coupled", credit_decouple=-1.0)
+
+
 def test_output_range_from_the_u_span_keeps_the_step_in_units_of_the_bound() -> None:
     """'pattern': bound = fraction x span; 'wider': never below alpha. A step with the error
     scaled to the bound moves the output by the same fraction of its bound as alpha did."""

@@ -374,6 +374,8 @@ class NeuralController:
             # column norms of H_ij / sqrt(E_i) over outputs i and samples
             col = np.sqrt(((h * h).sum(axis=2) / e[:, None]).sum(axis=0))
             eff = -h * (np.sqrt(e)[None, :] / (e[:, None] * col[None, :]))[:, :, None]
+            if self.cfg.credit_decouple is not None:
+                eff = np.einsum("ikm,jk->ijm", eff, self._decoupler(h, e, col))
             self.credit_matrix = np.ascontiguousarray(eff.transpose(2, 0, 1))  # samples x i x j
             self.credit_raw = h.copy()
             self.credit_energy = e.copy()
@@ -389,6 +391,25 @@ class NeuralController:
         self.credit_source = source
         self._credit_x.clear()
         self._credit_count = 0
+
+    def _decoupler(self, h: np.ndarray, e: np.ndarray, col: np.ndarray) -> np.ndarray:
+        """``credit_decouple``: the matrix P that turns the coupled credit g into P g, a damped
+        Gauss-Newton step. The coupled credit is the gradient H^T W e (W = diag 1/E_i) rescaled
+        per output; where two Un move the same loop most (Ogunnaike-Ray: Un1 and Un2 both
+        mostly y3, their weighted columns correlate at -0.84) the gradient is dominated by that
+        loop and the descent trades y1 against y3. (G + lambda diag G)^-1 H^T W e, G = H^T W H
+        the Gram matrix of the weighted responses, is the Un pulse that would best have reduced
+        every loop's weighted error; rescaled per output by sqrt(E_j) col_j, which makes it the
+        diagonal rule when the plant is not coupled, and plain ``coupled`` (up to a factor)
+        as lambda grows. Recorded data only; the per-sample cost is unchanged (P is folded in)."""
+        lam = float(self.cfg.credit_decouple or 0.0)
+        gram = np.einsum("ijm,ikm->jk", h, h / e[:, None, None])
+        damped = gram + lam * np.diag(np.diag(gram))
+        p = np.linalg.solve(damped, np.diag(col / np.sqrt(e)))  # (G + lam diag G)^-1 diag(col / sqrt E)
+        p = (np.sqrt(e) * col)[:, None] * p
+        if not np.all(np.isfinite(p)):
+            raise ValueError("credit responses: the decoupling matrix is singular (set credit_decouple > 0)")
+        return np.asarray((1.0 + lam) * p)
 
     def set_output_range(self, span: object, source: str) -> None:
         """``output_range: pattern``: each output's bound becomes ``output_fraction`` x the U

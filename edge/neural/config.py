@@ -368,6 +368,14 @@ class NeuralConfig(StrictModel):
         "'response' with the diagonal, or 'delay', until recorded)",
     )
     credit_horizon: Duration = Field(default=30 * 60.0, description="length of the credit pulse responses")
+    credit_decouple: float | None = Field(
+        default=None,
+        ge=0,
+        description="credit 'coupled' only: decouple the credited errors (a damped Gauss-Newton step: the "
+        "Un pulse that would best have reduced every loop's weighted error, through the inverse of the "
+        "recorded responses' Gram matrix G + this x diag G); none: off; large: plain 'coupled'; unchanged "
+        "when the plant is not coupled",
+    )
     output_range: Literal["alpha", "pattern", "wider"] = Field(
         default="alpha",
         description="safe scheme: each output's bound: 'alpha' (as configured), 'pattern' (output_fraction "
@@ -425,6 +433,8 @@ class NeuralConfig(StrictModel):
                 raise ValueError(f"{name} must be non-empty, >= 0 and include 0 (the current sample)")
         if self.supervisor.good_ratio > self.supervisor.degrade_ratio:
             raise ValueError("supervisor.good_ratio must not exceed supervisor.degrade_ratio")
+        if self.credit_decouple is not None and self.credit != "coupled":
+            raise ValueError(f"credit_decouple needs credit 'coupled' (credit is {self.credit!r})")
         return self
 
     @classmethod
