@@ -215,3 +215,29 @@ def test_train_records_the_credit_responses_and_the_guard_responses() -> None:
     aug = res.augment
     assert aug is not None and aug.credit_source == "simulator"
     assert aug.perf_guard is not None and aug.perf_guard.source == "simulator" and not aug.guard_suspended
+
+
+def test_guard_persist_trips_only_on_an_excess_judged_on_checks_in_a_row() -> None:
+    """One loop whose PI-only error after a unit setpoint step is 1 throughout (checks every 10
+    samples, no tolerance). An excess in the first 10 samples that the next 20 repay is judged
+    worse on two checks in a row: persist 1 trips at the first, persist 3 never; an excess that
+    lasts trips persist 3 at the third check."""
+
+    def first_trip(persist: int, errors: list[float]) -> int | None:
+        cfg = GuardConfig.model_validate({"tolerance": 0.0, "persist": persist})
+        guard = PerformanceGuard(cfg, 1, 0, DT)
+        guard.set_responses(np.ones((1, 1, 300)), "test")
+        for k, e in enumerate(errors):
+            if guard.observe(np.array([1.0]), np.array([1.0 - e]), np.zeros(0)).trip:
+                return k
+        return None
+
+    # the first sample is the step itself (r - y = 1, taken as the step's size); then ISE 21.25
+    # against 10, 20, 30 at the checks
+    repaid = [1.0] + [1.5] * 9 + [0.0] * 20 + [1.0] * 30
+    lasting = [1.0] + [1.5] * 59
+    assert first_trip(1, repaid) == 9
+    assert first_trip(3, repaid) is None
+    assert first_trip(3, lasting) == 29
+    with pytest.raises(ValueError, match="persist"):
+        GuardConfig.model_validate({"persist": 0})

@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import copy
 import dataclasses
+import shlex
 import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -66,6 +67,11 @@ VARIANTS: dict[str, dict[str, Any]] = {
     # more leakage on the disturbance path (the preset: 2e-5 on d, 3e-4 on r)
     "spans r, d decay 1e-4": {**SPAN_R, "credit_decouple": None, "decay_by_signal": {"r": 3e-4, "d": 1e-4}},
     "spans r, d decay 3e-4": {**SPAN_R, "credit_decouple": None, "decay_by_signal": {"r": 3e-4, "d": 3e-4}},
+    # the guard trips only on an excess judged on 3 checks (30 min) in a row
+    "yaml now, guard persist 3": {"guard": {"persist": 3}},
+    "round 4 yaml, guard persist 3": {**ROUND4, "guard": {"persist": 3}},
+    "credit response (round 4's rejected)": {**ROUND4, "credit": "response"},
+    "credit response, guard persist 3": {**ROUND4, "credit": "response", "guard": {"persist": 3}},
     "yaml now, d decay 1e-4": {"decay_by_signal": {"r": 3e-4, "d": 1e-4}},
     "yaml now, d decay 3e-4": {"decay_by_signal": {"r": 3e-4, "d": 3e-4}},
     # each loop's error weighted by 1/E_r + 1/E_d: its PI-only P energies on the pattern's setpoint
@@ -321,7 +327,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     t0 = time.perf_counter()
     lines = [
         "# Choices, fifth round: the coupled column (validation seeds only)\n",
-        "Command: `" + " ".join(["nice -n 10 python benchmarks/choices/coupled5.py", *sys.argv[1:]]) + "`\n",
+        "Command: `nice -n 10 python benchmarks/choices/coupled5.py " + shlex.join(sys.argv[1:]) + "`\n",
         f"Validation seeds {list(seeds)}, training pattern seeds {args.pattern_seeds} (one network each, their tests "
         f"pooled), {args.cycles} cycles; frozen network. Ratios ISE / "
         "PI-alone ISE per output (`y1 / y2 / ...`): mean over the seeds, worst test, tests with any output above "

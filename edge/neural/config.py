@@ -249,6 +249,11 @@ class GuardConfig(StrictModel):
     response_time: Duration = Field(
         default=300 * 60.0, description="length of the recorded step responses (PI-only settling time)"
     )
+    persist: int = Field(
+        default=1,
+        ge=1,
+        description="trip only when a loop has been judged worse on this many checks in a row (1: at the first)",
+    )
 
 
 class AdaptConfig(StrictModel):

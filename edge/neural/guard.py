@@ -124,6 +124,7 @@ class PerformanceGuard:
         self._cur_exc = [0.0] * self.n_exc
         self._in_block = 0
         self._n_done = 0
+        self._worse_run = np.zeros(self.n_loops, dtype=int)  # checks in a row each loop was judged worse
 
     def observe(self, r: np.ndarray, y: np.ndarray, d: np.ndarray) -> GuardVerdict:
         """Account one sample (r, y of every loop, measured d); a verdict at block ends."""
@@ -183,6 +184,9 @@ class PerformanceGuard:
         ratio = np.where(judged, actual / np.where(judged, predicted, 1.0), np.nan)
         self.last_ratio = ratio
         worse = judged & (actual > self.cfg.trip_ratio * predicted + self.cfg.tolerance * isolated)
+        # ``persist``: an excess that the next checks no longer show is a transient, not a verdict
+        self._worse_run = np.where(worse, self._worse_run + 1, 0)
+        worse &= self._worse_run >= self.cfg.persist
         if not np.any(worse):
             return GuardVerdict(False, "", ratio)
         self.trips += 1
