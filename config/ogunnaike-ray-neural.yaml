@@ -119,6 +119,10 @@ neural:
   # of 1, r1 and r2 (0.1 mole fraction) reached the network 10 x smaller than r3 and learned
   # 100 x slower, and the network did nothing for servo on y1 / y2 (round 5, validation)
   span: {r: [0.1, 0.1, 1.0]}
+  # each output's bound 0.5 x the PI's U span on the training pattern (the preset: 0.6; Un3's
+  # bound 4.9 instead of 5.9): with the spans and the decoupling, 0.4-0.5 leave no validation
+  # test above PI, 0.3 / 0.6 / 1.0 leave 1 / 4 / 8 of 48 (docs/neural/round5-coupled.md)
+  output_fraction: 0.5
   checkpoint: runs/ogunnaike-ray-neural.npz
   checkpoint_interval: 60 min
   learning_rate_scale: 0.33

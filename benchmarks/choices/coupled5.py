@@ -47,8 +47,11 @@ PLANTS = ("ogunnaike-ray", "wood-berry-1min", "wood-berry-3min", "vinante-luyben
 # credit coupled, credit_decouple 3 and span r 0.1 / 0.1 / 1); "unit_steps" records the guard's
 # and the supervisor's PI-only step responses with unit steps, as before this round; "energy"
 # weights the coupled credit with other energies (an experiment, ``prepared``)
-ROUND4: dict[str, Any] = {"span": {}, "credit_decouple": None}  # the YAML of round 4: credit coupled only
-SPAN_R: dict[str, Any] = {"span": {"r": [0.1, 0.1, 1.0]}}
+# "yaml now" in a variant's name: the YAML as it was while exploring, output_fraction 0.6 (the
+# preset's); the YAML's final 0.5 was chosen last ("yaml final"); every variant but that pins 0.6
+Y6: dict[str, Any] = {"output_fraction": 0.6}
+ROUND4: dict[str, Any] = {"span": {}, "credit_decouple": None, **Y6}  # the YAML of round 4: credit coupled only
+SPAN_R: dict[str, Any] = {"span": {"r": [0.1, 0.1, 1.0]}, **Y6}
 VARIANTS: dict[str, dict[str, Any]] = {
     "unit steps (round 4 yaml)": {**ROUND4, "unit_steps": True},
     "round 4 yaml": ROUND4,
@@ -60,34 +63,50 @@ VARIANTS: dict[str, dict[str, Any]] = {
     # the network's input spans = the column's setpoint (and disturbance) ranges, those of its
     # training pattern and tests: 0.1 / 0.1 / 1 (and 0.5 / 1); the preset's span is 1 for every signal
     "spans r": {**SPAN_R, "credit_decouple": None},
-    "spans r, d": {"span": {"r": [0.1, 0.1, 1.0], "d": [0.5, 1.0]}, "credit_decouple": None},
+    "spans r, d": {"span": {"r": [0.1, 0.1, 1.0], "d": [0.5, 1.0]}, "credit_decouple": None, **Y6},
     "spans r, decouple 1": {**SPAN_R, "credit_decouple": 1.0},
-    "yaml now (spans r, decouple 3)": {},
+    "yaml now (spans r, decouple 3)": {**Y6},
+    "yaml final (spans r, decouple 3, output_fraction 0.5)": {},
     "spans r, decouple 10": {**SPAN_R, "credit_decouple": 10.0},
     # more leakage on the disturbance path (the preset: 2e-5 on d, 3e-4 on r)
     "spans r, d decay 1e-4": {**SPAN_R, "credit_decouple": None, "decay_by_signal": {"r": 3e-4, "d": 1e-4}},
     "spans r, d decay 3e-4": {**SPAN_R, "credit_decouple": None, "decay_by_signal": {"r": 3e-4, "d": 3e-4}},
+    # round 4's bound and horizon choices, again with the spans and the decoupling
+    "yaml now, output_fraction 0.4": {"output_fraction": 0.4},
+    "yaml now, output_fraction 1.0": {"output_fraction": 1.0},
+    "yaml now, output_fraction 0.3": {"output_fraction": 0.3},
+    "yaml now, output_fraction 0.5": {"output_fraction": 0.5},
+    "yaml now, output_fraction 0.4, horizon 120 min": {"output_fraction": 0.4, "credit_horizon": "120 min"},
+    "yaml now, horizon 60 min": {**Y6, "credit_horizon": "60 min"},
+    "yaml now, horizon 120 min": {**Y6, "credit_horizon": "120 min"},
     # the guard trips only on an excess judged on 3 checks (30 min) in a row
-    "yaml now, guard persist 3": {"guard": {"persist": 3}},
+    "yaml now, guard persist 3": {**Y6, "guard": {"persist": 3}},
     "round 4 yaml, guard persist 3": {**ROUND4, "guard": {"persist": 3}},
     "credit response (round 4's rejected)": {**ROUND4, "credit": "response"},
     "credit response, guard persist 3": {**ROUND4, "credit": "response", "guard": {"persist": 3}},
-    "yaml now, d decay 1e-4": {"decay_by_signal": {"r": 3e-4, "d": 1e-4}},
-    "yaml now, d decay 3e-4": {"decay_by_signal": {"r": 3e-4, "d": 3e-4}},
+    "yaml now, d decay 1e-4": {**Y6, "decay_by_signal": {"r": 3e-4, "d": 1e-4}},
+    "yaml now, d decay 3e-4": {**Y6, "decay_by_signal": {"r": 3e-4, "d": 3e-4}},
     # each loop's error weighted by 1/E_r + 1/E_d: its PI-only P energies on the pattern's setpoint
     # steps alone and on its disturbance steps alone (the servo and regulatory ratios both count)
     "split energies": {**ROUND4, "energy": "split"},
     "split energies, decouple 1": {**ROUND4, "credit_decouple": 1.0, "energy": "split"},
 }
 # what runs without --variants (about 8 min); the others: --variants, see docs/neural/round5-coupled.md
-MAIN = ["round 4 yaml", "decouple 3", "spans r", "spans r, decouple 1", "yaml now (spans r, decouple 3)"]
+MAIN = [
+    "round 4 yaml",
+    "decouple 3",
+    "spans r",
+    "spans r, decouple 1",
+    "yaml now (spans r, decouple 3)",
+    "yaml final (spans r, decouple 3, output_fraction 0.5)",
+]
 # networks the guard's verdict rules are compared on (``--verdicts``): the column's own, one from
 # the other allowed training pattern, and two of round 4's rejected ones that do end above PI
 VERDICT_NETWORKS: dict[str, tuple[str, dict[str, Any], int]] = {
     "round 4 yaml": ("ogunnaike-ray", ROUND4, 0),
     "round 4 yaml, pattern seed 1": ("ogunnaike-ray", ROUND4, 1),
-    "yaml now": ("ogunnaike-ray", {}, 0),
-    "yaml now, pattern seed 1": ("ogunnaike-ray", {}, 1),
+    "yaml now": ("ogunnaike-ray", Y6, 0),
+    "yaml now, pattern seed 1": ("ogunnaike-ray", Y6, 1),
     "credit response (round 4's rejected)": ("ogunnaike-ray", {**ROUND4, "credit": "response"}, 0),
     "decouple 0 (rejected)": ("ogunnaike-ray", {**ROUND4, "credit_decouple": 0.0}, 0),
     "wood-berry-1min": ("wood-berry-1min", {}, 0),
@@ -96,9 +115,9 @@ VERDICT_NETWORKS: dict[str, tuple[str, dict[str, Any], int]] = {
 }
 DEFAULT_VARIANTS = {
     "ogunnaike-ray": ["unit steps (round 4 yaml)", *MAIN],
-    "wood-berry-1min": ["yaml now (spans r, decouple 3)"],
-    "wood-berry-3min": ["yaml now (spans r, decouple 3)"],
-    "vinante-luyben": ["yaml now (spans r, decouple 3)"],
+    "wood-berry-1min": ["yaml final (spans r, decouple 3, output_fraction 0.5)"],
+    "wood-berry-3min": ["yaml final (spans r, decouple 3, output_fraction 0.5)"],
+    "vinante-luyben": ["yaml final (spans r, decouple 3, output_fraction 0.5)"],
 }
 
 
