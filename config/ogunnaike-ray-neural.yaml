@@ -123,11 +123,19 @@ neural:
   # bound 4.9 instead of 5.9): with the spans and the decoupling, 0.4-0.5 leave no validation
   # test above PI, 0.3 / 0.6 / 1.0 leave 1 / 4 / 8 of 48 (docs/neural/round5-coupled.md)
   output_fraction: 0.5
+  # the linear feed-forward path on the announced setpoint change, as in woodberry-neural.yaml:
+  # validation (patterns 0 and 1) servo 0.505 / 0.251 / 0.361 -> 0.438 / 0.222 / 0.329, mixed
+  # 0.495 / 0.243 / 0.373 -> 0.429 / 0.235 / 0.394, worst test 0.964 -> 0.714
+  # (benchmarks/results/choices_coupled5_ff.md)
+  ff_horizon: 2
+  ff_rate: 3
+  ff_bound: 2
+  ff_decay: 0
   checkpoint: runs/ogunnaike-ray-neural.npz
   checkpoint_interval: 60 min
   learning_rate_scale: 0.33
   # edge run starts the trained network frozen: on this column learning during operation, even
-  # at 0.33 x, does worse than the frozen network (validation seeds 1-8: regulatory
+  # at 0.33 x, does worse than the frozen network (round 4, validation seeds 1-8: regulatory
   # 1.20 / 0.75 / 0.84 x PI learning against 0.35 / 0.19 / 0.48 frozen;
   # benchmarks/choices/runtime.py); an operator, the face or a learn_tag can switch learning on
   initial_state: frozen

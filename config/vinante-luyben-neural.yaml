@@ -67,3 +67,9 @@ neural:
   checkpoint: runs/vinante-luyben-neural.npz
   checkpoint_interval: 60 min
   learning_rate_scale: 0.33
+  # the linear feed-forward path on the announced setpoint change, as in woodberry-neural.yaml
+  # (validation servo 0.488 / 0.307 -> 0.387 / 0.175; docs/neural/round5-servo.md)
+  ff_horizon: 2
+  ff_rate: 3
+  ff_bound: 2
+  ff_decay: 0

@@ -67,6 +67,9 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "spans r, decouple 1": {**SPAN_R, "credit_decouple": 1.0},
     "yaml now (spans r, decouple 3)": {**Y6},
     "yaml final (spans r, decouple 3, output_fraction 0.5)": {},
+    # the servo topic's feed-forward path on the announced change (docs/neural/round5-servo.md), as
+    # config/woodberry-neural.yaml and config/vinante-luyben-neural.yaml set it (chosen by the lead)
+    "yaml final + feed-forward path": {"ff_horizon": 2, "ff_rate": 3, "ff_bound": 2, "ff_decay": 0},
     "spans r, decouple 10": {**SPAN_R, "credit_decouple": 10.0},
     # more leakage on the disturbance path (the preset: 2e-5 on d, 3e-4 on r)
     "spans r, d decay 1e-4": {**SPAN_R, "credit_decouple": None, "decay_by_signal": {"r": 3e-4, "d": 1e-4}},
