@@ -184,31 +184,26 @@ def wood_berry(dt: float) -> Case:
     )
 
 
-# test-signal sizes of the other columns (the test's choice, not the controller's): setpoint
-# and disturbance steps the PI follows without saturating its outputs (docs/NEURAL.md)
-OTHER_PLANTS: dict[str, dict[str, Any]] = {
-    "ogunnaike-ray": {"sp_amplitude": [0.1, 0.1, 1.0], "d_amplitude": [0.5, 1.0]},
-    "vinante-luyben": {"sp_amplitude": 1.0, "d_amplitude": 0.5},
-}
-
-
 def from_config(name: str) -> Case:
     from drivers.simulator import SimulatorOptions
     from edge.config import driver_options, load_config
 
     path = ROOT / "config" / f"{name}-neural.yaml"
     cfg = load_config(str(path))
-    plant = next(o for o in driver_options(cfg).values() if isinstance(o, SimulatorOptions)).plant
+    sim = next(o for o in driver_options(cfg).values() if isinstance(o, SimulatorOptions))
     return Case(
         name=name,
-        plant=plant,
+        plant=sim.plant,
         loops=PILoops.from_config(cfg),
         dt=cfg.sample_period,
         n_loops=len(cfg.loops),
         n_dist=len(cfg.disturbances),
         network=yaml_network(path),
         source=f"config/{name}-neural.yaml",
-        **OTHER_PLANTS[name],
+        # the test signals' sizes (the test's choice, not the controller's): the simulator's
+        # `amplitudes` in the YAML, steps the PI follows without saturating its outputs
+        sp_amplitude=sim.amplitudes.setpoints,
+        d_amplitude=sim.amplitudes.disturbances,
     )
 
 

@@ -1,8 +1,8 @@
 # Ogunnaike-Ray 3x3 ethanol-water pilot column with the Lee & Park neural controller beside
 # multi-loop PI. Deviation variables, time in minutes.
-#   edge train config/ogunnaike-ray-neural.yaml --cycles 110 --sp-amplitude 0.1,0.1,1 --d-amplitude 0.5,1
-# (setpoint steps of 0.1 mole fraction on y1, y2 and 1 degC on y3: unit steps on every
-# output would saturate the PI, the column being strongly coupled)
+#   edge train config/ogunnaike-ray-neural.yaml --cycles 110
+# (setpoint steps of 0.1 mole fraction on y1, y2 and 1 degC on y3: the simulator's
+# `amplitudes` below, which the scenarios of `edge run` use too)
 #   edge run config/ogunnaike-ray-neural.yaml --scenario mixed-test:1
 #
 # Plant: Ogunnaike, B. A., Lemaire, J. P., Morari, M. & Ray, W. H. (1983), "Advanced
@@ -73,6 +73,10 @@ drivers:
         noise_std: 0.0
         seed: 0
       scenario: training:1
+      # step sizes of the random scenarios (training:SEED, servo-test:SEED, ...), for `edge run`
+      # and `edge train` alike: 0.1 mole fraction on y1 / y2, 1 degC on y3, feed 0.5 / 1; unit
+      # steps on every output would saturate the PI, the column being strongly coupled
+      amplitudes: {setpoints: [0.1, 0.1, 1.0], disturbances: [0.5, 1.0]}
 
 tags:
   y1: {driver: plant, address: y1, limits: [-50, 50], description: overhead ethanol}

@@ -26,7 +26,7 @@ import math
 from collections.abc import Mapping, Sequence
 from typing import Literal
 
-from pydantic import BaseModel, Field, model_validator
+from pydantic import BaseModel, Field, field_validator, model_validator
 
 from drivers.base import ACCEPTED, Capabilities, Driver, Quality, Reading, TagBinding, WriteResult, refused
 from edge.clock import Clock
@@ -35,6 +35,7 @@ from edge.schema import StrictModel
 from edge.units import Duration
 from sim.plant_config import PlantOptions
 from sim.plant_host import PlantHost
+from sim.scenarios import ScenarioSpec
 
 
 class FaultSpec(StrictModel):
@@ -52,12 +53,50 @@ class FaultSpec(StrictModel):
         return self
 
 
+class ScenarioAmplitudes(StrictModel):
+    """Step sizes of the random scenarios (training and the three tests): +/- this per
+    setpoint and per disturbance, one number for all or one per signal."""
+
+    setpoints: float | list[float] = Field(default=1.0, description="setpoint steps within +/- this")
+    disturbances: float | list[float] = Field(default=0.5, description="disturbance steps within +/- this")
+
+    @field_validator("setpoints", "disturbances")
+    @classmethod
+    def _finite(cls, v: float | list[float]) -> float | list[float]:
+        values = v if isinstance(v, list) else [v]
+        if not values or any(not (math.isfinite(a) and a >= 0) for a in values):
+            raise ValueError(f"amplitudes must be finite numbers >= 0, got {v!r}")
+        return v
+
+
 class SimulatorOptions(StrictModel):
     plant: PlantOptions = Field(default_factory=PlantOptions)
     scenario: str = Field(default="none", description="servo[:LOOP[:SIZE]], regulatory, training[:SEED], csv:PATH ...")
+    amplitudes: ScenarioAmplitudes = Field(
+        default_factory=ScenarioAmplitudes, description="step sizes of training:SEED and the *-test:SEED scenarios"
+    )
     setpoints: list[str] | None = Field(default=None, description="scenario setpoint names; default r1..rN")
     step: Duration | None = Field(default=None, description="plant step; default the sample period")
     faults: list[FaultSpec] = Field(default_factory=list)
+
+    @model_validator(mode="after")
+    def _amplitudes_per_signal(self) -> SimulatorOptions:
+        """A list of amplitudes has one per setpoint (disturbance): said here, with the key,
+        rather than when the scenario is built."""
+        outs, _, dists = self.plant.signal_names()
+        n_sp = len(self.setpoints or outs)
+        for key, value, n in (
+            ("setpoints", self.amplitudes.setpoints, n_sp),
+            ("disturbances", self.amplitudes.disturbances, len(dists)),
+        ):
+            if isinstance(value, list) and len(value) != n:
+                raise ValueError(f"amplitudes.{key}: {len(value)} values for {n} {key}; give one number or {n}")
+        return self
+
+    def scenario_spec(self, spec: str | None = None) -> ScenarioSpec:
+        """The scenario (``spec`` overrides the configured one, as ``edge run --scenario``) with its amplitudes."""
+        a = self.amplitudes
+        return ScenarioSpec(spec or self.scenario, a.setpoints, a.disturbances)
 
 
 class SimulatorDriver(Driver):
@@ -105,7 +144,7 @@ class SimulatorDriver(Driver):
         try:
             self.host = PlantHost(
                 self.options.plant,
-                self.options.scenario,
+                self.options.scenario_spec(),
                 self.sample_period,
                 setpoints=self.options.setpoints,
                 step=self.options.step,

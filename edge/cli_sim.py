@@ -116,7 +116,7 @@ def build_server(args: argparse.Namespace) -> Any:
         return build_opcua_server(args, opts, cfg.sample_period, max_samples)
     return PlantModbusServer(
         opts.plant,
-        opts.scenario,
+        opts.scenario_spec(),
         cfg.sample_period,
         setpoints=opts.setpoints,
         step=opts.step,

@@ -57,7 +57,12 @@ def build_can_node(args: argparse.Namespace) -> Any:
     duration = args.duration if args.duration is not None else cfg.run.duration
     max_samples = None if duration is None else max(1, int(math.ceil(duration / cfg.sample_period - 1e-9)))
     host = PlantHost(
-        opts.plant, opts.scenario, cfg.sample_period, setpoints=opts.setpoints, step=opts.step, max_samples=max_samples
+        opts.plant,
+        opts.scenario_spec(),
+        cfg.sample_period,
+        setpoints=opts.setpoints,
+        step=opts.step,
+        max_samples=max_samples,
     )
     bridge = (args.host, args.port) if args.interface == "virtual" else None
     return PlantCanNode(

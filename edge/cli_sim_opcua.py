@@ -43,7 +43,7 @@ def build_opcua_server(args: argparse.Namespace, opts: Any, sample_period: float
     secure = any(not s.insecure for s in security)
     return PlantOpcUaServer(
         opts.plant,
-        opts.scenario,
+        opts.scenario_spec(),
         sample_period,
         setpoints=opts.setpoints,
         step=opts.step,

@@ -92,10 +92,14 @@ def cmd_train(args: argparse.Namespace) -> int:
         # neural.initial_state is how `edge run` starts the network; edge train always learns
         augment.enable(learning=True, reason="edge train")
     pattern = None
-    if args.sp_amplitude is not None or args.d_amplitude is not None:
+    # the pattern's step sizes: the command line's, else the simulator's `amplitudes` (the same
+    # the config's own scenarios use), whose defaults are the paper's 1 and 0.5
+    amp = sims[0][1].amplitudes
+    configured = amp.setpoints != 1.0 or amp.disturbances != 0.5
+    if args.sp_amplitude is not None or args.d_amplitude is not None or configured:
         outs, _, dists = plant_opts.signal_names()
-        sp_amp = args.sp_amplitude or [1.0]
-        d_amp = args.d_amplitude or [0.5]
+        sp_amp = args.sp_amplitude or (amp.setpoints if isinstance(amp.setpoints, list) else [amp.setpoints])
+        d_amp = args.d_amplitude or (amp.disturbances if isinstance(amp.disturbances, list) else [amp.disturbances])
         try:
             pattern = training_pattern(
                 [f"r_{o}" for o in outs[: len(cfg.loops)]],

@@ -76,6 +76,7 @@ from pymodbus.simulator import DataType, SimData, SimDevice
 from edge.errors import ConfigError
 from sim.plant_config import PlantOptions
 from sim.plant_host import Lockstep, PlantHost
+from sim.scenarios import ScenarioSpec
 
 log = logging.getLogger("edge.sim.modbus")
 
@@ -329,7 +330,7 @@ class PlantModbusServer(_LoopbackServer):
     def __init__(
         self,
         plant: PlantOptions,
-        scenario: str,
+        scenario: str | ScenarioSpec,
         sample_period: float,
         *,
         setpoints: Sequence[str] | None = None,

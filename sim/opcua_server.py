@@ -80,6 +80,7 @@ from edge.errors import ConfigError
 from sim.modbus_server import check_loopback
 from sim.plant_config import PlantOptions
 from sim.plant_host import Lockstep, PlantHost
+from sim.scenarios import ScenarioSpec
 
 log = logging.getLogger("edge.sim.opcua")
 
@@ -176,7 +177,7 @@ class PlantOpcUaServer:
     def __init__(
         self,
         plant: PlantOptions,
-        scenario: str,
+        scenario: str | ScenarioSpec,
         sample_period: float,
         *,
         setpoints: Sequence[str] | None = None,

@@ -21,7 +21,7 @@ import numpy as np
 from edge.errors import ConfigError
 from sim.plant import FOPDTMatrix
 from sim.plant_config import PlantOptions
-from sim.scenarios import Scenario, parse_scenario_spec
+from sim.scenarios import Scenario, ScenarioSpec, parse_scenario_spec
 
 
 class PlantHost:
@@ -30,7 +30,7 @@ class PlantHost:
     def __init__(
         self,
         plant: PlantOptions,
-        scenario: str,
+        scenario: str | ScenarioSpec,
         sample_period: float,
         *,
         setpoints: Sequence[str] | None = None,
@@ -55,7 +55,15 @@ class PlantHost:
             self.plant: FOPDTMatrix = plant.build(step)
         except ValueError as exc:
             raise ConfigError(f"cannot build plant: {exc}") from exc
-        self.scenario: Scenario = parse_scenario_spec(scenario, self.setpoints, self.disturbances, dt=self.period)
+        spec = scenario if isinstance(scenario, ScenarioSpec) else ScenarioSpec(scenario)
+        self.scenario: Scenario = parse_scenario_spec(
+            spec.spec,
+            self.setpoints,
+            self.disturbances,
+            dt=self.period,
+            sp_amplitude=spec.sp_amplitude,
+            d_amplitude=spec.d_amplitude,
+        )
         self.u = np.zeros(len(mvs))
         #: declared range of each bounded manipulated input (``PlantOptions.limits``)
         self.input_limits = plant.limits()

@@ -288,6 +288,17 @@ def from_csv(path: str | Path, sp_names: Sequence[str], d_names: Sequence[str]) 
     )
 
 
+@dataclass(frozen=True)
+class ScenarioSpec:
+    """A scenario spec with the step sizes of its random kinds (training and the tests): a
+    plant whose outputs have other scales than Wood-Berry's (Ogunnaike-Ray: 0.1 mole fraction
+    and 1 degC) needs other amplitudes, or every random pattern saturates its PI."""
+
+    spec: str
+    sp_amplitude: Amplitude = 1.0
+    d_amplitude: Amplitude = 0.5
+
+
 def parse_scenario_spec(
     spec: str,
     sp_names: Sequence[str],
@@ -295,12 +306,16 @@ def parse_scenario_spec(
     *,
     dt: float = MIN,
     duration: float | None = None,
+    sp_amplitude: Amplitude = 1.0,
+    d_amplitude: Amplitude = 0.5,
 ) -> Scenario:
     """Build a scenario from a short spec, as written in YAML or on the command line.
 
     ``servo`` / ``servo:LOOP[:SIZE]``, ``regulatory`` / ``regulatory:DIST[:SIZE]``,
     ``training[:SEED]``, ``servo-test:SEED``, ``regulatory-test:SEED``, ``mixed-test:SEED``, ``csv:PATH``,
-    ``none`` (everything at zero). LOOP and DIST are names or 1-based indices.
+    ``none`` (everything at zero). LOOP and DIST are names or 1-based indices. The random kinds
+    (training and the three tests) step setpoints within +/- ``sp_amplitude`` and disturbances
+    within +/- ``d_amplitude`` (one number, or one per signal).
     """
     kind, _, rest = spec.strip().partition(":")
     args = [a for a in rest.split(":")] if rest else []
@@ -342,14 +357,19 @@ def parse_scenario_spec(
         index = pick(d_names, args[0], "disturbance") if args else 0
         size = number(args[1]) if len(args) > 1 else 0.34
         return disturbance_step(sp_names, d_names, index=index, size=size, **extra)
-    if kind == "training":
-        return training_pattern(sp_names, d_names, seed=integer(args[0]) if args else 0, dt=dt, **extra)
-    if kind == "servo-test":
-        return servo_test(sp_names, d_names, seed=integer(args[0]) if args else 0, dt=dt, **extra)
-    if kind == "regulatory-test":
-        return regulatory_test(sp_names, d_names, seed=integer(args[0]) if args else 0, dt=dt, **extra)
-    if kind == "mixed-test":
-        return mixed_test(sp_names, d_names, seed=integer(args[0]) if args else 0, dt=dt, **extra)
+    if kind in ("training", "servo-test", "regulatory-test", "mixed-test"):
+        seed = integer(args[0]) if args else 0
+        if kind == "training":
+            return training_pattern(
+                sp_names, d_names, seed=seed, dt=dt, sp_amplitude=sp_amplitude, d_amplitude=d_amplitude, **extra
+            )
+        if kind == "servo-test":
+            return servo_test(sp_names, d_names, seed=seed, dt=dt, sp_amplitude=sp_amplitude, **extra)
+        if kind == "regulatory-test":
+            return regulatory_test(sp_names, d_names, seed=seed, dt=dt, d_amplitude=d_amplitude, **extra)
+        return mixed_test(
+            sp_names, d_names, seed=seed, dt=dt, sp_amplitude=sp_amplitude, d_amplitude=d_amplitude, **extra
+        )
     if kind == "csv":
         if not rest:
             raise ScenarioError("scenario 'csv:' needs a path, e.g. csv:history.csv")

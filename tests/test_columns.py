@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import importlib.util
 import math
+import re
 import sys
 from pathlib import Path
 from types import ModuleType
@@ -82,7 +83,6 @@ def test_published_pi_tunings_settle_every_loop(name: str) -> None:
 
 @pytest.mark.parametrize("name", COLUMNS)
 def test_edge_train_runs_on_each_column(name: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    extra = ["--sp-amplitude", "0.1,0.1,1", "--d-amplitude", "0.5,1"] if name == "ogunnaike-ray" else []
     rc = main(
         [
             "train",
@@ -92,10 +92,15 @@ def test_edge_train_runs_on_each_column(name: str, tmp_path: Path, capsys: pytes
             "--checkpoint",
             str(tmp_path / "w.npz"),
         ]
-        + ["--out", str(tmp_path), "--no-progress", *extra]
+        + ["--out", str(tmp_path), "--no-progress"]
     )
+    out = capsys.readouterr().out
     assert rc == 0 and (tmp_path / "w.npz").exists() and (tmp_path / "learning_curve.csv").exists()
-    assert "final state LEARNING" in capsys.readouterr().out
+    assert "final state LEARNING" in out
+    if name == "ogunnaike-ray":
+        # the YAML's simulator amplitudes (0.1 mole fraction on y1), not unit steps (about 100 x the ISE)
+        pi_alone = float(re.search(r"ISE y1: .*\(PI alone ([0-9.]+),", out).group(1))  # type: ignore[union-attr]
+        assert pi_alone < 1.0, out
 
 
 def test_edge_train_rejects_a_wrong_amplitude_count(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

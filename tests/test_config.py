@@ -79,6 +79,18 @@ def _line_of(text: str, needle: str) -> int:
         ("unknown key", ("    kc: 0.2\n", "    kc: 0.2\n    kp: 1\n"), "loops[0].kp", "kp: 1"),
         ("output not writable", ("writable: true, limits: [-1.9", "limits: [-1.9"), "loops[0].out", "out: u1"),
         ("bad address", ("address: y2}", "address: y9}"), "drivers.plant", "plant:"),
+        (
+            "amplitudes per setpoint",
+            ('options: {scenario: "servo"}', 'options: {scenario: "servo", amplitudes: {setpoints: [0.1, 0.2, 0.3]}}'),
+            "drivers.plant.options",
+            "amplitudes:",
+        ),
+        (
+            "negative amplitude",
+            ('options: {scenario: "servo"}', 'options: {scenario: "servo", amplitudes: {disturbances: -1}}'),
+            "drivers.plant.options.amplitudes.disturbances",
+            "amplitudes:",
+        ),
     ],
 )
 def test_bad_config_names_key_and_line(write_config, case, edit, key, needle) -> None:  # type: ignore[no-untyped-def]

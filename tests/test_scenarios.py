@@ -79,3 +79,30 @@ def test_mixed_test_moves_setpoints_and_disturbances_from_its_own_seed_stream() 
     servo, reg = servo_test(SP, D, seed=4), regulatory_test(SP, D, seed=4)
     assert servo.setpoint_values[1:].tolist() != m.setpoint_values[1 : len(servo.times)].tolist()
     assert reg.disturbance_values[1:].tolist() != m.disturbance_values[1 : len(reg.times)].tolist()
+
+
+def test_the_random_kinds_take_their_amplitudes_and_the_simulator_passes_its_own() -> None:
+    """A plant with other output scales (Ogunnaike-Ray: 0.1 mole fraction) gives its random
+    scenarios their step sizes; the simulator's ``amplitudes`` reach the scenario it serves."""
+    from drivers.simulator import SimulatorOptions
+    from sim.plant_host import PlantHost
+
+    for spec in ("training:2", "servo-test:2", "mixed-test:2"):
+        small = parse_scenario_spec(spec, SP, D, sp_amplitude=[0.1, 0.2], d_amplitude=0.05)
+        big = parse_scenario_spec(spec, SP, D)
+        assert np.abs(small.setpoint_values[:, 0]).max() <= 0.1 and np.abs(small.setpoint_values[:, 1]).max() <= 0.2
+        assert np.abs(small.setpoint_values).max() > 0.0
+        assert np.abs(small.disturbance_values).max() <= 0.05
+        assert np.abs(big.setpoint_values).max() > 0.2  # the defaults are 1 and 0.5
+    reg = parse_scenario_spec("regulatory-test:2", SP, D, d_amplitude=0.05)
+    assert 0.0 < np.abs(reg.disturbance_values).max() <= 0.05
+    opts = SimulatorOptions.model_validate(
+        {"scenario": "mixed-test:2", "amplitudes": {"setpoints": [0.1, 0.2], "disturbances": 0.05}}
+    )
+    host = PlantHost(opts.plant, opts.scenario_spec(), 60.0)
+    assert np.array_equal(
+        host.scenario.setpoint_values,
+        parse_scenario_spec("mixed-test:2", SP, D, dt=60.0, sp_amplitude=[0.1, 0.2], d_amplitude=0.05).setpoint_values,
+    )
+    assert opts.scenario_spec("servo-test:4").spec == "servo-test:4"  # edge run --scenario keeps the amplitudes
+    assert opts.scenario_spec("servo-test:4").sp_amplitude == [0.1, 0.2]
