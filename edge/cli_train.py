@@ -60,6 +60,11 @@ def _amplitude(text: str) -> list[float]:
     return values
 
 
+def _one_or_each(amplitude: float | list[float]) -> float | list[float]:
+    """One number for every signal (``--sp-amplitude 0.5`` parses as a list of one), or a list of one per signal."""
+    return amplitude[0] if isinstance(amplitude, list) and len(amplitude) == 1 else amplitude
+
+
 def cmd_train(args: argparse.Namespace) -> int:
     import sys
 
@@ -95,19 +100,19 @@ def cmd_train(args: argparse.Namespace) -> int:
     # the pattern's step sizes: the command line's, else the simulator's `amplitudes` (the same
     # the config's own scenarios use), whose defaults are the paper's 1 and 0.5
     amp = sims[0][1].amplitudes
-    configured = amp.setpoints != 1.0 or amp.disturbances != 0.5
+    configured = "amplitudes" in sims[0][1].model_fields_set
     if args.sp_amplitude is not None or args.d_amplitude is not None or configured:
         outs, _, dists = plant_opts.signal_names()
-        sp_amp = args.sp_amplitude or (amp.setpoints if isinstance(amp.setpoints, list) else [amp.setpoints])
-        d_amp = args.d_amplitude or (amp.disturbances if isinstance(amp.disturbances, list) else [amp.disturbances])
+        sp_amp = _one_or_each(args.sp_amplitude or amp.setpoints)
+        d_amp = _one_or_each(args.d_amplitude or amp.disturbances)
         try:
             pattern = training_pattern(
                 [f"r_{o}" for o in outs[: len(cfg.loops)]],
                 dists,
                 seed=args.seed,
                 dt=cfg.sample_period,
-                sp_amplitude=sp_amp[0] if len(sp_amp) == 1 else sp_amp,
-                d_amplitude=d_amp[0] if len(d_amp) == 1 else d_amp,
+                sp_amplitude=sp_amp,
+                d_amplitude=d_amp,
             )
         except ScenarioError as exc:
             raise ConfigError(f"edge train: {exc}") from None

@@ -388,12 +388,16 @@ class NeuralController:
             if self.ff is not None:
                 phi = self._recent_phi[-1 - self._delay] if self._delay else self._phi
                 self.ff.descend(eta * self._ff_factor, raw, phi)
+        self._after_update(eta, norm)
+
+    def _after_update(self, eta: float, norm: float) -> None:
+        """The end of every learning step: weight decay (the network's, the path's), the
+        bound |w| <= weight_max, the update count."""
         if self.decay_keep != 1.0 or self.cfg.decay_by_signal:
             self.net.w1 *= self._decay_w1
             self.net.w2 *= self.decay_keep
         if self.ff is not None and self._ff_keep != 1.0:
             self.ff.w *= self._ff_keep
-        # |w| <= weight_max after every update
         self._guard.after_step(eta * min(norm, self.cfg.grad_clip) if math.isfinite(norm) else math.inf)
         self.updates += 1
 
@@ -528,13 +532,7 @@ class NeuralController:
         if self._adapter_learns():
             assert self.adapter is not None
             self.adapter.learn(g, self.net.xb)  # the same credited error, the same inputs
-        if self.decay_keep != 1.0 or self.cfg.decay_by_signal:
-            self.net.w1 *= self._decay_w1
-            self.net.w2 *= self.decay_keep
-        if self.ff is not None and self._ff_keep != 1.0:
-            self.ff.w *= self._ff_keep
-        self._guard.after_step(eta * min(norm, self.cfg.grad_clip) if math.isfinite(norm) else math.inf)
-        self.updates += 1
+        self._after_update(eta, norm)
 
     def _act(self, *, pushed: bool, inputs: NeuralInputs) -> np.ndarray | None:
         if not pushed:
