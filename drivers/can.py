@@ -175,9 +175,8 @@ class CanDriver(PushedDriver):
         self._sync_value: float | None = None
         self._sync_consumed: float | None = None
         self._sync_echo: float | None = None  # the echo signal of the latest sync frame
-        self._expect_echo: int | None = (
-            None  # the alive counter of our last command (None: not sent since the bus opened)
-        )
+        # the alive counter of our last command (None: not sent since the bus opened)
+        self._expect_echo: int | None = None
         self._sync_good: float | None = None  # the sync value of the last sample that answered our command
         self._commands_since = 0  # commands sent since that sample
         self._sync_event = asyncio.Event()

@@ -33,7 +33,7 @@ supervisor, never safety); saturating PI outputs make the prediction approximate
 is given for ``hold_off``. When the network goes on or off, Un is handed to or from the PI
 integrators without a bump (edge.controller), so that change of Un is no step.
 
-During a boost a ``ResidualAdapter`` (``adapter_rate`` > 0, the default) learns too: a linear
+During a boost a ``ResidualAdapter`` (``adapter_rate`` > 0; 0, off, is the default) learns too: a linear
 correction on the network's own inputs added to its output, zero until a detection (so nothing
 changes on the plant the network was trained on), learned by normalised LMS on the same
 credited error as the network's step and frozen when the boost ends. It adds a fast linear path
