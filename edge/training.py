@@ -96,9 +96,11 @@ def _names(plant: FOPDTMatrix, n_loops: int) -> tuple[list[str], list[str]]:
     return sp, list(d)
 
 
-# size of every bump test here (setpoints, disturbances, Un; linear plant: scaled to one):
-# small, so the PI outputs stay inside their limits on every column
-_BUMP = 1e-3
+# size of the setpoint and disturbance bump tests (linear plant: scaled to one); small, so
+# the PI outputs stay inside their limits on every column. Kept apart from the Un bump's
+# ``_BUMP`` below (the same size): benchmarks/choices/coupled5.py sets this one alone to 1
+# to reproduce the unit steps recorded before the fifth round
+_STEP = 1e-3
 
 
 def pi_baseline(
@@ -110,7 +112,7 @@ def pi_baseline(
 ) -> list[list[float]]:
     """PI-only ISE per unit step^2: rows loops, columns setpoints then disturbances.
 
-    Measured with a small step (``_BUMP``) and scaled to one, as a bump test is: a unit step
+    Measured with a small step (``_STEP``) and scaled to one, as a bump test is: a unit step
     can saturate the PI outputs on a column whose outputs have other scales (Ogunnaike-Ray:
     a unit step of r1 is 10 x the test steps and drives u3 to its limit), and the reference
     is meant for superposition of steps of any size."""
@@ -119,13 +121,13 @@ def pi_baseline(
     sp, d = _names(proto, n)
     steps = int(round(duration / proto.dt))
     cols: list[np.ndarray] = []
-    scenarios = [servo_step(sp, d, loop=i, size=_BUMP) for i in range(n)]
-    scenarios += [disturbance_step(sp, d, index=j, size=_BUMP) for j in range(len(d))]
+    scenarios = [servo_step(sp, d, loop=i, size=_STEP) for i in range(n)]
+    scenarios += [disturbance_step(sp, d, index=j, size=_STEP) for j in range(len(d))]
     for sc in scenarios:
         p = copy.deepcopy(proto)
         p.reset()
         traj = simulate(p, loops.controller(), sc, steps)
-        cols.append(traj.ise / (_BUMP * _BUMP))
+        cols.append(traj.ise / (_STEP * _STEP))
     return np.column_stack(cols).tolist()
 
 
@@ -141,7 +143,7 @@ def pi_step_responses(
     Shape (loops, setpoints + disturbances, samples): entry [i, j, k] is loop i's error k
     samples after a unit step of setpoint / disturbance j at sample 0, network off (the
     bump tests of commissioning, here on the simulator; ``pi_baseline`` is their ISE).
-    Measured with a step of ``_BUMP`` and scaled to one (a unit step saturates the PI on
+    Measured with a step of ``_STEP`` and scaled to one (a unit step saturates the PI on
     Ogunnaike-Ray, and the guard superposes these responses for steps of any size: its
     prediction for loop 1 on servo tests was 12 % low, for loop 3 50 x too high).
     """
@@ -149,14 +151,14 @@ def pi_step_responses(
     n = _loop_count(loops, proto.dt)
     sp, d = _names(proto, n)
     steps = int(round(duration / proto.dt))
-    scenarios = [servo_step(sp, d, loop=i, size=_BUMP, duration=duration) for i in range(n)]
-    scenarios += [disturbance_step(sp, d, index=j, size=_BUMP, duration=duration) for j in range(len(d))]
+    scenarios = [servo_step(sp, d, loop=i, size=_STEP, duration=duration) for i in range(n)]
+    scenarios += [disturbance_step(sp, d, index=j, size=_STEP, duration=duration) for j in range(len(d))]
     out = np.zeros((n, len(scenarios), steps))
     for j, sc in enumerate(scenarios):
         p = copy.deepcopy(proto)
         p.reset()
         traj = simulate(p, loops.controller(), sc, steps)
-        out[:, j, :] = (traj.r - traj.y)[:, :n].T / _BUMP
+        out[:, j, :] = (traj.r - traj.y)[:, :n].T / _STEP
     return out
 
 
@@ -175,7 +177,7 @@ class _UnBump:
         return un
 
 
-_BUMP_AT = 1  # the sample of a bump of Un
+_BUMP_AT, _BUMP = 1, 1e-3  # the bump's sample and size (linear plant: scaled to one)
 
 
 def _bump_each_un(proto: FOPDTMatrix, loops: PILoops, samples: int, *, step: bool) -> list[Trajectory]:
