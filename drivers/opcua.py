@@ -410,6 +410,7 @@ class OpcUaDriver(PushedDriver):
         self._awaited: set[ua.NodeId] = set()  # monitored nodes whose first value has not come yet
         self._all_seen = asyncio.Event()
         self._connected = False
+        self._lost_connecting: str | None = None  # a loss during a connection attempt: the attempt failed
         self._closed = False
         self._lost = asyncio.Event()
         self._reconnector: asyncio.Task[None] | None = None
@@ -516,6 +517,7 @@ class OpcUaDriver(PushedDriver):
     async def _connect(self) -> None:
         """One connection attempt: session, nodes, subscription. Raises _Fatal for what
         retrying cannot fix, anything else for a transient failure."""
+        self._lost_connecting = None
         try:
             client = await self._make_client()
         except ua.UaStatusCodeError as exc:
@@ -536,6 +538,8 @@ class OpcUaDriver(PushedDriver):
             self._client = client
             if self._subscribing:
                 await self._subscribe(client)
+            if self._lost_connecting is not None:  # lost while waiting for the first publish
+                raise ConnectionError(self._lost_connecting)
         except BaseException:
             self._client = None
             await self._dispose(client)
@@ -701,6 +705,7 @@ class OpcUaDriver(PushedDriver):
     def _drop(self, reason: str) -> None:
         """Every tag BAD at once; the reconnector takes over."""
         if not self._connected:
+            self._lost_connecting = reason  # not up yet: ``_connect`` gives this attempt up
             return
         log.warning("%s: %s", self.name, reason)
         self._connected = False
@@ -834,8 +839,14 @@ class OpcUaDriver(PushedDriver):
 
     async def read(self, tags: Sequence[str]) -> dict[str, Reading]:
         if self._subscribing:
-            self._refresh_on_keepalive()
-            return await super().read(tags)
+            if self._connected:
+                self._refresh_on_keepalive()
+                return await super().read(tags)
+            # values pushed during a (re)connect are served once it has counted as up, so that
+            # no value is GOOD while health still says disconnected
+            got = await super().read(tags)
+            now = self.clock.now()
+            return {t: r if r.quality is Quality.BAD else bad(now, r.value, "connecting") for t, r in got.items()}
         return await self._read_batch(tags)
 
     def _refresh_on_keepalive(self) -> None:
@@ -858,12 +869,16 @@ class OpcUaDriver(PushedDriver):
             if r.quality in (Quality.GOOD, Quality.UNCERTAIN):
                 self._cache[name] = Reading(r.value, r.quality, now, r.status, r.source_time)
 
-    async def _read_batch(self, tags: Sequence[str]) -> dict[str, Reading]:
+    def _not_connected(self, tags: Sequence[str]) -> dict[str, Reading]:
         now = self.clock.now()
+        status = self._health.last_error or "not connected"
+        return {t: bad(now, self._last_value(t), status) for t in tags}
+
+    async def _read_batch(self, tags: Sequence[str]) -> dict[str, Reading]:
         client = self._client
         if not self._connected or client is None:
-            status = self._health.last_error or "not connected"
-            return {t: bad(now, self._last_value(t), status) for t in tags}
+            return self._not_connected(tags)
+        now = self.clock.now()
         nodes = list({self._nodes[t].node.nodeid: self._nodes[t].node for t in tags}.values())
         self._health.counters["reads"] += 1
         try:

@@ -282,13 +282,29 @@ async def test_server_restart_bad_at_once_then_fresh_good(mode: str) -> None:
             results = await driver.write({"U1": 1.0, "U2": 0.0})
             assert not any(r.accepted for r in results.values())  # nothing written while down
             await server.advance()  # the plant moves on while the network is down
+            seen_good_while_down: list[str] = []
+
+            async def watch() -> None:  # every event-loop turn of the reconnect (cancelled below)
+                while True:
+                    got = await driver.read(list(INPUTS))
+                    if not driver.health().connected:
+                        seen_good_while_down.extend(n for n, r in got.items() if r.quality is Quality.GOOD)
+                    await asyncio.sleep(0)
+
+            watcher = asyncio.create_task(watch())
             await server.start()
 
             async def fresh_good() -> bool:
                 got = await driver.read(list(INPUTS))
                 return all(r.quality is Quality.GOOD for r in got.values()) and got["K"].value == 2.0
 
-            await until(fresh_good, "GOOD again with the new sample after the restart", timeout=15.0)
+            try:
+                await until(fresh_good, "GOOD again with the new sample after the restart", timeout=15.0)
+            finally:
+                watcher.cancel()
+            # values that came during the reconnect count only once it has: never GOOD while health
+            # says disconnected (subscription mode used to show them in between)
+            assert not seen_good_while_down
             assert driver.health().counters["lost"] >= 1 and driver.health().counters["connects"] >= 2
             assert (await driver.write({"U1": 0.5, "U2": 0.0}))["U1"].accepted
     finally:
