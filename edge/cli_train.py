@@ -2,9 +2,11 @@
 
 It repeats the 900-minute Lee & Park pattern (random setpoint steps on every loop plus
 random feed steps) back to back on the configuration's simulated plant, as fast as
-possible, with the configuration's PI loops and ``neural`` block; every cycle's ISE
-and the PI-only ISE of the same cycle are shown as it goes and written to
-``learning_curve.csv`` / ``learning_curve.png``. The weights are saved atomically to
+possible, with the configuration's PI loops and ``neural`` block; with ``--pattern-every N``
+(or ``neural.training_pattern_every``; the flag wins) every N cycles run a new pattern
+instead (``edge.training.train``). Every cycle's ISE and the PI-only ISE of the same cycle
+(same pattern) are shown as it goes and written to ``learning_curve.csv`` (with the cycle's
+pattern index) / ``learning_curve.png``. The weights are saved atomically to
 the configured ``neural.checkpoint`` (or ``--checkpoint``), which ``edge run`` loads.
 """
 
@@ -23,6 +25,7 @@ log = logging.getLogger("edge.train")
 
 
 _positive_int = int_in_range(1, 100_000, "cycles")
+_pattern_every = int_in_range(0, 100_000, "--pattern-every", " (0: one pattern for every cycle)")
 
 
 def add_train_commands(sub: argparse._SubParsersAction) -> None:
@@ -30,6 +33,13 @@ def add_train_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("config", help="YAML configuration with a simulator driver and a neural block")
     p.add_argument("--cycles", type=_positive_int, default=110, help="900-minute cycles (default 110, the paper's)")
     p.add_argument("--seed", type=int, default=1, help="seed of the training pattern (default 1)")
+    p.add_argument(
+        "--pattern-every",
+        type=_pattern_every,
+        default=None,
+        help="a new training pattern every N cycles (the first is --seed's own); 0 repeats one pattern, the "
+        "paper's scheme (default: neural.training_pattern_every of the config, else 0)",
+    )
     p.add_argument("--checkpoint", help="where to save the weights (default: neural.checkpoint of the config)")
     p.add_argument("--fresh", action="store_true", help="ignore an existing checkpoint and start from new weights")
     p.add_argument("--out", help="folder for learning_curve.csv/png (default: the config's run.out_dir)")
@@ -96,26 +106,35 @@ def cmd_train(args: argparse.Namespace) -> int:
     if augment.state.value != "LEARNING":
         # neural.initial_state is how `edge run` starts the network; edge train always learns
         augment.enable(learning=True, reason="edge train")
-    pattern = None
     # the pattern's step sizes: the command line's, else the simulator's `amplitudes` (the same
     # the config's own scenarios use), whose defaults are the paper's 1 and 0.5
     amp = sims[0][1].amplitudes
-    configured = "amplitudes" in sims[0][1].model_fields_set
-    if args.sp_amplitude is not None or args.d_amplitude is not None or configured:
-        outs, _, dists = plant_opts.signal_names()
-        sp_amp = _one_or_each(args.sp_amplitude or amp.setpoints)
-        d_amp = _one_or_each(args.d_amplitude or amp.disturbances)
+    outs, _, dists = plant_opts.signal_names()
+    sp_amp = _one_or_each(args.sp_amplitude or amp.setpoints)
+    d_amp = _one_or_each(args.d_amplitude or amp.disturbances)
+    # the command line's --pattern-every wins over the config's neural.training_pattern_every
+    every = args.pattern_every if args.pattern_every is not None else rt.training_pattern_every
+
+    def patterns(index: int):
         try:
-            pattern = training_pattern(
+            return training_pattern(
                 [f"r_{o}" for o in outs[: len(cfg.loops)]],
                 dists,
                 seed=args.seed,
+                index=index,
                 dt=cfg.sample_period,
                 sp_amplitude=sp_amp,
                 d_amplitude=d_amp,
             )
         except ScenarioError as exc:
             raise ConfigError(f"edge train: {exc}") from None
+
+    pattern = None if every else patterns(0)
+    if every:
+        print(
+            f"a new training pattern every {every} cycle(s): {args.seed}.0 (the pattern of seed {args.seed}), "
+            f"then {args.seed}.1, {args.seed}.2, ... (output bounds and credit weights from {args.seed}.0)"
+        )
     _report_dead_times(cfg, plant_opts)
     out_dir = Path(args.out or cfg.run.out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -133,7 +152,9 @@ def cmd_train(args: argparse.Namespace) -> int:
     def progress(cycle, total) -> None:
         ratio = " ".join(f"{r:.2f}" for r in cycle.ratio)
         text = (
-            f"cycle {cycle.cycle}/{total}  ISE "
+            f"cycle {cycle.cycle}/{total}"
+            + (f" (pattern {args.seed}.{cycle.pattern})" if every else "")
+            + "  ISE "
             + " ".join(f"{v:.2f}" for v in cycle.ise)
             + f"  vs PI x{ratio}  {cycle.state}"
         )
@@ -153,6 +174,8 @@ def cmd_train(args: argparse.Namespace) -> int:
             augment=augment,
             progress=progress,
             pattern=pattern,
+            pattern_every=every,
+            patterns=patterns if every else None,
         )
     finally:
         if bar is not None:
@@ -219,9 +242,20 @@ def _report_dead_times(cfg, plant_opts) -> None:
 def _write_curve(out_dir: Path, names: list[str], result) -> None:
     with (out_dir / "learning_curve.csv").open("w", newline="", encoding="utf-8") as fh:
         w = csv.writer(fh)
-        w.writerow(["cycle", *[f"ise_{n}" for n in names], *[f"ise_pi_{n}" for n in names], "state", "rollbacks"])
+        w.writerow(
+            ["cycle", *[f"ise_{n}" for n in names], *[f"ise_pi_{n}" for n in names], "state", "rollbacks", "pattern"]
+        )
         for c in result.cycles:
-            w.writerow([c.cycle, *[f"{v:.6g}" for v in c.ise], *[f"{v:.6g}" for v in c.ise_pi], c.state, c.rollbacks])
+            w.writerow(
+                [
+                    c.cycle,
+                    *[f"{v:.6g}" for v in c.ise],
+                    *[f"{v:.6g}" for v in c.ise_pi],
+                    c.state,
+                    c.rollbacks,
+                    c.pattern,
+                ]
+            )
     try:
         import matplotlib
 

@@ -223,11 +223,12 @@ class RunConfig(StrictModel):
 
 
 class NeuralRuntimeConfig(StrictModel):
-    """The runtime side of the ``neural`` block: operator tags and checkpoints.
+    """The runtime side of the ``neural`` block: operator tags, checkpoints, how it is trained.
 
     These keys sit in the same ``neural:`` mapping as the network's own settings
     (``edge.neural.config.NeuralConfig``); they are split off before that schema sees
-    the rest, because they are about wiring and persistence, not about the network.
+    the rest, because they are about wiring, persistence and training, not about the
+    network (so they are not in its checkpoint fingerprint either).
     """
 
     enable_tag: str | None = Field(
@@ -245,6 +246,13 @@ class NeuralRuntimeConfig(StrictModel):
         le=1,
         description="edge run learns at this fraction of the training rate (eta); "
         "below 1 a trained network adapts without refitting itself to the latest pattern",
+    )
+    training_pattern_every: int = Field(
+        default=0,
+        ge=0,
+        le=100_000,
+        description="edge train: a new training pattern every this many cycles; "
+        "0 (default) repeats one pattern for every cycle, the paper's scheme (edge train --pattern-every wins)",
     )
 
     @field_validator("checkpoint_interval")

@@ -21,7 +21,10 @@ logic it trains (``edge.neural``) imports nothing from there.
 The PI-only shadow is deterministic and the pattern repeats, so once two consecutive
 shadow cycles give the same ISE (to 1e-12 relative, noise-free plant only) the shadow
 stops running and its last ISE is reused: this halves training time without changing
-any reported number beyond that tolerance.
+any reported number beyond that tolerance. With several patterns (``pattern_every``) the
+shadow runs the same new pattern as the learning controller, and the shortcut holds only
+within a block of cycles on one pattern (it restarts at every new pattern; with a new
+pattern every cycle the shadow runs every cycle).
 """
 
 from __future__ import annotations
@@ -324,6 +327,7 @@ class CycleResult:
     u_max: float  # largest |U| of the cycle
     y_max: float  # largest |Y| of the cycle
     seconds: float
+    pattern: int = 0  # index of the cycle's training pattern (``train``'s ``pattern_every``)
 
     @property
     def ratio(self) -> np.ndarray:
@@ -350,6 +354,7 @@ class TrainResult:
 
 
 ProgressCallback = Callable[[CycleResult, int], None]
+PatternMaker = Callable[[int], Scenario]  # block index -> that block's training pattern
 
 
 def train(
@@ -365,8 +370,21 @@ def train(
     progress: ProgressCallback | None = None,
     shadow: bool = True,
     baseline: bool = True,
+    pattern_every: int = 0,
+    patterns: PatternMaker | None = None,
 ) -> TrainResult:
     """Repeat the 900-minute training pattern ``cycles`` times, learning online.
+
+    ``pattern_every`` 0 (default) is the paper's scheme: one pattern for every cycle. With
+    ``pattern_every`` K >= 1 every block of K cycles runs a new pattern, ``patterns(b)`` for
+    block b (default: ``training_pattern(seed=seed, index=b)``, the seed's own pattern first,
+    then patterns from a stream no integer seed reaches, see ``training_pattern``); ``pattern``,
+    when given, must then be left out (block 0 is ``patterns(0)``). What commissioning records
+    from a pattern (``pi_action_energy`` for ``credit: coupled``, ``pi_u_span`` for the output
+    bounds) comes from block 0's pattern either way, so the network's credit weights and bounds
+    are those of a one-pattern training on ``seed`` and the checkpoint records the same data; the
+    supervisor's reference is from bump tests (no pattern), and its calibration takes the first
+    judged windows as before, whichever patterns they hold.
 
     ``augment`` continues training an existing network (e.g. loaded from a checkpoint);
     else a fresh one is built from ``cfg``. ``progress(cycle_result, cycles)`` is called
@@ -377,13 +395,26 @@ def train(
     """
     if cycles < 0:
         raise ValueError("cycles must be >= 0")
+    if pattern_every < 0:
+        raise ValueError("pattern_every must be >= 0 (0: one pattern for every cycle)")
+    if pattern_every and pattern is not None:
+        raise ValueError("give the patterns with ``patterns`` (block 0 is patterns(0)), not ``pattern``")
     start = time.perf_counter()
     p = _plant(plant, dt)
     n = _loop_count(loops, p.dt)
     if p.n_inputs - n < 0 or p.n_outputs < n:
         raise ValueError(f"the plant has {p.n_outputs} outputs and {p.n_inputs} inputs; {n} loops do not fit")
     sp, d = _names(p, n)
-    scenario = pattern or training_pattern(sp, d, seed=seed, dt=p.dt)
+    if pattern_every and patterns is None:
+
+        def patterns(block: int) -> Scenario:
+            return training_pattern(sp, d, seed=seed, index=block, dt=p.dt)
+
+    scenario = (
+        patterns(0)
+        if pattern_every and patterns is not None
+        else pattern or training_pattern(sp, d, seed=seed, dt=p.dt)
+    )
     steps = int(round(scenario.duration / p.dt))
     net = augment or NeuralController(cfg, n, len(d), p.dt)
     if augment is None and net.state is not NeuralState.LEARNING:
@@ -413,8 +444,17 @@ def train(
     last_pi: np.ndarray | None = None
     settled = False
     result = TrainResult(augment=net, controller=ctl, plant=p, loops=loops, pattern=scenario)
+    block = 0
     for c in range(cycles):
         t_cycle = time.perf_counter()
+        if pattern_every and c // pattern_every != block:
+            # a new pattern: its cycles start where the last pattern's ended (continuous
+            # operation), and the PI-only shadow runs again until it repeats within this block
+            block = c // pattern_every
+            assert patterns is not None
+            scenario = patterns(block)
+            steps = int(round(scenario.duration / p.dt))
+            last_pi, settled = None, False
         traj = simulate(p, ctl, scenario, steps)
         if not shadow:
             ise_pi = np.full(n, np.nan)
@@ -434,6 +474,7 @@ def train(
             u_max=float(np.abs(traj.u).max()),
             y_max=float(np.abs(traj.y).max()),
             seconds=time.perf_counter() - t_cycle,
+            pattern=block,
         )
         result.cycles.append(cr)
         if progress is not None:

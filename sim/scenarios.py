@@ -146,6 +146,7 @@ def training_pattern(
     d_names: Sequence[str],
     *,
     seed: int = 0,
+    index: int = 0,
     duration: float = 900 * MIN,
     dt: float = MIN,
     sp_amplitude: Amplitude = 1.0,
@@ -156,6 +157,12 @@ def training_pattern(
     """Lee & Park's pattern: consecutive random setpoint steps on each loop and
     consecutive random disturbance steps, reproducible from ``seed``.
 
+    ``index`` numbers the patterns of a multi-pattern training (``edge.training.train``'s
+    ``pattern_every``): index 0 is the pattern of ``seed`` itself; index k >= 1 draws from
+    ``SeedSequence([seed, k])``, an entropy that no integer seed below 2^32 gives (numpy pads
+    an integer seed n to the words [n, 0, ...]), so these patterns never coincide with a
+    training, adaptation or test scenario drawn from an integer seed.
+
     Levels are uniform in +/-amplitude (1 mol% setpoints, 0.5 lb/min feed for the
     Wood-Berry column: inside what the PI can reach without saturating; one number for
     all signals or one per signal, for plants whose outputs have other scales), each held for
@@ -163,7 +170,9 @@ def training_pattern(
     every signal is 0, so a repeated pattern starts where the previous cycle's plant
     was last asked to be only approximately; cycles are meant to be run back to back.
     """
-    rng = np.random.default_rng(seed)
+    if index < 0:
+        raise ScenarioError(f"training pattern index must be >= 0, got {index}")
+    rng = np.random.default_rng(seed if index == 0 else [seed, index])
     sp_amp = _amplitudes(sp_amplitude, len(sp_names), "setpoint")
     d_amp = _amplitudes(d_amplitude, len(d_names), "disturbance")
     sp = [_random_steps(rng, duration, dt, hold, a) for a in sp_amp]
@@ -171,7 +180,8 @@ def training_pattern(
     if start_at_rest:
         for changes in sp + d:
             changes[0] = (0.0, 0.0)
-    return _table(f"training-seed{seed}", sp_names, d_names, sp, d, duration)
+    name = f"training-seed{seed}" if index == 0 else f"training-seed{seed}.{index}"
+    return _table(name, sp_names, d_names, sp, d, duration)
 
 
 def servo_test(
