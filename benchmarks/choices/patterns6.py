@@ -16,7 +16,7 @@ pooled, as coupled5.py does); never a test seed.
 For each column and variant it trains the default preset plus the column's YAML for ``--cycles``
 cycles, then runs the frozen network on the validation seeds of every test kind with the guard on
 (the product's default) and off. Ratios are ISE / PI-alone ISE per output: mean, worst test, tests
-with any output above 1.0, the guard's trips. ``--curve`` also tests (mixed, seeds 1-8) snapshots of
+with any output above 1.0, the guard's trips. ``--curve`` also tests (seeds 1-8) snapshots of
 the network taken during training, and the training curve (mean training-cycle ratio per 10 cycles).
 Writes benchmarks/results/choices_patterns6.md (or ``--out``).
 """
@@ -37,8 +37,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from benchmarks.choices.coupled import case_of, f3
-from benchmarks.choices.coupled5 import evaluate_both
-from benchmarks.control_quality import DEFAULT_PRESET, VALIDATION_SEEDS, Case
+from benchmarks.choices.coupled5 import evaluate_both, shadow_margins
+from benchmarks.control_quality import DEFAULT_PRESET, VALIDATION_SEEDS, Case, fresh_copy, run
 from edge.neural import NeuralController
 from edge.training import CycleResult, pi_baseline, train
 from sim.scenarios import Scenario, training_pattern
@@ -46,11 +46,18 @@ from sim.scenarios import Scenario, training_pattern
 OUT = Path(__file__).resolve().parents[1] / "results" / "choices_patterns6.md"
 PLANTS = ("ogunnaike-ray", "wood-berry-1min", "wood-berry-3min", "vinante-luyben")
 EXTENDED_SEEDS = list(range(9, 41))  # extended validation seeds (test scenarios), for counting rare failures
-# variant -> pattern_every (0: the paper's one repeated pattern)
-VARIANTS: dict[str, int] = {
-    "one pattern (paper)": 0,
-    "every cycle": 1,
-    "every 10 cycles": 10,
+# variant -> pattern_every (0: the paper's one repeated pattern) and what it sets beside the preset and the
+# column's YAML ("cycles": a training length other than --cycles)
+VARIANTS: dict[str, dict[str, Any]] = {
+    "one pattern (paper)": {"every": 0},
+    "every cycle": {"every": 1},
+    "every 10 cycles": {"every": 10},
+    "every 5 cycles": {"every": 5},
+    "every cycle, 220 cycles": {"every": 1, "cycles": 220},
+    "one pattern, 220 cycles": {"every": 0, "cycles": 220},
+    # the guard trips only on an excess judged on 3 checks (30 min) in a row (round 5's option, default 1)
+    "one pattern, guard persist 3": {"every": 0, "guard": {"persist": 3}},
+    "every cycle, guard persist 3": {"every": 1, "guard": {"persist": 3}},
 }
 MAIN = ["one pattern (paper)", "every cycle"]
 
@@ -75,15 +82,19 @@ def maker(case: Case, seed: int) -> Any:
 
 def train_and_test(
     case: Case,
-    every: int,
+    variant: str,
     cycles: int,
     seeds: Sequence[int],
     pattern_seed: int,
     extended: bool,
     curve: Sequence[int],
+    trips: bool = False,
 ) -> dict[str, Any]:
+    settings = dict(VARIANTS[variant])
+    every = int(settings.pop("every"))
+    cycles = int(settings.pop("cycles", cycles))
     base = pi_baseline(case.plant, case.loops, dt=case.dt)
-    cfg = case.config(DEFAULT_PRESET, base)
+    cfg = case.config(DEFAULT_PRESET, base, **settings)
     aug = NeuralController(cfg, case.n_loops, case.n_dist, case.dt)
     aug.enable(learning=True, reason="training")
     snapshots: dict[int, NeuralController] = {}
@@ -134,7 +145,52 @@ def train_and_test(
     if extended and "regulatory" in case.kinds():
         ext = case_with_kinds(case, ["regulatory"])
         out["extended"] = evaluate_both(ext, aug, EXTENDED_SEEDS)["regulatory"]
+    if trips and "regulatory" in case.kinds():
+        out["trips"] = trip_rows(case, aug, [*VALIDATION_SEEDS, *EXTENDED_SEEDS], f"{variant}, pattern {pattern_seed}")
     return out
+
+
+def trip_rows(case: Case, aug: NeuralController, seeds: Sequence[int], label: str) -> list[str]:
+    """For each regulatory test on which the guard trips: when (the first check whose margin exceeds 1,
+    from a shadow guard fed the guard-off run), on which loops, the feed steps until then, and the
+    network's ISE ratio to PI alone (guard off) up to the trip and at the end, and the guard-on end."""
+    n = case.n_loops
+    out = []
+    for seed in seeds:
+        sc = case.scenario("regulatory", seed)
+        pi = run(case.loops.controller(), case.build(), sc)
+        on_net = fresh_copy(aug, False)
+        on = run(case.loops.controller(on_net), case.build(), sc)
+        assert on_net.perf_guard is not None
+        if not on_net.perf_guard.trips:
+            continue
+        off = run(case.loops.controller(fresh_copy(aug, False, guard=False)), case.build(), sc)
+        assert aug.perf_guard is not None
+        m = shadow_margins(aug.perf_guard, off, n)
+        first = int(np.argmax(np.any(m > 1.0, axis=1))) if np.any(m > 1.0) else -1
+        t_trip = (first + 1) * aug.perf_guard.cfg.check_every
+        k = int(round(t_trip / case.dt))
+        loops = ",".join(str(i + 1) for i in np.flatnonzero(m[first] > 1.0)) if first >= 0 else "?"
+        e_pi = np.cumsum((pi.r - pi.y)[:, :n] ** 2, axis=0)
+        e_off = np.cumsum((off.r - off.y)[:, :n] ** 2, axis=0)
+        at_trip = e_off[k - 1] / np.where(e_pi[k - 1] > 0, e_pi[k - 1], 1.0)
+        steps = [
+            f"{t / 60:.0f}: " + "/".join(f"{v:.2f}" for v in sc.disturbance_values[i])
+            for i, t in enumerate(sc.times)
+            if t < t_trip
+        ]
+        out.append(
+            f"| {label} | {seed} | {t_trip / 60:.0f} | {loops} | {'; '.join(steps)} | {f3(at_trip)} | "
+            f"{f3(off.ise[:n] / pi.ise[:n])} | {f3(on.ise[:n] / pi.ise[:n])} |"
+        )
+    return out
+
+
+TRIP_HEADER = [
+    "| network | seed | trip at (min) | loops | feed d1/d2 from (min) | guard off: ratio until the trip | "
+    "guard off: end | guard on: end |",
+    "|---|---|---|---|---|---|---|---|",
+]
 
 
 def case_with_kinds(case: Case, kinds: list[str]) -> Case:
@@ -174,7 +230,8 @@ def parse(argv: Sequence[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--pattern-seeds", default="0,1", help="base training pattern seeds (0 and/or 1)")
     ap.add_argument("--seeds", type=int, default=len(VALIDATION_SEEDS), help="validation seeds per kind (1-8)")
     ap.add_argument("--extended", action="store_true", help="Ogunnaike-Ray regulatory also on seeds 9-40")
-    ap.add_argument("--curve", default="", help="cycles at which to test snapshots (mixed, seeds 1-8)")
+    ap.add_argument("--trips", action="store_true", help="list the guard's trips on regulatory tests (seeds 1-40)")
+    ap.add_argument("--curve", default="", help="cycles at which to test snapshots (seeds 1-8)")
     ap.add_argument("--out", type=Path, default=OUT)
     args = ap.parse_args(argv)
     args.plants = [p for p in args.plants.split(",") if p]
@@ -191,8 +248,8 @@ def parse(argv: Sequence[str] | None = None) -> argparse.Namespace:
     if not 1 <= args.seeds <= len(VALIDATION_SEEDS):
         ap.error(f"--seeds must be 1-{len(VALIDATION_SEEDS)}")
     args.curve = [int(v) for v in args.curve.split(",") if v.strip()]
-    if any(not 1 <= c <= args.cycles for c in args.curve):
-        ap.error(f"--curve: cycles between 1 and {args.cycles}")
+    if any(c < 1 for c in args.curve):
+        ap.error("--curve: cycles >= 1")
     return args
 
 
@@ -220,10 +277,10 @@ def main(argv: Sequence[str] | None = None) -> None:
         notes: list[str] = []
         ext_lines: list[str] = []
         curve_lines: list[str] = []
+        trip_lines: list[str] = []
         for variant in args.variants:
-            every = VARIANTS[variant]
             runs = [
-                train_and_test(case, every, args.cycles, seeds, s, args.extended, args.curve)
+                train_and_test(case, variant, args.cycles, seeds, s, args.extended, args.curve, args.trips)
                 for s in args.pattern_seeds
             ]
             kinds = pooled(runs, "kinds")
@@ -238,26 +295,29 @@ def main(argv: Sequence[str] | None = None) -> None:
                 r = one["ratios"]
                 tail = r[-10:].mean(axis=0)
                 per10 = "; ".join(f"{c + 10}: {f3(r[c : c + 10].mean(axis=0))}" for c in range(0, len(r), 10))
-                means = "; ".join(f"{k} {f3(v['on'].mean(axis=0))}" for k, v in one["kinds"].items())
+                means = "; ".join(
+                    f"{k} {f3(v['on'].mean(axis=0))} (off {f3(v['off'].mean(axis=0))})" for k, v in one["kinds"].items()
+                )
                 notes.append(
-                    f"- {variant}, pattern seed {ps}: {one['patterns']} patterns, training {one['train_s']:.1f} s, "
+                    f"- {variant}, pattern seed {ps}: {len(r)} cycles, {one['patterns']} patterns, training {one['train_s']:.1f} s, "
                     f"{one['rollbacks']} rollbacks, final state {one['state']}, mean training ratio of the last 10 "
-                    f"cycles {f3(tail)}; guard on: {means}"
+                    f"cycles {f3(tail)}; guard on (off): {means}"
                 )
                 notes.append(f"  - training curve (mean ratio per 10 cycles, cycle: ratio): {per10}")
+            for one in runs:
+                trip_lines += one.get("trips", [])
             if runs[0]["curve"]:
                 for c in runs[0]["curve"]:
-                    mixed = {
-                        key: np.concatenate([r["curve"][c]["mixed"][key] for r in runs])
-                        for key in runs[0]["curve"][c]["mixed"]
-                    }
-                    curve_lines.append(row(f"{variant}, after {c} cycles", "mixed", mixed))
+                    for kind, k in pooled([r["curve"] for r in runs], c).items():
+                        curve_lines.append(row(f"{variant}, after {c} cycles", kind, k))
             print(plant, variant, {k: f3(v["on"].mean(axis=0)) for k, v in kinds.items()}, flush=True)
         lines += [""]
         if ext_lines:
             lines += ["Regulatory tests on the extended validation seeds:\n", *HEADER, *ext_lines, ""]
+        if args.trips:
+            lines += ["The guard's trips on regulatory tests (seeds 1-40):\n", *TRIP_HEADER, *trip_lines, ""]
         if curve_lines:
-            lines += ["Snapshots during training (mixed tests, seeds 1-8):\n", *HEADER, *curve_lines, ""]
+            lines += ["Snapshots during training (seeds 1-8):\n", *HEADER, *curve_lines, ""]
         lines += notes + [""]
     lines.append(f"Wall time {time.perf_counter() - t0:.0f} s.\n")
     args.out.parent.mkdir(parents=True, exist_ok=True)
