@@ -133,7 +133,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     if every:
         print(
             f"a new training pattern every {every} cycle(s): {args.seed}.0 (the pattern of seed {args.seed}), "
-            f"then {args.seed}.1, {args.seed}.2, ... (output bounds and credit weights from {args.seed}.0)"
+            f"then {args.seed}.1, {args.seed}.2, ... (output bounds and credit weights from all of them)"
         )
     _report_dead_times(cfg, plant_opts)
     out_dir = Path(args.out or cfg.run.out_dir)

@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import copy
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
@@ -254,6 +254,28 @@ def pi_u_span(plant: FOPDTMatrix, loops: PILoops, pattern: Scenario) -> np.ndarr
     return np.asarray(np.abs(u - u[0]).max(axis=0), dtype=float)
 
 
+def pi_pattern_scales(
+    plant: FOPDTMatrix, loops: PILoops, patterns: Sequence[Scenario]
+) -> tuple[np.ndarray, np.ndarray]:
+    """What commissioning records from the training patterns, over several: the mean of their
+    ``pi_action_energy`` (the expected P + D energy of a cycle, the coupled credit's weights)
+    and the median of their ``pi_u_span`` (a typical actuator travel: each span is one
+    pattern's extreme, and some patterns drive an actuator to its limit). For one pattern,
+    exactly that pattern's two values. Why several: on Ogunnaike-Ray the loops' energies of
+    training patterns 0 and 1 weigh y1 against y3 3.4 x apart (y3's energy 685 against 1626),
+    which is most of the 2.7 x between their networks on regulatory y1 (round6-patterns.md)."""
+    energies, spans = [], []
+    for sc in patterns:
+        traj, n = _pi_alone(plant, loops, sc)
+        act = (traj.up + traj.ud)[:, :n]
+        energies.append((act * act).sum(axis=0))
+        u = traj.u[:, :n]
+        spans.append(np.abs(u - u[0]).max(axis=0))
+    if not energies:
+        raise ValueError("pi_pattern_scales needs at least one pattern")
+    return np.asarray(np.mean(energies, axis=0), dtype=float), np.asarray(np.median(spans, axis=0), dtype=float)
+
+
 def pi_un_step_responses(
     plant: PlantOptions | FOPDTMatrix, loops: PILoops, *, dt: float | None = None, duration: float = 300 * MIN
 ) -> np.ndarray:
@@ -380,11 +402,13 @@ def train(
     block b (default: ``training_pattern(seed=seed, index=b)``, the seed's own pattern first,
     then patterns from a stream no integer seed reaches, see ``training_pattern``); ``pattern``,
     when given, must then be left out (block 0 is ``patterns(0)``). What commissioning records
-    from a pattern (``pi_action_energy`` for ``credit: coupled``, ``pi_u_span`` for the output
-    bounds) comes from block 0's pattern either way, so the network's credit weights and bounds
-    are those of a one-pattern training on ``seed`` and the checkpoint records the same data; the
-    supervisor's reference is from bump tests (no pattern), and its calibration takes the first
-    judged windows as before, whichever patterns they hold.
+    from the pattern (``pi_action_energy`` for ``credit: coupled``, ``pi_u_span`` for the output
+    bounds) then comes from every pattern the training runs (``pi_pattern_scales``: the mean
+    energy, the median span), so the credit's weights and the bounds are those of the training's
+    distribution of patterns, not of one draw; the checkpoint records them as before (same
+    arrays, other values). The supervisor's reference and the guard's responses are from bump
+    tests (no pattern); the supervisor's calibration takes the first judged windows as before,
+    whichever patterns they hold.
 
     ``augment`` continues training an existing network (e.g. loaded from a checkpoint);
     else a fresh one is built from ``cfg``. ``progress(cycle_result, cycles)`` is called
@@ -410,11 +434,12 @@ def train(
         def patterns(block: int) -> Scenario:
             return training_pattern(sp, d, seed=seed, index=block, dt=p.dt)
 
-    scenario = (
-        patterns(0)
-        if pattern_every and patterns is not None
-        else pattern or training_pattern(sp, d, seed=seed, dt=p.dt)
-    )
+    if pattern_every:
+        assert patterns is not None
+        blocks = [patterns(b) for b in range(max(1, -(-cycles // pattern_every)))]
+    else:
+        blocks = [pattern or training_pattern(sp, d, seed=seed, dt=p.dt)]
+    scenario = blocks[0]
     steps = int(round(scenario.duration / p.dt))
     net = augment or NeuralController(cfg, n, len(d), p.dt)
     if augment is None and net.state is not NeuralState.LEARNING:
@@ -430,11 +455,15 @@ def train(
         adapt.set_responses(adapt_responses(p, loops, duration=adapt.cfg.response_time), "simulator")
     if baseline and net.safe and net.cfg.credit == "response" and net.credit_responses is None:
         net.set_credit_responses(pi_pulse_responses(p, loops, horizon=net.cfg.credit_horizon), "simulator")
-    if baseline and net.safe and net.cfg.credit == "coupled" and net.credit_matrix is None:
-        matrix = pi_pulse_responses(p, loops, horizon=net.cfg.credit_horizon, full=True)
-        net.set_credit_responses(matrix, "simulator", energy=pi_action_energy(p, loops, scenario))
-    if baseline and net.safe and net.cfg.output_range != "alpha" and net.u_span is None:
-        net.set_output_range(pi_u_span(p, loops, scenario), "simulator")
+    need_energy = baseline and net.safe and net.cfg.credit == "coupled" and net.credit_matrix is None
+    need_span = baseline and net.safe and net.cfg.output_range != "alpha" and net.u_span is None
+    if need_energy or need_span:
+        energy, span = pi_pattern_scales(p, loops, blocks)
+        if need_energy:
+            matrix = pi_pulse_responses(p, loops, horizon=net.cfg.credit_horizon, full=True)
+            net.set_credit_responses(matrix, "simulator", energy=energy)
+        if need_span:
+            net.set_output_range(span, "simulator")
     # on the simulator the network may be worse than PI while it learns: the guard waits
     suspended, net.guard_suspended = net.guard_suspended, True
     ctl = loops.controller(net)
@@ -451,8 +480,7 @@ def train(
             # a new pattern: its cycles start where the last pattern's ended (continuous
             # operation), and the PI-only shadow runs again until it repeats within this block
             block = c // pattern_every
-            assert patterns is not None
-            scenario = patterns(block)
+            scenario = blocks[block]
             steps = int(round(scenario.duration / p.dt))
             last_pi, settled = None, False
         traj = simulate(p, ctl, scenario, steps)

@@ -72,17 +72,25 @@ def test_training_runs_a_new_pattern_per_block_and_the_shadow_runs_it_too() -> N
     assert default.pattern is not None and default.pattern.name == "training-seed0"
 
 
-def test_commissioning_data_come_from_block_zero() -> None:
-    """The coupled credit's energies and the output bounds' U spans are recorded from the seed's own
-    pattern, as in a one-pattern training, so the checkpoint holds the same data."""
+def test_commissioning_data_come_from_every_pattern_trained_on() -> None:
+    """The coupled credit's energies and the output bounds' U spans are recorded from the patterns
+    the training runs (mean energy, median span); with one pattern, from that pattern as before."""
     plant, loops = PlantOptions(), wood_berry_loops(DT)
     cfg = NeuralConfig(credit="coupled", output_range="pattern")
-    res = train(plant, loops, cfg, 2, dt=DT, seed=1, pattern_every=1)
-    aug = res.augment
-    assert aug is not None and aug.credit_energy is not None and aug.u_span is not None
-    own = training_pattern(SP, D, seed=1, dt=DT)
-    assert np.allclose(aug.credit_energy, pi_action_energy(plant.build(DT), loops, own))
-    assert np.allclose(aug.u_span, pi_u_span(plant.build(DT), loops, own))
+    own = [training_pattern(SP, D, seed=1, index=k, dt=DT) for k in range(3)]
+    energies = [pi_action_energy(plant.build(DT), loops, sc) for sc in own]
+    spans = [pi_u_span(plant.build(DT), loops, sc) for sc in own]
+    one = train(plant, loops, cfg, 1, dt=DT, seed=1).augment
+    assert one is not None and one.credit_energy is not None and one.u_span is not None
+    assert np.array_equal(one.credit_energy, energies[0]) and np.array_equal(one.u_span, spans[0])
+    many = train(plant, loops, cfg, 3, dt=DT, seed=1, pattern_every=1).augment
+    assert many is not None and many.credit_energy is not None and many.u_span is not None
+    assert np.allclose(many.credit_energy, np.mean(energies, axis=0))
+    assert np.allclose(many.u_span, np.median(spans, axis=0))
+    assert not np.allclose(many.credit_energy, energies[0], rtol=1e-3)
+    # three cycles in blocks of two: two patterns
+    two = train(plant, loops, cfg, 3, dt=DT, seed=1, pattern_every=2).augment
+    assert two is not None and np.allclose(two.credit_energy, np.mean(energies[:2], axis=0))  # type: ignore[arg-type]
 
 
 def test_pattern_every_errors() -> None:

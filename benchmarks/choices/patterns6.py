@@ -8,10 +8,11 @@ reaches: disjoint from the validation, adaptation and test scenarios). Validatio
 extended validation seeds 9-40); training pattern seeds 0 and 1 (one network each, their tests
 pooled, as coupled5.py does); never a test seed.
 
-    nice -n 10 python benchmarks/choices/patterns6.py                  # MAIN (~12 min)
-    python benchmarks/choices/patterns6.py --plants ogunnaike-ray --variants "every cycle" --extended
-    python benchmarks/choices/patterns6.py --plants ogunnaike-ray --variants "every cycle" --cycles 220 \\
-        --curve 55,110,165,220 --out benchmarks/results/choices_patterns6_curve.md
+    nice -n 10 python benchmarks/choices/patterns6.py        # DEFAULT_VARIANTS on the four columns (~8 min)
+    python benchmarks/choices/patterns6.py --plants ogunnaike-ray --variants "every cycle" --trips --seeds 1 \
+        --out benchmarks/results/choices_patterns6_trips.md                  # when and why the guard trips
+    python benchmarks/choices/patterns6.py --variants "every cycle, 220 cycles" --curve 55,110,165 \
+        --out benchmarks/results/choices_patterns6_curve.md                  # learning curve
 
 For each column and variant it trains the default preset plus the column's YAML for ``--cycles``
 cycles, then runs the frozen network on the validation seeds of every test kind with the guard on
@@ -40,7 +41,7 @@ from benchmarks.choices.coupled import case_of, f3
 from benchmarks.choices.coupled5 import evaluate_both, shadow_margins
 from benchmarks.control_quality import DEFAULT_PRESET, VALIDATION_SEEDS, Case, fresh_copy, run
 from edge.neural import NeuralController
-from edge.training import CycleResult, pi_baseline, train
+from edge.training import CycleResult, pi_action_energy, pi_baseline, pi_pulse_responses, pi_u_span, train
 from sim.scenarios import Scenario, training_pattern
 
 OUT = Path(__file__).resolve().parents[1] / "results" / "choices_patterns6.md"
@@ -58,8 +59,23 @@ VARIANTS: dict[str, dict[str, Any]] = {
     # the guard trips only on an excess judged on 3 checks (30 min) in a row (round 5's option, default 1)
     "one pattern, guard persist 3": {"every": 0, "guard": {"persist": 3}},
     "every cycle, guard persist 3": {"every": 1, "guard": {"persist": 3}},
+    # what commissioning records from the patterns (coupled credit energies, U spans of the output bounds):
+    # ``train`` with several patterns takes them from every pattern it runs (mean energy, median span);
+    # "commission": N presets them from the first N patterns of the base seed's stream instead (1: the
+    # base pattern alone, as the first version of the option did)
+    "every cycle, commissioning from block 0": {"every": 1, "commission": 1},
+    "one pattern, commissioning 20": {"every": 0, "commission": 20},
+    "every cycle, commissioning 20": {"every": 1, "commission": 20},
 }
 MAIN = ["one pattern (paper)", "every cycle"]
+# what runs without --variants (about 8 min)
+DEFAULT_VARIANTS = {
+    "ogunnaike-ray": [*MAIN, "every cycle, commissioning from block 0", "one pattern, commissioning 20"],
+    "wood-berry-1min": MAIN,
+    "wood-berry-3min": MAIN,
+    "vinante-luyben": MAIN,
+}
+EXTENDED_PLANTS = ("ogunnaike-ray",)  # where --extended (on by default) adds seeds 9-40 to the regulatory tests
 
 
 def maker(case: Case, seed: int) -> Any:
@@ -93,10 +109,13 @@ def train_and_test(
     settings = dict(VARIANTS[variant])
     every = int(settings.pop("every"))
     cycles = int(settings.pop("cycles", cycles))
+    commission = settings.pop("commission", None)
     base = pi_baseline(case.plant, case.loops, dt=case.dt)
     cfg = case.config(DEFAULT_PRESET, base, **settings)
     aug = NeuralController(cfg, case.n_loops, case.n_dist, case.dt)
     aug.enable(learning=True, reason="training")
+    if commission is not None:
+        commissioned(case, aug, [maker(case, pattern_seed)(k) for k in range(int(commission))])
     snapshots: dict[int, NeuralController] = {}
 
     def progress(cr: CycleResult, total: int) -> None:
@@ -142,12 +161,25 @@ def train_and_test(
         "patterns": len({c.pattern for c in res.cycles}),
         "curve": {c: evaluate_both(case, snapshots[c], VALIDATION_SEEDS) for c in sorted(snapshots)},
     }
-    if extended and "regulatory" in case.kinds():
+    if extended and case.name in EXTENDED_PLANTS:
         ext = case_with_kinds(case, ["regulatory"])
         out["extended"] = evaluate_both(ext, aug, EXTENDED_SEEDS)["regulatory"]
     if trips and "regulatory" in case.kinds():
         out["trips"] = trip_rows(case, aug, [*VALIDATION_SEEDS, *EXTENDED_SEEDS], f"{variant}, pattern {pattern_seed}")
     return out
+
+
+def commissioned(case: Case, aug: NeuralController, patterns: Sequence[Scenario]) -> None:
+    """Record on ``aug`` what ``train`` records from its one pattern, from several: the coupled
+    credit's PI-only P + D energies (their mean over the patterns) and the U spans of the output
+    bounds (their median), before ``train`` (which then keeps them)."""
+    plant = case.build()
+    if aug.safe and aug.cfg.credit == "coupled":
+        energy = np.mean([pi_action_energy(plant, case.loops, sc) for sc in patterns], axis=0)
+        matrix = pi_pulse_responses(plant, case.loops, horizon=aug.cfg.credit_horizon, full=True)
+        aug.set_credit_responses(matrix, "simulator", energy=energy)
+    if aug.safe and aug.cfg.output_range != "alpha":
+        aug.set_output_range(np.median([pi_u_span(plant, case.loops, sc) for sc in patterns], axis=0), "simulator")
 
 
 def trip_rows(case: Case, aug: NeuralController, seeds: Sequence[int], label: str) -> list[str]:
@@ -225,11 +257,16 @@ HEADER = [
 def parse(argv: Sequence[str] | None = None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--plants", default=",".join(PLANTS), help=f"columns (comma-separated; {', '.join(PLANTS)})")
-    ap.add_argument("--variants", default="", help=f"';'-separated (default: {'; '.join(MAIN)})")
+    ap.add_argument("--variants", default="", help="';'-separated (default: DEFAULT_VARIANTS)")
     ap.add_argument("--cycles", type=int, default=110, help="training cycles of 900 min")
     ap.add_argument("--pattern-seeds", default="0,1", help="base training pattern seeds (0 and/or 1)")
     ap.add_argument("--seeds", type=int, default=len(VALIDATION_SEEDS), help="validation seeds per kind (1-8)")
-    ap.add_argument("--extended", action="store_true", help="Ogunnaike-Ray regulatory also on seeds 9-40")
+    ap.add_argument(
+        "--extended",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="Ogunnaike-Ray's regulatory tests also on the extended validation seeds 9-40 (default on)",
+    )
     ap.add_argument("--trips", action="store_true", help="list the guard's trips on regulatory tests (seeds 1-40)")
     ap.add_argument("--curve", default="", help="cycles at which to test snapshots (seeds 1-8)")
     ap.add_argument("--out", type=Path, default=OUT)
@@ -238,7 +275,7 @@ def parse(argv: Sequence[str] | None = None) -> argparse.Namespace:
     args.pattern_seeds = [int(v) for v in args.pattern_seeds.split(",") if v.strip()]
     if not args.pattern_seeds or any(v not in (0, 1) for v in args.pattern_seeds):
         ap.error("--pattern-seeds: 0 and/or 1 (the allowed training pattern seeds)")
-    args.variants = [v.strip() for v in args.variants.split(";") if v.strip()] or MAIN
+    args.variants = [v.strip() for v in args.variants.split(";") if v.strip()]
     for v in args.variants:
         if v not in VARIANTS:
             ap.error(f"unknown variant {v!r} (known: {', '.join(VARIANTS)})")
@@ -278,7 +315,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         ext_lines: list[str] = []
         curve_lines: list[str] = []
         trip_lines: list[str] = []
-        for variant in args.variants:
+        for variant in args.variants or DEFAULT_VARIANTS[plant]:
             runs = [
                 train_and_test(case, variant, args.cycles, seeds, s, args.extended, args.curve, args.trips)
                 for s in args.pattern_seeds
