@@ -25,7 +25,7 @@ log = logging.getLogger("edge.train")
 
 
 _positive_int = int_in_range(1, 100_000, "cycles")
-_pattern_every = int_in_range(0, 100_000, "--pattern-every", " (0: one pattern for every cycle)")
+_pattern_every = int_in_range(0, 100_000, "cycles per pattern", " (0: one pattern for every cycle)")
 
 
 def add_train_commands(sub: argparse._SubParsersAction) -> None:
@@ -189,8 +189,10 @@ def cmd_train(args: argparse.Namespace) -> int:
         f"rollbacks {last.rollbacks}"
     )
     for i, name in enumerate(names):
+        # with several patterns two cycles' ISEs are not comparable: each is given with its own PI-only ISE
+        was = f" (PI alone {first.ise_pi[i]:.3f}, ratio {first.ratio[i]:.2f})" if every else ""
         print(
-            f"ISE {name}: cycle 1 {first.ise[i]:.3f} -> cycle {last.cycle} {last.ise[i]:.3f} "
+            f"ISE {name}: cycle 1 {first.ise[i]:.3f}{was} -> cycle {last.cycle} {last.ise[i]:.3f} "
             f"(PI alone {last.ise_pi[i]:.3f}, ratio {last.ratio[i]:.2f})"
         )
     _report_credit(augment, result, names)

@@ -41,7 +41,15 @@ from benchmarks.choices.coupled import case_of, f3
 from benchmarks.choices.coupled5 import evaluate_both, shadow_margins
 from benchmarks.control_quality import DEFAULT_PRESET, VALIDATION_SEEDS, Case, fresh_copy, run
 from edge.neural import NeuralController
-from edge.training import CycleResult, pi_action_energy, pi_baseline, pi_pulse_responses, pi_u_span, train
+from edge.training import (
+    CycleResult,
+    pi_action_energy,
+    pi_baseline,
+    pi_pattern_scales,
+    pi_pulse_responses,
+    pi_u_span,
+    train,
+)
 from sim.scenarios import Scenario, training_pattern
 
 OUT = Path(__file__).resolve().parents[1] / "results" / "choices_patterns6.md"
@@ -218,6 +226,32 @@ def trip_rows(case: Case, aug: NeuralController, seeds: Sequence[int], label: st
     return out
 
 
+def scale_lines(case: Case, seeds: Sequence[int], n_patterns: int = 110) -> list[str]:
+    """What commissioning records from single patterns and from a multi-pattern training: each loop's
+    PI-only P + D energy and U span on the base pattern, their range over the first 20 patterns of the
+    stream, and the mean energy / median span over ``n_patterns`` (what ``train`` records for a new
+    pattern every cycle over that many cycles)."""
+    plant = case.build()
+    lines = [
+        "| base seed | quantity | base pattern | first 20 patterns: min - max | over 110: mean energy / median span |",
+        "|---|---|---|---|---|",
+    ]
+    for seed in seeds:
+        mk = maker(case, seed)
+        patterns = [mk(k) for k in range(n_patterns)]
+        energy = np.array([pi_action_energy(plant, case.loops, sc) for sc in patterns])
+        span = np.array([pi_u_span(plant, case.loops, sc) for sc in patterns])
+        e_mean, s_med = pi_pattern_scales(plant, case.loops, patterns)
+        for name, v, whole in (("P + D energy", energy, e_mean), ("U span", span, s_med)):
+            rng = " / ".join(f"{lo:.4g}-{hi:.4g}" for lo, hi in zip(v[:20].min(axis=0), v[:20].max(axis=0)))
+            lines.append(f"| {seed} | {name} | {g4(v[0])} | {rng} | {g4(whole)} |")
+    return lines + [""]
+
+
+def g4(v: np.ndarray) -> str:
+    return " / ".join(f"{x:.4g}" for x in v)
+
+
 TRIP_HEADER = [
     "| network | seed | trip at (min) | loops | feed d1/d2 from (min) | guard off: ratio until the trip | "
     "guard off: end | guard on: end |",
@@ -257,7 +291,7 @@ HEADER = [
 def parse(argv: Sequence[str] | None = None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--plants", default=",".join(PLANTS), help=f"columns (comma-separated; {', '.join(PLANTS)})")
-    ap.add_argument("--variants", default="", help="';'-separated (default: DEFAULT_VARIANTS)")
+    ap.add_argument("--variants", default="", help="';'-separated (default: DEFAULT_VARIANTS; 'none': no training)")
     ap.add_argument("--cycles", type=int, default=110, help="training cycles of 900 min")
     ap.add_argument("--pattern-seeds", default="0,1", help="base training pattern seeds (0 and/or 1)")
     ap.add_argument("--seeds", type=int, default=len(VALIDATION_SEEDS), help="validation seeds per kind (1-8)")
@@ -268,6 +302,7 @@ def parse(argv: Sequence[str] | None = None) -> argparse.Namespace:
         help="Ogunnaike-Ray's regulatory tests also on the extended validation seeds 9-40 (default on)",
     )
     ap.add_argument("--trips", action="store_true", help="list the guard's trips on regulatory tests (seeds 1-40)")
+    ap.add_argument("--scales", action="store_true", help="also tabulate the commissioning data of the patterns")
     ap.add_argument("--curve", default="", help="cycles at which to test snapshots (seeds 1-8)")
     ap.add_argument("--out", type=Path, default=OUT)
     args = ap.parse_args(argv)
@@ -277,7 +312,7 @@ def parse(argv: Sequence[str] | None = None) -> argparse.Namespace:
         ap.error("--pattern-seeds: 0 and/or 1 (the allowed training pattern seeds)")
     args.variants = [v.strip() for v in args.variants.split(";") if v.strip()]
     for v in args.variants:
-        if v not in VARIANTS:
+        if v not in VARIANTS and args.variants != ["none"]:
             ap.error(f"unknown variant {v!r} (known: {', '.join(VARIANTS)})")
     for p in args.plants:
         if p not in PLANTS:
@@ -310,12 +345,16 @@ def main(argv: Sequence[str] | None = None) -> None:
     ]
     for plant in args.plants:
         case = case_of(plant)
-        lines += [f"## {plant}\n", *HEADER]
+        lines += [f"## {plant}\n"]
+        if args.scales:
+            lines += ["What commissioning records, per loop (PI alone on the training patterns):\n"]
+            lines += scale_lines(case, args.pattern_seeds)
+        lines += [*HEADER] if args.variants != ["none"] else []
         notes: list[str] = []
         ext_lines: list[str] = []
         curve_lines: list[str] = []
         trip_lines: list[str] = []
-        for variant in args.variants or DEFAULT_VARIANTS[plant]:
+        for variant in [] if args.variants == ["none"] else args.variants or DEFAULT_VARIANTS[plant]:
             runs = [
                 train_and_test(case, variant, args.cycles, seeds, s, args.extended, args.curve, args.trips)
                 for s in args.pattern_seeds
