@@ -105,6 +105,9 @@ class Case:
     d_amplitude: float | list[float] = 0.5
     dmc_channels: list[list[FOPDT | None]] | None = None
     source: str = ""
+    # the YAML's neural.training_pattern_every (how `edge train` trains the default network there):
+    # 0, one repeated pattern, the paper's; K >= 1, a new pattern every K cycles (edge.training.train)
+    pattern_every: int = 0
 
     @property
     def names(self) -> tuple[list[str], list[str]]:
@@ -126,11 +129,18 @@ class Case:
     def kinds(self) -> list[str]:
         return [k for k in KINDS if self.n_dist or k == "servo"]
 
-    def pattern(self, seed: int = TRAINING_SEED) -> Scenario:
+    def pattern(self, seed: int = TRAINING_SEED, index: int = 0) -> Scenario:
         sp, d = self.names
         return training_pattern(
-            sp, d, seed=seed, dt=self.dt, sp_amplitude=self.sp_amplitude, d_amplitude=self.d_amplitude
+            sp, d, seed=seed, index=index, dt=self.dt, sp_amplitude=self.sp_amplitude, d_amplitude=self.d_amplitude
         )
+
+    def training(self, seed: int = TRAINING_SEED) -> dict[str, Any]:
+        """``train``'s pattern arguments for the default network, as `edge train` trains it on this
+        column's YAML: its one pattern, or with ``pattern_every`` a new one every so many cycles."""
+        if not self.pattern_every:
+            return {"pattern": self.pattern(seed)}
+        return {"pattern_every": self.pattern_every, "patterns": lambda k: self.pattern(seed, k)}
 
     def config(self, preset: str, baseline: Any = None, **extra: Any) -> NeuralConfig:
         settings = {**self.network, **extra} if preset == DEFAULT_PRESET else dict(extra)
@@ -162,6 +172,14 @@ def yaml_network(path: Path) -> dict[str, Any]:
     return network
 
 
+def yaml_pattern_every(path: Path) -> int:
+    """neural.training_pattern_every of a config (0 when not set: one repeated pattern)."""
+    from edge.config import load_config
+
+    rt = load_config(str(path)).neural_runtime()
+    return rt.training_pattern_every if rt is not None else 0
+
+
 def runtime_rate_scale(path: Path = CONFIG) -> float:
     """neural.learning_rate_scale of a config: the rate `edge run` keeps learning at."""
     import yaml
@@ -181,6 +199,7 @@ def wood_berry(dt: float) -> Case:
         network=yaml_network(CONFIG),
         dmc_channels=wood_berry_channels(),  # type: ignore[arg-type]
         source="config/woodberry-neural.yaml",
+        pattern_every=yaml_pattern_every(CONFIG),
     )
 
 
@@ -200,6 +219,7 @@ def from_config(name: str) -> Case:
         n_dist=len(cfg.disturbances),
         network=yaml_network(path),
         source=f"config/{name}-neural.yaml",
+        pattern_every=yaml_pattern_every(path),
         # the test signals' sizes (the test's choice, not the controller's): the simulator's
         # `amplitudes` in the YAML, steps the PI follows without saturating its outputs
         sp_amplitude=sim.amplitudes.setpoints,
@@ -392,7 +412,7 @@ def wood_berry_section(rep: Report, args: argparse.Namespace, dt_min: float, rat
     base = pi_baseline(case.plant, case.loops, dt=case.dt)
     cfg = case.config(DEFAULT_PRESET, base)
     t0 = time.perf_counter()
-    default = train(case.plant, case.loops, cfg, args.cycles, dt=case.dt, pattern=case.pattern())
+    default = train(case.plant, case.loops, cfg, args.cycles, dt=case.dt, **case.training())
     wall = time.perf_counter() - t0
     literal = train(
         case.plant, case.loops, case.config(LITERAL_PRESET), args.cycles, dt=case.dt, pattern=case.pattern()
@@ -461,7 +481,7 @@ def other_plant_section(rep: Report, args: argparse.Namespace, name: str) -> dic
     base = pi_baseline(case.plant, case.loops, dt=case.dt)
     cfg = case.config(DEFAULT_PRESET, base)
     t0 = time.perf_counter()
-    res = train(case.plant, case.loops, cfg, args.cycles, dt=case.dt, pattern=case.pattern())
+    res = train(case.plant, case.loops, cfg, args.cycles, dt=case.dt, **case.training())
     wall = time.perf_counter() - t0
     learning_curve_plot(args.out, name, {"default": res})
     rate = runtime_rate_scale(ROOT / case.source)
@@ -555,7 +575,7 @@ def adaptation_section(rep: Report, args: argparse.Namespace, wb: dict[str, Any]
             case.config(DEFAULT_PRESET, base),
             args.retrain_cycles,
             dt=case.dt,
-            pattern=case.pattern(),
+            **case.training(),
         )
         retrained, _ = windows_of(fresh_copy(net(re), False))
         rows = [
