@@ -113,6 +113,7 @@ def train_and_test(
     extended: bool,
     curve: Sequence[int],
     trips: bool = False,
+    extended_all: bool = False,
 ) -> dict[str, Any]:
     settings = dict(VARIANTS[variant])
     every = int(settings.pop("every"))
@@ -169,9 +170,9 @@ def train_and_test(
         "patterns": len({c.pattern for c in res.cycles}),
         "curve": {c: evaluate_both(case, snapshots[c], VALIDATION_SEEDS) for c in sorted(snapshots)},
     }
-    if extended and case.name in EXTENDED_PLANTS:
-        ext = case_with_kinds(case, ["regulatory"])
-        out["extended"] = evaluate_both(ext, aug, EXTENDED_SEEDS)["regulatory"]
+    ext_kinds = case.kinds() if extended_all else ["regulatory"] if extended and case.name in EXTENDED_PLANTS else []
+    if ext_kinds:
+        out["extended"] = evaluate_both(case_with_kinds(case, ext_kinds), aug, EXTENDED_SEEDS)
     if trips and "regulatory" in case.kinds():
         out["trips"] = trip_rows(case, aug, [*VALIDATION_SEEDS, *EXTENDED_SEEDS], f"{variant}, pattern {pattern_seed}")
     return out
@@ -301,6 +302,7 @@ def parse(argv: Sequence[str] | None = None) -> argparse.Namespace:
         default=True,
         help="Ogunnaike-Ray's regulatory tests also on the extended validation seeds 9-40 (default on)",
     )
+    ap.add_argument("--extended-all", action="store_true", help="every plant's every test kind also on seeds 9-40")
     ap.add_argument("--trips", action="store_true", help="list the guard's trips on regulatory tests (seeds 1-40)")
     ap.add_argument("--scales", action="store_true", help="also tabulate the commissioning data of the patterns")
     ap.add_argument("--curve", default="", help="cycles at which to test snapshots (seeds 1-8)")
@@ -334,7 +336,9 @@ def main(argv: Sequence[str] | None = None) -> None:
         "Command: `nice -n 10 python benchmarks/choices/patterns6.py " + shlex.join(sys.argv[1:]) + "`\n",
         f"Validation seeds {list(seeds)}"
         + (
-            f" (Ogunnaike-Ray regulatory also on extended validation seeds {EXTENDED_SEEDS[0]}-{EXTENDED_SEEDS[-1]})"
+            f" (every test kind also on the extended validation seeds {EXTENDED_SEEDS[0]}-{EXTENDED_SEEDS[-1]})"
+            if args.extended_all
+            else f" (Ogunnaike-Ray regulatory also on extended validation seeds {EXTENDED_SEEDS[0]}-{EXTENDED_SEEDS[-1]})"
             if args.extended
             else ""
         )
@@ -356,17 +360,19 @@ def main(argv: Sequence[str] | None = None) -> None:
         trip_lines: list[str] = []
         for variant in [] if args.variants == ["none"] else args.variants or DEFAULT_VARIANTS[plant]:
             runs = [
-                train_and_test(case, variant, args.cycles, seeds, s, args.extended, args.curve, args.trips)
+                train_and_test(
+                    case, variant, args.cycles, seeds, s, args.extended, args.curve, args.trips, args.extended_all
+                )
                 for s in args.pattern_seeds
             ]
             kinds = pooled(runs, "kinds")
             for kind, k in kinds.items():
                 lines.append(row(variant, kind, k))
             if "extended" in runs[0]:
-                ext = {key: np.concatenate([r["extended"][key] for r in runs]) for key in runs[0]["extended"]}
-                ext_lines.append(row(variant, "regulatory 9-40", ext))
-                both = {key: np.concatenate([kinds["regulatory"][key], ext[key]]) for key in ext}
-                ext_lines.append(row(variant, "regulatory 1-40", both))
+                for kind, ext in pooled(runs, "extended").items():
+                    ext_lines.append(row(variant, f"{kind} 9-40", ext))
+                    both = {key: np.concatenate([kinds[kind][key], ext[key]]) for key in ext}
+                    ext_lines.append(row(variant, f"{kind} 1-40", both))
             for ps, one in zip(args.pattern_seeds, runs):
                 r = one["ratios"]
                 tail = r[-10:].mean(axis=0)
@@ -389,7 +395,7 @@ def main(argv: Sequence[str] | None = None) -> None:
             print(plant, variant, {k: f3(v["on"].mean(axis=0)) for k, v in kinds.items()}, flush=True)
         lines += [""]
         if ext_lines:
-            lines += ["Regulatory tests on the extended validation seeds:\n", *HEADER, *ext_lines, ""]
+            lines += ["Tests on the extended validation seeds:\n", *HEADER, *ext_lines, ""]
         if args.trips:
             lines += ["The guard's trips on regulatory tests (seeds 1-40):\n", *TRIP_HEADER, *trip_lines, ""]
         if curve_lines:
