@@ -21,14 +21,17 @@ logic it trains (``edge.neural``) imports nothing from there.
 The PI-only shadow is deterministic and the pattern repeats, so once two consecutive
 shadow cycles give the same ISE (to 1e-12 relative, noise-free plant only) the shadow
 stops running and its last ISE is reused: this halves training time without changing
-any reported number beyond that tolerance.
+any reported number beyond that tolerance. With several patterns (``pattern_every``) the
+shadow runs the same new pattern as the learning controller, and the shortcut holds only
+within a block of cycles on one pattern (it restarts at every new pattern; with a new
+pattern every cycle the shadow runs every cycle).
 """
 
 from __future__ import annotations
 
 import copy
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
@@ -251,6 +254,28 @@ def pi_u_span(plant: FOPDTMatrix, loops: PILoops, pattern: Scenario) -> np.ndarr
     return np.asarray(np.abs(u - u[0]).max(axis=0), dtype=float)
 
 
+def pi_pattern_scales(
+    plant: FOPDTMatrix, loops: PILoops, patterns: Sequence[Scenario]
+) -> tuple[np.ndarray, np.ndarray]:
+    """What commissioning records from the training patterns, over several: the mean of their
+    ``pi_action_energy`` (the expected P + D energy of a cycle, the coupled credit's weights)
+    and the median of their ``pi_u_span`` (a typical actuator travel: each span is one
+    pattern's extreme, and some patterns drive an actuator to its limit). For one pattern,
+    exactly that pattern's two values. Why several: on Ogunnaike-Ray the loops' energies of
+    training patterns 0 and 1 weigh y1 against y3 3.4 x apart (y3's energy 685 against 1626),
+    which is most of the 2.7 x between their networks on regulatory y1 (round6-patterns.md)."""
+    energies, spans = [], []
+    for sc in patterns:
+        traj, n = _pi_alone(plant, loops, sc)
+        act = (traj.up + traj.ud)[:, :n]
+        energies.append((act * act).sum(axis=0))
+        u = traj.u[:, :n]
+        spans.append(np.abs(u - u[0]).max(axis=0))
+    if not energies:
+        raise ValueError("pi_pattern_scales needs at least one pattern")
+    return np.asarray(np.mean(energies, axis=0), dtype=float), np.asarray(np.median(spans, axis=0), dtype=float)
+
+
 def pi_un_step_responses(
     plant: PlantOptions | FOPDTMatrix, loops: PILoops, *, dt: float | None = None, duration: float = 300 * MIN
 ) -> np.ndarray:
@@ -324,6 +349,7 @@ class CycleResult:
     u_max: float  # largest |U| of the cycle
     y_max: float  # largest |Y| of the cycle
     seconds: float
+    pattern: int = 0  # index of the cycle's training pattern (``train``'s ``pattern_every``)
 
     @property
     def ratio(self) -> np.ndarray:
@@ -350,6 +376,7 @@ class TrainResult:
 
 
 ProgressCallback = Callable[[CycleResult, int], None]
+PatternMaker = Callable[[int], Scenario]  # block index -> that block's training pattern
 
 
 def train(
@@ -365,8 +392,23 @@ def train(
     progress: ProgressCallback | None = None,
     shadow: bool = True,
     baseline: bool = True,
+    pattern_every: int = 0,
+    patterns: PatternMaker | None = None,
 ) -> TrainResult:
     """Repeat the 900-minute training pattern ``cycles`` times, learning online.
+
+    ``pattern_every`` 0 (default) is the paper's scheme: one pattern for every cycle. With
+    ``pattern_every`` K >= 1 every block of K cycles runs a new pattern, ``patterns(b)`` for
+    block b (default: ``training_pattern(seed=seed, index=b)``, the seed's own pattern first,
+    then patterns from a stream no integer seed reaches, see ``training_pattern``); ``pattern``,
+    when given, must then be left out (block 0 is ``patterns(0)``). What commissioning records
+    from the pattern (``pi_action_energy`` for ``credit: coupled``, ``pi_u_span`` for the output
+    bounds) then comes from every pattern the training runs (``pi_pattern_scales``: the mean
+    energy, the median span), so the credit's weights and the bounds are those of the training's
+    distribution of patterns, not of one draw; the checkpoint records them as before (same
+    arrays, other values). The supervisor's reference and the guard's responses are from bump
+    tests (no pattern); the supervisor's calibration takes the first judged windows as before,
+    whichever patterns they hold.
 
     ``augment`` continues training an existing network (e.g. loaded from a checkpoint);
     else a fresh one is built from ``cfg``. ``progress(cycle_result, cycles)`` is called
@@ -377,13 +419,27 @@ def train(
     """
     if cycles < 0:
         raise ValueError("cycles must be >= 0")
+    if pattern_every < 0:
+        raise ValueError("pattern_every must be >= 0 (0: one pattern for every cycle)")
+    if pattern_every and pattern is not None:
+        raise ValueError("give the patterns with ``patterns`` (block 0 is patterns(0)), not ``pattern``")
     start = time.perf_counter()
     p = _plant(plant, dt)
     n = _loop_count(loops, p.dt)
     if p.n_inputs - n < 0 or p.n_outputs < n:
         raise ValueError(f"the plant has {p.n_outputs} outputs and {p.n_inputs} inputs; {n} loops do not fit")
     sp, d = _names(p, n)
-    scenario = pattern or training_pattern(sp, d, seed=seed, dt=p.dt)
+    if pattern_every and patterns is None:
+
+        def patterns(block: int) -> Scenario:
+            return training_pattern(sp, d, seed=seed, index=block, dt=p.dt)
+
+    if pattern_every:
+        assert patterns is not None
+        blocks = [patterns(b) for b in range(max(1, -(-cycles // pattern_every)))]
+    else:
+        blocks = [pattern or training_pattern(sp, d, seed=seed, dt=p.dt)]
+    scenario = blocks[0]
     steps = int(round(scenario.duration / p.dt))
     net = augment or NeuralController(cfg, n, len(d), p.dt)
     if augment is None and net.state is not NeuralState.LEARNING:
@@ -399,11 +455,15 @@ def train(
         adapt.set_responses(adapt_responses(p, loops, duration=adapt.cfg.response_time), "simulator")
     if baseline and net.safe and net.cfg.credit == "response" and net.credit_responses is None:
         net.set_credit_responses(pi_pulse_responses(p, loops, horizon=net.cfg.credit_horizon), "simulator")
-    if baseline and net.safe and net.cfg.credit == "coupled" and net.credit_matrix is None:
-        matrix = pi_pulse_responses(p, loops, horizon=net.cfg.credit_horizon, full=True)
-        net.set_credit_responses(matrix, "simulator", energy=pi_action_energy(p, loops, scenario))
-    if baseline and net.safe and net.cfg.output_range != "alpha" and net.u_span is None:
-        net.set_output_range(pi_u_span(p, loops, scenario), "simulator")
+    need_energy = baseline and net.safe and net.cfg.credit == "coupled" and net.credit_matrix is None
+    need_span = baseline and net.safe and net.cfg.output_range != "alpha" and net.u_span is None
+    if need_energy or need_span:
+        energy, span = pi_pattern_scales(p, loops, blocks)
+        if need_energy:
+            matrix = pi_pulse_responses(p, loops, horizon=net.cfg.credit_horizon, full=True)
+            net.set_credit_responses(matrix, "simulator", energy=energy)
+        if need_span:
+            net.set_output_range(span, "simulator")
     # on the simulator the network may be worse than PI while it learns: the guard waits
     suspended, net.guard_suspended = net.guard_suspended, True
     ctl = loops.controller(net)
@@ -413,8 +473,16 @@ def train(
     last_pi: np.ndarray | None = None
     settled = False
     result = TrainResult(augment=net, controller=ctl, plant=p, loops=loops, pattern=scenario)
+    block = 0
     for c in range(cycles):
         t_cycle = time.perf_counter()
+        if pattern_every and c // pattern_every != block:
+            # a new pattern: its cycles start where the last pattern's ended (continuous
+            # operation), and the PI-only shadow runs again until it repeats within this block
+            block = c // pattern_every
+            scenario = blocks[block]
+            steps = int(round(scenario.duration / p.dt))
+            last_pi, settled = None, False
         traj = simulate(p, ctl, scenario, steps)
         if not shadow:
             ise_pi = np.full(n, np.nan)
@@ -434,6 +502,7 @@ def train(
             u_max=float(np.abs(traj.u).max()),
             y_max=float(np.abs(traj.y).max()),
             seconds=time.perf_counter() - t_cycle,
+            pattern=block,
         )
         result.cycles.append(cr)
         if progress is not None:
