@@ -108,6 +108,8 @@ class Case:
     # the YAML's neural.training_pattern_every (how `edge train` trains the default network there):
     # 0, one repeated pattern, the paper's; K >= 1, a new pattern every K cycles (edge.training.train)
     pattern_every: int = 0
+    # the YAML's neural.training_cycles (110, the paper's, unless the column's YAML says otherwise)
+    cycles: int = 110
 
     @property
     def names(self) -> tuple[list[str], list[str]]:
@@ -172,12 +174,20 @@ def yaml_network(path: Path) -> dict[str, Any]:
     return network
 
 
-def yaml_pattern_every(path: Path) -> int:
-    """neural.training_pattern_every of a config (0 when not set: one repeated pattern)."""
+def yaml_training(path: Path) -> tuple[int, int]:
+    """How `edge train` trains a config's network: neural.training_pattern_every (0 when not
+    set: one repeated pattern) and neural.training_cycles (110 when not set)."""
     from edge.config import load_config
 
     rt = load_config(str(path)).neural_runtime()
-    return rt.training_pattern_every if rt is not None else 0
+    return (rt.training_pattern_every, rt.training_cycles) if rt is not None else (0, 110)
+
+
+def every_text(case: Case) -> str:
+    """How the default network of a case is trained, for the report (the literal: one pattern)."""
+    if not case.pattern_every:
+        return " (one pattern repeated, the paper's)"
+    return f" (the default: a new pattern every {case.pattern_every} cycle(s), as its YAML trains it)"
 
 
 def runtime_rate_scale(path: Path = CONFIG) -> float:
@@ -199,7 +209,8 @@ def wood_berry(dt: float) -> Case:
         network=yaml_network(CONFIG),
         dmc_channels=wood_berry_channels(),  # type: ignore[arg-type]
         source="config/woodberry-neural.yaml",
-        pattern_every=yaml_pattern_every(CONFIG),
+        pattern_every=yaml_training(CONFIG)[0],
+        cycles=yaml_training(CONFIG)[1],
     )
 
 
@@ -219,7 +230,8 @@ def from_config(name: str) -> Case:
         n_dist=len(cfg.disturbances),
         network=yaml_network(path),
         source=f"config/{name}-neural.yaml",
-        pattern_every=yaml_pattern_every(path),
+        pattern_every=yaml_training(path)[0],
+        cycles=yaml_training(path)[1],
         # the test signals' sizes (the test's choice, not the controller's): the simulator's
         # `amplitudes` in the YAML, steps the PI follows without saturating its outputs
         sp_amplitude=sim.amplitudes.setpoints,
@@ -411,22 +423,22 @@ def wood_berry_section(rep: Report, args: argparse.Namespace, dt_min: float, rat
     tag = case.name
     base = pi_baseline(case.plant, case.loops, dt=case.dt)
     cfg = case.config(DEFAULT_PRESET, base)
+    cycles = args.cycles or case.cycles
     t0 = time.perf_counter()
-    default = train(case.plant, case.loops, cfg, args.cycles, dt=case.dt, **case.training())
+    default = train(case.plant, case.loops, cfg, cycles, dt=case.dt, **case.training())
     wall = time.perf_counter() - t0
-    literal = train(
-        case.plant, case.loops, case.config(LITERAL_PRESET), args.cycles, dt=case.dt, pattern=case.pattern()
-    )
+    literal = train(case.plant, case.loops, case.config(LITERAL_PRESET), cycles, dt=case.dt, pattern=case.pattern())
     learning_curve_plot(args.out, tag, {"default": default, "literal": literal})
-    marks = sorted({1, 10, 25, 50, args.cycles} & set(range(1, args.cycles + 1)))
+    marks = sorted({1, 10, 25, 50, cycles} & set(range(1, cycles + 1)))
     rep.add(f"## Wood-Berry, sample period {dt_min:g} min\n")
     rep.add(
-        f"Training: pattern seed {TRAINING_SEED}, {args.cycles} cycles of 900 min; default = `{DEFAULT_PRESET}` with "
+        f"Training: pattern seed {TRAINING_SEED}, {cycles} cycles of 900 min{every_text(case)}; default = "
+        f"`{DEFAULT_PRESET}` with "
         f"the settings of {case.source} (no neural numbers of its own; credit `{cfg.credit}` over "
         f"{cfg.credit_horizon / 60:g} min: each loop's error credited through its own PI-only pulse response, recorded "
         f"by `train` on the simulator; the fallback learning delays from the loops' `dead_time` would be "
         f"{cfg.learn_delay_samples(2, case.dt)} samples); literal = `{LITERAL_PRESET}` (the paper as "
-        f"written). Training wall time of the default: {wall:.1f} s. Plot: `learning_curve_{tag}.png`.\n"
+        f"written, one pattern repeated). Training wall time of the default: {wall:.1f} s. Plot: `learning_curve_{tag}.png`.\n"
     )
     rep.add(
         table(
@@ -480,8 +492,9 @@ def other_plant_section(rep: Report, args: argparse.Namespace, name: str) -> dic
     case = from_config(name)
     base = pi_baseline(case.plant, case.loops, dt=case.dt)
     cfg = case.config(DEFAULT_PRESET, base)
+    cycles = args.cycles or case.cycles  # the column's YAML's neural.training_cycles
     t0 = time.perf_counter()
-    res = train(case.plant, case.loops, cfg, args.cycles, dt=case.dt, **case.training())
+    res = train(case.plant, case.loops, cfg, cycles, dt=case.dt, **case.training())
     wall = time.perf_counter() - t0
     learning_curve_plot(args.out, name, {"default": res})
     rate = runtime_rate_scale(ROOT / case.source)
@@ -496,7 +509,7 @@ def other_plant_section(rep: Report, args: argparse.Namespace, name: str) -> dic
     GUARD_TRIPS.clear()
     test, _, examples = evaluate(case, controllers, args.seeds)
     example_plots(args.out, name, examples, args.seeds[0])
-    marks = sorted({1, 10, 25, 50, args.cycles} & set(range(1, args.cycles + 1)))
+    marks = sorted({1, 10, 25, 50, cycles} & set(range(1, cycles + 1)))
     n = case.n_loops
     outs = " / ".join(f"y{i + 1}" for i in range(n))
     rep.add(
@@ -508,7 +521,7 @@ def other_plant_section(rep: Report, args: argparse.Namespace, name: str) -> dic
         f" over {cfg.credit_horizon / 60:g} min through the pulse responses recorded by `train`; fallback learning delays "
         f"{cfg.learn_delay_samples(n, case.dt)} samples from the loops' declared `dead_time`). Test amplitudes: setpoints "
         f"{case.sp_amplitude}, disturbances {case.d_amplitude}. Training: pattern seed {TRAINING_SEED} at these "
-        f"amplitudes, {args.cycles} cycles ({wall:.1f} s), {net(res).rollbacks} rollbacks, final state "
+        f"amplitudes, {cycles} cycles{every_text(case)} ({wall:.1f} s), {net(res).rollbacks} rollbacks, final state "
         f"{net(res).state.value}. Ratios `{outs}`.\n",
         table(
             [[str(c), f3(res.cycles[c - 1].ratio), res.cycles[c - 1].state] for c in marks],
@@ -683,7 +696,9 @@ def robustness_and_long_run(rep: Report, args: argparse.Namespace, wb: dict[str,
     fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharex=True)
     for name, c in (("default", cfg), ("literal", case.config(LITERAL_PRESET))):
         t1 = time.perf_counter()
-        long = train(case.plant, case.loops, c, args.long_cycles, dt=case.dt, pattern=case.pattern())
+        # the default as the YAML trains it (a new pattern every cycle), the literal as the paper (one)
+        how = case.training() if name == "default" else {"pattern": case.pattern()}
+        long = train(case.plant, case.loops, c, args.long_cycles, dt=case.dt, **how)
         ratio = long.ise / long.ise_pi
         rows.append(
             [
@@ -708,6 +723,9 @@ def robustness_and_long_run(rep: Report, args: argparse.Namespace, wb: dict[str,
     plt.close(fig)
     rep.add(
         f"## Long run: {args.long_cycles} training cycles (Wood-Berry, 1 min)\n",
+        "Default as its YAML trains it"
+        + (f" (a new pattern every {case.pattern_every} cycle(s))" if case.pattern_every else " (one pattern)")
+        + ", literal as the paper (one pattern repeated). The ratio of a cycle is to PI alone on that cycle's pattern.\n",
         table(
             rows,
             ["scheme", "last cycle", "worst cycle", "cycles > 1.1 x PI", "max |U|", "state", "rollbacks", "wall s"],
@@ -768,14 +786,20 @@ def step_cost(
 def parse(argv: Sequence[str] | None = None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="smoke run: few cycles and seeds, no long run")
-    ap.add_argument("--cycles", type=int, default=None, help="training cycles of 900 min (default 110)")
+    ap.add_argument(
+        "--cycles",
+        type=int,
+        default=None,
+        help="training cycles of 900 min (default: each YAML's neural.training_cycles, 110 unless set)",
+    )
     ap.add_argument("--test-seeds", type=int, default=None, help=f"test seeds per kind (default {len(TEST_SEEDS)})")
     ap.add_argument("--long-cycles", type=int, default=None, help="long safety run (default 1000; 0: skip)")
     ap.add_argument("--plants", default="ogunnaike-ray,vinante-luyben", help="other columns from config/ ('' none)")
     ap.add_argument("--out", type=Path, default=OUT)
     args = ap.parse_args(argv)
     quick = args.quick
-    args.cycles = args.cycles if args.cycles is not None else (4 if quick else 110)
+    # None: each column's neural.training_cycles (110 unless its YAML says otherwise)
+    args.cycles = args.cycles if args.cycles is not None else (4 if quick else None)
     n_seeds = min(args.test_seeds if args.test_seeds is not None else len(TEST_SEEDS), len(TEST_SEEDS))
     args.seeds = SMOKE_SEEDS if quick else TEST_SEEDS[:n_seeds]
     args.seed_label = (

@@ -4,7 +4,8 @@ It repeats the 900-minute Lee & Park pattern (random setpoint steps on every loo
 random feed steps) back to back on the configuration's simulated plant, as fast as
 possible, with the configuration's PI loops and ``neural`` block; with ``--pattern-every N``
 (or ``neural.training_pattern_every``; the flag wins) every N cycles run a new pattern
-instead (``edge.training.train``). Every cycle's ISE and the PI-only ISE of the same cycle
+instead (``edge.training.train``); ``--cycles`` defaults to ``neural.training_cycles`` (110,
+the paper's, unless the config says otherwise). Every cycle's ISE and the PI-only ISE of the same cycle
 (same pattern) are shown as it goes and written to ``learning_curve.csv`` (with the cycle's
 pattern index) / ``learning_curve.png``. The weights are saved atomically to
 the configured ``neural.checkpoint`` (or ``--checkpoint``), which ``edge run`` loads.
@@ -31,7 +32,12 @@ _pattern_every = int_in_range(0, 100_000, "cycles per pattern", " (0: one patter
 def add_train_commands(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("train", help="train the neural controller on the simulator (Lee & Park pattern)")
     p.add_argument("config", help="YAML configuration with a simulator driver and a neural block")
-    p.add_argument("--cycles", type=_positive_int, default=110, help="900-minute cycles (default 110, the paper's)")
+    p.add_argument(
+        "--cycles",
+        type=_positive_int,
+        default=None,
+        help="900-minute cycles (default: neural.training_cycles of the config, else 110, the paper's)",
+    )
     p.add_argument("--seed", type=int, default=1, help="seed of the training pattern (default 1)")
     p.add_argument(
         "--pattern-every",
@@ -114,6 +120,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     d_amp = _one_or_each(args.d_amplitude or amp.disturbances)
     # the command line's --pattern-every wins over the config's neural.training_pattern_every
     every = args.pattern_every if args.pattern_every is not None else rt.training_pattern_every
+    cycles = args.cycles if args.cycles is not None else rt.training_cycles  # the same for --cycles
 
     def patterns(index: int):
         try:
@@ -146,7 +153,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         bar = Progress(
             TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), transient=False
         )
-        task = bar.add_task("training", total=args.cycles)
+        task = bar.add_task("training", total=cycles)
         bar.start()
 
     def progress(cycle, total) -> None:
@@ -168,7 +175,7 @@ def cmd_train(args: argparse.Namespace) -> int:
             plant_opts,
             loops,
             net_cfg,
-            args.cycles,
+            cycles,
             seed=args.seed,
             dt=cfg.sample_period,
             augment=augment,

@@ -254,6 +254,12 @@ class NeuralRuntimeConfig(StrictModel):
         description="edge train: a new training pattern every this many cycles; "
         "0 (default) repeats one pattern for every cycle, the paper's scheme (edge train --pattern-every wins)",
     )
+    training_cycles: int = Field(
+        default=110,
+        ge=1,
+        le=100_000,
+        description="edge train: 900-minute cycles to train (default 110, the paper's; edge train --cycles wins)",
+    )
 
     @field_validator("checkpoint_interval")
     @classmethod

@@ -101,21 +101,34 @@ def test_pattern_every_errors() -> None:
         train(plant, loops, cfg, 1, dt=DT, pattern_every=1, pattern=training_pattern(SP, D, dt=DT))
 
 
-def _yaml(tmp_path: Path, every: object | None) -> Path:
+def _yaml(tmp_path: Path, every: object | None, cycles: object | None = None) -> Path:
+    """config/woodberry-neural.yaml at 3 min with neural.training_pattern_every = ``every``
+    (None: not set, although the shipped YAML sets it) and training_cycles = ``cycles``."""
     data = yaml.safe_load((ROOT / "config" / "woodberry-neural.yaml").read_text(encoding="utf-8"))
     data["sample_period"] = "3 min"
+    data["neural"].pop("training_pattern_every", None)
     if every is not None:
         data["neural"]["training_pattern_every"] = every
+    if cycles is not None:
+        data["neural"]["training_cycles"] = cycles
     path = tmp_path / "c.yaml"
     path.write_text(yaml.safe_dump(data, sort_keys=False), encoding="utf-8")
     return path
 
 
-def _patterns_run(tmp_path: Path, path: Path, *extra: str) -> list[str]:
+def _patterns_run(tmp_path: Path, path: Path, *extra: str, cycles: str | None = "3") -> list[str]:
     from edge.cli import main
 
     out = tmp_path / "out"
-    args = ["train", str(path), "--cycles", "3", "--fresh", "--no-progress", "--out", str(out)]
+    args = [
+        "train",
+        str(path),
+        *(["--cycles", cycles] if cycles else []),
+        "--fresh",
+        "--no-progress",
+        "--out",
+        str(out),
+    ]
     assert main([*args, "--checkpoint", str(tmp_path / "w.npz"), *extra]) == 0
     with (out / "learning_curve.csv").open(encoding="utf-8") as fh:
         return [row["pattern"] for row in csv.DictReader(fh)]
@@ -138,3 +151,14 @@ def test_training_pattern_every_bad_values_name_the_key(tmp_path: Path) -> None:
             load_config(_yaml(tmp_path, bad))
     with pytest.raises(SystemExit):
         main(["train", str(_yaml(tmp_path, None)), "--pattern-every", "-1"])
+
+
+def test_edge_train_cycles_from_the_yaml_unless_the_flag_says(tmp_path: Path) -> None:
+    from edge.config import load_config
+
+    assert len(_patterns_run(tmp_path, _yaml(tmp_path, 1, cycles=2), cycles=None)) == 2  # the config's key
+    assert len(_patterns_run(tmp_path, _yaml(tmp_path, 1, cycles=2), cycles="3")) == 3  # the flag wins
+    assert load_config(_yaml(tmp_path, None)).neural_runtime().training_cycles == 110  # the paper's by default
+    for bad in (0, "many"):
+        with pytest.raises(ConfigError, match=r"c\.yaml:\d+: neural\.training_cycles"):
+            load_config(_yaml(tmp_path, None, cycles=bad))
