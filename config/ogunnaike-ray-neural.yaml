@@ -1,6 +1,6 @@
 # Ogunnaike-Ray 3x3 ethanol-water pilot column with the Lee & Park neural controller beside
 # multi-loop PI. Deviation variables, time in minutes.
-#   edge train config/ogunnaike-ray-neural.yaml --cycles 110
+#   edge train config/ogunnaike-ray-neural.yaml     # 220 cycles, a new pattern each (below)
 # (setpoint steps of 0.1 mole fraction on y1, y2 and 1 degC on y3: the simulator's
 # `amplitudes` below, which the scenarios of `edge run` use too)
 #   edge run config/ogunnaike-ray-neural.yaml --scenario mixed-test:1
@@ -143,3 +143,15 @@ neural:
   # 1.20 / 0.75 / 0.84 x PI learning against 0.35 / 0.19 / 0.48 frozen;
   # benchmarks/choices/runtime.py); an operator, the face or a learn_tag can switch learning on
   initial_state: frozen
+  # edge train: a new training pattern every cycle, 220 cycles (the flags --pattern-every and
+  # --cycles win). One pattern repeated taught the network a wrong response to the feed
+  # temperature (d2) from that pattern's few d2 steps; with new patterns the network is better on
+  # every mean, and at 220 cycles still improving (regulatory, validation seeds 1-40, patterns 0
+  # and 1: 11 -> 4 of 80 tests above PI; docs/neural/round6-patterns.md)
+  training_pattern_every: 1
+  training_cycles: 220
+  # The performance guard keeps its default tolerance (1). On validation its early verdicts still
+  # switch this network off on 4 of 80 regulatory tests (10-30 min after a feed-temperature step,
+  # whose PI-only y1 error is almost nothing), which then end up to 1.7 % above PI; tolerance 4 would
+  # leave none, but then the guard no longer catches a network pushing the wrong way (3 of 32 tests
+  # tripped, ending 2-4 x PI, against 32 of 32 at 1): benchmarks/results/choices_guard6.md

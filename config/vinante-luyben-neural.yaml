@@ -1,6 +1,6 @@
 # Vinante-Luyben 2x2 column with the Lee & Park neural controller beside multi-loop PI.
 # Deviation variables, time in minutes.
-#   edge train config/vinante-luyben-neural.yaml --cycles 110
+#   edge train config/vinante-luyben-neural.yaml     # 110 cycles, a new pattern each (below)
 #   edge run config/vinante-luyben-neural.yaml --scenario servo-test:1
 #
 # Plant: Vinante, C. D. & Luyben, W. L. (1972), "Experimental studies of distillation
@@ -67,6 +67,9 @@ neural:
   checkpoint: runs/vinante-luyben-neural.npz
   checkpoint_interval: 60 min
   learning_rate_scale: 0.33
+  # edge train: a new training pattern every cycle (the paper repeats one; --pattern-every wins):
+  # servo 0.392 / 0.163 -> 0.383 / 0.136 on validation (docs/neural/round6-patterns.md)
+  training_pattern_every: 1
   # the linear feed-forward path on the announced setpoint change, as in woodberry-neural.yaml
   # (validation servo 0.488 / 0.307 -> 0.387 / 0.175; docs/neural/round5-servo.md)
   ff_horizon: 2

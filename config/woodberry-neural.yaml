@@ -1,6 +1,6 @@
 # Wood & Berry column on the simulator with the Lee & Park neural controller beside the PI.
 # Train first (writes the checkpoint), then run (loads it):
-#   edge train config/woodberry-neural.yaml --cycles 110
+#   edge train config/woodberry-neural.yaml     # 110 cycles, a new pattern each (below)
 #   edge run config/woodberry-neural.yaml --scenario servo-test:1
 # Deviation variables: y in mol%, u and d in lb/min. Paper tuning (Wood & Berry 1973,
 # used by Lee & Park 2000). Change sample_period to "3 min" for the paper's period.
@@ -83,6 +83,10 @@ neural:
   # held-out tests stay within 0.01 of the frozen network (the full rate refits it to the
   # recent pattern: servo y1 0.39 -> 0.45)
   learning_rate_scale: 0.33
+  # edge train: a new training pattern every cycle (the paper repeats one; --pattern-every wins):
+  # every validation mean better, servo 0.306 / 0.426 -> 0.280 / 0.407 (seeds 1-8, patterns 0 and
+  # 1; docs/neural/round6-patterns.md)
+  training_pattern_every: 1
   # after a plant change (gains, time constants, delays) the preset's detector sees the error depart
   # from what the recorded bump-test responses predict and learns at adapt.rate_scale (0.66) x the
   # training rate for adapt.duration (4500 min), logged and in status; `adapt: {enabled: false}`
