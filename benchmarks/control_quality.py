@@ -876,8 +876,13 @@ def main(argv: Sequence[str] | None = None) -> Report:
     for name, res in others.items():
         for kind, r in res["test"]["default"].items():
             s = stats(r)
-            met = "met" if np.all(s["mean"] <= 0.6) and s["over1"] == 0 else "missed"
-            goal = f"<= 0.6 (mixed), none > 1: {met}" if kind == ("mixed" if res["case"].n_dist else "servo") else ""
+            # the target: <= 0.6 on mixed tests (servo where a column has no disturbance), and never
+            # above 1.0 on any test of the column
+            if kind == ("mixed" if res["case"].n_dist else "servo"):
+                met = "met" if np.all(s["mean"] <= 0.6) and s["over1"] == 0 else "missed"
+                goal = f"<= 0.6, none > 1: {met}"
+            else:
+                goal = f"none > 1: {'met' if s['over1'] == 0 else 'missed'}"
             rows.append([name, "default", kind, f3(s["mean"]), f3(s["worst"]), f"{s['over1']}", goal])
     summary = [
         f"## Summary against the targets ({args.seed_label})\n",
