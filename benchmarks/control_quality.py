@@ -174,12 +174,10 @@ def yaml_network(path: Path) -> dict[str, Any]:
     return network
 
 
-def yaml_training(path: Path) -> tuple[int, int]:
-    """How `edge train` trains a config's network: neural.training_pattern_every (0 when not
-    set: one repeated pattern) and neural.training_cycles (110 when not set)."""
-    from edge.config import load_config
-
-    rt = load_config(str(path)).neural_runtime()
+def yaml_training(cfg: Any) -> tuple[int, int]:
+    """How `edge train` trains a loaded config's network: its neural.training_pattern_every (0:
+    one repeated pattern) and neural.training_cycles, ``Case``'s ``pattern_every`` and ``cycles``."""
+    rt = cfg.neural_runtime()
     return (rt.training_pattern_every, rt.training_cycles) if rt is not None else (0, 110)
 
 
@@ -199,6 +197,9 @@ def runtime_rate_scale(path: Path = CONFIG) -> float:
 
 
 def wood_berry(dt: float) -> Case:
+    from edge.config import load_config
+
+    every, cycles = yaml_training(load_config(str(CONFIG)))
     return Case(
         name=f"wood-berry-{dt / 60:g}min",
         plant=PlantOptions(),
@@ -209,8 +210,8 @@ def wood_berry(dt: float) -> Case:
         network=yaml_network(CONFIG),
         dmc_channels=wood_berry_channels(),  # type: ignore[arg-type]
         source="config/woodberry-neural.yaml",
-        pattern_every=yaml_training(CONFIG)[0],
-        cycles=yaml_training(CONFIG)[1],
+        pattern_every=every,
+        cycles=cycles,
     )
 
 
@@ -221,6 +222,7 @@ def from_config(name: str) -> Case:
     path = ROOT / "config" / f"{name}-neural.yaml"
     cfg = load_config(str(path))
     sim = next(o for o in driver_options(cfg).values() if isinstance(o, SimulatorOptions))
+    every, cycles = yaml_training(cfg)
     return Case(
         name=name,
         plant=sim.plant,
@@ -230,8 +232,8 @@ def from_config(name: str) -> Case:
         n_dist=len(cfg.disturbances),
         network=yaml_network(path),
         source=f"config/{name}-neural.yaml",
-        pattern_every=yaml_training(path)[0],
-        cycles=yaml_training(path)[1],
+        pattern_every=every,
+        cycles=cycles,
         # the test signals' sizes (the test's choice, not the controller's): the simulator's
         # `amplitudes` in the YAML, steps the PI follows without saturating its outputs
         sp_amplitude=sim.amplitudes.setpoints,

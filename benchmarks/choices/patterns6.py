@@ -134,29 +134,12 @@ def train_and_test(
             snapshots[cr.cycle] = snap
 
     t0 = time.perf_counter()
-    if every:
-        res = train(
-            case.plant,
-            case.loops,
-            cfg,
-            cycles,
-            dt=case.dt,
-            augment=aug,
-            pattern_every=every,
-            patterns=maker(case, pattern_seed),
-            progress=progress,
-        )
-    else:
-        res = train(
-            case.plant,
-            case.loops,
-            cfg,
-            cycles,
-            dt=case.dt,
-            augment=aug,
-            pattern=case.pattern(pattern_seed),
-            progress=progress,
-        )
+    how: dict[str, Any] = (
+        {"pattern_every": every, "patterns": maker(case, pattern_seed)}
+        if every
+        else {"pattern": case.pattern(pattern_seed)}
+    )
+    res = train(case.plant, case.loops, cfg, cycles, dt=case.dt, augment=aug, progress=progress, **how)
     wall = time.perf_counter() - t0
     if cycles in curve:
         snapshots[cycles] = aug
