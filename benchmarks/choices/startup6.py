@@ -6,7 +6,7 @@ first step comes after the network, the PI integrators and the guard have starte
 network the YAML trains (or ``--one-pattern``: the paper's one repeated pattern, 110 cycles), guard on
 and off. Validation seeds 1-40 only (test scenarios; 9-40 the extended validation seeds).
 
-    nice -n 10 python benchmarks/choices/startup6.py --one-pattern      # ~2 min
+    nice -n 10 python benchmarks/choices/startup6.py --one-pattern      # under a minute (34 s here)
 
 Writes benchmarks/results/choices_startup6.md (or ``--out``).
 """
