@@ -224,7 +224,7 @@ def test_guard_persist_trips_only_on_an_excess_judged_on_checks_in_a_row() -> No
     lasts trips persist 3 at the third check."""
 
     def first_trip(persist: int, errors: list[float]) -> int | None:
-        cfg = GuardConfig.model_validate({"tolerance": 0.0, "persist": persist})
+        cfg = GuardConfig.model_validate({"tolerance": 0.0, "floor": 0.0, "persist": persist})
         guard = PerformanceGuard(cfg, 1, 0, DT)
         guard.set_responses(np.ones((1, 1, 300)), "test")
         for k, e in enumerate(errors):
@@ -241,3 +241,43 @@ def test_guard_persist_trips_only_on_an_excess_judged_on_checks_in_a_row() -> No
     assert first_trip(3, lasting) == 29
     with pytest.raises(ValueError, match="persist"):
         GuardConfig.model_validate({"persist": 0})
+
+
+def _feed_step_trip(floor: float, span: float, excess: float) -> tuple[int | None, PerformanceGuard]:
+    """One loop and one disturbance, at rest at the first sample; under PI alone a unit setpoint
+    step costs an ISE of 30 (error 1 for 30 samples) and the disturbance step d = 1 at the second
+    sample barely moves the loop (error 0.01 for 30 samples: ISE 0.003). The watched error is
+    ``excess`` x that; no tolerance. The sample at which the guard trips (checks every 10) or None,
+    and the guard."""
+    cfg = GuardConfig.model_validate({"tolerance": 0.0, "floor": floor})
+    guard = PerformanceGuard(cfg, 1, 1, DT, loop_span=span)
+    h = np.zeros((1, 2, 300))
+    h[0, 0, :30] = 1.0
+    h[0, 1, :30] = 0.01
+    guard.set_responses(h, "test")
+    for k in range(300):
+        e = 0.01 * excess if 1 <= k <= 30 else 0.0
+        if guard.observe(np.zeros(1), np.array([-e]), np.full(1, 1.0 if k else 0.0)).trip:
+            return k, guard
+    return None, guard
+
+
+def test_guard_floor_an_excess_tiny_on_the_loops_own_scale_is_no_verdict() -> None:
+    """After a feed step that barely moves the loop under PI, twice PI's error (an excess of
+    0.009 over the step, 0.03 % of a setpoint step's ISE) trips a guard without a floor at the
+    first check; a floor of 0.05 x the ISE of a setpoint step of the loop's span (1.5) lets it
+    pass, and still trips on an excess above it (50 x PI's error: 2.25 by the first check). The
+    floor's scale is the span's square: span 0.1 makes it 0.015, and 10 x PI's error trips it."""
+    at, guard = _feed_step_trip(0.0, 1.0, 2.0)
+    assert at == 9 and guard.last_excess is not None
+    assert guard.last_excess[0] == pytest.approx(9 * (0.02**2 - 0.01**2) / 30)  # in units of the span step's 30
+    assert _feed_step_trip(0.05, 1.0, 2.0)[0] is None
+    assert _feed_step_trip(0.05, 1.0, 50.0)[0] == 9
+    assert _feed_step_trip(0.05, 1.0, 10.0)[0] is None  # excess 0.297 over the step < 1.5
+    assert _feed_step_trip(0.05, 0.1, 10.0)[0] == 9  # 0.089 by the first check > 0.015
+    with pytest.raises(ValueError, match="floor"):
+        GuardConfig.model_validate({"floor": -0.1})
+    # the network's guard takes its loops' spans from span.r
+    net = NeuralController(NeuralConfig.preset_config("lee-park-2000-ff2", span={"r": [0.1, 0.2]}), 2, 1, DT)
+    assert net.perf_guard is not None
+    np.testing.assert_array_equal(net.perf_guard.loop_span, [0.1, 0.2])

@@ -181,7 +181,11 @@ class NeuralController:
         self._out_scale: np.ndarray | None = None
         self.supervisor = Supervisor(cfg.supervisor, n_loops, n_disturbances, dt) if self.safe else None
         # network off when it does worse than PI alone would (guard.py); training suspends it
-        self.perf_guard = PerformanceGuard(cfg.guard, n_loops, n_disturbances, dt) if self.safe else None
+        self.perf_guard = (
+            PerformanceGuard(cfg.guard, n_loops, n_disturbances, dt, loop_span=span.get("r", 1.0))
+            if self.safe
+            else None
+        )
         self.guard_suspended = False
         # plant-change detector (adapt.py): raises the learning rate for a while after a change
         self.adapt = ChangeDetector(cfg.adapt, n_loops, n_disturbances, dt) if self.safe else None

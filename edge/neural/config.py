@@ -241,6 +241,12 @@ class GuardConfig(StrictModel):
         description="trip only when the excess over trip_ratio x the prediction also exceeds this fraction of the "
         "PI-only ISE the window's steps would cost if each were isolated (a short transient excess is no verdict)",
     )
+    floor: float = Field(
+        default=0.05,  # chosen on validation seeds 1-40 (benchmarks/choices/floor7.py, docs/NEURAL.md)
+        ge=0,
+        description="trip only when the excess also exceeds this fraction of the PI-only ISE of a setpoint step of "
+        "the loop's span (span.r): an excess too small to matter on the loop's own scale is no verdict",
+    )
     rest_d: float | list[float] = Field(
         default=0.0,
         description="measured disturbances at rest (the nominal operating point of deviation variables): a D away "

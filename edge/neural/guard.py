@@ -36,6 +36,12 @@ What it can and cannot know online, honestly:
   a 0.1-mole-fraction step and a 1-degC step are judged alike), every ``check_every``; right
   after a step the prediction is still small against that, so early transients pass, and
   over a window a trip means a persistent excess; a window can end up to that much above;
+* nor is an excess too small to matter on the loop's own scale: it must also exceed ``floor``
+  x the PI-only ISE of a setpoint step of the loop's span (``span.r``, the size of its usual
+  setpoint moves). After a feed step that barely moves a loop under PI, the scale above is
+  almost nothing, and a network that costs that loop a trace early (and repays it later)
+  would be switched off for it; a network pushing the wrong way exceeds the floor many times
+  over (benchmarks/choices/floor7.py);
 * it cannot undo the ISE accrued before it trips, and after the trip the network's earlier
   moves still propagate through the plant: a window can end slightly above ``trip_ratio``.
 
@@ -78,8 +84,10 @@ _QUIET = GuardVerdict(False, "")
 class PerformanceGuard:
     """Actual vs predicted PI-only ISE per loop over a rolling window."""
 
-    def __init__(self, cfg: GuardConfig, n_loops: int, n_disturbances: int, dt: float) -> None:
+    def __init__(self, cfg: GuardConfig, n_loops: int, n_disturbances: int, dt: float, loop_span: object = 1.0) -> None:
         self.cfg = cfg
+        # each loop's setpoint span (the network's span.r): the floor's scale, with the responses
+        self.loop_span = np.broadcast_to(np.asarray(loop_span, dtype=float), (n_loops,)).copy()
         self.n_loops, self.n_exc = n_loops, n_loops + n_disturbances
         self.dt_min = dt / 60.0
         self.length = max(2, int(round(cfg.response_time / dt)))
@@ -89,8 +97,12 @@ class PerformanceGuard:
         self.responses: np.ndarray | None = None
         self.source = "none"
         self._unit_ise = np.zeros((n_loops, self.n_exc))
+        self._span_ise = np.zeros(n_loops)
         self._rest_d = np.broadcast_to(np.asarray(cfg.rest_d, dtype=float), (n_disturbances,)).copy()
-        self.last_ratio: np.ndarray | None = None
+        self.last_ratio: np.ndarray | None = None  # actual / predicted ISE per loop at the last check
+        # at the last check, per loop: the excess over trip_ratio x predicted + tolerance x isolated,
+        # in units of a span step's PI-only ISE (trips above ``floor``; how close it came)
+        self.last_excess: np.ndarray | None = None
         self.trips = 0
         self.restart()
 
@@ -103,6 +115,8 @@ class PerformanceGuard:
         self.source = source
         # ISE of each isolated unit step (the supervisor's c_ij): the scale of the tolerance
         self._unit_ise = (self.responses**2).sum(axis=2) * self.dt_min
+        # the ISE of a setpoint step of the loop's span under PI alone: the floor's scale
+        self._span_ise = np.diagonal(self._unit_ise[:, : self.n_loops]) * self.loop_span**2
         self.restart()
 
     @property
@@ -183,7 +197,11 @@ class PerformanceGuard:
             return _QUIET
         ratio = np.where(judged, actual / np.where(judged, predicted, 1.0), np.nan)
         self.last_ratio = ratio
-        worse = judged & (actual > self.cfg.trip_ratio * predicted + self.cfg.tolerance * isolated)
+        excess = actual - self.cfg.trip_ratio * predicted - self.cfg.tolerance * isolated
+        # the excess in units of a span step's PI-only ISE: the number the floor is compared with
+        scaled = self._span_ise > 0.0
+        self.last_excess = np.where(judged & scaled, excess / np.where(scaled, self._span_ise, 1.0), np.nan)
+        worse = judged & (excess > self.cfg.floor * self._span_ise)
         # ``persist``: an excess that the next checks no longer show is a transient, not a verdict
         self._worse_run = np.where(worse, self._worse_run + 1, 0)
         worse &= self._worse_run >= self.cfg.persist
