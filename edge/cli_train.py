@@ -9,6 +9,16 @@ the paper's, unless the config says otherwise). Every cycle's ISE and the PI-onl
 (same pattern) are shown as it goes and written to ``learning_curve.csv`` (with the cycle's
 pattern index) / ``learning_curve.png``. The weights are saved atomically to
 the configured ``neural.checkpoint`` (or ``--checkpoint``), which ``edge run`` loads.
+
+Run again without ``--fresh``, it continues from that checkpoint, and with a new pattern
+every N cycles it continues the pattern stream too: the checkpoint records, per ``--seed``,
+how many blocks of that seed's stream the weights have trained on (``trained_patterns``), and
+the next run starts at the first block not yet trained on, so it learns from new patterns
+rather than the first run's again. Block b is the same pattern whatever N is, so a changed
+``--pattern-every`` just goes on at that block (a run never resumes a block halfway); another
+``--seed`` is another stream and goes on where that seed stopped (block 0 if never used);
+``--pattern-every 0`` trains on the seed's own pattern, block 0, as ever. Output bounds and
+credit weights stay those the checkpoint has (recorded by the run that made it).
 """
 
 from __future__ import annotations
@@ -18,9 +28,13 @@ import csv
 import logging
 import math
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from edge.cli_args import int_in_range
-from edge.errors import ConfigError
+from edge.errors import CheckpointError, ConfigError
+
+if TYPE_CHECKING:
+    from edge.neural.augment import NeuralController
 
 log = logging.getLogger("edge.train")
 
@@ -38,16 +52,24 @@ def add_train_commands(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="900-minute cycles (default: neural.training_cycles of the config, else 110, the paper's)",
     )
-    p.add_argument("--seed", type=int, default=1, help="seed of the training pattern (default 1)")
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=1,
+        help="seed of the training pattern (default 1); each seed's stream of patterns is continued separately",
+    )
     p.add_argument(
         "--pattern-every",
         type=_pattern_every,
         default=None,
         help="a new training pattern every N cycles (the first is --seed's own); 0 repeats one pattern, the "
-        "paper's scheme (default: neural.training_pattern_every of the config, else 0)",
+        "paper's scheme (default: neural.training_pattern_every of the config, else 0); continuing a checkpoint, "
+        "the stream goes on at the first pattern it has not trained on",
     )
     p.add_argument("--checkpoint", help="where to save the weights (default: neural.checkpoint of the config)")
-    p.add_argument("--fresh", action="store_true", help="ignore an existing checkpoint and start from new weights")
+    p.add_argument(
+        "--fresh", action="store_true", help="ignore an existing checkpoint: new weights, patterns from block 0"
+    )
     p.add_argument("--out", help="folder for learning_curve.csv/png (default: the config's run.out_dir)")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument(
@@ -107,8 +129,10 @@ def cmd_train(args: argparse.Namespace) -> int:
     loops = PILoops.from_config(cfg)  # the PI of `edge run`, every option included
     net_cfg = cfg.neural_network()
     augment = NeuralController(net_cfg, len(cfg.loops), len(cfg.disturbances), cfg.sample_period)
-    if not args.fresh and Path(checkpoint).exists() and load_checkpoint(checkpoint, augment, augment.fingerprint):
-        print(f"continuing from {checkpoint}")
+    # the command line's --pattern-every wins over the config's neural.training_pattern_every
+    every = args.pattern_every if args.pattern_every is not None else rt.training_pattern_every
+    continuing = not args.fresh and Path(checkpoint).exists() and load_checkpoint(checkpoint, augment)
+    start = _first_block(checkpoint, augment, args.seed, every) if continuing else 0
     if augment.state.value != "LEARNING":
         # neural.initial_state is how `edge run` starts the network; edge train always learns
         augment.enable(learning=True, reason="edge train")
@@ -118,8 +142,6 @@ def cmd_train(args: argparse.Namespace) -> int:
     outs, _, dists = plant_opts.signal_names()
     sp_amp = _one_or_each(args.sp_amplitude or amp.setpoints)
     d_amp = _one_or_each(args.d_amplitude or amp.disturbances)
-    # the command line's --pattern-every wins over the config's neural.training_pattern_every
-    every = args.pattern_every if args.pattern_every is not None else rt.training_pattern_every
     cycles = args.cycles if args.cycles is not None else rt.training_cycles  # the same for --cycles
 
     def patterns(index: int):
@@ -138,10 +160,14 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     pattern = None if every else patterns(0)
     if every:
-        print(
-            f"a new training pattern every {every} cycle(s): {args.seed}.0 (the pattern of seed {args.seed}), "
-            f"then {args.seed}.1, {args.seed}.2, ... (output bounds and credit weights from all of them)"
-        )
+        if start:
+            before = f"{args.seed}.0" + (f"-{args.seed}.{start - 1}" if start > 1 else "")
+            stream = f"{args.seed}.{start}, {args.seed}.{start + 1}, ... (after {before}; "
+        else:
+            stream = f"{args.seed}.0 (the pattern of seed {args.seed}), then {args.seed}.1, {args.seed}.2, ... ("
+        # the checkpoint's commissioning data are kept (train() records only what the network lacks)
+        scales = ": the checkpoint's, else from these patterns" if continuing else " from all of them"
+        print(f"a new training pattern every {every} cycle(s): {stream}output bounds and credit weights{scales})")
     _report_dead_times(cfg, plant_opts)
     out_dir = Path(args.out or cfg.run.out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -183,10 +209,14 @@ def cmd_train(args: argparse.Namespace) -> int:
             pattern=pattern,
             pattern_every=every,
             patterns=patterns if every else None,
+            first_block=start,
         )
     finally:
         if bar is not None:
             bar.stop()
+    # blocks start .. the last cycle's are trained on now (--pattern-every 0: block 0, the seed's own)
+    done_now = result.cycles[-1].pattern + 1 if result.cycles else start
+    augment.trained_patterns[args.seed] = max(augment.trained_patterns.get(args.seed, 0), done_now)
     save_checkpoint(checkpoint, augment, augment.fingerprint)
     names = [lp.pv for lp in cfg.loops]
     _write_curve(out_dir, names, result)
@@ -205,6 +235,22 @@ def cmd_train(args: argparse.Namespace) -> int:
     _report_credit(augment, result, names)
     print(f"weights saved to {checkpoint}; learning curve in {out_dir}/learning_curve.csv and .png")
     return 0
+
+
+def _first_block(checkpoint: str, augment: NeuralController, seed: int, every: int) -> int:
+    """After ``load_checkpoint``: the checkpoint's count of pattern blocks trained on, put on the
+    augment (saved again with the new count), and the first block of this run: the first block of
+    ``seed``'s stream not yet trained on (``--pattern-every 0``: 0, the seed's own pattern)."""
+    from edge.neural.checkpoint import read_checkpoint, trained_patterns
+
+    try:  # loaded, so readable; an invalid record is an error here: which patterns come next?
+        augment.trained_patterns = trained_patterns(read_checkpoint(checkpoint)[0], checkpoint)
+    except CheckpointError as exc:
+        raise CheckpointError(f"{exc}: cannot tell which patterns come next; --fresh starts over") from None
+    first = augment.trained_patterns.get(seed, 0) if every else 0
+    what = f"patterns from block {first} ({seed}.{first})" if every else f"the pattern of seed {seed} (block 0)"
+    print(f"continuing from {checkpoint}: {what}")
+    return first
 
 
 def _report_credit(augment, result, names) -> None:

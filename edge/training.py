@@ -394,6 +394,7 @@ def train(
     baseline: bool = True,
     pattern_every: int = 0,
     patterns: PatternMaker | None = None,
+    first_block: int = 0,
 ) -> TrainResult:
     """Repeat the 900-minute training pattern ``cycles`` times, learning online.
 
@@ -410,6 +411,13 @@ def train(
     tests (no pattern); the supervisor's calibration takes the first judged windows as before,
     whichever patterns they hold.
 
+    ``first_block`` (``pattern_every`` >= 1 only) starts the stream at block ``first_block``
+    instead of 0: cycle c runs ``patterns(first_block + c // pattern_every)`` and reports that
+    index, so a training continued from its checkpoint (``augment``) goes on with new patterns
+    (``edge train`` passes the number of blocks the checkpoint has trained on). A network that
+    already carries commissioning data (the checkpoint's credit energies and U spans) keeps
+    them, as before; only data it lacks are recorded, from the patterns this call runs.
+
     ``augment`` continues training an existing network (e.g. loaded from a checkpoint);
     else a fresh one is built from ``cfg``. ``progress(cycle_result, cycles)`` is called
     after every cycle (the CLI's progress bar). ``shadow=False`` skips the PI-only run
@@ -423,6 +431,8 @@ def train(
         raise ValueError("pattern_every must be >= 0 (0: one pattern for every cycle)")
     if pattern_every and pattern is not None:
         raise ValueError("give the patterns with ``patterns`` (block 0 is patterns(0)), not ``pattern``")
+    if first_block < 0 or (first_block and not pattern_every):
+        raise ValueError(f"first_block must be >= 0, and 0 unless pattern_every >= 1 (got {first_block})")
     start = time.perf_counter()
     p = _plant(plant, dt)
     n = _loop_count(loops, p.dt)
@@ -436,7 +446,7 @@ def train(
 
     if pattern_every:
         assert patterns is not None
-        blocks = [patterns(b) for b in range(max(1, -(-cycles // pattern_every)))]
+        blocks = [patterns(first_block + b) for b in range(max(1, -(-cycles // pattern_every)))]
     else:
         blocks = [pattern or training_pattern(sp, d, seed=seed, dt=p.dt)]
     scenario = blocks[0]
@@ -502,7 +512,7 @@ def train(
             u_max=float(np.abs(traj.u).max()),
             y_max=float(np.abs(traj.y).max()),
             seconds=time.perf_counter() - t_cycle,
-            pattern=block,
+            pattern=first_block + block,
         )
         result.cycles.append(cr)
         if progress is not None:

@@ -216,6 +216,9 @@ class NeuralController:
         self.reason = "initial state from configuration"
         self.updates = 0
         self.rollbacks = 0
+        # training patterns the weights have learned from, per pattern seed: blocks 0..N-1 of that
+        # seed's stream (``edge train``; it travels in the checkpoint, so a run's saves keep it)
+        self.trained_patterns: dict[int, int] = {}
         self.last_ratio: np.ndarray | None = None
         self._have_prev = False  # the network's last forward pass was applied at k-1
         self._input_fault = False

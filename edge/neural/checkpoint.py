@@ -12,6 +12,11 @@ period) or different array shapes give a clear warning on the ``edge.neural`` lo
 and a fresh start (``load_checkpoint`` returns False, the augment is not touched).
 Everything is validated before anything is applied.
 
+The meta record's ``trained_patterns`` (pattern seed -> pattern blocks trained on) tells
+``edge train`` where a continued training's pattern stream goes on; a checkpoint older than
+it loads as none trained on, and an invalid one is ignored with a warning here (the weights
+do not depend on it; ``edge train`` refuses to continue from it, see ``trained_patterns``).
+
 The operating state (LEARNING / FROZEN / OFF) is not restored: at start-up the
 configuration and the operator decide it; the saved state and reason are only logged.
 """
@@ -46,6 +51,8 @@ def _arrays(augment: NeuralController, fingerprint: str) -> dict[str, np.ndarray
         "reason": augment.reason,
         "updates": augment.updates,
         "rollbacks": augment.rollbacks,
+        # how far `edge train` got in each pattern seed's stream (JSON keys are strings)
+        "trained_patterns": {str(seed): blocks for seed, blocks in sorted(augment.trained_patterns.items())},
     }
     sup = augment.supervisor
     if sup is not None and sup.baseline is not None:
@@ -141,6 +148,33 @@ def read_checkpoint(path: str | Path) -> tuple[dict, dict[str, np.ndarray]]:
     if meta.get("version") != VERSION:
         raise CheckpointError(f"{path}: checkpoint format version {meta.get('version')} (this build reads {VERSION})")
     return meta, arrays
+
+
+def trained_patterns(meta: dict, path: str | Path = "checkpoint") -> dict[int, int]:
+    """The meta record's ``trained_patterns``: pattern seed -> blocks 0..N-1 of that seed's
+    stream the weights have trained on (``edge train``). Missing (a checkpoint older than the
+    record) is none; anything but whole numbers >= 0 keyed by whole-number seeds is a
+    CheckpointError naming the value."""
+    raw = meta.get("trained_patterns", {})
+    ok = isinstance(raw, dict)
+    counts: dict[int, int] = {}
+    if ok:
+        for key, value in raw.items():
+            try:
+                seed = int(key)
+            except (TypeError, ValueError):
+                ok = False
+                break
+            if str(seed) != key or isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                ok = False
+                break
+            counts[seed] = value
+    if not ok:
+        raise CheckpointError(
+            f"{path}: trained_patterns {json.dumps(raw)[:80]} is not a map of pattern seed to pattern blocks "
+            "trained on (whole numbers >= 0)"
+        )
+    return counts
 
 
 def _usable_span(span: np.ndarray, n_loops: int) -> bool:
@@ -241,6 +275,12 @@ def load_checkpoint(path: str | Path, augment: NeuralController, fingerprint: st
         augment.good_ff[...] = arrays["good_ff_w"]
     augment.updates = int(meta.get("updates", 0))
     augment.rollbacks = int(meta.get("rollbacks", 0))
+    try:
+        augment.trained_patterns = trained_patterns(meta, path)
+    except CheckpointError as exc:
+        # the weights do not depend on it (only `edge train`'s next pattern does, and it refuses)
+        log.warning("%s; the weights load, with no patterns counted as trained on", exc)
+        augment.trained_patterns = {}
     if baseline is not None and augment.supervisor is not None:
         # restored together with the calibration that was made against it
         augment.supervisor.set_baseline(baseline, "checkpoint", keep_calibration=True)
