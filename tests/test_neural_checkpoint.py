@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import logging
 from pathlib import Path
 
@@ -11,7 +12,7 @@ import pytest
 from edge.controller import NeuralInputs
 from edge.errors import CheckpointError
 from edge.neural import NeuralConfig, NeuralController, load_checkpoint, save_checkpoint
-from edge.neural.checkpoint import read_checkpoint
+from edge.neural.checkpoint import read_checkpoint, trained_patterns
 
 
 def _inputs(k: int, un: np.ndarray) -> NeuralInputs:
@@ -203,3 +204,45 @@ def test_supervisor_strikes_of_any_count_round_trip(tmp_path: Path) -> None:
     fresh = NeuralController(NeuralConfig(), 2, 1, 60.0)
     assert load_checkpoint(path, fresh)
     assert fresh.supervisor is not None and fresh.supervisor.strikes == [3, 7]
+
+
+def _rewrite_meta(path: Path, **meta_changes: object) -> None:
+    """The checkpoint at ``path`` with its meta record changed (a value of None: the key removed),
+    as an older build or an edited file would have it."""
+    meta, arrays = read_checkpoint(path)
+    for key, value in meta_changes.items():
+        if value is None:
+            meta.pop(key, None)
+        else:
+            meta[key] = value
+    np.savez(path, meta=np.array(json.dumps(meta)), **arrays)  # type: ignore[arg-type]
+
+
+def test_trained_patterns_round_trip_and_older_or_invalid_records(tmp_path: Path, caplog) -> None:
+    """`edge train`'s count of pattern blocks trained on, per seed, travels in the meta record;
+    a checkpoint older than it loads as none trained on; an invalid one is ignored with a warning
+    (the weights load: only edge train's next pattern depends on it) and is a CheckpointError
+    for ``trained_patterns``, which edge train reads."""
+    aug = _trained()
+    aug.trained_patterns = {1: 12, 7: 3}
+    path = tmp_path / "net.npz"
+    save_checkpoint(path, aug)
+    assert read_checkpoint(path)[0]["trained_patterns"] == {"1": 12, "7": 3}
+    fresh = NeuralController(NeuralConfig(), 2, 1, 60.0)
+    assert load_checkpoint(path, fresh) and fresh.trained_patterns == {1: 12, 7: 3}
+    _rewrite_meta(path, trained_patterns=None)  # a checkpoint from before the record
+    assert "trained_patterns" not in read_checkpoint(path)[0]
+    fresh = NeuralController(NeuralConfig(), 2, 1, 60.0)
+    fresh.trained_patterns = {1: 5}
+    assert load_checkpoint(path, fresh) and fresh.trained_patterns == {}
+    assert trained_patterns(read_checkpoint(path)[0]) == {}
+    for bad in ("lots", [3], {"1": -2}, {"1": 2.5}, {"1": True}, {"one": 2}, {" 1": 2}, {"1": "2"}):
+        _rewrite_meta(path, trained_patterns=bad)
+        fresh = NeuralController(NeuralConfig(), 2, 1, 60.0)
+        caplog.clear()
+        with caplog.at_level(logging.WARNING, logger="edge.neural"):
+            assert load_checkpoint(path, fresh)
+        assert np.array_equal(fresh.net.w1, aug.net.w1) and fresh.trained_patterns == {}
+        assert "trained_patterns" in caplog.text and "weights load" in caplog.text, bad
+        with pytest.raises(CheckpointError, match=r"net\.npz: trained_patterns .* \(whole numbers >= 0\)"):
+            trained_patterns(read_checkpoint(path)[0], path)
