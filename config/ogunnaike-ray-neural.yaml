@@ -150,8 +150,10 @@ neural:
   # and 1: 11 -> 4 of 80 tests above PI; docs/neural/round6-patterns.md)
   training_pattern_every: 1
   training_cycles: 220
-  # The performance guard keeps its default tolerance (1). On validation its early verdicts still
-  # switch this network off on 4 of 80 regulatory tests (10-30 min after a feed-temperature step,
-  # whose PI-only y1 error is almost nothing), which then end up to 1.7 % above PI; tolerance 4 would
-  # leave none, but then the guard no longer catches a network pushing the wrong way (3 of 32 tests
-  # tripped, ending 2-4 x PI, against 32 of 32 at 1): benchmarks/results/choices_guard6.md
+  # The performance guard keeps its defaults (tolerance 1, floor 0.05). Without the floor its early
+  # verdicts switched this network off on 4 of 80 regulatory validation tests (10-30 min after a
+  # feed-temperature step, whose PI-only y1 error is almost nothing), which then ended up to 1.7 %
+  # above PI; a larger tolerance (4) left none but no longer caught a network pushing the wrong way
+  # (benchmarks/results/choices_guard6.md). The floor asks that an excess also be 5 % of the PI-only
+  # ISE of a setpoint step of the loop's span (span.r above): no validation test trips, and the
+  # wrong-way network still does in every test (benchmarks/results/choices_floor7.md)

@@ -16,6 +16,8 @@ still switched off; then every test kind with the YAML as committed. Validation 
 Outcome (benchmarks/results/choices_guard6.md): tolerance 4 leaves no validation test above PI,
 but it no longer switches off a network pushing the wrong way (its threshold is then an excess of
 4 x the PI-only cost of the window's steps, i.e. about 5 x PI); the YAML keeps the default, 1.
+The seventh round's floor (an excess must also be large on the loop's own scale) resolves the trade:
+benchmarks/choices/floor7.py.
 
 Writes benchmarks/results/choices_guard6.md (or ``--out``).
 """
