@@ -107,6 +107,17 @@ def _datavalue(value: Any, vtype: ua.VariantType, status: ua.StatusCode | None, 
     return PublishedValue(variant, status or ua.StatusCode(), when, when)  # type: ignore[arg-type]
 
 
+def _comparable(value: Any) -> Any:
+    """A published value as changed-only publishing compares it: NaN equal to NaN, also inside
+    an array (NaN != NaN, and a list compares its NaN elements equal only when they are the
+    same object): an array that stays NaN (a loop not judged) is not re-sent every sample."""
+    if isinstance(value, float):
+        return "nan" if value != value else value
+    if isinstance(value, list):
+        return tuple("nan" if isinstance(v, float) and v != v else v for v in value)
+    return value
+
+
 #: one StatusCode per quality, shared by every published value (never changed in place)
 _STATUS_CODES = {q: ua.StatusCode(ua.UInt32(code)) for q, code in _STATUS.items()}
 
@@ -589,7 +600,7 @@ class FaceServer:
             if not fresh and now < due.get(nodeid, now):
                 continue  # written less than its fastest subscriber's interval ago
             value, vtype, status = get(snap)
-            key = ("nan" if isinstance(value, float) and value != value else value, status.value if status else 0)
+            key = (_comparable(value), status.value if status else 0)
             if last.get(nodeid) == key and not fresh:
                 continue
             last[nodeid] = key
