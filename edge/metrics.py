@@ -17,6 +17,13 @@ Exported (labels in braces):
 * ``edge_network_state{state}``: 1 for NONE, OFF, FROZEN or LEARNING; ``edge_network_on``:
   1 while the network's share is applied (FROZEN or LEARNING); ``edge_network_updates``,
   ``edge_network_rollbacks``.
+* the performance guard (edge/neural/guard.py): ``edge_network_guard_active`` (1 while it
+  can judge: responses recorded, enabled, not suspended); per loop at its last check
+  ``edge_network_guard_ratio{loop}`` (actual / predicted PI-only ISE over its window) and
+  ``edge_network_guard_margin{loop}`` (1.0 is the trip line: above it at a check, or at
+  ``guard.persist`` checks in a row, the network is switched off). Both NaN before the first
+  check, for a loop not judged and without a network (``edge_network_guard_margin > 0.8``
+  warns before a trip; NaN compares false).
 * ``edge_samples_total``, ``edge_overruns``, ``edge_skipped_samples``;
   ``edge_sample_lateness_seconds`` and ``edge_cycle_time_seconds`` (histograms; the
   cycle is the sample's work from read to write).
@@ -44,7 +51,7 @@ from prometheus_client import CollectorRegistry, Histogram, generate_latest, sta
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
 
 from drivers.base import Quality
-from edge.snapshot import Snapshot
+from edge.snapshot import Snapshot, loop_values
 
 log = logging.getLogger("edge.metrics")
 
@@ -156,6 +163,18 @@ class Metrics:
         yield GaugeMetricFamily("edge_network_on", "1 when the neural share is applied", value=1.0 if on else 0.0)
         yield GaugeMetricFamily("edge_network_updates", "Learning steps of the network", value=net.updates)
         yield GaugeMetricFamily("edge_network_rollbacks", "Rollbacks by the supervisor", value=net.rollbacks)
+        yield GaugeMetricFamily(
+            "edge_network_guard_active",
+            "1 while the performance guard can judge",
+            value=1.0 if net.guard_active else 0.0,
+        )
+        n = len(snap.loops)
+        g_ratio = per_loop("edge_network_guard_ratio", "Performance guard: actual / predicted PI-only ISE, last check")
+        g_margin = per_loop("edge_network_guard_margin", "Performance guard: the network is switched off above 1")
+        for lp, r, m in zip(snap.loops, loop_values(net.guard_ratio, n), loop_values(net.guard_margin, n)):
+            g_ratio.add_metric([lp.name], r)
+            g_margin.add_metric([lp.name], m)
+        yield from (g_ratio, g_margin)
 
         h = snap.health
         yield GaugeMetricFamily("edge_overruns", "Samples that ended after the next deadline", value=h.overruns)

@@ -425,12 +425,23 @@ class ControlApp:
 
     def network_snapshot(self, out: ControllerOutput) -> NetworkSnapshot:
         share = tuple(float(v) for v in out.un)
+        unknown = (math.nan,) * len(share)
         if self.wiring is not None:
             st = self.wiring.controller.status
-            return NetworkSnapshot(st.state.value, st.reason, share, st.updates, st.rollbacks, self.wiring.last_save)
+            return NetworkSnapshot(
+                st.state.value,
+                st.reason,
+                share,
+                st.updates,
+                st.rollbacks,
+                self.wiring.last_save,
+                guard_active=st.guard_active,
+                guard_ratio=unknown if st.guard_ratio is None else st.guard_ratio,
+                guard_margin=unknown if st.guard_margin is None else st.guard_margin,
+            )
         if self.controller.neural is None:
-            return NetworkSnapshot("NONE", "not configured", share, 0, 0, None)
-        return NetworkSnapshot("LEARNING" if out.network_on else "OFF", "", share, 0, 0, None)
+            return NetworkSnapshot("NONE", "not configured", share, 0, 0, None, False, unknown, unknown)
+        return NetworkSnapshot("LEARNING" if out.network_on else "OFF", "", share, 0, 0, None, False, unknown, unknown)
 
     # ------------------------------------------------------------ start and end
 

@@ -9,6 +9,7 @@ one (a server face publishing it from its own task) without copying.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Protocol
@@ -69,6 +70,19 @@ class NetworkSnapshot:
     updates: int
     rollbacks: int
     last_checkpoint: float | None  # run time of the last save, seconds
+    # the performance guard (edge/neural/guard.py): judging (responses, enabled, not suspended),
+    # and per loop at its last check the actual / predicted PI-only ISE and the margin (1.0 the
+    # trip line). NaN where unknown (no guard, before its first check, a loop not judged); the
+    # runtime gives one value per loop, a hand-built snapshot may leave them empty (read: NaN)
+    guard_active: bool = False
+    guard_ratio: tuple[float, ...] = ()
+    guard_margin: tuple[float, ...] = ()
+
+
+def loop_values(values: tuple[float, ...], n: int) -> list[float]:
+    """``n`` values, one per loop, NaN where ``values`` has none (a NetworkSnapshot's guard
+    fields: empty unless the runtime filled them)."""
+    return [*values[:n], *([math.nan] * (n - len(values)))]
 
 
 @dataclass(frozen=True, slots=True)

@@ -34,6 +34,9 @@ def make_snapshot(
     lateness: float = 0.001,
     cycle_time: float = 0.0002,
     overruns: int = 0,
+    guard_active: bool = False,
+    guard_ratio: Sequence[float] = (),
+    guard_margin: Sequence[float] = (),
 ) -> Snapshot:
     t = k * period
     tags = {
@@ -70,7 +73,15 @@ def make_snapshot(
         for i, name in enumerate(("top", "bottom"))
     )
     net = NetworkSnapshot(
-        state=network, reason="", share=(0.25 * out[0], 0.25 * out[1]), updates=k, rollbacks=0, last_checkpoint=None
+        state=network,
+        reason="",
+        share=(0.25 * out[0], 0.25 * out[1]),
+        updates=k,
+        rollbacks=0,
+        last_checkpoint=None,
+        guard_active=guard_active,
+        guard_ratio=tuple(guard_ratio),
+        guard_margin=tuple(guard_margin),
     )
     health = Health(
         sample=k,

@@ -45,7 +45,7 @@ from edge.face.config import FaceConfig
 from edge.face.intervals import MonitoredIntervals
 from edge.face.shed import ShedWatch
 from edge.face.surface import ControlSurface
-from edge.snapshot import LoopSnapshot, Snapshot
+from edge.snapshot import LoopSnapshot, Snapshot, loop_values
 
 log = logging.getLogger("edge.face")
 
@@ -510,6 +510,15 @@ class FaceServer:
         await self._var(net, f"{p}.Updates", "Updates", 0, ua.VariantType.UInt64, lambda s: s.network.updates)
         await self._var(net, f"{p}.Rollbacks", "Rollbacks", 0, ua.VariantType.UInt64, lambda s: s.network.rollbacks)
         await self._var(net, f"{p}.IseRatio", "IseRatio", [math.nan] * len(app.loops), D, self._ise_ratio)
+        # the performance guard, from the Snapshot (no call into the controller per read)
+        n = len(app.loops)
+        await self._var(net, f"{p}.GuardActive", "GuardActive", False, B, lambda s: s.network.guard_active)
+        await self._var(
+            net, f"{p}.GuardRatio", "GuardRatio", [math.nan] * n, D, lambda s: loop_values(s.network.guard_ratio, n)
+        )
+        await self._var(
+            net, f"{p}.GuardMargin", "GuardMargin", [math.nan] * n, D, lambda s: loop_values(s.network.guard_margin, n)
+        )
         await self._var(
             net,
             f"{p}.LastCheckpoint",

@@ -69,6 +69,14 @@ class NeuralStatus:
     rate_factor: float = 1.0  # learning rate x this now (the plant-change boost, adapt.py)
     adapt_reason: str = ""  # why the rate is what it is (the change detector's last decision)
     adapter_updates: int = 0  # steps the residual adapter has learned (0: the network's own output)
+    # the performance guard (guard.py), for a faceplate: how close it is to switching the network off.
+    # Active: it has recorded responses, is enabled and not suspended (training); it judges while
+    # the network acts. Per loop at its last check (None before the first, kept until the next one,
+    # NaN for a loop it did not judge): actual / predicted PI-only ISE, and the margin, 1.0 being the
+    # trip line (excess / floor: see PerformanceGuard.last_margin for why that quantity)
+    guard_active: bool = False
+    guard_ratio: tuple[float, ...] | None = None
+    guard_margin: tuple[float, ...] | None = None
 
 
 def _vector(value: float | list[float], n: int, name: str) -> np.ndarray:
@@ -187,6 +195,9 @@ class NeuralController:
             else None
         )
         self.guard_suspended = False
+        # the guard's last check as tuples for ``status``, made once per check (status runs every sample)
+        self._guard_seen: tuple[object, object] = (None, None)
+        self._guard_view: tuple[tuple[float, ...] | None, tuple[float, ...] | None] = (None, None)
         # plant-change detector (adapt.py): raises the learning rate for a while after a change
         self.adapt = ChangeDetector(cfg.adapt, n_loops, n_disturbances, dt) if self.safe else None
         # a linear correction learned only during that boost (credit response / coupled)
@@ -720,6 +731,35 @@ class NeuralController:
         factor = self.learning_rate() / self.eta_sample if self.eta_sample > 0 else 1.0
         adapt = "" if self.adapt is None else (self.adapt.reason if self.adapt.active else "no recorded responses")
         adapter = 0 if self.adapter is None else self.adapter.updates
+        g = self.perf_guard
+        guard_active = g is not None and g.active and not self.guard_suspended
+        g_ratio, g_margin = self._guard_check()
         return NeuralStatus(
-            self.state, self.reason, learning_now, self.updates, self.rollbacks, ratio, factor, adapt, adapter
+            self.state,
+            self.reason,
+            learning_now,
+            self.updates,
+            self.rollbacks,
+            ratio,
+            factor,
+            adapt,
+            adapter,
+            guard_active,
+            g_ratio,
+            g_margin,
         )
+
+    def _guard_check(self) -> tuple[tuple[float, ...] | None, tuple[float, ...] | None]:
+        """The guard's last ratio and margin per loop as tuples; converted only when a check
+        has replaced them (``_judge`` assigns new arrays), not every sample."""
+        g = self.perf_guard
+        if g is None:
+            return None, None
+        if g.last_ratio is not self._guard_seen[0] or g.last_excess is not self._guard_seen[1]:
+            margin = g.last_margin
+            self._guard_seen = (g.last_ratio, g.last_excess)
+            self._guard_view = (
+                None if g.last_ratio is None else tuple(g.last_ratio.tolist()),
+                None if margin is None else tuple(margin.tolist()),
+            )
+        return self._guard_view

@@ -123,6 +123,31 @@ class PerformanceGuard:
     def active(self) -> bool:
         return self.cfg.enabled and self.responses is not None
 
+    @property
+    def last_margin(self) -> np.ndarray | None:
+        """How close the last check came to switching the network off, per loop, for an
+        operator: **1.0 is the trip line** whatever the configuration (a loop above it trips,
+        at once with ``persist`` 1, else once above on that many checks in a row).
+
+        It is ``last_excess / floor``: the excess in units of the last threshold it must
+        pass, so (1 - margin) x floor x a span step's PI-only ISE is the ISE the window could
+        still take. 0.5 is half-way from "actual = trip_ratio x prediction + the tolerance"
+        to the trip; a negative value is below even that (after steps, by many floors: the
+        tolerance grows with them). Why not another number: the ratio alone does not say it
+        (1.35 x PI is far from a trip right after large steps, whose tolerance is large); the
+        raw excess trips at ``floor``, a number that differs between configurations; the
+        window's ISE as a fraction of the tripping ISE would need the window's sums, which
+        the check does not keep. With ``floor`` 0 (any excess trips) it is 1 + the excess
+        (in units of a span step's PI-only ISE), so that 1.0 stays the line.
+
+        None before the first check; NaN for a loop not judged (no prediction) or whose own
+        setpoint response is zero. Read-only: the decision is ``_judge``'s.
+        """
+        if self.last_excess is None:
+            return None
+        floor = self.cfg.floor
+        return self.last_excess / floor if floor > 0 else 1.0 + self.last_excess
+
     # -- running --------------------------------------------------------------------------
     def restart(self) -> None:
         """Start afresh: the next sample is taken as steady state (after enable, load, MAN)."""
