@@ -45,7 +45,7 @@ from edge.face.config import FaceConfig
 from edge.face.intervals import MonitoredIntervals
 from edge.face.shed import ShedWatch
 from edge.face.surface import ControlSurface
-from edge.snapshot import LoopSnapshot, Snapshot
+from edge.snapshot import LoopSnapshot, Snapshot, loop_values
 
 log = logging.getLogger("edge.face")
 
@@ -105,6 +105,17 @@ def _datavalue(value: Any, vtype: ua.VariantType, status: ua.StatusCode | None, 
     bad = status is not None and status.is_bad()
     variant = ua.Variant(None, ua.VariantType.Null) if bad else ua.Variant(value, vtype)
     return PublishedValue(variant, status or ua.StatusCode(), when, when)  # type: ignore[arg-type]
+
+
+def _comparable(value: Any) -> Any:
+    """A published value as changed-only publishing compares it: NaN equal to NaN, also inside
+    an array (NaN != NaN, and a list compares its NaN elements equal only when they are the
+    same object): an array that stays NaN (a loop not judged) is not re-sent every sample."""
+    if isinstance(value, float):
+        return "nan" if value != value else value
+    if isinstance(value, list):
+        return tuple("nan" if isinstance(v, float) and v != v else v for v in value)
+    return value
 
 
 #: one StatusCode per quality, shared by every published value (never changed in place)
@@ -499,6 +510,15 @@ class FaceServer:
         await self._var(net, f"{p}.Updates", "Updates", 0, ua.VariantType.UInt64, lambda s: s.network.updates)
         await self._var(net, f"{p}.Rollbacks", "Rollbacks", 0, ua.VariantType.UInt64, lambda s: s.network.rollbacks)
         await self._var(net, f"{p}.IseRatio", "IseRatio", [math.nan] * len(app.loops), D, self._ise_ratio)
+        # the performance guard, from the Snapshot (no call into the controller per read)
+        n = len(app.loops)
+        await self._var(net, f"{p}.GuardActive", "GuardActive", False, B, lambda s: s.network.guard_active)
+        await self._var(
+            net, f"{p}.GuardRatio", "GuardRatio", [math.nan] * n, D, lambda s: loop_values(s.network.guard_ratio, n)
+        )
+        await self._var(
+            net, f"{p}.GuardMargin", "GuardMargin", [math.nan] * n, D, lambda s: loop_values(s.network.guard_margin, n)
+        )
         await self._var(
             net,
             f"{p}.LastCheckpoint",
@@ -589,7 +609,7 @@ class FaceServer:
             if not fresh and now < due.get(nodeid, now):
                 continue  # written less than its fastest subscriber's interval ago
             value, vtype, status = get(snap)
-            key = ("nan" if isinstance(value, float) and value != value else value, status.value if status else 0)
+            key = (_comparable(value), status.value if status else 0)
             if last.get(nodeid) == key and not fresh:
                 continue
             last[nodeid] = key
