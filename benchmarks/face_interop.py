@@ -8,7 +8,7 @@ after 10 minutes and is no dependency of this project). ``pip install o6``, then
 An open62541 client, Basic256Sha256 + SignAndEncrypt with a user name, against the face of
 a controller on the in-process simulator (the test rig of tests/face_fixtures.py): read by
 ``nsu=`` NodeId, the standard EURange and EngineeringUnits, the enumeration's EnumStrings,
-a Double array of NaN (the guard's margin without a network); an operator's SP and MODE writes applied at the next sample; an OUT outside the limits
+a Double array of NaN (the guard's level without a network); an operator's SP and MODE writes applied at the next sample; an OUT outside the limits
 refused (BadOutOfRange); a viewer's write refused (BadUserAccessDenied). Each line starts
 with PASS or FAIL; docs/FACE.md records a run.
 """
@@ -83,11 +83,11 @@ async def main() -> int:
             strings = await otto.read(nid("Edge.Types.LoopMode.EnumStrings"))
             report(all(m in str(strings) for m in ("AUTO", "MAN", "FAILSAFE")), f"  LoopMode EnumStrings {strings}")
             # the performance guard's per-loop Double arrays: NaN (no network here) decodes as NaN
-            margin = await otto.read(nid("Edge.Network.GuardMargin"))
+            level = await otto.read(nid("Edge.Network.GuardLevel"))
             active = await otto.read(nid("Edge.Network.GuardActive"))
             report(
-                len(margin) == 2 and all(v != v for v in margin) and active is False,
-                f"  GuardMargin (Double[]) {[float(v) for v in margin]}, GuardActive {active}",
+                len(level) == 2 and all(v != v for v in level) and active is False,
+                f"  GuardLevel (Double[]) {[float(v) for v in level]}, GuardActive {active}",
             )
             res = str(await otto.write(nid("Edge.Loops.top.SP"), 1.0))
             await rig.step(1)

@@ -20,9 +20,9 @@ Exported (labels in braces):
 * the performance guard (edge/neural/guard.py): ``edge_network_guard_active`` (1 while it
   can judge: responses recorded, enabled, not suspended); per loop at its last check
   ``edge_network_guard_ratio{loop}`` (actual / predicted PI-only ISE over its window) and
-  ``edge_network_guard_margin{loop}`` (1.0 is the trip line: above it at a check, or at
+  ``edge_network_guard_level{loop}`` (1.0 is the trip line: above it at a check, or at
   ``guard.persist`` checks in a row, the network is switched off). Both NaN before the first
-  check, for a loop not judged and without a network (``edge_network_guard_margin > 0.8``
+  check, for a loop not judged and without a network (``edge_network_guard_level > 0.8``
   warns before a trip; NaN compares false).
 * ``edge_samples_total``, ``edge_overruns``, ``edge_skipped_samples``;
   ``edge_sample_lateness_seconds`` and ``edge_cycle_time_seconds`` (histograms; the
@@ -170,11 +170,11 @@ class Metrics:
         )
         n = len(snap.loops)
         g_ratio = per_loop("edge_network_guard_ratio", "Performance guard: actual / predicted PI-only ISE, last check")
-        g_margin = per_loop("edge_network_guard_margin", "Performance guard: the network is switched off above 1")
-        for lp, r, m in zip(snap.loops, loop_values(net.guard_ratio, n), loop_values(net.guard_margin, n)):
+        g_level = per_loop("edge_network_guard_level", "Performance guard: the network is switched off above 1")
+        for lp, r, m in zip(snap.loops, loop_values(net.guard_ratio, n), loop_values(net.guard_level, n)):
             g_ratio.add_metric([lp.name], r)
-            g_margin.add_metric([lp.name], m)
-        yield from (g_ratio, g_margin)
+            g_level.add_metric([lp.name], m)
+        yield from (g_ratio, g_level)
 
         h = snap.health
         yield GaugeMetricFamily("edge_overruns", "Samples that ended after the next deadline", value=h.overruns)

@@ -437,7 +437,7 @@ class ControlApp:
                 self.wiring.last_save,
                 guard_active=st.guard_active,
                 guard_ratio=unknown if st.guard_ratio is None else st.guard_ratio,
-                guard_margin=unknown if st.guard_margin is None else st.guard_margin,
+                guard_level=unknown if st.guard_level is None else st.guard_level,
             )
         if self.controller.neural is None:
             return NetworkSnapshot("NONE", "not configured", share, 0, 0, None, False, unknown, unknown)

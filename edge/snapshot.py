@@ -71,12 +71,12 @@ class NetworkSnapshot:
     rollbacks: int
     last_checkpoint: float | None  # run time of the last save, seconds
     # the performance guard (edge/neural/guard.py): judging (responses, enabled, not suspended),
-    # and per loop at its last check the actual / predicted PI-only ISE and the margin (1.0 the
+    # and per loop at its last check the actual / predicted PI-only ISE and the level (1.0 the
     # trip line). NaN where unknown (no guard, before its first check, a loop not judged); the
     # runtime gives one value per loop, a hand-built snapshot may leave them empty (read: NaN)
     guard_active: bool = False
     guard_ratio: tuple[float, ...] = ()
-    guard_margin: tuple[float, ...] = ()
+    guard_level: tuple[float, ...] = ()
 
 
 def loop_values(values: tuple[float, ...], n: int) -> list[float]:

@@ -36,7 +36,7 @@ def make_snapshot(
     overruns: int = 0,
     guard_active: bool = False,
     guard_ratio: Sequence[float] = (),
-    guard_margin: Sequence[float] = (),
+    guard_level: Sequence[float] = (),
 ) -> Snapshot:
     t = k * period
     tags = {
@@ -81,7 +81,7 @@ def make_snapshot(
         last_checkpoint=None,
         guard_active=guard_active,
         guard_ratio=tuple(guard_ratio),
-        guard_margin=tuple(guard_margin),
+        guard_level=tuple(guard_level),
     )
     health = Health(
         sample=k,

@@ -411,10 +411,10 @@ async def test_a_node_is_written_at_its_fastest_subscribers_interval(tmp_path: P
         assert held() == written  # not due yet
 
 
-async def test_the_guards_ratio_and_margin_per_loop_beside_the_ise_ratio(tmp_path: Path) -> None:
+async def test_the_guards_ratio_and_level_per_loop_beside_the_ise_ratio(tmp_path: Path) -> None:
     """The performance guard on the face, from the runtime's Snapshot: active once it has
     recorded responses, NaN per loop before its first check, then the guard's own ratio and
-    margin (read lazily, and notified once to a subscriber: NaN that stays NaN is not re-sent);
+    level (read lazily, and notified once to a subscriber: NaN that stays NaN is not re-sent);
     the metrics of the same run show the same numbers."""
     async with face_rig(tmp_path, top_extra="neural: {preset: lee-park-2000-ff2}") as rig, client_for(rig, "otto") as c:
         assert rig.app.wiring is not None
@@ -424,37 +424,35 @@ async def test_the_guards_ratio_and_margin_per_loop_beside_the_ise_ratio(tmp_pat
         metrics = Metrics()
         rig.app.observers.add(metrics)
         await rig.step(1)
-        active, ratio, margin = [
-            await node(c, f"Edge.Network.{n}") for n in ("GuardActive", "GuardRatio", "GuardMargin")
-        ]
+        active, ratio, level = [await node(c, f"Edge.Network.{n}") for n in ("GuardActive", "GuardRatio", "GuardLevel")]
         assert await active.read_value() is True
-        assert all(math.isnan(v) for v in await ratio.read_value() + await margin.read_value())
+        assert all(math.isnan(v) for v in await ratio.read_value() + await level.read_value())
         changes = _Changes()
         sub = await c.create_subscription(20, changes)
         heartbeat = await node(c, "Edge.Health.Heartbeat")  # every sample: all of a sample's changes are in
-        await sub.subscribe_data_change([margin, heartbeat])
+        await sub.subscribe_data_change([level, heartbeat])
         await until(lambda: changes.has(str(heartbeat), rig.k), "the initial values")
         await (await node(c, "Edge.Loops.top.SP")).write_value(ua.Variant(1.0, ua.VariantType.Double))
         for _ in range(30):  # the guard checks every 10 samples; the step makes it judge
             await rig.step(1)
             if guard.last_ratio is not None:
                 break
-        assert guard.last_ratio is not None and guard.last_margin is not None
+        assert guard.last_ratio is not None and guard.last_level is not None
         np.testing.assert_allclose(await ratio.read_value(), guard.last_ratio)
-        np.testing.assert_allclose(await margin.read_value(), guard.last_margin)
-        assert np.all(np.isfinite(guard.last_margin))  # both loops judged (the plant is coupled)
+        np.testing.assert_allclose(await level.read_value(), guard.last_level)
+        assert np.all(np.isfinite(guard.last_level))  # both loops judged (the plant is coupled)
         await rig.step(2)
         await until(lambda: changes.has(str(heartbeat), rig.k), "the last sample's changes")
-        seen = [v for n, v, _ in changes.seen if n == str(margin)]
+        seen = [v for n, v, _ in changes.seen if n == str(level)]
         assert len(seen) == 2  # the initial NaN, the check's values: nothing re-sent
         assert all(math.isnan(v) for v in seen[0])  # type: ignore[attr-defined]
-        assert seen[1] == pytest.approx(list(guard.last_margin))
+        assert seen[1] == pytest.approx(list(guard.last_level))
         await sub.delete()
         text = metrics.text()
         families = {f.name: f for f in text_string_to_metric_families(text)}
         for name, values in (
             ("edge_network_guard_ratio", guard.last_ratio),
-            ("edge_network_guard_margin", guard.last_margin),
+            ("edge_network_guard_level", guard.last_level),
         ):
             shown = {s.labels["loop"]: s.value for s in families[name].samples}
             assert shown == {"top": pytest.approx(values[0]), "bottom": pytest.approx(values[1])}

@@ -94,23 +94,23 @@ def test_metrics_from_snapshots() -> None:
     assert _value(text, "edge_alarms_active") == 1.0
 
 
-def test_guard_ratio_and_margin_per_loop_nan_where_unknown() -> None:
+def test_guard_ratio_and_level_per_loop_nan_where_unknown() -> None:
     """The performance guard's gauges: per loop from the snapshot, NaN for a loop not judged
     and for a snapshot without guard values (no check yet, no network); the exposition with
     NaN parses as the Prometheus text format."""
     m = Metrics()
-    m.on_snapshot(make_snapshot(0, guard_active=True, guard_ratio=(1.25, math.nan), guard_margin=(1.5, math.nan)))
+    m.on_snapshot(make_snapshot(0, guard_active=True, guard_ratio=(1.25, math.nan), guard_level=(1.5, math.nan)))
     text = m.text()
     assert _value(text, "edge_network_guard_active") == 1.0
     assert _value(text, 'edge_network_guard_ratio{loop="top"}') == 1.25
-    assert _value(text, 'edge_network_guard_margin{loop="top"}') == 1.5  # above 1: tripped
+    assert _value(text, 'edge_network_guard_level{loop="top"}') == 1.5  # above 1: tripped
     assert math.isnan(_value(text, 'edge_network_guard_ratio{loop="bottom"}'))
-    assert math.isnan(_value(text, 'edge_network_guard_margin{loop="bottom"}'))
+    assert math.isnan(_value(text, 'edge_network_guard_level{loop="bottom"}'))
     m.on_snapshot(make_snapshot(1, network="NONE"))
     text = m.text()
     assert _value(text, "edge_network_guard_active") == 0.0
     families = {f.name: f for f in text_string_to_metric_families(text)}
-    for name in ("edge_network_guard_ratio", "edge_network_guard_margin"):
+    for name in ("edge_network_guard_ratio", "edge_network_guard_level"):
         assert families[name].type == "gauge"
         samples = {s.labels["loop"]: s.value for s in families[name].samples}
         assert samples.keys() == {"top", "bottom"} and all(math.isnan(v) for v in samples.values())

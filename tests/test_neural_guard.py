@@ -309,57 +309,57 @@ def _checks(seen: list[NeuralStatus]) -> list[tuple[int, NeuralStatus]]:
     ]
 
 
-def test_status_shows_the_guards_ratio_and_margin_which_crosses_1_exactly_at_the_trip(responses: np.ndarray) -> None:
-    """Run through its checks, ``status`` carries the guard's ratio and margin per loop (None
+def test_status_shows_the_guards_ratio_and_level_which_crosses_1_exactly_at_the_trip(responses: np.ndarray) -> None:
+    """Run through its checks, ``status`` carries the guard's ratio and level per loop (None
     before the first check, then the guard's own numbers, excess / floor). A network pushing
-    the wrong way: every margin is at most 1 until the check at which the guard switches it
+    the wrong way: every level is at most 1 until the check at which the guard switches it
     off, where loop 1's is above 1. A harmless network: below 1 at every check, never off."""
     bad = _wrong_way(_frozen_net(responses))
-    assert bad.status.guard_active and bad.status.guard_ratio is None and bad.status.guard_margin is None
+    assert bad.status.guard_active and bad.status.guard_ratio is None and bad.status.guard_level is None
     watch = _Watch(bad)
     simulate(PlantOptions().build(DT), watch, _scenario(), 600)  # type: ignore[arg-type]
     assert bad.perf_guard is not None and bad.perf_guard.trips == 1
     checks = _checks(watch.seen)
     assert len(checks) >= 2 and all(st.guard_ratio is None for st in watch.seen[: checks[0][0]])
     off = next(k for k, st in enumerate(watch.seen) if st.state.value == "OFF")
-    over = [k for k, st in checks if max(st.guard_margin or ()) > 1.0]
+    over = [k for k, st in checks if max(st.guard_level or ()) > 1.0]
     assert over[0] == off  # the first check above the trip line is the trip
     tripped = watch.seen[off]
-    assert tripped.guard_margin is not None and tripped.guard_margin[0] > 1.0  # loop 1, pushed the wrong way
-    assert all(max(st.guard_margin or ()) <= 1.0 for k, st in checks if k < off)
+    assert tripped.guard_level is not None and tripped.guard_level[0] > 1.0  # loop 1, pushed the wrong way
+    assert all(max(st.guard_level or ()) <= 1.0 for k, st in checks if k < off)
     # the network is off: the guard waits, and status keeps the numbers of the check that tripped it
     last = bad.status
-    assert last.guard_ratio == tripped.guard_ratio and last.guard_margin == tripped.guard_margin
+    assert last.guard_ratio == tripped.guard_ratio and last.guard_level == tripped.guard_level
     assert last.guard_ratio is not None and last.guard_ratio[0] > 1.0  # worse than PI alone
     assert bad.perf_guard.last_ratio is not None and bad.perf_guard.last_excess is not None
     np.testing.assert_array_equal(last.guard_ratio, bad.perf_guard.last_ratio)
-    np.testing.assert_allclose(tripped.guard_margin, bad.perf_guard.last_excess / 0.05)
+    np.testing.assert_allclose(tripped.guard_level, bad.perf_guard.last_excess / 0.05)
 
     good = _frozen_net(responses)
     watch = _Watch(good)
     simulate(PlantOptions().build(DT), watch, _scenario(), 600)  # type: ignore[arg-type]
     checks = _checks(watch.seen)
     assert len(checks) >= 50 and all(st.state.value == "FROZEN" for st in watch.seen)
-    margins = np.array([st.guard_margin for _, st in checks])
-    assert np.all(np.isfinite(margins)) and margins.max() <= 1.0
+    levels = np.array([st.guard_level for _, st in checks])
+    assert np.all(np.isfinite(levels)) and levels.max() <= 1.0
 
     suspended = _frozen_net(responses)
     suspended.guard_suspended = True  # training: the guard waits, and says so
     assert not suspended.status.guard_active
     unrecorded = NeuralController(NeuralConfig.preset_config("lee-park-2000-ff2"), 2, 1, DT)
-    assert not unrecorded.status.guard_active and unrecorded.status.guard_margin is None
+    assert not unrecorded.status.guard_active and unrecorded.status.guard_level is None
 
 
-def test_guard_margin_is_the_excess_in_units_of_the_floor_with_1_the_trip_line() -> None:
-    """``last_margin`` = last_excess / floor: above 1 at the check that trips, at most 1 at a
+def test_guard_level_is_the_excess_in_units_of_the_floor_with_1_the_trip_line() -> None:
+    """``last_level`` = last_excess / floor: above 1 at the check that trips, at most 1 at a
     check that passes; with floor 0 (any excess trips) 1 + the excess, still tripping above 1."""
-    assert PerformanceGuard(GuardConfig(), 1, 0, DT).last_margin is None  # before the first check
+    assert PerformanceGuard(GuardConfig(), 1, 0, DT).last_level is None  # before the first check
     at, guard = _feed_step_trip(0.05, 1.0, 50.0)
-    assert at == 9 and guard.last_margin is not None and guard.last_excess is not None
-    assert guard.last_margin[0] == pytest.approx(guard.last_excess[0] / 0.05) and guard.last_margin[0] > 1.0
+    assert at == 9 and guard.last_level is not None and guard.last_excess is not None
+    assert guard.last_level[0] == pytest.approx(guard.last_excess[0] / 0.05) and guard.last_level[0] > 1.0
     at, guard = _feed_step_trip(0.05, 1.0, 10.0)  # excess 0.297 over the step, floor 1.5: never trips
-    assert at is None and guard.last_margin is not None and guard.last_excess is not None
-    assert guard.last_margin[0] == pytest.approx(guard.last_excess[0] / 0.05) and guard.last_margin[0] <= 1.0
+    assert at is None and guard.last_level is not None and guard.last_excess is not None
+    assert guard.last_level[0] == pytest.approx(guard.last_excess[0] / 0.05) and guard.last_level[0] <= 1.0
     at, guard = _feed_step_trip(0.0, 1.0, 2.0)
-    assert at == 9 and guard.last_margin is not None and guard.last_excess is not None
-    assert guard.last_margin[0] == pytest.approx(1.0 + guard.last_excess[0]) and guard.last_margin[0] > 1.0
+    assert at == 9 and guard.last_level is not None and guard.last_excess is not None
+    assert guard.last_level[0] == pytest.approx(1.0 + guard.last_excess[0]) and guard.last_level[0] > 1.0

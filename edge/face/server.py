@@ -517,7 +517,7 @@ class FaceServer:
             net, f"{p}.GuardRatio", "GuardRatio", [math.nan] * n, D, lambda s: loop_values(s.network.guard_ratio, n)
         )
         await self._var(
-            net, f"{p}.GuardMargin", "GuardMargin", [math.nan] * n, D, lambda s: loop_values(s.network.guard_margin, n)
+            net, f"{p}.GuardLevel", "GuardLevel", [math.nan] * n, D, lambda s: loop_values(s.network.guard_level, n)
         )
         await self._var(
             net,

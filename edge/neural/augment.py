@@ -72,11 +72,11 @@ class NeuralStatus:
     # the performance guard (guard.py), for a faceplate: how close it is to switching the network off.
     # Active: it has recorded responses, is enabled and not suspended (training); it judges while
     # the network acts. Per loop at its last check (None before the first, kept until the next one,
-    # NaN for a loop it did not judge): actual / predicted PI-only ISE, and the margin, 1.0 being the
-    # trip line (excess / floor: see PerformanceGuard.last_margin for why that quantity)
+    # NaN for a loop it did not judge): actual / predicted PI-only ISE, and the level, 1.0 being the
+    # trip line (excess / floor: see PerformanceGuard.last_level for why that quantity)
     guard_active: bool = False
     guard_ratio: tuple[float, ...] | None = None
-    guard_margin: tuple[float, ...] | None = None
+    guard_level: tuple[float, ...] | None = None
 
 
 def _vector(value: float | list[float], n: int, name: str) -> np.ndarray:
@@ -733,7 +733,7 @@ class NeuralController:
         adapter = 0 if self.adapter is None else self.adapter.updates
         g = self.perf_guard
         guard_active = g is not None and g.active and not self.guard_suspended
-        g_ratio, g_margin = self._guard_check()
+        g_ratio, g_level = self._guard_check()
         return NeuralStatus(
             self.state,
             self.reason,
@@ -746,20 +746,20 @@ class NeuralController:
             adapter,
             guard_active,
             g_ratio,
-            g_margin,
+            g_level,
         )
 
     def _guard_check(self) -> tuple[tuple[float, ...] | None, tuple[float, ...] | None]:
-        """The guard's last ratio and margin per loop as tuples; converted only when a check
+        """The guard's last ratio and level per loop as tuples; converted only when a check
         has replaced them (``_judge`` assigns new arrays), not every sample."""
         g = self.perf_guard
         if g is None:
             return None, None
         if g.last_ratio is not self._guard_seen[0] or g.last_excess is not self._guard_seen[1]:
-            margin = g.last_margin
+            level = g.last_level
             self._guard_seen = (g.last_ratio, g.last_excess)
             self._guard_view = (
                 None if g.last_ratio is None else tuple(g.last_ratio.tolist()),
-                None if margin is None else tuple(margin.tolist()),
+                None if level is None else tuple(level.tolist()),
             )
         return self._guard_view

@@ -124,13 +124,13 @@ class PerformanceGuard:
         return self.cfg.enabled and self.responses is not None
 
     @property
-    def last_margin(self) -> np.ndarray | None:
+    def last_level(self) -> np.ndarray | None:
         """How close the last check came to switching the network off, per loop, for an
         operator: **1.0 is the trip line** whatever the configuration (a loop above it trips,
         at once with ``persist`` 1, else once above on that many checks in a row).
 
         It is ``last_excess / floor``: the excess in units of the last threshold it must
-        pass, so (1 - margin) x floor x a span step's PI-only ISE is the ISE the window could
+        pass, so (1 - level) x floor x a span step's PI-only ISE is the ISE the window could
         still take. 0.5 is half-way from "actual = trip_ratio x prediction + the tolerance"
         to the trip; a negative value is below even that (after steps, by many floors: the
         tolerance grows with them). Why not another number: the ratio alone does not say it
