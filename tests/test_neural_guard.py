@@ -334,6 +334,9 @@ def test_status_shows_the_guards_ratio_and_level_which_crosses_1_exactly_at_the_
     assert bad.perf_guard.last_ratio is not None and bad.perf_guard.last_excess is not None
     np.testing.assert_array_equal(last.guard_ratio, bad.perf_guard.last_ratio)
     np.testing.assert_allclose(tripped.guard_level, bad.perf_guard.last_excess / 0.05)
+    # enabled again, the guard starts afresh: the trip's numbers judged a window that is gone
+    bad.enable(learning=False, reason="operator")
+    assert bad.status.guard_active and bad.status.guard_ratio is None and bad.status.guard_level is None
 
     good = _frozen_net(responses)
     watch = _Watch(good)

@@ -150,7 +150,11 @@ class PerformanceGuard:
 
     # -- running --------------------------------------------------------------------------
     def restart(self) -> None:
-        """Start afresh: the next sample is taken as steady state (after enable, load, MAN)."""
+        """Start afresh: the next sample is taken as steady state (after enable, load, MAN).
+        The last check's numbers go too: they judged a window that is gone, and an operator
+        re-enabling a tripped network must not read the trip's level until a new check."""
+        self.last_ratio = None
+        self.last_excess = None
         self._pred = np.zeros((self.n_loops, self.length))
         self._pos = 0
         self._last: list[float] | None = None
