@@ -616,6 +616,7 @@ def _network_summary(app: ControlApp) -> dict[str, Any] | None:
     if app.wiring is None:
         return None
     st = app.wiring.controller.status
+    guard = app.wiring.controller.perf_guard
     return {
         "state": st.state.value,
         "reason": st.reason,
@@ -627,7 +628,21 @@ def _network_summary(app: ControlApp) -> dict[str, Any] | None:
         "learning_rate_factor": st.rate_factor,
         "adapt": st.adapt_reason,
         "adapter_updates": st.adapter_updates,  # the residual adapter learned after a detection
+        # the performance guard: did it switch the network off, and where its last check stood
+        # (ratio actual / PI-only ISE, level 1.0 the trip line; null where unknown)
+        "guard": {
+            "active": st.guard_active,
+            "trips": guard.trips if guard is not None else 0,
+            "ratio": _finite_or_null(st.guard_ratio),
+            "level": _finite_or_null(st.guard_level),
+        },
     }
+
+
+def _finite_or_null(values: tuple[float, ...] | None) -> list[float | None] | None:
+    """Per-loop numbers for JSON: NaN (a loop not judged) as null, which json.dumps would
+    otherwise write as the invalid token NaN."""
+    return None if values is None else [v if math.isfinite(v) else None for v in values]
 
 
 def _write_outputs(app: ControlApp, trend: TrendWriter, result: RunResult, out_dir: Path) -> None:

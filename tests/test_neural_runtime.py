@@ -59,6 +59,10 @@ def test_train_then_run_loads_the_weights(tmp_path: Path) -> None:
     # the checkpoint carried the plant-change detector's responses; the plant has not changed
     assert summary["network"]["adapt"] == "no change detected" and summary["network"]["learning_rate_factor"] == 1.0
     assert summary["network"]["adapter_updates"] == 0
+    # the guard judged the run (responses from the checkpoint) and left the network on
+    guard = summary["network"]["guard"]
+    assert guard["active"] is True and guard["trips"] == 0 and len(guard["ratio"]) == 2
+    assert all(v is None or v <= 1.0 for v in guard["level"])
     assert summary["samples"] == 600  # the scenario's length, chosen on the command line
     assert "network: LEARNING" in proc.stdout
 
