@@ -333,15 +333,16 @@ class PlantCanNode:
 
     def _start_bridge(self) -> None:
         """python-can-remote's server on a loopback address: each client gets a bus on the
-        node's virtual channel (its own bus settings cannot override the server's)."""
-        from can_remote import RemoteServer
+        node's virtual channel (its own bus settings cannot override the server's); a
+        client that vanishes just leaves (``sim.can_bridge``)."""
+        from sim.can_bridge import BridgeServer
 
         assert self.bridge is not None
         logging.getLogger("can_remote").setLevel(logging.WARNING)
         host, port = self.bridge
         port = self.port or port  # a restart listens where the first start did
         try:
-            self._server = RemoteServer(host, port, interface=self.interface, channel=self.channel, **self.bus_options)
+            self._server = BridgeServer(host, port, interface=self.interface, channel=self.channel, **self.bus_options)
         except OSError as exc:
             raise ConfigError(f"cannot listen on {host}:{port}: {exc}") from exc
         self.port = int(self._server.server_port)
@@ -349,6 +350,11 @@ class PlantCanNode:
             target=self._server.serve_forever, kwargs={"poll_interval": 0.1}, daemon=True
         )
         self._server_thread.start()
+
+    @property
+    def bridge_clients(self) -> int:
+        """How many clients the bridge is serving now (0 without a bridge)."""
+        return 0 if self._server is None else len(self._server.clients)
 
     @property
     def url(self) -> str | None:
