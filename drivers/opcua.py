@@ -706,6 +706,7 @@ class OpcUaDriver(PushedDriver):
         """Every tag BAD at once; the reconnector takes over."""
         if not self._connected:
             self._lost_connecting = reason  # not up yet: ``_connect`` gives this attempt up
+            self._all_seen.set()  # ... at once, not after the first-publish wait's whole bound
             return
         log.warning("%s: %s", self.name, reason)
         self._connected = False
