@@ -71,8 +71,8 @@ class NeuralStatus:
     adapter_updates: int = 0  # steps the residual adapter has learned (0: the network's own output)
     # the performance guard (guard.py), for a faceplate: how close it is to switching the network off.
     # Active: it has recorded responses, is enabled and not suspended (training); it judges while
-    # the network acts. Per loop at its last check (None before the first, kept until the next one,
-    # NaN for a loop it did not judge): actual / predicted PI-only ISE, and the level, 1.0 being the
+    # the network acts. Per loop at its last check (None before the first and after a restart, e.g.
+    # on enable; else kept until the next one; NaN for a loop it did not judge): actual / predicted PI-only ISE, and the level, 1.0 being the
     # trip line (excess / floor: see PerformanceGuard.last_level for why that quantity)
     guard_active: bool = False
     guard_ratio: tuple[float, ...] | None = None
