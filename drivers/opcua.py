@@ -705,7 +705,9 @@ class OpcUaDriver(PushedDriver):
     def _drop(self, reason: str) -> None:
         """Every tag BAD at once; the reconnector takes over."""
         if not self._connected:
-            self._lost_connecting = reason  # not up yet: ``_connect`` gives this attempt up
+            # not up yet: ``_connect`` gives this attempt up, with the first reason (a transport loss
+            # is followed by the subscription's BadShutdown, which would hide it)
+            self._lost_connecting = self._lost_connecting or reason
             self._all_seen.set()  # ... at once, not after the first-publish wait's whole bound
             return
         log.warning("%s: %s", self.name, reason)

@@ -43,8 +43,8 @@ from drivers.opcua import OpcUaDriver
 from sim.opcua_server import PlantOpcUaServer
 
 # what the driver says of the loss: asyncua's supervisor reports the transport lost, then tells
-# the subscription BadShutdown (the later report is the one kept)
-LOSS = re.compile(r"connection lost|subscription status BadShutdown")
+# the subscription BadShutdown; the driver keeps the first report, the root cause
+LOSS = re.compile(r"connection lost")
 SAMPLING = 1.0  # s: publishing interval, i.e. the width of the window before the first values go out
 
 
