@@ -287,9 +287,11 @@ class AdaptConfig(StrictModel):
     )
     duration: Duration = Field(default=4500 * 60.0, description="how long the boosted rate lasts after a detection")
     adapter_rate: float = Field(
-        # off by default: on Ogunnaike-Ray the detector fires on ordinary tests (no change) and the
-        # adapter is then not neutral; config/woodberry-neural.yaml sets 0.01, chosen on training
-        # patterns 2-3 and other changes (docs/neural/round5-adapt.md)
+        # off by default: in round 5 the detector fired on Ogunnaike-Ray's ordinary tests (no change),
+        # where the adapter is then not neutral; that came from step responses recorded with a unit
+        # step that saturated the PI (fixed since: 0 of 120 validation tests fire, choices_detector7.md),
+        # but the adapter was not validated there again; config/woodberry-neural.yaml sets 0.01, chosen
+        # on training patterns 2-3 and other changes (docs/neural/round5-adapt.md)
         default=0.0,
         ge=0,
         le=0.05,  # 0.1 measured unstable (up to 8.6 x PI in a window)
