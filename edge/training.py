@@ -232,9 +232,17 @@ def pi_action_energy(plant: FOPDTMatrix, loops: PILoops, pattern: Scenario) -> n
     """Each loop's sum of (Up + Ud)^2 over one cycle of ``pattern``, PI alone: the scale of
     each loop's error in ``credit: coupled`` (for a P action, Kc_i^2 x the PI-only ISE of
     loop i, so weighting by its inverse makes the credit descend sum_i ISE_i / ISE_PI,i)."""
-    traj, n = _pi_alone(plant, loops, pattern)
+    return _action_energy(*_pi_alone(plant, loops, pattern))
+
+
+def _action_energy(traj: Trajectory, n: int) -> np.ndarray:
     act = (traj.up + traj.ud)[:, :n]
     return np.asarray((act * act).sum(axis=0), dtype=float)
+
+
+def _u_span(traj: Trajectory, n: int) -> np.ndarray:
+    u = traj.u[:, :n]
+    return np.asarray(np.abs(u - u[0]).max(axis=0), dtype=float)
 
 
 def own_shares(matrix: np.ndarray, energy: np.ndarray) -> np.ndarray:
@@ -249,9 +257,7 @@ def own_shares(matrix: np.ndarray, energy: np.ndarray) -> np.ndarray:
 def pi_u_span(plant: FOPDTMatrix, loops: PILoops, pattern: Scenario) -> np.ndarray:
     """Each loop's largest |U_j(k) - U_j(0)| over one cycle of ``pattern``, PI alone: how far
     each actuator has to move for that pattern, the scale of ``output_range: pattern``."""
-    traj, n = _pi_alone(plant, loops, pattern)
-    u = traj.u[:, :n]
-    return np.asarray(np.abs(u - u[0]).max(axis=0), dtype=float)
+    return _u_span(*_pi_alone(plant, loops, pattern))
 
 
 def pi_pattern_scales(
@@ -266,11 +272,9 @@ def pi_pattern_scales(
     which is most of the 2.7 x between their networks on regulatory y1 (round6-patterns.md)."""
     energies, spans = [], []
     for sc in patterns:
-        traj, n = _pi_alone(plant, loops, sc)
-        act = (traj.up + traj.ud)[:, :n]
-        energies.append((act * act).sum(axis=0))
-        u = traj.u[:, :n]
-        spans.append(np.abs(u - u[0]).max(axis=0))
+        run = _pi_alone(plant, loops, sc)  # one PI-only run gives both
+        energies.append(_action_energy(*run))
+        spans.append(_u_span(*run))
     if not energies:
         raise ValueError("pi_pattern_scales needs at least one pattern")
     return np.asarray(np.mean(energies, axis=0), dtype=float), np.asarray(np.median(spans, axis=0), dtype=float)
