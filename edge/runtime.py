@@ -425,7 +425,6 @@ class ControlApp:
 
     def network_snapshot(self, out: ControllerOutput) -> NetworkSnapshot:
         share = tuple(float(v) for v in out.un)
-        unknown = (math.nan,) * len(share)
         if self.wiring is not None:
             st = self.wiring.controller.status
             return NetworkSnapshot(
@@ -436,12 +435,13 @@ class ControlApp:
                 st.rollbacks,
                 self.wiring.last_save,
                 guard_active=st.guard_active,
-                guard_ratio=unknown if st.guard_ratio is None else st.guard_ratio,
-                guard_level=unknown if st.guard_level is None else st.guard_level,
+                # none before the guard's first check: readers pad with NaN (edge.snapshot.loop_values)
+                guard_ratio=st.guard_ratio or (),
+                guard_level=st.guard_level or (),
             )
         if self.controller.neural is None:
-            return NetworkSnapshot("NONE", "not configured", share, 0, 0, None, False, unknown, unknown)
-        return NetworkSnapshot("LEARNING" if out.network_on else "OFF", "", share, 0, 0, None, False, unknown, unknown)
+            return NetworkSnapshot("NONE", "not configured", share, 0, 0, None)
+        return NetworkSnapshot("LEARNING" if out.network_on else "OFF", "", share, 0, 0, None)
 
     # ------------------------------------------------------------ start and end
 

@@ -72,8 +72,8 @@ class NetworkSnapshot:
     last_checkpoint: float | None  # run time of the last save, seconds
     # the performance guard (edge/neural/guard.py): judging (responses, enabled, not suspended),
     # and per loop at its last check the actual / predicted PI-only ISE and the level (1.0 the
-    # trip line). NaN where unknown (no guard, before its first check, a loop not judged); the
-    # runtime gives one value per loop, a hand-built snapshot may leave them empty (read: NaN)
+    # trip line). Empty before its first check or without a guard, NaN for a loop not judged;
+    # read them with ``loop_values``, which gives one value per loop, NaN where unknown
     guard_active: bool = False
     guard_ratio: tuple[float, ...] = ()
     guard_level: tuple[float, ...] = ()
@@ -81,7 +81,7 @@ class NetworkSnapshot:
 
 def loop_values(values: tuple[float, ...], n: int) -> list[float]:
     """``n`` values, one per loop, NaN where ``values`` has none (a NetworkSnapshot's guard
-    fields: empty unless the runtime filled them)."""
+    fields: empty before the guard's first check or without a guard)."""
     return [*values[:n], *([math.nan] * (n - len(values)))]
 
 
