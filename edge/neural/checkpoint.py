@@ -156,25 +156,17 @@ def trained_patterns(meta: dict, path: str | Path = "checkpoint") -> dict[int, i
     record) is none; anything but whole numbers >= 0 keyed by whole-number seeds is a
     CheckpointError naming the value."""
     raw = meta.get("trained_patterns", {})
-    ok = isinstance(raw, dict)
-    counts: dict[int, int] = {}
-    if ok:
-        for key, value in raw.items():
-            try:
-                seed = int(key)
-            except (TypeError, ValueError):
-                ok = False
-                break
-            if str(seed) != key or isinstance(value, bool) or not isinstance(value, int) or value < 0:
-                ok = False
-                break
-            counts[seed] = value
-    if not ok:
+
+    def whole(key: object) -> bool:  # a seed as JSON writes it: "7", "-3"; not "07", "x" or 7.0
+        return isinstance(key, str) and key.lstrip("-").isdigit() and str(int(key)) == key
+
+    # type(v) is int: a bool is an int too, and JSON's true must not count as one block
+    if not isinstance(raw, dict) or not all(whole(k) and type(v) is int and v >= 0 for k, v in raw.items()):
         raise CheckpointError(
             f"{path}: trained_patterns {json.dumps(raw)[:80]} is not a map of pattern seed to pattern blocks "
             "trained on (whole numbers >= 0)"
         )
-    return counts
+    return {int(k): v for k, v in raw.items()}
 
 
 def _usable_span(span: np.ndarray, n_loops: int) -> bool:
