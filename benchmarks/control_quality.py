@@ -12,14 +12,15 @@ Seeds. Three disjoint sets, fixed here and printed in the report:
 * validation: test scenarios with seeds 1-8 (every choice of preset, rate and option in
   docs/NEURAL.md was made on these: 1-3 up to the third round, 1-8 from the fourth; this
   benchmark reports them separately);
-* test: test scenarios with seeds 8000-8019 (20 per kind), first run for this report;
+* test: test scenarios with seeds 9000-9019 (20 per kind), first run for this report;
 * retired test sets, never used again: 2000-2019 (used once before one change made on validation
   seeds; that run is kept in benchmarks/results/control_quality_first_test_run.md) and 3000-3019
   (used once for the report before the performance guard, the derived learning delays and the
   BPP's start-up rule, all chosen on validation seeds; git history of control_quality.md),
   4000-4019 (the third evaluation's report, before the fourth round), 5000-5019 (the fourth
-  round's report, before the fifth), 6000-6019 (the fifth round's report, before the sixth) and
-  7000-7019 (the sixth round's report, before the seventh);
+  round's report, before the fifth), 6000-6019 (the fifth round's report, before the sixth),
+  7000-7019 (the sixth round's report, before the seventh) and 8000-8019 (the seventh's, before
+  the eighth);
 * smoke (``--quick`` only): seeds 900-901, so a smoke run never looks at a test seed.
 
 Test scenarios (600 min each, ``sim.scenarios``): servo (random setpoint steps), regulatory
@@ -58,6 +59,7 @@ import matplotlib.pyplot as plt
 from edge.controller import Frame, NeuralInputs
 from edge.neural import NeuralConfig, NeuralController
 from edge.neural.config import SupervisorConfig
+from edge.recommission import PATTERN_SEED, Recommissioner
 from edge.training import PILoops, TrainResult, pi_baseline, train, wood_berry_loops
 from sim.closed_loop import Trajectory, simulate
 from sim.plant import FOPDT, FOPDTMatrix, PlantChange, wood_berry_channels
@@ -76,14 +78,14 @@ DEFAULT_PRESET = "lee-park-2000-ff2"
 LITERAL_PRESET = "lee-park-2000"
 TRAINING_SEED = 0
 VALIDATION_SEEDS = list(range(1, 9))  # 1-3 until the fourth round, 4-8 added then
-TEST_SEEDS = list(range(8000, 8020))
+TEST_SEEDS = list(range(9000, 9020))
 # looked at once each (first to sixth evaluations): never a test set again
-RETIRED_TEST_SEEDS = [s for first in (2000, 3000, 4000, 5000, 6000, 7000) for s in range(first, first + 20)]
+RETIRED_TEST_SEEDS = [s for first in (2000, 3000, 4000, 5000, 6000, 7000, 8000) for s in range(first, first + 20)]
 SMOKE_SEEDS = [900, 901]
 # the training pattern of the adaptation windows: a seed no choice has seen (training patterns draw
 # from their own seed stream; the fourth round's choices used patterns 2-3, benchmarks/choices/adapt.py;
-# pattern 1, the earlier rounds' window pattern, and 5000, 6000 and 7000, the fourth to sixth reports', were looked at)
-ADAPT_PATTERN_SEED = 8000
+# pattern 1, the earlier rounds' window pattern, and 5000-8000, the fourth to seventh reports', were looked at)
+ADAPT_PATTERN_SEED = 9000
 KINDS = ("servo", "regulatory", "mixed")
 WINDOW = 900 * 60.0  # one training-pattern cycle
 
@@ -561,7 +563,10 @@ def adaptation_section(rep: Report, args: argparse.Namespace, wb: dict[str, Any]
         f"alone on the same changed plant and window. learning = the trained default learning on at the runtime rate "
         f"({rate_scale:g} x) with its plant-change detector (`neural.adapt`, on by default: when the closed-loop error "
         "departs from what the recorded responses predict it learns at `adapt.rate_scale` x the training rate for "
-        "`adapt.duration`); learning, detector off = the same at the runtime rate only; frozen = the same network "
+        "`adapt.duration`) and, as config/woodberry-neural.yaml sets, re-commissioning (`adapt.recommission`: after a "
+        "detection the plant is recorded, the model's factors fitted, a copy trained on the fitted model in the "
+        "background and adopted if it beats the live network there); learning, no re-commissioning = without the "
+        "latter; learning, detector off = the same at the runtime rate only; frozen = the same network "
         f"frozen; retrained = a network trained {args.retrain_cycles} "
         "cycles on the changed plant from fresh weights, then frozen (what learning should approach).\n",
     )
@@ -577,7 +582,13 @@ def adaptation_section(rep: Report, args: argparse.Namespace, wb: dict[str, Any]
             r = train(case.build([change]), case.loops, cfg, windows, dt=case.dt, augment=aug, pattern=pattern)
             return r.ise / r.ise_pi, aug
 
-        learn, learned = windows_of(fresh_copy(trained, True, rate_scale))
+        live = fresh_copy(trained, True, rate_scale)
+        if cfg.adapt.recommission.enabled:  # as `edge run` attaches it (edge.recommission.from_config)
+            live.recommission = Recommissioner(
+                cfg.adapt.recommission, case.build(), case.loops, lambda k: case.pattern(PATTERN_SEED, k)
+            )
+        learn, learned = windows_of(live)
+        online, _ = windows_of(fresh_copy(trained, True, rate_scale))
         plain = fresh_copy(trained, True, rate_scale)
         if plain.adapt is not None:
             plain.adapt.cfg = plain.adapt.cfg.model_copy(update={"enabled": False})
@@ -598,6 +609,7 @@ def adaptation_section(rep: Report, args: argparse.Namespace, wb: dict[str, Any]
             [
                 str(w),
                 f3(learn[w]),
+                f3(online[w]),
                 f3(learn_plain[w]),
                 f3(frozen[w]),
                 f3(retrained[w]),
@@ -609,7 +621,15 @@ def adaptation_section(rep: Report, args: argparse.Namespace, wb: dict[str, Any]
             f"### gains x{gain:g}, delays x{delay:g}\n",
             table(
                 rows,
-                ["window", "learning", "learning, detector off", "frozen", "retrained", "learning vs frozen (y1 / y2)"],
+                [
+                    "window",
+                    "learning",
+                    "learning, no re-commissioning",
+                    "learning, detector off",
+                    "frozen",
+                    "retrained",
+                    "learning vs frozen (y1 / y2)",
+                ],
             ),
             "",
         )
@@ -625,6 +645,12 @@ def adaptation_section(rep: Report, args: argparse.Namespace, wb: dict[str, Any]
             if detector is not None
             else "no detector"
         )
+        rc = learned.recommission
+        if isinstance(rc, Recommissioner):
+            said += (
+                f"; re-commissioning: {rc.last or rc.phase} (most simulated samples in one real sample: {rc.max_steps})"
+            )
+            notes.append(f"  re-commissioning: {rc.adoptions} adoption(s); {rc.last or rc.phase}")
         rep.add(
             f"Worst learning window after the change: {worst:.3f} x PI; supervisor rollbacks {learned.rollbacks}; "
             f"{said}.\n"

@@ -97,3 +97,14 @@ neural:
   # docs/neural/round5-adapt.md)
   adapt:
     adapter_rate: 0.01
+    # and once a detection is confirmed by 300 min of record, re-commissioning: the model's gains,
+    # time constants and delays fitted to the record, a copy trained 40 cycles on the fitted model
+    # (100 simulated samples per real sample), adopted only if it beats the live network on a check
+    # pattern there. Validation changes at window 5 vs frozen: x1.2 gains / x0.8 delays -19 / -21 %,
+    # x0.8 gains -7 / -10 % (was -7 / -8 % without it); docs/NEURAL.md, "Eighth round". Needs the
+    # simulator driver below (the plant model).
+    recommission:
+      enabled: true
+      record: 300 min
+      cycles: 40
+      steps_per_sample: 100

@@ -144,6 +144,10 @@ class NeuralWiring(NetworkControl):
                 )
         elif rt.checkpoint is not None:
             log.info("no checkpoint at %s yet: starting from fresh weights", rt.checkpoint)
+        from edge.recommission import from_config
+
+        # re-commissioning after a detected plant change (neural.adapt.recommission; off by default)
+        self.controller.recommission = from_config(cfg)
         self._next_save: float | None = None
 
     # NetworkControl: what the command inbox may do
@@ -636,6 +640,10 @@ def _network_summary(app: ControlApp) -> dict[str, Any] | None:
             "ratio": _finite_or_null(st.guard_ratio),
             "level": _finite_or_null(st.guard_level),
         },
+        # re-commissioning after a detected plant change (null: not configured)
+        "recommission": None
+        if (rc := app.wiring.controller.recommission) is None
+        else {"phase": rc.phase, "adoptions": rc.adoptions, "last": rc.last},
     }
 
 

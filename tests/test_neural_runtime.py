@@ -159,3 +159,28 @@ def test_edge_train_learns_when_the_yaml_starts_edge_run_frozen(tmp_path: Path) 
     out = tmp_path / "run"
     proc = _edge("run", str(cfg_path), "--scenario", "servo-test:1", "--out", str(out))
     assert "network: FROZEN" in proc.stdout
+
+
+def test_edge_run_re_commissions_after_a_plant_change_and_says_so(tmp_path: Path) -> None:
+    """The YAML's plant changes mid-run (gains x1.3, delays x0.7): the detector fires, the
+    runtime's re-commissioning (attached from the simulator's model) fits the change, trains a
+    copy in the background of the samples and adopts it; summary.json and the log say so."""
+    ckpt, cfg_path = _train(tmp_path, cycles=8)
+    data = yaml.safe_load(cfg_path.read_text())
+    data["drivers"]["plant"]["options"]["plant"]["changes"] = [{"at": "300 min", "gain": 1.3, "delay": 0.7}]
+    data["neural"]["adapt"]["recommission"] = {
+        "enabled": True,
+        "record": "120 min",
+        "cycles": 3,
+        "steps_per_sample": 500,
+    }
+    changed = tmp_path / "changed.yaml"
+    changed.write_text(yaml.safe_dump(data))
+    out = tmp_path / "run"
+    proc = _edge("run", str(changed), "--duration", "1500 min", "--out", str(out), "--no-progress")
+    summary = json.loads((out / "summary.json").read_text())
+    rc = summary["network"]["recommission"]
+    assert rc["phase"] == "idle" and rc["adoptions"] == 1, rc
+    assert rc["last"].startswith("copy adopted") and "delays x 0.7" in rc["last"], rc["last"]
+    assert "WARNING edge.neural.recommission: recommission: copy adopted" in proc.stderr
+    assert summary["samples"] == 1500

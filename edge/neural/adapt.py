@@ -47,6 +47,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -54,6 +55,18 @@ from edge.neural.config import AdaptConfig, NeuralSetupError
 from edge.neural.guard import check_step_responses
 
 log = logging.getLogger("edge.neural")
+
+
+class PlantWatcher(Protocol):
+    """What watches the plant beside the detector (edge.recommission.Recommissioner): fed
+    every good sample with R(k), Y(k), D(k) and U(k-1) as applied; ``phase``, ``adoptions`` and
+    ``last`` say where it stands, for status and the run's summary."""
+
+    phase: str
+    adoptions: int
+    last: str
+
+    def observe(self, net: Any, r: np.ndarray, y: np.ndarray, d: np.ndarray, u_prev: np.ndarray) -> None: ...
 
 
 class ResidualAdapter:

@@ -39,7 +39,7 @@ from enum import Enum
 import numpy as np
 
 from edge.controller import NeuralInputs
-from edge.neural.adapt import ChangeDetector, ResidualAdapter
+from edge.neural.adapt import ChangeDetector, PlantWatcher, ResidualAdapter
 from edge.neural.bpp import BPP
 from edge.neural.config import NeuralConfig, NeuralSetupError
 from edge.neural.feedforward import FeedForward
@@ -207,6 +207,9 @@ class NeuralController:
             else None
         )
         self._adapter_out: np.ndarray | None = None
+        # re-commissioning after a detection (edge.recommission), attached by whoever knows the
+        # plant model and the PI loops (edge train's caller, the runtime's builder); None: none
+        self.recommission: PlantWatcher | None = None
         self.fingerprint = cfg.fingerprint(n_loops, n_disturbances, self.dt)
         self.good_w1, self.good_w2 = self.net.get_weights()
         # the linear feed-forward path on the announced setpoint change (ff_horizon > 0): its
@@ -333,6 +336,8 @@ class NeuralController:
             # a loop in MAN (or the first sample): the PI-only prediction starts afresh
             self.adapt.restart()
         self.adapt.observe(inputs.r, inputs.y, inputs.d, inputs.un_prev)
+        if self.recommission is not None:
+            self.recommission.observe(self, inputs.r, inputs.y, inputs.d, inputs.u_prev)
 
     def learning_rate(self) -> float:
         """The learning rate per sample now: the runtime rate, or during a plant-change boost
@@ -647,6 +652,44 @@ class NeuralController:
         if self.ff is not None:
             self.ff.w[...] = self.good_ff
         self._guard.measure()
+
+    def adopt(self, other: NeuralController, source: str) -> None:
+        """Take ``other``'s weights and commissioning: a copy of this network retrained on a
+        re-fitted plant model (edge.recommission). Weights (also as the last good ones), the
+        feed-forward path, the output bounds, the credit's responses, the guard's and the
+        detector's responses, the supervisor's reference and calibration; the residual adapter's
+        correction is dropped (the copy learned without it). The input history is this
+        network's own: it is the plant's, and the plant is the same."""
+        if other.fingerprint != self.fingerprint:
+            raise ValueError("adopt: the other network has another structure or scaling")
+        w1, w2 = other.net.get_weights()
+        self.net.set_weights(w1, w2)
+        self.good_w1[...], self.good_w2[...] = w1, w2
+        if self.ff is not None and other.ff is not None:
+            self.ff.w[...] = other.ff.w
+            self.good_ff[...] = other.ff.w
+        if other.u_span is not None:
+            self.set_output_range(other.u_span, source)
+        if other.credit_raw is not None and other.credit_energy is not None:
+            self.set_credit_responses(other.credit_raw, source, energy=other.credit_energy)
+        elif other.credit_responses is not None:
+            self.set_credit_responses(-other.credit_responses, source)  # stored sign-flipped
+        if self.perf_guard is not None and other.perf_guard is not None and other.perf_guard.responses is not None:
+            self.perf_guard.set_responses(other.perf_guard.responses, source)
+        if self.adapt is not None and other.adapt is not None and other.adapt.responses is not None:
+            self.adapt.set_responses(other.adapt.responses, source)
+        sup, theirs = self.supervisor, other.supervisor
+        if sup is not None and theirs is not None and theirs.baseline is not None:
+            sup.load_state(theirs.state())
+            sup.set_baseline(theirs.baseline, source, keep_calibration=True)
+        if self.adapter is not None:
+            self.adapter.reset()
+        self._guard.measure()
+        if self.supervisor is not None:
+            self.supervisor.restart()
+        self._window_start.clear()
+        self._window_start.append(self._weights())
+        log.info("neural: weights and commissioning adopted from %s", source)
 
     def reset_history(self) -> None:
         """Forget the input history (BPP and the feed-forward path's taps): after a fault, or

@@ -262,6 +262,34 @@ class GuardConfig(StrictModel):
     )
 
 
+class RecommissionConfig(StrictModel):
+    """Re-commissioning after a detected plant change (``edge.recommission``).
+
+    When the plant-change detector fires, the plant is recorded for ``record``; the nominal
+    model's factors (each output's gain, one factor on every time constant, one on every delay)
+    are fitted to the record, commissioning is recorded again on the fitted model and a copy of
+    the network trains ``cycles`` cycles there, ``steps_per_sample`` simulated samples per real
+    sample (the work per sample stays bounded); the live network takes the copy's weights only
+    if the copy beats it on every loop on a check pattern on the fitted model. Needs the plant
+    model (the configuration's simulator) and the PI loops; without them it stays idle.
+    """
+
+    enabled: bool = False
+    record: Duration = Field(
+        default=600 * 60.0, description="how long the plant is recorded after a detection before the fit"
+    )
+    cycles: int = Field(default=40, ge=1, le=1000, description="training cycles of the copy on the fitted model")
+    steps_per_sample: int = Field(
+        default=100, ge=1, le=100_000, description="simulated samples of that work per real sample"
+    )
+
+    @model_validator(mode="after")
+    def _record(self) -> RecommissionConfig:
+        if not self.record > 0:
+            raise ValueError("adapt.recommission.record must be > 0")
+        return self
+
+
 class AdaptConfig(StrictModel):
     """Plant-change detector and learning-rate boost (see adapt.py).
 
@@ -312,6 +340,7 @@ class AdaptConfig(StrictModel):
         "about the noise variance), subtracted before the comparison",
     )
     response_time: Duration = Field(default=300 * 60.0, description="length of the recorded step responses")
+    recommission: RecommissionConfig = Field(default_factory=RecommissionConfig)
 
     @model_validator(mode="after")
     def _durations(self) -> AdaptConfig:
