@@ -100,9 +100,9 @@ neural:
     # and once a detection is confirmed by 300 min of record, re-commissioning: the model's gains,
     # time constants and delays fitted to the record, a copy trained 40 cycles on the fitted model
     # (100 simulated samples per real sample), adopted only if it beats the live network on a check
-    # pattern there. Validation changes at window 5 vs frozen: x1.2 gains / x0.8 delays -19 / -21 %,
-    # x0.8 gains -7 / -10 % (was -7 / -8 % without it); docs/NEURAL.md, "Eighth round". Needs the
-    # simulator driver below (the plant model).
+    # pattern there. Validation changes at window 5 vs frozen: x1.2 gains / x0.8 delays -19 / -20 %
+    # (-16 / -9 % without it), x0.8 gains -7 / -10 % (-3 / -6 %); docs/NEURAL.md, "Eighth round".
+    # Needs the simulator driver above (the plant model).
     recommission:
       enabled: true
       record: 300 min

@@ -174,8 +174,10 @@ class Recommissioner:
         detector = net.adapt
         if detector is None or net.state is not NeuralState.LEARNING:
             self._d_prev = None
-            if self.phase == "recording":  # the record must be one unbroken stretch
+            if self.phase == "recording":  # the record must be one unbroken stretch of learning
                 self.phase = "idle"
+                self.last = f"record dropped: the network is {net.state.value}; the next detection records again"
+                log.warning("recommission: %s", self.last)
             self._rows.clear()
             self._ys.clear()
             return
@@ -199,6 +201,10 @@ class Recommissioner:
         self._d_prev = np.array(d, dtype=float)
         if self.phase == "working":
             self._advance()
+            if self.phase == "idle":
+                # detections during the work were of the change just handled (the copy learned
+                # on the plant as it is); the next one after this starts another record
+                self._seen = detector.detections
 
     def _advance(self) -> None:
         assert self._work is not None

@@ -165,7 +165,7 @@ def test_edge_run_re_commissions_after_a_plant_change_and_says_so(tmp_path: Path
     """The YAML's plant changes mid-run (gains x1.3, delays x0.7): the detector fires, the
     runtime's re-commissioning (attached from the simulator's model) fits the change, trains a
     copy in the background of the samples and adopts it; summary.json and the log say so."""
-    ckpt, cfg_path = _train(tmp_path, cycles=8)
+    _, cfg_path = _train(tmp_path, cycles=8)
     data = yaml.safe_load(cfg_path.read_text())
     data["drivers"]["plant"]["options"]["plant"]["changes"] = [{"at": "300 min", "gain": 1.3, "delay": 0.7}]
     data["neural"]["adapt"]["recommission"] = {

@@ -158,6 +158,7 @@ def test_the_job_stops_when_the_network_stops_learning_and_a_copy_of_the_network
     net.freeze("operator")
     simulate(plant, wood_berry_loops(DT).controller(net), _pattern(3), 5)
     assert rc.phase == "idle"  # a record must be one unbroken stretch of learning
+    assert rc.last.startswith("record dropped: the network is FROZEN"), rc.last
     assert net.state is NeuralState.FROZEN and rc.adoptions == 0
 
 

@@ -274,9 +274,11 @@ class RecommissionConfig(StrictModel):
     model (the configuration's simulator) and the PI loops; without them it stays idle.
     """
 
+    # off by default: it needs the plant model (a simulator driver); the other values were chosen on
+    # training patterns 2-3 with the validation changes (docs/NEURAL.md, "Eighth round")
     enabled: bool = False
     record: Duration = Field(
-        default=600 * 60.0, description="how long the plant is recorded after a detection before the fit"
+        default=300 * 60.0, description="how long the plant is recorded after a detection before the fit"
     )
     cycles: int = Field(default=40, ge=1, le=1000, description="training cycles of the copy on the fitted model")
     steps_per_sample: int = Field(
