@@ -75,7 +75,11 @@ class ModelFit:
 
     def text(self) -> str:
         gains = ", ".join(f"{g:.3g}" for g in self.gains)
-        return f"gains x [{gains}], time constants x {self.tau:g}, delays x {self.delay:g}"
+        unexplained = " / ".join(f"{r:.1%}" for r in self.residual)
+        return (
+            f"gains x [{gains}], time constants x {self.tau:g}, delays x {self.delay:g} "
+            f"(unexplained: {unexplained} of each output's variation)"
+        )
 
 
 def predict(channels: Sequence[Sequence[Channel | None]], dt: float, inputs: np.ndarray) -> np.ndarray:
@@ -123,9 +127,9 @@ def fit_factors(
     assert best is not None
     lo, hi = GAIN_RANGE
     if np.any(best.gains < lo) or np.any(best.gains > hi):
-        return f"fitted gains {best.text()} outside {lo:g}-{hi:g}"
+        return f"fitted {best.text()}: a gain outside {lo:g}-{hi:g}"
     if np.any(best.residual > WORST_FIT):
-        return f"no factors explain the record (residual {np.round(best.residual, 3).tolist()} of the output)"
+        return f"no factors explain the record: best {best.text()}"
     return best
 
 
@@ -231,7 +235,7 @@ class Recommissioner:
         found = yield from fit_factors(self.nominal, self.dt, inputs, outputs, warmup=max(warmup, len(inputs) // 4))
         if isinstance(found, str):
             return f"no re-commissioning: {found}"
-        log.info("recommission: fitted %s (residual %s)", found.text(), np.round(found.residual, 3).tolist())
+        log.info("recommission: fitted %s", found.text())
         channels = found.channels(self.nominal)
         shadow = copy.deepcopy(live)
         shadow.recommission = None
@@ -272,18 +276,23 @@ class Recommissioner:
         """Record on the fitted model what `edge train` records on the simulator."""
         plant = FOPDTMatrix(channels, self.dt)
         loops = self.loops
+        bumps = plant.n_inputs  # a bump test per setpoint and per disturbance (as many as the plant's inputs)
+
+        def samples(duration: float) -> int:
+            return int(round(duration / self.dt))
+
         if net.supervisor is not None:
             # the calibration made in training stays: it is about the network, the reference about the plant
             net.supervisor.set_baseline(pi_baseline(plant, loops), "fitted model", keep_calibration=True)
-            yield 2 * int(round(900 * 60.0 / self.dt))
+            yield bumps * samples(300 * 60.0)  # pi_baseline's bump tests
         if net.perf_guard is not None:
-            net.perf_guard.set_responses(
-                pi_step_responses(plant, loops, duration=net.perf_guard.cfg.response_time), "fitted model"
-            )
-            yield plant.n_inputs * int(round(net.perf_guard.cfg.response_time / self.dt))
+            duration = net.perf_guard.cfg.response_time
+            net.perf_guard.set_responses(pi_step_responses(plant, loops, duration=duration), "fitted model")
+            yield bumps * samples(duration)
         if net.adapt is not None:
-            net.adapt.set_responses(adapt_responses(plant, loops, duration=net.adapt.cfg.response_time), "fitted model")
-            yield plant.n_inputs * 2 * int(round(net.adapt.cfg.response_time / self.dt))
+            duration = net.adapt.cfg.response_time
+            net.adapt.set_responses(adapt_responses(plant, loops, duration=duration), "fitted model")
+            yield (bumps + net.n_loops) * samples(duration)  # and a bump of every loop's Un
         if net.safe and (net.credit_raw is not None or net.u_span is not None):
             energies, spans = [], []
             for k in range(min(10, self.cfg.cycles)):  # as pi_pattern_scales, a pattern per piece
@@ -300,7 +309,7 @@ class Recommissioner:
                 net.set_credit_responses(matrix, "fitted model", energy=energy)
         if net.safe and net.credit_raw is None and net.credit_responses is not None:
             net.set_credit_responses(pi_pulse_responses(plant, loops, horizon=net.cfg.credit_horizon), "fitted model")
-        yield plant.n_inputs * int(round(net.cfg.credit_horizon / self.dt))
+        yield net.n_loops * samples(net.cfg.credit_horizon)  # a pulse of every loop's Un
 
     def _run(self, plant: FOPDTMatrix, ctl: object, pattern: Scenario) -> Generator[int, None, np.ndarray]:
         """One cycle of ``pattern`` in chunks; returns its ISE per loop."""

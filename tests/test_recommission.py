@@ -133,9 +133,9 @@ def test_after_a_detection_the_copy_is_fitted_trained_checked_and_adopted_within
     np.testing.assert_allclose(net.perf_guard.responses, expected[:, :, : net.perf_guard.length], atol=1e-4)
     assert net.supervisor is not None and net.supervisor.baseline is not None
     np.testing.assert_allclose(net.supervisor.baseline, pi_baseline(changed, wood_berry_loops(DT)), rtol=1e-3)
-    # bounded work per real sample: the budget, or one indivisible piece (a PI-only cycle of a
-    # pattern, the largest) when a piece is larger than the budget
-    assert 0 < rc.max_steps <= 500 + 1800
+    # bounded work per real sample: the budget plus at most one indivisible piece (the largest:
+    # the detector's bump tests, (3 inputs + 2 Un) x 300 samples)
+    assert 0 < rc.max_steps < 500 + 1500
     said = [r.getMessage() for r in caplog.records if "recommission" in r.getMessage()]
     assert any("recording the plant for 120 min" in m for m in said), said
     assert any(m.startswith("recommission: copy adopted") for m in said), said
