@@ -12,15 +12,17 @@ Seeds. Three disjoint sets, fixed here and printed in the report:
 * validation: test scenarios with seeds 1-8 (every choice of preset, rate and option in
   docs/NEURAL.md was made on these: 1-3 up to the third round, 1-8 from the fourth; this
   benchmark reports them separately);
-* test: test scenarios with seeds 9000-9019 (20 per kind), first run for this report;
+* test: test scenarios with seeds 11000-11019 (20 per kind), first run for this report;
 * retired test sets, never used again: 2000-2019 (used once before one change made on validation
   seeds; that run is kept in benchmarks/results/control_quality_first_test_run.md) and 3000-3019
   (used once for the report before the performance guard, the derived learning delays and the
   BPP's start-up rule, all chosen on validation seeds; git history of control_quality.md),
   4000-4019 (the third evaluation's report, before the fourth round), 5000-5019 (the fourth
   round's report, before the fifth), 6000-6019 (the fifth round's report, before the sixth),
-  7000-7019 (the sixth round's report, before the seventh) and 8000-8019 (the seventh's, before
-  the eighth);
+  7000-7019 (the sixth round's report, before the seventh), 8000-8019 (the seventh's, before
+  the eighth) and 9000-9019 (looked at once in the eighth round, before its fit was made
+  per channel; 10000-10019 are skipped: their servo scenarios would draw from the stream of
+  the regulatory validation seeds);
 * smoke (``--quick`` only): seeds 900-901, so a smoke run never looks at a test seed.
 
 Test scenarios (600 min each, ``sim.scenarios``): servo (random setpoint steps), regulatory
@@ -78,14 +80,14 @@ DEFAULT_PRESET = "lee-park-2000-ff2"
 LITERAL_PRESET = "lee-park-2000"
 TRAINING_SEED = 0
 VALIDATION_SEEDS = list(range(1, 9))  # 1-3 until the fourth round, 4-8 added then
-TEST_SEEDS = list(range(9000, 9020))
+TEST_SEEDS = list(range(11000, 11020))
 # looked at once each (first to sixth evaluations): never a test set again
-RETIRED_TEST_SEEDS = [s for first in (2000, 3000, 4000, 5000, 6000, 7000, 8000) for s in range(first, first + 20)]
+RETIRED_TEST_SEEDS = [s for first in (2000, 3000, 4000, 5000, 6000, 7000, 8000, 9000) for s in range(first, first + 20)]
 SMOKE_SEEDS = [900, 901]
 # the training pattern of the adaptation windows: a seed no choice has seen (training patterns draw
 # from their own seed stream; the fourth round's choices used patterns 2-3, benchmarks/choices/adapt.py;
-# pattern 1, the earlier rounds' window pattern, and 5000-8000, the fourth to seventh reports', were looked at)
-ADAPT_PATTERN_SEED = 9000
+# pattern 1, the earlier rounds' window pattern, and 5000-9000, the fourth to eighth reports', were looked at)
+ADAPT_PATTERN_SEED = 11000
 KINDS = ("servo", "regulatory", "mixed")
 WINDOW = 900 * 60.0  # one training-pattern cycle
 

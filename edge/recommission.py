@@ -4,7 +4,7 @@ Online learning at a rate the supervisor can keep safe recovers in five 900-minu
 about what five training cycles do (docs/NEURAL.md, "Eighth round"), while a network retrained
 on the changed plant recovers several times more. So this does what a commissioning engineer
 would: when the plant-change detector (``edge.neural.adapt``) fires, record the plant for
-``record``, fit the nominal model's factors to the record (each output's gain; one factor on
+``record``, fit the nominal model's factors to the record (every channel's gain; one factor on
 every time constant and one on every delay, by a grid), record commissioning again on the
 fitted model (PI-only reference and responses, output bounds, credit), train a copy of the
 network there for ``cycles`` cycles, and give the live network the copy's weights only if
@@ -46,11 +46,13 @@ if TYPE_CHECKING:
 
 log = logging.getLogger("edge.neural.recommission")
 
-# the grids of the common factors; each output's gain is fitted in closed form per candidate
+# the grids of the common factors; every channel's gain is fitted in closed form per candidate
 TAU_FACTORS = (0.7, 0.85, 1.0, 1.2, 1.4)
 DELAY_FACTORS = tuple(round(0.5 + 0.1 * k, 1) for k in range(11))  # 0.5 .. 1.5
 GAIN_RANGE = (0.2, 5.0)  # a fitted gain outside is no fit (sensor fault, not a plant change)
-WORST_FIT = 0.5  # a loop whose output the best candidate explains less than half of: no fit
+# a loop whose variation the best candidate leaves more than this of unexplained: no fit (the
+# model is not the plant: a swapped wiring leaves 13-17 %, measurement noise 0.02 about 0.1 %)
+WORST_FIT = 0.1
 # the copy's training patterns: their own stream (edge train's default seed is 1, the benchmark's 0)
 PATTERN_SEED = 77
 
@@ -61,23 +63,28 @@ Work = Generator[int, None, str]  # yields simulated samples done; returns what 
 class ModelFit:
     """The nominal model's factors that explain a record best."""
 
-    gains: np.ndarray  # per output row
+    gains: np.ndarray  # per channel (outputs x inputs): the factor on that channel's gain
     tau: float
     delay: float
     residual: np.ndarray  # per loop: |dy - fit|^2 / |dy|^2 over the scored samples
 
     def channels(self, nominal: Sequence[Sequence[Channel | None]]) -> list[list[Channel | None]]:
-        """The fitted channel matrix: row i's gain x gains[i], every tau and delay x the factors."""
+        """The fitted channel matrix: channel (i, j)'s gain x gains[i, j], every tau and delay x the factors."""
         return [
-            [None if ch is None else ch.scaled(float(g), self.tau, self.delay) for ch in row]
-            for g, row in zip(self.gains, nominal, strict=True)
+            [None if ch is None else ch.scaled(float(g), self.tau, self.delay) for ch, g in zip(row, grow, strict=True)]
+            for row, grow in zip(nominal, self.gains, strict=True)
         ]
 
     def text(self) -> str:
-        gains = ", ".join(f"{g:.3g}" for g in self.gains)
+        n = len(self.residual)
+        rows = []
+        for grow in self.gains[:n]:
+            # an output whose channels all changed alike (the usual case) as one number
+            same = np.allclose(grow, grow[0], rtol=5e-3, atol=0)
+            rows.append(f"{grow[0]:.3g}" if same else "(" + ", ".join(f"{g:.3g}" for g in grow) + ")")
         unexplained = " / ".join(f"{r:.1%}" for r in self.residual)
         return (
-            f"gains x [{gains}], time constants x {self.tau:g}, delays x {self.delay:g} "
+            f"gains x [{', '.join(rows)}], time constants x {self.tau:g}, delays x {self.delay:g} "
             f"(unexplained: {unexplained} of each output's variation)"
         )
 
@@ -93,16 +100,28 @@ def predict(channels: Sequence[Sequence[Channel | None]], dt: float, inputs: np.
     return out
 
 
+def predict_channels(channels: Sequence[Sequence[Channel | None]], dt: float, inputs: np.ndarray) -> np.ndarray:
+    """What each channel alone contributes (``predict`` per channel): samples x outputs x inputs,
+    from one run of a plant with a row per channel."""
+    n_in = len(channels[0])
+    split = [[ch if j == k else None for k in range(n_in)] for row in channels for j, ch in enumerate(row)]
+    return predict(split, dt, inputs).reshape(len(inputs), len(channels), n_in)
+
+
 def fit_factors(
     nominal: Sequence[Sequence[Channel | None]], dt: float, inputs: np.ndarray, outputs: np.ndarray, warmup: int
 ) -> Generator[int, None, ModelFit | str]:
     """Fit the factors to a record (``inputs``: U and D held before each row, ``outputs``: the
     loops' measured Y); yields after each candidate; returns the fit or why there is none.
 
-    The record starts wherever the plant is, not at rest: what its past inputs still do shows as
-    a transient over the first ``warmup`` samples (not scored) and as an offset for good (the
-    rest it was heading for is unknown), so each output is fitted as gain x prediction plus a
-    constant: both are centred over the scored samples."""
+    Per candidate of the common factors (time constants, delays) each output is a linear
+    regression on its channels' contributions, so every channel's gain is fitted in closed form:
+    a change of one actuator (a column), of one measurement or stage (a row) or of everything
+    alike is found as such. A channel whose input hardly moved in the record cannot be told
+    apart: it takes its output's mean factor (1 if none is fitted). The record starts wherever
+    the plant is, not at rest: what its past inputs still do shows as a transient over the first
+    ``warmup`` samples (not scored) and as an offset for good (the rest it was heading for is
+    unknown), so the regression has a constant too: everything is centred over the scored samples."""
     n_loops = outputs.shape[1]
     scored = slice(warmup, None)
     dy = outputs[scored] - outputs[scored].mean(axis=0)
@@ -114,16 +133,21 @@ def fit_factors(
     for tau in TAU_FACTORS:
         for delay in DELAY_FACTORS:
             unit = [[None if ch is None else ch.scaled(1.0, tau, delay) for ch in row] for row in nominal]
-            pred = predict(unit, dt, inputs)[:, :n_loops][scored]
-            pred -= pred.mean(axis=0)
+            parts = predict_channels(unit, dt, inputs)[scored]
+            parts -= parts.mean(axis=0)
             yield len(inputs)
-            pp = (pred**2).sum(axis=0)
-            gains = np.where(pp > 0, (pred * dy).sum(axis=0) / np.maximum(pp, 1e-300), 0.0)
-            resid = ((dy - gains * pred) ** 2).sum(axis=0) / energy
+            gains = np.ones((len(nominal), len(nominal[0])))
+            resid = np.zeros(n_loops)
+            for i in range(n_loops):
+                x = parts[:, i, :]
+                power = (x**2).sum(axis=0)
+                moved = power > 1e-6 * max(float(power.max()), 1e-300)
+                k = np.linalg.lstsq(x[:, moved], dy[:, i], rcond=None)[0] if moved.any() else np.zeros(0)
+                gains[i, moved] = k
+                gains[i, ~moved] = float(k.mean()) if k.size else 1.0
+                resid[i] = float(((dy[:, i] - x[:, moved] @ k) ** 2).sum()) / energy[i]
             if best is None or resid.sum() < best.residual.sum():
-                full = np.ones(len(nominal))
-                full[:n_loops] = gains
-                best = ModelFit(full, tau, delay, resid)
+                best = ModelFit(gains, tau, delay, resid)
     assert best is not None
     lo, hi = GAIN_RANGE
     if np.any(best.gains < lo) or np.any(best.gains > hi):

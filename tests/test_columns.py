@@ -8,6 +8,7 @@ import importlib.util
 import math
 import re
 import sys
+from collections.abc import Iterable
 from pathlib import Path
 from types import ModuleType
 
@@ -133,6 +134,14 @@ def test_benchmark_seed_sets_are_disjoint_and_the_test_set_is_large_enough() -> 
     assert sum(len(s) for s in sets) == len(set().union(*sets))
     assert len(cq.TEST_SEEDS) >= 20
     assert cq.parse(["--quick"]).seeds == cq.SMOKE_SEEDS  # a smoke run never looks at the test set
+
+    # the kinds draw from offset streams (servo 10000 + seed, regulatory 20000 + seed, mixed 30000 +
+    # seed, sim.scenarios): no test scenario may share a random stream with a validation or smoke one
+    def streams(seeds: Iterable[int]) -> set[int]:
+        return {offset + s for s in seeds for offset in (10_000, 20_000, 30_000)}
+
+    seen = streams(range(1, 41)) | streams(cq.SMOKE_SEEDS)  # validation incl. the extended 9-40
+    assert not streams(cq.TEST_SEEDS) & seen
 
 
 def test_benchmark_evaluation_smoke_on_a_column() -> None:

@@ -22,7 +22,7 @@ from edge.training import PILoops, pi_baseline, pi_step_responses, train, wood_b
 from sim.closed_loop import simulate
 from sim.plant import FOPDTMatrix, PlantChange, wood_berry_channels
 from sim.plant_config import PlantOptions
-from sim.scenarios import Scenario, training_pattern
+from sim.scenarios import Scenario, servo_test, training_pattern
 
 ROOT = Path(__file__).resolve().parents[1]
 DT = 60.0
@@ -42,31 +42,59 @@ def _finish(gen: Any) -> Any:
         return stop.value
 
 
-def _record(channels: list[list[Any]], start: int = 200) -> tuple[np.ndarray, np.ndarray]:
+def _record(
+    channels: list[list[Any]], start: int = 200, scenario: Scenario | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """A PI-only closed-loop record of ``channels`` from sample ``start`` on (the plant is not at
     rest there): rows of U and D held before each sample, and the loops' Y."""
     plant = FOPDTMatrix(channels, DT)
-    traj = simulate(plant, wood_berry_loops(DT).controller(), _pattern(11), 900)
+    traj = simulate(plant, wood_berry_loops(DT).controller(), scenario or _pattern(11), 900)
     inputs = np.concatenate([traj.u[:-1], traj.d[:-1]], axis=1)[start:]
     return inputs, traj.y[1:, :2][start:]
 
 
-def test_the_fit_recovers_each_outputs_gain_and_the_common_factors_from_a_record_mid_run() -> None:
-    nominal = wood_berry_channels()
-    rows = (1.3, 0.8)
-    changed = [[ch.scaled(g, 1.2, 0.7) for ch in row] for g, row in zip(rows, nominal, strict=True)]
-    inputs, outputs = _record(changed)
-    fit = _finish(fit_factors(nominal, DT, inputs, outputs, warmup=150))
+def _changed(factor: Any, tau: float = 1.0, delay: float = 1.0) -> list[list[Any]]:
+    """Wood-Berry with channel (i, j)'s gain x factor(i, j), every tau and delay x the factors."""
+    return [
+        [ch.scaled(factor(i, j), tau, delay) for j, ch in enumerate(row)] for i, row in enumerate(wood_berry_channels())
+    ]
+
+
+@pytest.mark.parametrize(
+    ("name", "factor", "tau", "delay"),
+    [
+        ("every channel alike", lambda i, j: 1.3, 1.0, 0.7),
+        ("one output's channels (a stage, a measurement)", lambda i, j: (1.3, 0.8)[i], 1.2, 0.7),
+        ("one input's channels (an actuator)", lambda i, j: 1.3 if j == 1 else 1.0, 1.0, 1.0),
+        ("one channel", lambda i, j: 1.5 if (i, j) == (0, 0) else 1.0, 0.85, 1.0),
+    ],
+)
+def test_the_fit_recovers_every_channels_gain_and_the_common_factors_from_a_record_mid_run(
+    name: str, factor: Any, tau: float, delay: float
+) -> None:
+    inputs, outputs = _record(_changed(factor, tau, delay))
+    fit = _finish(fit_factors(wood_berry_channels(), DT, inputs, outputs, warmup=150))
     assert not isinstance(fit, str), fit
-    # to 1e-4: what is left of the unknown start's transient after the warm-up
-    np.testing.assert_allclose(fit.gains, rows, atol=1e-3)
-    assert (fit.tau, fit.delay) == (1.2, 0.7)
+    expected = [[factor(i, j) for j in range(3)] for i in range(2)]
+    # to 1e-3: what is left of the unknown start's transient after the warm-up
+    np.testing.assert_allclose(fit.gains, expected, atol=1e-3, err_msg=name)
+    assert (fit.tau, fit.delay) == (tau, delay)
     assert np.all(fit.residual < 1e-5)
-    # the nominal plant is found as nominal
-    fit = _finish(fit_factors(nominal, DT, *_record(nominal), warmup=150))
+
+
+def test_the_fit_finds_the_nominal_plant_nominal_and_gives_an_unmoved_input_its_outputs_factor() -> None:
+    fit = _finish(fit_factors(wood_berry_channels(), DT, *_record(wood_berry_channels()), warmup=150))
     assert not isinstance(fit, str)
-    np.testing.assert_allclose(fit.gains, [1.0, 1.0], atol=1e-3)
+    np.testing.assert_allclose(fit.gains, np.ones((2, 3)), atol=1e-3)
     assert (fit.tau, fit.delay) == (1.0, 1.0)
+    assert fit.text().startswith("gains x [1, 1], time constants x 1, delays x 1")
+    # setpoint steps only: the feed never moves, its channels cannot be told apart
+    servo = servo_test(*NAMES, seed=4, dt=DT)
+    inputs, outputs = _record(_changed(lambda i, j: (1.3, 0.8)[i]), start=100, scenario=servo)
+    assert np.ptp(inputs[:, 2]) == 0.0
+    fit = _finish(fit_factors(wood_berry_channels(), DT, inputs, outputs, warmup=150))
+    assert not isinstance(fit, str), fit
+    np.testing.assert_allclose(fit.gains, [[1.3, 1.3, 1.3], [0.8, 0.8, 0.8]], atol=1e-3)
 
 
 def test_the_fit_refuses_a_record_that_does_not_move_a_loop_or_that_no_factors_explain() -> None:

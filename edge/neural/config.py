@@ -266,7 +266,7 @@ class RecommissionConfig(StrictModel):
     """Re-commissioning after a detected plant change (``edge.recommission``).
 
     When the plant-change detector fires, the plant is recorded for ``record``; the nominal
-    model's factors (each output's gain, one factor on every time constant, one on every delay)
+    model's factors (every channel's gain, one factor on every time constant, one on every delay)
     are fitted to the record, commissioning is recorded again on the fitted model and a copy of
     the network trains ``cycles`` cycles there, ``steps_per_sample`` simulated samples per real
     sample (the work per sample stays bounded); the live network takes the copy's weights only
