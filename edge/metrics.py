@@ -24,6 +24,10 @@ Exported (labels in braces):
   ``guard.persist`` checks in a row, the network is switched off). Both NaN before the first
   check, for a loop not judged and without a network (``edge_network_guard_level > 0.8``
   warns before a trip; NaN compares false).
+* re-commissioning after a detected plant change (edge/recommission.py):
+  ``edge_network_recommission_phase{phase}``: 1 for its current phase (idle, recording,
+  working), 0 for the others, all 0 when none is attached; ``edge_network_recommission_adoptions``:
+  retrained copies adopted since the start (0 when none is attached).
 * ``edge_samples_total``, ``edge_overruns``, ``edge_skipped_samples``;
   ``edge_sample_lateness_seconds`` and ``edge_cycle_time_seconds`` (histograms; the
   cycle is the sample's work from read to write).
@@ -58,6 +62,7 @@ log = logging.getLogger("edge.metrics")
 QUALITY_CODE = {Quality.GOOD: 0, Quality.UNCERTAIN: 1, Quality.STALE: 2, Quality.BAD: 3}
 LOOP_STATES = ("AUTO", "MAN", "FAILSAFE")
 NETWORK_STATES = ("NONE", "OFF", "FROZEN", "LEARNING")
+RECOMMISSION_PHASES = ("idle", "recording", "working")  # edge.recommission.Recommissioner.phase
 DRIVER_COUNTERS = ("connects", "timeouts", "exceptions", "refused_writes")
 
 _LATENESS_BUCKETS = (0.0005, 0.001, 0.005, 0.01, 0.05, 0.1, 0.5, 1.0, 5.0)
@@ -175,6 +180,17 @@ class Metrics:
             g_ratio.add_metric([lp.name], r)
             g_level.add_metric([lp.name], m)
         yield from (g_ratio, g_level)
+        rc_phase = GaugeMetricFamily(
+            "edge_network_recommission_phase", "1 for the re-commissioning's current phase", labels=["phase"]
+        )
+        for ph in RECOMMISSION_PHASES:
+            rc_phase.add_metric([ph], 1.0 if ph == net.recommission_phase else 0.0)
+        yield rc_phase
+        yield GaugeMetricFamily(
+            "edge_network_recommission_adoptions",
+            "Re-commissioned copies of the network adopted since the start",
+            value=net.recommission_adoptions,
+        )
 
         h = snap.health
         yield GaugeMetricFamily("edge_overruns", "Samples that ended after the next deadline", value=h.overruns)

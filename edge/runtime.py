@@ -442,6 +442,9 @@ class ControlApp:
                 # none before the guard's first check: readers pad with NaN (edge.snapshot.loop_values)
                 guard_ratio=st.guard_ratio or (),
                 guard_level=st.guard_level or (),
+                recommission_phase=st.recommission_phase,
+                recommission_adoptions=st.recommission_adoptions,
+                recommission_last=st.recommission_last,
             )
         if self.controller.neural is None:
             return NetworkSnapshot("NONE", "not configured", share, 0, 0, None)
@@ -640,10 +643,10 @@ def _network_summary(app: ControlApp) -> dict[str, Any] | None:
             "ratio": _finite_or_null(st.guard_ratio),
             "level": _finite_or_null(st.guard_level),
         },
-        # re-commissioning after a detected plant change (null: not configured)
+        # re-commissioning after a detected plant change, as the status shows it (null: not configured)
         "recommission": None
-        if (rc := app.wiring.controller.recommission) is None
-        else {"phase": rc.phase, "adoptions": rc.adoptions, "last": rc.last},
+        if app.wiring.controller.recommission is None
+        else {"phase": st.recommission_phase, "adoptions": st.recommission_adoptions, "last": st.recommission_last},
     }
 
 

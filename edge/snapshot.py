@@ -77,6 +77,12 @@ class NetworkSnapshot:
     guard_active: bool = False
     guard_ratio: tuple[float, ...] = ()
     guard_level: tuple[float, ...] = ()
+    # re-commissioning after a detected plant change (edge/recommission.py): its phase (idle,
+    # recording, working; "" when none is attached), copies adopted since the start, and what
+    # the last re-commissioning did ("" before any)
+    recommission_phase: str = ""
+    recommission_adoptions: int = 0
+    recommission_last: str = ""
 
 
 def loop_values(values: tuple[float, ...], n: int) -> list[float]:

@@ -37,6 +37,9 @@ def make_snapshot(
     guard_active: bool = False,
     guard_ratio: Sequence[float] = (),
     guard_level: Sequence[float] = (),
+    recommission_phase: str = "",
+    recommission_adoptions: int = 0,
+    recommission_last: str = "",
 ) -> Snapshot:
     t = k * period
     tags = {
@@ -82,6 +85,9 @@ def make_snapshot(
         guard_active=guard_active,
         guard_ratio=tuple(guard_ratio),
         guard_level=tuple(guard_level),
+        recommission_phase=recommission_phase,
+        recommission_adoptions=recommission_adoptions,
+        recommission_last=recommission_last,
     )
     health = Health(
         sample=k,

@@ -5,6 +5,7 @@ untrusted client certificate, the audit file."""
 from __future__ import annotations
 
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -17,10 +18,21 @@ from edge.build import build_drivers
 from edge.clock import SimClock
 from edge.config import load_config
 from edge.face.server import MODES, start_face
-from edge.metrics import Metrics
+from edge.metrics import RECOMMISSION_PHASES, Metrics
+from edge.neural.config import RecommissionConfig
+from edge.recommission import Recommissioner
 from edge.runtime import ControlApp
-from edge.training import pi_step_responses, wood_berry_loops
+from edge.training import adapt_responses, pi_step_responses, wood_berry_loops
 from sim.plant_config import PlantOptions
+from sim.scenarios import training_pattern
+
+
+def _metric(text: str, sample: str) -> float:
+    """The value of one exposition line, e.g. ``edge_network_recommission_phase{phase="idle"}``."""
+    match = re.search(rf"^{re.escape(sample)} (\S+)$", text, re.MULTILINE)
+    assert match, f"{sample} not in the metrics"
+    return float(match.group(1))
+
 
 LOOP_CHILDREN = {
     "PV", "SP", "OUT", "OUT_P", "OUT_I", "OUT_D", "OUT_N", "MODE", "RequestedMode", "FailsafeReason",
@@ -457,3 +469,70 @@ async def test_the_guards_ratio_and_level_per_loop_beside_the_ise_ratio(tmp_path
             shown = {s.labels["loop"]: s.value for s in families[name].samples}
             assert shown == {"top": pytest.approx(values[0]), "bottom": pytest.approx(values[1])}
         assert "edge_network_guard_active 1.0" in text
+
+
+async def test_the_re_commissioning_phase_adoptions_and_last_result(tmp_path: Path) -> None:
+    """Re-commissioning on the face, from the runtime's Snapshot: "" / 0 / "" while none is
+    attached; with a real Recommissioner its phase through a detection (recording) and a
+    dropped record (idle, the reason in RecommissionLast), and its adoptions; a subscriber is
+    notified of each change once (changed-only publishing); the metrics of the same run agree."""
+    async with face_rig(tmp_path, top_extra="neural: {preset: lee-park-2000-ff2}") as rig, client_for(rig, "otto") as c:
+        assert rig.app.wiring is not None
+        ctl = rig.app.wiring.controller
+        assert ctl.recommission is None and ctl.adapt is not None  # not configured in this YAML
+        metrics = Metrics()
+        rig.app.observers.add(metrics)
+        await rig.step(1)
+        phase, adoptions, last = [
+            await node(c, f"Edge.Network.Recommission{n}") for n in ("Phase", "Adoptions", "Last")
+        ]
+        assert [await n.read_value() for n in (phase, adoptions, last)] == ["", 0, ""]
+        assert (await adoptions.read_data_value()).Value.VariantType == ua.VariantType.UInt64  # a counter
+        text = metrics.text()
+        assert all(_metric(text, f'edge_network_recommission_phase{{phase="{p}"}}') == 0.0 for p in RECOMMISSION_PHASES)
+        assert _metric(text, "edge_network_recommission_adoptions") == 0.0
+        changes = _Changes()
+        sub = await c.create_subscription(20, changes)
+        heartbeat = await node(c, "Edge.Health.Heartbeat")  # every sample: all of a sample's changes are in
+        await sub.subscribe_data_change([phase, adoptions, last, heartbeat])
+        await until(lambda: changes.has(str(heartbeat), rig.k), "the initial values")
+
+        rc = Recommissioner(
+            RecommissionConfig.model_validate({"enabled": True, "record": "60 min"}),
+            PlantOptions().build(MIN),
+            wood_berry_loops(MIN),
+            lambda k: training_pattern(["r_y1", "r_y2"], ["d"], seed=77, index=k, dt=MIN),
+        )
+        ctl.recommission = rc
+        # the detector's responses, as `edge train` records them (the re-commissioning watches only then)
+        responses = adapt_responses(PlantOptions(), wood_berry_loops(MIN), dt=MIN, duration=ctl.adapt.cfg.response_time)
+        ctl.set_adapt_responses(responses, "test")
+
+        async def shown() -> list[object]:
+            await until(lambda: changes.has(str(heartbeat), rig.k), f"sample {rig.k}'s changes")
+            return [await n.read_value() for n in (phase, adoptions, last)]
+
+        await rig.step(2)
+        assert await shown() == ["idle", 0, ""]
+        ctl.adapt.detections += 1  # as the detector does when it fires
+        await rig.step(3)
+        assert await shown() == ["recording", 0, ""] and rc.phase == "recording"
+        ctl.freeze("operator")  # a record must be one unbroken stretch of learning: dropped
+        await rig.step(1)
+        assert rc.last.startswith("record dropped: the network is FROZEN"), rc.last
+        assert await shown() == ["idle", 0, rc.last]
+        rc.adoptions += 1  # as the job does when it adopts a copy (the full job: tests/test_recommission.py)
+        await rig.step(2)
+        assert await shown() == ["idle", 1, rc.last]
+        await sub.delete()
+
+        def seen(n: object) -> list[object]:
+            return [v for name, v, _ in changes.seen if name == str(n)]
+
+        assert seen(phase) == ["", "idle", "recording", "idle"]  # each change once, nothing re-sent
+        assert seen(adoptions) == [0, 1]
+        assert seen(last) == ["", rc.last]
+        text = metrics.text()
+        for p in RECOMMISSION_PHASES:
+            assert _metric(text, f'edge_network_recommission_phase{{phase="{p}"}}') == (1.0 if p == "idle" else 0.0)
+        assert _metric(text, "edge_network_recommission_adoptions") == 1.0

@@ -116,6 +116,25 @@ def test_guard_ratio_and_level_per_loop_nan_where_unknown() -> None:
         assert samples.keys() == {"top", "bottom"} and all(math.isnan(v) for v in samples.values())
 
 
+def test_recommission_phase_as_a_state_gauge_and_its_adoptions() -> None:
+    """Re-commissioning's gauges: 1 for the current phase and 0 for the others, the adoptions
+    as given; with none attached (phase "") every phase 0 and no adoptions, the family still
+    there (as edge_network_state shows NONE)."""
+    m = Metrics()
+    for phase in ("idle", "recording", "working"):
+        m.on_snapshot(make_snapshot(0, recommission_phase=phase, recommission_adoptions=2))
+        text = m.text()
+        for other in ("idle", "recording", "working"):
+            assert _value(text, f'edge_network_recommission_phase{{phase="{other}"}}') == float(other == phase)
+        assert _value(text, "edge_network_recommission_adoptions") == 2.0
+    m.on_snapshot(make_snapshot(1))  # a network without re-commissioning
+    families = {f.name: f for f in text_string_to_metric_families(m.text())}
+    phases = {s.labels["phase"]: s.value for s in families["edge_network_recommission_phase"].samples}
+    assert phases == {"idle": 0.0, "recording": 0.0, "working": 0.0}
+    assert families["edge_network_recommission_phase"].type == "gauge"
+    assert [s.value for s in families["edge_network_recommission_adoptions"].samples] == [0.0]
+
+
 def test_metrics_served_on_loopback_and_closed() -> None:
     m = Metrics()
     port = m.serve("127.0.0.1", 0)

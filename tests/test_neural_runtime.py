@@ -14,11 +14,15 @@ import pytest
 import yaml
 from conftest import ROOT
 
+from edge.build import build_drivers
 from edge.clock import SimClock
 from edge.config import parse_config
 from edge.errors import ConfigError
-from edge.runtime import run_async
+from edge.recommission import Recommissioner
+from edge.runtime import ControlApp, _network_summary, run_async
+from edge.training import adapt_responses, wood_berry_loops
 from sim.modbus_server import RegisterBank
+from sim.plant_config import PlantOptions
 
 NEURAL_CFG = ROOT / "config" / "woodberry-neural.yaml"
 
@@ -184,3 +188,65 @@ def test_edge_run_re_commissions_after_a_plant_change_and_says_so(tmp_path: Path
     assert rc["last"].startswith("copy adopted") and "delays x 0.7" in rc["last"], rc["last"]
     assert "WARNING edge.neural.recommission: recommission: copy adopted" in proc.stderr
     assert summary["samples"] == 1500
+
+
+async def test_the_snapshot_and_summary_show_the_re_commissioning_and_nothing_without_one(tmp_path: Path) -> None:
+    """The runtime's Snapshot carries the re-commissioning's phase, adoptions and last result
+    from the controller's status each sample (what the metrics and the face publish), and the
+    summary the same; without one attached: "" / 0 in the Snapshot, null in the summary."""
+
+    def app_for(data: dict) -> tuple[ControlApp, SimClock]:
+        clock = SimClock()
+        cfg = parse_config(data, source="test")
+        return ControlApp(cfg, clock, build_drivers(cfg, clock)), clock
+
+    def summary_of(app: ControlApp) -> object:
+        summary = _network_summary(app)  # summary.json's "network"
+        assert summary is not None
+        return summary["recommission"]
+
+    async def step(app: ControlApp, clock: SimClock, ks: range) -> tuple[str, int, str]:
+        for k in ks:
+            await clock.sleep_until(k * 60.0)
+            await app.sample(k, k * 60.0)
+        assert app.last_snapshot is not None and app.last_snapshot.k == ks[-1]
+        net = app.last_snapshot.network
+        return net.recommission_phase, net.recommission_adoptions, net.recommission_last
+
+    app, clock = app_for(_cfg_data(tmp_path / "none.npz"))  # no checkpoint there: fresh weights, LEARNING
+    assert app.wiring is not None
+    ctl = app.wiring.controller
+    rc = ctl.recommission
+    assert isinstance(rc, Recommissioner)  # from the YAML (enabled, the simulator's model)
+    assert ctl.adapt is not None
+    # the detector's responses, as `edge train` records them (the re-commissioning watches only then)
+    ctl.set_adapt_responses(
+        adapt_responses(PlantOptions(), wood_berry_loops(60.0), dt=60.0, duration=ctl.adapt.cfg.response_time), "test"
+    )
+    await app.io.activate()
+    try:
+        assert await step(app, clock, range(1, 4)) == ("idle", 0, "")
+        assert summary_of(app) == {"phase": "idle", "adoptions": 0, "last": ""}
+        ctl.adapt.detections += 1  # as the detector does when it fires
+        assert await step(app, clock, range(4, 8)) == ("recording", 0, "")
+        ctl.freeze("operator")  # a record must be one unbroken stretch of learning: dropped
+        phase, adoptions, last = await step(app, clock, range(8, 9))
+        assert (phase, adoptions) == ("idle", 0) and last.startswith("record dropped: the network is FROZEN"), last
+        rc.adoptions += 1  # as the job does when it adopts a copy (the full job: tests/test_recommission.py)
+        assert await step(app, clock, range(9, 10)) == ("idle", 1, last)
+        assert summary_of(app) == {"phase": "idle", "adoptions": 1, "last": last}
+    finally:
+        await app.shutdown()
+        app.observers.close()
+
+    data = _cfg_data(tmp_path / "none.npz")
+    data["neural"]["adapt"]["recommission"]["enabled"] = False
+    app, clock = app_for(data)
+    assert app.wiring is not None and app.wiring.controller.recommission is None
+    await app.io.activate()
+    try:
+        assert await step(app, clock, range(1, 3)) == ("", 0, "")
+        assert summary_of(app) is None
+    finally:
+        await app.shutdown()
+        app.observers.close()

@@ -125,6 +125,8 @@ def test_after_a_detection_the_copy_is_fitted_trained_checked_and_adopted_within
     assert rc.phase == "idle", rc.phase
     assert "gains x [1.3, 1.3], time constants x 1, delays x 0.7" in rc.last, rc.last
     assert rc.adoptions == 1 and rc.last.startswith("copy adopted"), rc.last
+    assert (net.status.recommission_phase, net.status.recommission_adoptions) == ("idle", 1)
+    assert net.status.recommission_last == rc.last
     # the live network now judges with what the fitted (here: the true) plant gives
     changed = FOPDTMatrix([[ch.scaled(1.3, 1.0, 0.7) for ch in row] for row in plant.nominal], DT)
     assert net.perf_guard is not None and net.perf_guard.responses is not None
@@ -146,12 +148,17 @@ def test_after_a_detection_the_copy_is_fitted_trained_checked_and_adopted_within
 def test_the_job_stops_when_the_network_stops_learning_and_a_copy_of_the_network_copies_no_work(
     trained: NeuralController,
 ) -> None:
+    # the status shows it (a faceplate's view): nothing without one attached
+    assert trained.recommission is None
+    st = trained.status
+    assert (st.recommission_phase, st.recommission_adoptions, st.recommission_last) == ("", 0, "")
     net, rc = _live(trained, record="60 min")
+    assert (net.status.recommission_phase, net.status.recommission_last) == ("idle", "")
     assert net.adapt is not None
     net.adapt.detections += 1  # as the detector does when it fires
     plant = PlantOptions().build(DT)
     simulate(plant, wood_berry_loops(DT).controller(net), _pattern(3), 30)
-    assert rc.phase == "recording"
+    assert rc.phase == "recording" and net.status.recommission_phase == "recording"
     twin = copy.deepcopy(net)
     assert isinstance(twin.recommission, Recommissioner) and twin.recommission is not rc
     assert twin.recommission.phase == "idle" and twin.recommission.cfg == rc.cfg
@@ -160,6 +167,8 @@ def test_the_job_stops_when_the_network_stops_learning_and_a_copy_of_the_network
     assert rc.phase == "idle"  # a record must be one unbroken stretch of learning
     assert rc.last.startswith("record dropped: the network is FROZEN"), rc.last
     assert net.state is NeuralState.FROZEN and rc.adoptions == 0
+    st = net.status
+    assert (st.recommission_phase, st.recommission_adoptions, st.recommission_last) == ("idle", 0, rc.last)
 
 
 def test_adopt_takes_weights_and_commissioning_and_refuses_another_structure(trained: NeuralController) -> None:

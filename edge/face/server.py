@@ -519,6 +519,19 @@ class FaceServer:
         await self._var(
             net, f"{p}.GuardLevel", "GuardLevel", [math.nan] * n, D, lambda s: loop_values(s.network.guard_level, n)
         )
+        # re-commissioning after a detected plant change, from the Snapshot ("" / 0 when none is attached)
+        await self._var(
+            net, f"{p}.RecommissionPhase", "RecommissionPhase", "", S, lambda s: s.network.recommission_phase
+        )
+        await self._var(
+            net,
+            f"{p}.RecommissionAdoptions",
+            "RecommissionAdoptions",
+            0,
+            ua.VariantType.UInt64,
+            lambda s: s.network.recommission_adoptions,
+        )
+        await self._var(net, f"{p}.RecommissionLast", "RecommissionLast", "", S, lambda s: s.network.recommission_last)
         await self._var(
             net,
             f"{p}.LastCheckpoint",

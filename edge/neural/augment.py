@@ -77,6 +77,12 @@ class NeuralStatus:
     guard_active: bool = False
     guard_ratio: tuple[float, ...] | None = None
     guard_level: tuple[float, ...] | None = None
+    # re-commissioning after a detected plant change (edge.recommission, ``recommission``): its
+    # phase ("idle", "recording", "working"; "" when none is attached), the copies adopted since
+    # the start and what the last re-commissioning did ("" before any)
+    recommission_phase: str = ""
+    recommission_adoptions: int = 0
+    recommission_last: str = ""
 
 
 def _vector(value: float | list[float], n: int, name: str) -> np.ndarray:
@@ -777,6 +783,7 @@ class NeuralController:
         g = self.perf_guard
         guard_active = g is not None and g.active and not self.guard_suspended
         g_ratio, g_level = self._guard_check()
+        rc = self.recommission
         return NeuralStatus(
             self.state,
             self.reason,
@@ -790,6 +797,9 @@ class NeuralController:
             guard_active,
             g_ratio,
             g_level,
+            "" if rc is None else rc.phase,
+            0 if rc is None else rc.adoptions,
+            "" if rc is None else rc.last,
         )
 
     def _guard_check(self) -> tuple[tuple[float, ...] | None, tuple[float, ...] | None]:
