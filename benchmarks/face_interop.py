@@ -8,7 +8,7 @@ after 10 minutes and is no dependency of this project). ``pip install o6``, then
 An open62541 client, Basic256Sha256 + SignAndEncrypt with a user name, against the face of
 a controller on the in-process simulator (the test rig of tests/face_fixtures.py): read by
 ``nsu=`` NodeId, the standard EURange and EngineeringUnits, the enumeration's EnumStrings,
-a Double array of NaN (the guard's level without a network); an operator's SP and MODE writes applied at the next sample; an OUT outside the limits
+a Double array of NaN (the guard's level without a network), the re-commissioning's String and UInt64 nodes; an operator's SP and MODE writes applied at the next sample; an OUT outside the limits
 refused (BadOutOfRange); a viewer's write refused (BadUserAccessDenied). Each line starts
 with PASS or FAIL; docs/FACE.md records a run.
 """
@@ -88,6 +88,13 @@ async def main() -> int:
             report(
                 len(level) == 2 and all(v != v for v in level) and active is False,
                 f"  GuardLevel (Double[]) {[float(v) for v in level]}, GuardActive {active}",
+            )
+            # re-commissioning: Strings and a UInt64 counter, empty / 0 without one attached
+            rc = [await otto.read(nid(f"Edge.Network.Recommission{n}")) for n in ("Phase", "Adoptions", "Last")]
+            report(
+                rc[0] == "" and int(rc[1]) == 0 and rc[2] == "",
+                f"  RecommissionPhase (String) {rc[0]!r}, RecommissionAdoptions (UInt64) {rc[1]!r}, "
+                f"RecommissionLast (String) {rc[2]!r}",
             )
             res = str(await otto.write(nid("Edge.Loops.top.SP"), 1.0))
             await rig.step(1)
