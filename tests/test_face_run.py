@@ -27,7 +27,9 @@ async def test_run_async_serves_the_face_and_stops_it(tmp_path: Path) -> None:
     stop = asyncio.Event()
     run = asyncio.create_task(run_async(cfg, clock=SimClock(speed=600.0), stop=stop, on_ready=apps.append))
     try:
-        await until(lambda: apps or run.done(), "the run to start")
+        # the start makes the face's certificate and starts its server: seconds of CPU, which a
+        # loaded machine stretches (10 s timed out beside 8 busy processes); the bound is for a hang
+        await until(lambda: apps or run.done(), "the run to start", timeout=120.0)
         assert not run.done(), run
         face = next(o for o in apps[0].observers if isinstance(o, FaceServer))
         client_pki = Pki(tmp_path / "client-pki")
@@ -43,10 +45,10 @@ async def test_run_async_serves_the_face_and_stops_it(tmp_path: Path) -> None:
         async with client_for(_Rig(), "otto") as client:  # type: ignore[arg-type]
             sample = await node(client, "Edge.Health.Sample")
             first = await sample.read_value()
-            await until(lambda: face.published_k > first + 2, "samples published")
+            await until(lambda: face.published_k > first + 2, "samples published", timeout=60.0)
             assert await sample.read_value() > first
             await (await node(client, "Edge.Loops.bottom.MODE")).write_value(ua.Variant(1, ua.VariantType.Int32))
-            await until(lambda: apps[0].operator.manual[1], "the MODE command applied")
+            await until(lambda: apps[0].operator.manual[1], "the MODE command applied", timeout=60.0)
     finally:
         stop.set()
         result = await asyncio.wait_for(run, 30)
