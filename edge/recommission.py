@@ -53,6 +53,7 @@ GAIN_RANGE = (0.2, 5.0)  # a fitted gain outside is no fit (sensor fault, not a 
 # a loop whose variation the best candidate leaves more than this of unexplained: no fit (the
 # model is not the plant: a swapped wiring leaves 13-17 %, measurement noise 0.02 about 0.1 %)
 WORST_FIT = 0.1
+SEEN = 0.01  # a channel contributing less than this share of an output's variation: not fitted on its own
 # the copy's training patterns: their own stream (edge train's default seed is 1, the benchmark's 0)
 PATTERN_SEED = 77
 
@@ -117,8 +118,9 @@ def fit_factors(
     Per candidate of the common factors (time constants, delays) each output is a linear
     regression on its channels' contributions, so every channel's gain is fitted in closed form:
     a change of one actuator (a column), of one measurement or stage (a row) or of everything
-    alike is found as such. A channel whose input hardly moved in the record cannot be told
-    apart: it takes its output's mean factor (1 if none is fitted). The record starts wherever
+    alike is found as such. A channel whose input hardly moved in the record (its contribution
+    under ``SEEN`` of the output's variation) cannot be told apart: it takes its output's mean
+    factor (1 if none is fitted), as a poorly excited channel would otherwise get any gain. The record starts wherever
     the plant is, not at rest: what its past inputs still do shows as a transient over the first
     ``warmup`` samples (not scored) and as an offset for good (the rest it was heading for is
     unknown), so the regression has a constant too: everything is centred over the scored samples."""
@@ -140,8 +142,9 @@ def fit_factors(
             resid = np.zeros(n_loops)
             for i in range(n_loops):
                 x = parts[:, i, :]
-                power = (x**2).sum(axis=0)
-                moved = power > 1e-6 * max(float(power.max()), 1e-300)
+                # a channel whose input moved too little in the record to tell its gain (its
+                # contribution at the nominal gain under SEEN of the output's variation) is not fitted
+                moved = (x**2).sum(axis=0) > SEEN * energy[i]
                 k = np.linalg.lstsq(x[:, moved], dy[:, i], rcond=None)[0] if moved.any() else np.zeros(0)
                 gains[i, moved] = k
                 gains[i, ~moved] = float(k.mean()) if k.size else 1.0

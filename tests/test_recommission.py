@@ -97,6 +97,19 @@ def test_the_fit_finds_the_nominal_plant_nominal_and_gives_an_unmoved_input_its_
     np.testing.assert_allclose(fit.gains, [[1.3, 1.3, 1.3], [0.8, 0.8, 0.8]], atol=1e-3)
 
 
+def test_a_channel_whose_input_hardly_moved_takes_its_outputs_factor_instead_of_a_guess() -> None:
+    # feed steps of 0.005 (the setpoints' are 1): the feed's share of each output's variation is
+    # far under 1 %, and with measurement noise its own gain would be a guess
+    pattern = training_pattern(*NAMES, seed=11, dt=DT, d_amplitude=0.005)
+    plant = FOPDTMatrix(_changed(lambda i, j: (1.3, 0.8)[i]), DT, noise_std=0.005, seed=3)
+    traj = simulate(plant, wood_berry_loops(DT).controller(), pattern, 900)
+    inputs = np.concatenate([traj.u[:-1], traj.d[:-1]], axis=1)[200:]
+    fit = _finish(fit_factors(wood_berry_channels(), DT, inputs, traj.y[1:, :2][200:], warmup=150))
+    assert not isinstance(fit, str), fit
+    np.testing.assert_allclose(fit.gains[:, :2], [[1.3, 1.3], [0.8, 0.8]], atol=0.01)
+    np.testing.assert_allclose(fit.gains[:, 2], fit.gains[:, :2].mean(axis=1), rtol=1e-12)
+
+
 def test_the_fit_refuses_a_record_that_does_not_move_a_loop_or_that_no_factors_explain() -> None:
     nominal = wood_berry_channels()
     inputs, outputs = _record(nominal)
