@@ -53,14 +53,14 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from pymodbus.client import AsyncModbusTcpClient  # noqa: E402
-from pymodbus.client.mixin import ModbusClientMixin  # noqa: E402
+from pymodbus.client import ModbusBaseClient  # noqa: E402
 
 from drivers.base import Quality, TagBinding  # noqa: E402
 from drivers.modbus import ModbusDriver, ModbusOptions  # noqa: E402
 from drivers.modbus_map import ModbusAddress, plan_reads, plan_writes  # noqa: E402
 from edge.clock import WallClock  # noqa: E402
 
-F32 = ModbusClientMixin.DATATYPE.FLOAT32
+F32 = ModbusBaseClient.DATATYPE.FLOAT32
 GOAL = 1.2  # issue 11: the driver <= 1.2x the raw client with float conversion
 CONFIGS = [(10, "packed"), (100, "packed"), (1000, "packed"), (10, "scattered"), (100, "scattered")]
 
@@ -92,7 +92,7 @@ def raw_cycles(
     ]
     writes = [(b.start, b.count) for b in plan_writes(((t.name, t.address) for t in tags if t.writable), 1)]
     dev = opts.device_id
-    payloads = [ModbusClientMixin.convert_to_registers([0.25] * (count // 2), F32) for _, count in writes]
+    payloads = [ModbusBaseClient.convert_to_registers([0.25] * (count // 2), F32) for _, count in writes]
 
     async def raw() -> int:
         bad = 0
@@ -107,9 +107,9 @@ def raw_cycles(
         for start, count in reads:
             response = await client.read_input_registers(start, count=count, device_id=dev)
             bad += response.isError()
-            ModbusClientMixin.convert_from_registers(response.registers, F32)
+            ModbusBaseClient.convert_from_registers(response.registers, F32)
         for start, count in writes:
-            regs = ModbusClientMixin.convert_to_registers([0.25] * (count // 2), F32)
+            regs = ModbusBaseClient.convert_to_registers([0.25] * (count // 2), F32)
             bad += (await client.write_registers(start, regs, device_id=dev)).isError()
         return bad
 

@@ -27,7 +27,7 @@ from functools import cached_property
 from typing import Literal, cast
 
 from pydantic import Field, model_validator
-from pymodbus.client.mixin import ModbusClientMixin
+from pymodbus.client import ModbusBaseClient
 
 from drivers.base import TagError
 from edge.schema import StrictModel
@@ -46,8 +46,8 @@ MAX_WRITE_REGISTERS = 123  # FC16
 MAX_WRITE_BITS = 1968  # FC15
 LAST_ADDRESS = 65535
 
-_DT = ModbusClientMixin.DATATYPE
-DATATYPES: dict[str, ModbusClientMixin.DATATYPE] = {
+_DT = ModbusBaseClient.DATATYPE
+DATATYPES: dict[str, ModbusBaseClient.DATATYPE] = {
     "int16": _DT.INT16,
     "uint16": _DT.UINT16,
     "int32": _DT.INT32,
@@ -132,7 +132,7 @@ def decode(registers: Sequence[int], addr: ModbusAddress) -> float:
     regs = list(registers)
     if addr.byte_order == "little":
         regs = _swap_bytes(regs)
-    value = ModbusClientMixin.convert_from_registers(regs, DATATYPES[addr.type or ""], word_order=addr.word_order)
+    value = ModbusBaseClient.convert_from_registers(regs, DATATYPES[addr.type or ""], word_order=addr.word_order)
     return float(value)  # type: ignore[arg-type]
 
 
@@ -179,7 +179,7 @@ def value_check(addr: ModbusAddress) -> Callable[[float], int | float | bool]:
 
 def _to_registers(numbers: list[int | float], addr: ModbusAddress) -> list[int]:
     """Checked numbers of one type and layout -> registers, in one pymodbus call."""
-    regs = ModbusClientMixin.convert_to_registers(numbers, DATATYPES[addr.type or ""], word_order=addr.word_order)
+    regs = ModbusBaseClient.convert_to_registers(numbers, DATATYPES[addr.type or ""], word_order=addr.word_order)
     return _swap_bytes(regs) if addr.byte_order == "little" else regs
 
 
@@ -357,7 +357,7 @@ def decode_block(block: Block, data: Sequence[int] | Sequence[bool]) -> list[flo
         regs: Sequence[int] = data[first.offset : first.offset + first.addr.width * len(run)]
         if first.addr.byte_order == "little":
             regs = _swap_bytes(regs)
-        values = ModbusClientMixin.convert_from_registers(
+        values = ModbusBaseClient.convert_from_registers(
             regs, DATATYPES[first.addr.type or ""], word_order=first.addr.word_order
         )
         numbers = cast("list[float]", values if isinstance(values, list) else [values])  # one value comes bare

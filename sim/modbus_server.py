@@ -39,10 +39,12 @@ What the server accepts (each refusal is a Modbus exception, logged, counted in
   the controller that ran the scenario). ``edge sim serve`` then exits ``--linger``
   seconds after the last sample.
 
-pymodbus's ``action`` callback is not told which client sent a request, so the server
-installs its own connection handler (a ``ServerRequestHandler`` subclass): it answers
-unknown unit ids itself and runs each request with the client's address in a context
-variable that the action reads.
+The listener is asyncio's, so every request is served knowing its client (the writer rule
+needs that, and pymodbus's server classes do not say it); everything on the wire is
+pymodbus's public protocol API: its socket framer cuts and builds the frames, its request
+PDUs answer themselves against our registers (``datastore_update``). No pymodbus internals,
+so a pymodbus patch release cannot silently stop the server answering (3.16.3 did to the
+earlier subclass of its private request handler).
 
 ``stop()`` closes the network side only; the plant and its registers are kept, so a
 test can take the server away mid-run and bring it back on the same port.
@@ -56,22 +58,21 @@ Both bind loopback addresses only: this is a simulator, never a network service.
 from __future__ import annotations
 
 import asyncio
-import contextvars
 import ipaddress
 import logging
 import math
 import time
 from collections import Counter, deque
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any, Literal, Protocol, cast
 
-from pymodbus.client.mixin import ModbusClientMixin
+from pymodbus.client import ModbusBaseClient
 from pymodbus.constants import ExcCodes
-from pymodbus.pdu import ExceptionResponse
-from pymodbus.server import ModbusTcpServer
-from pymodbus.server.requesthandler import ServerRequestHandler
-from pymodbus.simulator import DataType, SimData, SimDevice
+from pymodbus.datastore import ModbusServerContext
+from pymodbus.exceptions import ModbusIOException
+from pymodbus.framer import FramerSocket
+from pymodbus.pdu import DecodePDU, ExceptionResponse, ModbusPDU
 
 from edge.errors import ConfigError
 from sim.plant_config import PlantOptions
@@ -81,13 +82,12 @@ from sim.scenarios import ScenarioSpec
 log = logging.getLogger("edge.sim.modbus")
 
 FC_READ_HOLDING, FC_READ_INPUT = 3, 4
-FC_WRITE_REGISTER, FC_WRITE_REGISTERS, FC_READ_WRITE = 6, 16, 23
+FC_WRITE_REGISTER, FC_WRITE_REGISTERS, FC_MASK_WRITE, FC_READ_WRITE = 6, 16, 22, 23
 RegisterType = Literal["float32", "float64"]
 Peer = tuple[str, int]
-_DT = ModbusClientMixin.DATATYPE
-
-#: the client connection whose request is being served (set by ``_Connection``)
-_PEER: contextvars.ContextVar[Peer | None] = contextvars.ContextVar("modbus_peer", default=None)
+_DT = ModbusBaseClient.DATATYPE
+#: more bytes than any Modbus TCP frame (260) without one decoded: the stream is not Modbus
+_MAX_BUFFER = 4096
 
 
 def check_loopback(host: str) -> str:
@@ -196,77 +196,120 @@ class RegisterMap:
 
 
 def _to_regs(value: float | int, dtype: str) -> list[int]:
-    return ModbusClientMixin.convert_to_registers(
+    return ModbusBaseClient.convert_to_registers(
         value, {"float32": _DT.FLOAT32, "float64": _DT.FLOAT64, "uint32": _DT.UINT32}[dtype]
     )
 
 
 def _from_regs(regs: Sequence[int], dtype: str) -> float:
-    value = ModbusClientMixin.convert_from_registers(
-        list(regs), {"float32": _DT.FLOAT32, "float64": _DT.FLOAT64}[dtype]
-    )
+    value = ModbusBaseClient.convert_from_registers(list(regs), {"float32": _DT.FLOAT32, "float64": _DT.FLOAT64}[dtype])
     assert isinstance(value, float)
     return value
 
 
-class _Connection(ServerRequestHandler):
-    """One client connection: answers requests for unit ids the server does not serve
-    (GATEWAY_NO_RESPONSE instead of pymodbus's traceback), and serves every other request
-    with the client's address in ``_PEER`` so the device's action can tell clients apart."""
+class _Datastore(Protocol):
+    """What pymodbus's request PDUs call to answer a request (``ModbusPDU.datastore_update``
+    takes the server's datastore: ``pymodbus.datastore.ModbusServerContext`` has these two
+    calls). Ours answers one client connection, so it knows who asks."""
 
-    server: _TcpServer
+    async def async_getValues(
+        self, device_id: int, func_code: int, address: int, count: int = 1
+    ) -> list[int] | list[bool] | ExcCodes: ...
 
-    def __init__(self, owner: _TcpServer) -> None:
-        super().__init__(owner, owner.trace_packet, owner.trace_pdu, owner.trace_connect)
+    async def async_setValues(
+        self, device_id: int, func_code: int, address: int, values: list[int] | list[bool]
+    ) -> ExcCodes | None: ...
+
+
+class _ClientView:
+    """The server's registers as one client sees them: every access carries its address."""
+
+    def __init__(self, server: _LoopbackServer, peer: Peer | None) -> None:
+        self.server = server
+        self.peer = peer
+
+    async def async_getValues(
+        self, device_id: int, func_code: int, address: int, count: int = 1
+    ) -> list[int] | list[bool] | ExcCodes:
+        return await self.server.read(func_code, address, count, self.peer)
+
+    async def async_setValues(
+        self, device_id: int, func_code: int, address: int, values: list[int] | list[bool]
+    ) -> ExcCodes | None:
+        return await self.server.write(func_code, address, values, self.peer)
+
+
+class _Connection(asyncio.Protocol):
+    """One client connection: pymodbus's socket framer cuts the byte stream into requests,
+    each request is answered by its own task (a slow answer does not hold the next one, as
+    in pymodbus's server), and the answer is framed back by the same framer."""
+
+    def __init__(self, server: _LoopbackServer) -> None:
+        self.server = server
+        self.framer = FramerSocket(DecodePDU(True))
+        self.buffer = b""
+        self.transport: asyncio.Transport | None = None
         self.peer: Peer | None = None
+        self.view = _ClientView(server, None)
+        self.tasks: set[asyncio.Task[None]] = set()
 
-    def callback_connected(self) -> None:
-        super().callback_connected()
-        name = self.transport.get_extra_info("peername") if self.transport else None
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        assert isinstance(transport, asyncio.Transport)
+        self.transport = transport
+        name = transport.get_extra_info("peername")
         self.peer = (str(name[0]), int(name[1])) if name else None
+        self.view.peer = self.peer
+        self.server.connections.add(self)
 
-    def callback_disconnected(self, exc: Exception | None) -> None:
-        super().callback_disconnected(exc)
+    def connection_lost(self, exc: Exception | None) -> None:
+        self.server.connections.discard(self)
+        for task in self.tasks:
+            task.cancel()
         if self.peer is not None:
-            self.server.on_closed(self.peer)
+            self.server.connection_closed(self.peer)
 
-    async def handle_request(self) -> None:
-        pdu = self.last_pdu
-        if pdu is not None and pdu.dev_id not in self.server.unit_ids:
-            self.server.unknown_unit(pdu.dev_id, self.peer)
-            response = ExceptionResponse(pdu.function_code, ExcCodes.GATEWAY_NO_RESPONSE)
-            response.transaction_id = pdu.transaction_id
-            response.dev_id = pdu.dev_id
-            self.server_send(response, self.last_addr)
+    def data_received(self, data: bytes) -> None:
+        self.buffer += data
+        while self.buffer:  # bounded: every pass consumes a frame or stops
+            try:
+                used, pdu = self.framer.handleFrame(self.buffer, 0, 0)
+            except ModbusIOException as exc:  # a function code pymodbus cannot decode
+                used, pdu = exc.used_len, None
+                self.send(ExceptionResponse(exc.fcode or 0, ExcCodes.ILLEGAL_FUNCTION), exc.dev_id, exc.transaction_id)
+            if not used:
+                break
+            self.buffer = self.buffer[used:]
+            if pdu is not None:
+                task = asyncio.get_running_loop().create_task(self.answer(pdu))
+                self.tasks.add(task)
+                task.add_done_callback(self.tasks.discard)
+        if len(self.buffer) > _MAX_BUFFER:  # no valid frame is this long: a garbage stream
+            log.warning("dropping %d bytes from %s: not Modbus TCP frames", len(self.buffer), _peer_text(self.peer))
+            self.buffer = b""
+
+    async def answer(self, pdu: ModbusPDU) -> None:
+        self.send(await self.server.answer(pdu, self.view), pdu.dev_id, pdu.transaction_id)
+
+    def send(self, response: ModbusPDU, dev_id: int, transaction_id: int) -> None:
+        if self.transport is None or self.transport.is_closing():
             return
-        token = _PEER.set(self.peer)
-        try:
-            await super().handle_request()
-        finally:
-            _PEER.reset(token)
-
-
-class _TcpServer(ModbusTcpServer):
-    """pymodbus's TCP server with ``_Connection`` as the per-client handler."""
-
-    def __init__(
-        self,
-        device: SimDevice,
-        address: tuple[str, int],
-        unknown_unit: Callable[[int, Peer | None], None],
-        on_closed: Callable[[Peer], None],
-    ) -> None:
-        super().__init__(device, address=address)
-        self.unit_ids = frozenset({device.id})
-        self.unknown_unit = unknown_unit
-        self.on_closed = on_closed
-
-    def callback_new_connection(self) -> _Connection:
-        return _Connection(self)
+        response.dev_id, response.transaction_id = dev_id, transaction_id
+        self.transport.write(self.framer.buildFrame(response))
 
 
 class _LoopbackServer:
-    """Start/stop of one pymodbus TCP listener on a loopback address; remembers its port."""
+    """One Modbus TCP listener on a loopback address; remembers its port.
+
+    pymodbus's server classes do not tell a request's handler which client sent it (its
+    ``action`` and datastore calls carry no address, and its per-connection handler is not
+    public API), and the plant's one-writer rule needs exactly that. So asyncio accepts the
+    connections and pymodbus's public protocol classes do the rest: ``FramerSocket`` and
+    ``DecodePDU`` decode each request, the request PDU's own ``datastore_update`` answers it
+    against our registers (``read`` / ``write``), ``ExceptionResponse`` carries refusals.
+    """
+
+    #: function codes served: the register and bit tables; anything else is ILLEGAL_FUNCTION
+    FUNCTIONS = frozenset({1, 2, 3, 4, 5, 6, 15, 16, 22, 23})
 
     def __init__(self, host: str, port: int, device_id: int) -> None:
         self.host = check_loopback(host)
@@ -276,11 +319,30 @@ class _LoopbackServer:
             raise ConfigError(f"device id {device_id} is out of range 0..255")
         self.port = port
         self.device_id = device_id
-        self._server: _TcpServer | None = None
+        self.connections: set[_Connection] = set()
+        self._server: asyncio.Server | None = None
         self._unknown_units: set[int] = set()
 
-    def _device(self) -> SimDevice:
+    async def read(self, fc: int, address: int, count: int, peer: Peer | None) -> list[int] | list[bool] | ExcCodes:
+        """The values of ``count`` registers (or bits) from ``address``, or the refusal."""
         raise NotImplementedError
+
+    async def write(self, fc: int, address: int, values: list[int] | list[bool], peer: Peer | None) -> ExcCodes | None:
+        """Apply a write whole, or refuse it with an exception code (nothing applied)."""
+        raise NotImplementedError
+
+    async def answer(self, pdu: ModbusPDU, view: _Datastore) -> ModbusPDU:
+        """The response to one request from the client ``view`` stands for."""
+        if pdu.dev_id != self.device_id:
+            self._unknown_unit(pdu.dev_id, getattr(view, "peer", None))
+            return ExceptionResponse(pdu.function_code, ExcCodes.GATEWAY_NO_RESPONSE)
+        if pdu.function_code not in self.FUNCTIONS:
+            return ExceptionResponse(pdu.function_code, ExcCodes.ILLEGAL_FUNCTION)
+        try:
+            return await pdu.datastore_update(cast(ModbusServerContext, view), pdu.dev_id)
+        except Exception:  # a server answers DEVICE_FAILURE rather than dropping the client
+            log.exception("request %s failed", type(pdu).__name__)
+            return ExceptionResponse(pdu.function_code, ExcCodes.DEVICE_FAILURE)
 
     def _unknown_unit(self, unit: int, peer: Peer | None) -> None:
         if unit not in self._unknown_units:  # once per id: a misconfigured client asks every sample
@@ -292,7 +354,7 @@ class _LoopbackServer:
                 self.device_id,
             )
 
-    def _connection_closed(self, peer: Peer) -> None:
+    def connection_closed(self, peer: Peer) -> None:
         """A client connection closed (hook for subclasses)."""
 
     @property
@@ -303,13 +365,12 @@ class _LoopbackServer:
         """Listen (port 0: an ephemeral port, reused by later restarts). Returns the port."""
         if self._server is not None:
             return self.port
-        server = _TcpServer(self._device(), (self.host, self.port), self._unknown_unit, self._connection_closed)
+        loop = asyncio.get_running_loop()
         try:
-            await server.serve_forever(background=True)
-        except RuntimeError as exc:
-            await server.shutdown()
-            raise ConfigError(f"cannot listen on {self.host}:{self.port}: {exc}") from exc
-        self.port = server.transport.sockets[0].getsockname()[1]  # type: ignore[attr-defined]
+            server = await loop.create_server(lambda: _Connection(self), self.host, self.port)
+        except OSError as exc:
+            raise ConfigError(f"cannot listen on {self.host}:{self.port}: {exc.strerror or exc}") from exc
+        self.port = server.sockets[0].getsockname()[1]
         self._server = server
         return self.port
 
@@ -317,7 +378,18 @@ class _LoopbackServer:
         """Stop listening and drop every client connection (the data is kept)."""
         if self._server is not None:
             server, self._server = self._server, None
-            await server.shutdown()
+            server.close()
+            for conn in list(self.connections):
+                if conn.transport is not None:
+                    conn.transport.abort()
+            await server.wait_closed()
+
+
+def _registers(table: list[int], address: int, count: int) -> list[int] | ExcCodes:
+    """``count`` registers of ``table`` from ``address``, or ILLEGAL_ADDRESS past its end."""
+    if address < 0 or count < 0 or address + count > len(table):
+        return ExcCodes.ILLEGAL_ADDRESS
+    return table[address : address + count]
 
 
 def _peer_text(peer: Peer | None) -> str:
@@ -425,34 +497,26 @@ class PlantModbusServer(_LoopbackServer):
 
     # -------------------------------------------------------------- Modbus side
 
-    def _device(self) -> SimDevice:
-        n_in, n_hold = max(self.map.size("input"), 1), max(self.map.size("holding"), 1)
-        return SimDevice(
-            id=self.device_id,
-            simdata=(
-                [SimData(0, count=16, values=False, datatype=DataType.BITS)],
-                [SimData(0, count=16, values=False, datatype=DataType.BITS)],
-                [SimData(0, count=n_hold, values=0, datatype=DataType.REGISTERS)],
-                [SimData(0, count=n_in, values=0, datatype=DataType.REGISTERS)],
-            ),
-            action=self._action,
-        )
-
-    async def _action(
-        self, fc: int, start: int, address: int, count: int, registers: list[int], values: list[int] | list[bool] | None
-    ) -> ExcCodes | None:
-        """pymodbus calls this on every access, before it answers: serve our registers and
-        take the client's writes."""
+    async def read(self, fc: int, address: int, count: int, peer: Peer | None) -> list[int] | list[bool] | ExcCodes:
+        """Serve our registers: Y, D, R, R.next and k as input registers, U as holding
+        registers (also the read half of a write request); the plant has no bits."""
         self.last_request = time.monotonic()
-        if self.lockstep and self.finished and fc in (FC_READ_INPUT, FC_READ_HOLDING) and values is None:
-            return self._refuse_read_finished(_PEER.get())
-        if fc == FC_READ_INPUT and values is None:
-            registers[0 : len(self._inputs)] = self._inputs
-        elif fc == FC_READ_HOLDING and values is None:
-            registers[0 : len(self._holding)] = self._holding
-        elif fc in (FC_WRITE_REGISTER, FC_WRITE_REGISTERS, FC_READ_WRITE) and values is not None:
-            return self._take_write(address, [int(v) for v in values], _PEER.get())
-        return None
+        if self.lockstep and self.finished and fc in (FC_READ_INPUT, FC_READ_HOLDING):
+            return self._refuse_read_finished(peer)
+        if fc == FC_READ_INPUT:
+            return _registers(self._inputs, address, count)
+        if fc in (FC_READ_HOLDING, FC_WRITE_REGISTER, FC_WRITE_REGISTERS, FC_READ_WRITE, FC_MASK_WRITE):
+            return _registers(self._holding, address, count)
+        return ExcCodes.ILLEGAL_ADDRESS
+
+    async def write(self, fc: int, address: int, values: list[int] | list[bool], peer: Peer | None) -> ExcCodes | None:
+        """Take a client's write of U (holding registers), whole or not at all."""
+        self.last_request = time.monotonic()
+        if fc not in (FC_WRITE_REGISTER, FC_WRITE_REGISTERS, FC_READ_WRITE, FC_MASK_WRITE):
+            return ExcCodes.ILLEGAL_ADDRESS
+        if isinstance(_registers(self._holding, address, len(values)), ExcCodes):
+            return ExcCodes.ILLEGAL_ADDRESS
+        return self._take_write(address, [int(v) for v in values], peer)
 
     def _refuse_read_finished(self, peer: Peer | None) -> ExcCodes:
         """A lockstep plant that has served its scenario never advances again: a read then
@@ -501,7 +565,7 @@ class PlantModbusServer(_LoopbackServer):
             return None
         return f"the outputs are written by {_peer_text(self.writer)}"
 
-    def _connection_closed(self, peer: Peer) -> None:
+    def connection_closed(self, peer: Peer) -> None:
         if self.writer_rule is None and peer == self.writer:
             self.writer = None
             log.info("writer %s disconnected; the next client to write becomes the writer", _peer_text(peer))
@@ -592,6 +656,7 @@ class RegisterBank(_LoopbackServer):
             3: "holding",
             6: "holding",
             16: "holding",
+            22: "holding",
             23: "holding",
             4: "input",
         }
@@ -615,42 +680,36 @@ class RegisterBank(_LoopbackServer):
         words = self.tables[table]
         return [bool(words[(address + i) // 16] >> ((address + i) % 16) & 1) for i in range(count)]
 
-    def _device(self) -> SimDevice:
-        return SimDevice(
-            id=self.device_id,
-            simdata=(
-                [SimData(0, count=self.size, values=False, datatype=DataType.BITS)],
-                [SimData(0, count=self.size, values=False, datatype=DataType.BITS)],
-                [SimData(0, count=self.size, values=0, datatype=DataType.REGISTERS)],
-                [SimData(0, count=self.size, values=0, datatype=DataType.REGISTERS)],
-            ),
-            action=self._action,
-        )
+    async def answer(self, pdu: ModbusPDU, view: _Datastore) -> ModbusPDU:
+        if pdu.dev_id == self.device_id:
+            self.requests += 1
+            if self.delay > 0:
+                try:
+                    await asyncio.sleep(self.delay)
+                finally:
+                    self.delayed_done += 1
+        return await super().answer(pdu, view)
 
-    async def _action(
-        self, fc: int, start: int, address: int, count: int, registers: list[int], values: list[int] | list[bool] | None
-    ) -> ExcCodes | None:
-        self.requests += 1
-        if self.delay > 0:
-            try:
-                await asyncio.sleep(self.delay)
-            finally:
-                self.delayed_done += 1
-        table = self._fc_table.get(fc)
-        if table is None:
-            return ExcCodes.ILLEGAL_FUNCTION
-        if table in ("holding", "input") and self.holes.intersection(range(address, address + count)):
+    async def read(self, fc: int, address: int, count: int, peer: Peer | None) -> list[int] | list[bool] | ExcCodes:
+        table = self._fc_table[fc]
+        if address + count > self.size:
             return ExcCodes.ILLEGAL_ADDRESS
-        store = self.tables[table]
-        # serve our copy of just the requested range (bit tables: the 16-bit words holding it)
-        lo = address // 16 if table in ("coil", "discrete") else address
-        hi = min(lo + count, len(store))
-        registers[lo:hi] = store[lo:hi]
-        if values is not None:  # a write: pymodbus applies it to `registers` after we return; mirror it
-            if table == "coil":
-                self.set_bits(table, address, [bool(v) for v in values])
-            else:
-                self.set_registers(table, address, [int(v) for v in values])
+        if table in ("coil", "discrete"):
+            return self.bits(table, address, count)
+        if self.holes.intersection(range(address, address + count)):
+            return ExcCodes.ILLEGAL_ADDRESS
+        return self.registers(table, address, count)
+
+    async def write(self, fc: int, address: int, values: list[int] | list[bool], peer: Peer | None) -> ExcCodes | None:
+        table = self._fc_table[fc]
+        if address + len(values) > self.size:
+            return ExcCodes.ILLEGAL_ADDRESS
+        if table == "coil":
+            self.set_bits(table, address, [bool(v) for v in values])
+            return None
+        if self.holes.intersection(range(address, address + len(values))):
+            return ExcCodes.ILLEGAL_ADDRESS
+        self.set_registers(table, address, [int(v) for v in values])
         return None
 
 

@@ -39,7 +39,7 @@ from pathlib import Path
 from typing import Any
 
 import yaml
-from pymodbus.client.mixin import ModbusClientMixin
+from pymodbus.client import ModbusBaseClient
 from pymodbus.constants import ExcCodes
 
 from edge.config import AppConfig, parse_config
@@ -53,8 +53,8 @@ SIM_CFG = ROOT / "config" / "woodberry-sim.yaml"
 PERIOD_WALL = 0.2  # s: the wall-clock campaign's sample period
 SPEED = 300.0  # simulated clock: a 1 min sample every 0.2 s of wall time
 TIMEOUT = 0.06  # s: the Modbus timeout (read + write 0.12 s < 0.2 s)
-_F32 = ModbusClientMixin.DATATYPE.FLOAT32
-_U32 = ModbusClientMixin.DATATYPE.UINT32
+_F32 = ModbusBaseClient.DATATYPE.FLOAT32
+_U32 = ModbusBaseClient.DATATYPE.UINT32
 
 
 def free_port() -> int:
@@ -64,11 +64,11 @@ def free_port() -> int:
 
 
 def f32(value: float) -> list[int]:
-    return list(ModbusClientMixin.convert_to_registers(value, _F32))
+    return list(ModbusBaseClient.convert_to_registers(value, _F32))
 
 
 def from_f32(regs: Sequence[int]) -> float:
-    return float(ModbusClientMixin.convert_from_registers(list(regs), _F32))  # type: ignore[arg-type]
+    return float(ModbusBaseClient.convert_from_registers(list(regs), _F32))  # type: ignore[arg-type]
 
 
 # ---------------------------------------------------------------- configs
@@ -264,23 +264,30 @@ class FaultBank(RegisterBank):
         if not self.frozen:
             self.set_value(0, self.y[0])
         self.set_value(2, self.y[1])
-        self.set_registers("input", 14, list(ModbusClientMixin.convert_to_registers(self.k, _U32)))
+        self.set_registers("input", 14, list(ModbusBaseClient.convert_to_registers(self.k, _U32)))
         for address, value in self.override.items():
             self.set_value(address, value)
 
-    async def _action(
-        self, fc: int, start: int, address: int, count: int, registers: list[int], values: Any
-    ) -> ExcCodes | None:
+    def _failing(self, fc: int) -> bool:
         table = self._fc_table.get(fc)
         if table is not None and self.fail.get(table, 0) > 0:
             self.fail[table] -= 1
-            self.requests += 1
+            return True
+        return False
+
+    async def read(self, fc: int, address: int, count: int, peer: Any) -> Any:
+        if fc in (3, 4) and self._failing(fc):  # a read request (not the read-back half of a write)
             return ExcCodes.ILLEGAL_ADDRESS
-        result = await super()._action(fc, start, address, count, registers, values)
-        if result is None and values is not None and table == "holding":
+        return await super().read(fc, address, count, peer)
+
+    async def write(self, fc: int, address: int, values: Any, peer: Any) -> ExcCodes | None:
+        if self._failing(fc):
+            return ExcCodes.ILLEGAL_ADDRESS
+        result = await super().write(fc, address, values, peer)
+        if result is None and self._fc_table.get(fc) == "holding":
             now = time.monotonic()
             for name, at in (("u1", 0), ("u2", 2)):
-                if address <= at and at + 1 < address + count:
+                if address <= at and at + 1 < address + len(values):
                     self.writes.append((now, name, from_f32(values[at - address : at - address + 2])))
         return result
 
