@@ -52,8 +52,7 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from pymodbus.client import AsyncModbusTcpClient  # noqa: E402
-from pymodbus.client import ModbusBaseClient  # noqa: E402
+from pymodbus.client import AsyncModbusTcpClient, ModbusBaseClient  # noqa: E402
 
 from drivers.base import Quality, TagBinding  # noqa: E402
 from drivers.modbus import ModbusDriver, ModbusOptions  # noqa: E402

@@ -6,6 +6,7 @@ from __future__ import annotations
 import asyncio
 from pathlib import Path
 
+import pytest
 from asyncua import ua
 from face_fixtures import PASSWORDS, ROLES, client_for, config_text, node, until
 
@@ -17,6 +18,7 @@ from edge.face.users import add_user
 from edge.runtime import ControlApp, run_async
 
 
+@pytest.mark.timeout(300)  # longer than its own bound (120 s) on a step, so that bound reports first
 async def test_run_async_serves_the_face_and_stops_it(tmp_path: Path) -> None:
     for name, pw in PASSWORDS.items():
         add_user(tmp_path / "users.txt", name, ROLES[name], pw)

@@ -217,3 +217,48 @@ async def test_the_sample_counter_k_is_published_after_every_advance() -> None:
             assert seen == [0.0, 1.0, 2.0] and server.k == 3
         finally:
             await driver.close()
+
+
+async def raw_exchange(port: int, frames: list[bytes], answers: int) -> list[bytes]:
+    """Send raw Modbus TCP frames on one connection and collect ``answers`` whole answers
+    (MBAP length-delimited), bounded at 5 s."""
+    import asyncio
+
+    reader, writer = await asyncio.open_connection("127.0.0.1", port)
+    try:
+        for frame in frames:
+            writer.write(frame)
+        await writer.drain()
+        out: list[bytes] = []
+        for _ in range(answers):
+            head = await asyncio.wait_for(reader.readexactly(6), 5)
+            out.append(head + await asyncio.wait_for(reader.readexactly(int.from_bytes(head[4:6], "big")), 5))
+        return out
+    finally:
+        writer.close()
+
+
+def mbap(tid: int, unit: int, pdu: bytes) -> bytes:
+    return tid.to_bytes(2, "big") + b"\x00\x00" + (len(pdu) + 1).to_bytes(2, "big") + bytes([unit]) + pdu
+
+
+@pytest.mark.asyncio
+async def test_function_codes_it_does_not_serve_are_answered_and_the_connection_lives_on() -> None:
+    """An undecodable function code (0x41), a decodable one the plant does not serve
+    (diagnostics, 8) and a read in the same byte stream: two ILLEGAL_FUNCTION exceptions
+    with their transaction ids, then the read's answer (pymodbus's framer and PDUs, our
+    dispatch)."""
+    async with served() as server:
+        answers = await raw_exchange(
+            server.port,
+            [
+                mbap(7, 1, b"\x41\x00\x00"),
+                mbap(8, 1, b"\x08\x00\x00\x12\x34"),
+                mbap(9, 1, b"\x04\x00\x06\x00\x02"),  # r1 (float32 at input 6)
+            ],
+            3,
+        )
+    by_tid = {int.from_bytes(a[0:2], "big"): a[7:] for a in answers}
+    assert by_tid[7] == bytes([0x41 | 0x80, ExcCodes.ILLEGAL_FUNCTION])
+    assert by_tid[8] == bytes([0x08 | 0x80, ExcCodes.ILLEGAL_FUNCTION])
+    assert by_tid[9][:2] == b"\x04\x04" and struct.unpack(">f", by_tid[9][2:6])[0] == 1.0

@@ -26,6 +26,9 @@ from sim.plant_config import PlantOptions
 
 NEURAL_CFG = ROOT / "config" / "woodberry-neural.yaml"
 
+# its edge train / edge run subprocesses are bounded at 300 s each; those bounds report first
+pytestmark = pytest.mark.timeout(900)
+
 
 def _cfg_data(checkpoint: Path) -> dict:
     data = yaml.safe_load(NEURAL_CFG.read_text())

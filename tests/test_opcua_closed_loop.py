@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pytest
 import yaml
 from conftest import ROOT
 from opcua_fixtures import until
@@ -155,6 +156,7 @@ async def test_server_outage_failsafe_reconnect_and_bumpless_return(tmp_path: Pa
     assert result.drivers["plant"]["lost"] == 1 and result.drivers["plant"]["connects"] == 2
 
 
+@pytest.mark.timeout(300)  # longer than its own bound (120 s) on a step, so that bound reports first
 def test_edge_sim_serve_opcua_and_edge_run_end_to_end(tmp_path: Path) -> None:
     """The README's two-terminal demo (insecure variant, to keep it short), as two processes."""
     cfg = yaml.safe_load(OPCUA_CFG.read_text(encoding="utf-8"))

@@ -145,6 +145,7 @@ def test_scheduler_absolute_deadlines_and_overruns() -> None:
     assert stats.overruns == 1 and stats.skipped == 2 and stats.samples == 6
 
 
+@pytest.mark.timeout(300)  # longer than its own bound (120 s) on a step, so that bound reports first
 def test_cli_run_prints_ise_and_writes_trend(tmp_path) -> None:  # type: ignore[no-untyped-def]
     out = tmp_path / "run"
     proc = subprocess.run(

@@ -100,6 +100,7 @@ def test_uncertain_pv_follows_its_tag_policy(policy: str, failsafe: int) -> None
     assert set(result.trend["q_y1"][100:110]) == {"uncertain"}
 
 
+@pytest.mark.timeout(300)  # longer than its own bound (120 s) on a step, so that bound reports first
 def test_no_good_sample_prints_no_ise(tmp_path) -> None:  # type: ignore[no-untyped-def]
     data = yaml.safe_load(CFG.read_text())
     data["drivers"]["plant"]["options"]["faults"] = [{"tag": "y1", "start": "0 min", "end": "1000 min"}]
