@@ -45,7 +45,7 @@ from typing import Any
 from pydantic import BaseModel, Field, model_validator
 from pymodbus.client import AsyncModbusTcpClient
 from pymodbus.constants import ExcCodes
-from pymodbus.exceptions import ConnectionException, ModbusException
+from pymodbus.exceptions import ModbusException
 
 from drivers.base import (
     ACCEPTED,
@@ -119,10 +119,6 @@ class _Lost(Exception):
     """Internal: the connection is gone; stop this cycle's remaining requests."""
 
 
-class _CycleTimeout(Exception):
-    """Internal: the cycle's budget ran out while a request awaited its answer."""
-
-
 #: pymodbus's request method per table (read requests)
 _READERS = {
     "holding": "read_holding_registers",
@@ -181,7 +177,10 @@ class ModbusDriver(Driver):
         self._counters = self._health.counters
         self._client: AsyncModbusTcpClient | None = None
         self._lost: asyncio.Future[bool] | None = None  # resolved by pymodbus when the peer goes away
-        self._in_flight: AsyncModbusTcpClient | None = None  # the client while a request awaits its answer
+        #: the task awaiting a request's answer, and why it was interrupted ("timeout": the
+        #: cycle's budget ran out; "lost": the connection went down), if it was
+        self._in_flight: asyncio.Task[Any] | None = None
+        self._interrupt: str | None = None
         self._rng = random.Random(options.seed)
         self._backoff_step = 0
         self._consecutive_timeouts = 0
@@ -300,16 +299,16 @@ class ModbusDriver(Driver):
                 if up or lost.done():
                     return
                 lost.set_result(True)
-                if self._in_flight is not None and self._in_flight is client:
-                    pending = client.ctx.response_future
-                    if not pending.done():
-                        pending.set_exception(ConnectionException("connection lost"))
+                if self._client is client:
+                    self._interrupt_request("lost")
 
             budget = max(deadline - time.monotonic(), 1e-3)
             client = AsyncModbusTcpClient(
                 self.options.host,
                 port=self.options.port,
-                timeout=min(budget, self.options.timeout),
+                # pymodbus's own request timeout must never fire before our cycle budget does
+                # (the connect is bounded by the budget below)
+                timeout=2.0 * self.options.timeout + 1.0,
                 retries=0,
                 reconnect_delay=0,
                 name=f"edge-{self.name}",
@@ -335,8 +334,6 @@ class ModbusDriver(Driver):
             self._backoff_step += 1
             return False
         assert client is not None
-        # pymodbus's own request timeout must never fire before our cycle budget does
-        client.ctx.comm_params.timeout_connect = 2.0 * self.options.timeout + 1.0
         self._client = client
         self._lost = lost
         self._health.state = "connected"
@@ -376,7 +373,7 @@ class ModbusDriver(Driver):
 
         One watchdog timer per driver, not one per cycle or per request: it stays scheduled
         between cycles and, when it fires, either fails the request in flight (the budget is
-        spent: as a lost connection fails it in ``on_connection``) or moves itself on to the
+        spent: as a lost connection does in ``on_connection``) or moves itself on to the
         current cycle's deadline. Deadlines only grow (a later cycle's start plus ``timeout``),
         so it never fires after the deadline it guards, and it fires about once per ``timeout``
         instead of once per cycle. (An ``asyncio.timeout`` per request, a Timeout object, a
@@ -403,11 +400,16 @@ class ModbusDriver(Driver):
         if left > 0:
             self._watchdog = asyncio.get_running_loop().call_later(left, self._watch)
             return
-        client = self._in_flight
-        if client is not None:
-            pending = client.ctx.response_future
-            if not pending.done():
-                pending.set_exception(_CycleTimeout())
+        self._interrupt_request("timeout")
+
+    def _interrupt_request(self, why: str) -> None:
+        """Cancel the task awaiting a request's answer, saying why (``_request`` turns the
+        cancellation back into a timeout or a lost connection). pymodbus supports a request
+        cancelled mid-flight: a late answer to it is discarded by its transaction id."""
+        task = self._in_flight
+        if task is not None and self._interrupt is None and not task.done():
+            self._interrupt = why
+            task.cancel()
 
     async def _request(
         self, block: Block, deadline: float, values: list[int] | list[bool] | None = None
@@ -423,10 +425,18 @@ class ModbusDriver(Driver):
         if budget <= 0:
             return None, self._note_failure(block, f"timeout {self.options.timeout:g} s")
         self._counters["requests"] += 1
-        self._in_flight = client
+        task = asyncio.current_task()
+        self._in_flight = task
         try:
             response = await self._call(client, block, values)
-        except _CycleTimeout:
+        except asyncio.CancelledError:
+            why, self._interrupt = self._interrupt, None
+            if why is None or task is None:
+                raise  # cancelled from outside (the run is stopping): not ours to absorb
+            task.uncancel()
+            if why == "lost":
+                self._drop("connection lost during a request")
+                raise _Lost("connection lost") from None
             if not self._connected():
                 self._drop("connection lost during a request")
                 raise _Lost("connection lost during a request") from None
@@ -443,6 +453,11 @@ class ModbusDriver(Driver):
             return None, self._note_failure(block, f"{type(exc).__name__}: {exc}")
         finally:
             self._in_flight = None
+        if self._interrupt is not None and task is not None:
+            # interrupted just as the answer came: the answer won (asyncio.wait_for returned it
+            # and consumed the cancellation), so balance the task's cancel count again
+            self._interrupt = None
+            task.uncancel()
         self._consecutive_timeouts = 0
         if response.isError():
             self._counters["exceptions"] += 1
