@@ -22,6 +22,7 @@ from drivers.base import TagBinding, TagError
 from edge.errors import ConfigError
 from edge.face.config import FaceConfig
 from edge.schema import StrictModel
+from edge.sparkplug.config import SparkplugConfig
 from edge.trend import TrendOptions
 from edge.units import Duration, Rate
 from edge.yaml_lines import KeyPath, format_path, line_of, load_yaml_with_lines
@@ -288,6 +289,7 @@ class AppConfig(StrictModel):
     run: RunConfig = Field(default_factory=RunConfig)
     neural: dict[str, Any] | None = None
     face: FaceConfig | None = Field(default=None, description="the controller's own OPC UA server (docs/FACE.md)")
+    sparkplug: SparkplugConfig | None = Field(default=None, description="Sparkplug B edge node (docs/SPARKPLUG.md)")
 
     @field_validator("sample_period")
     @classmethod
@@ -491,6 +493,11 @@ def _cross_check(cfg: AppConfig, p: _Problems) -> dict[str, Any]:
     _check_io_budget(cfg, driver_options, p)
     if cfg.face is not None:
         _check_face(cfg, p)
+    if cfg.sparkplug is not None:
+        from edge.sparkplug.metrics import metric_names, writable_names
+
+        for path, message in cfg.sparkplug.problems(cfg.tags, metric_names(cfg), writable_names(cfg)):
+            p.add(path, message)
     if not _is_loopback(cfg.run.metrics_host) and not cfg.run.metrics_allow_remote:
         p.add(
             ("run", "metrics_host"),

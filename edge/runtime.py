@@ -546,6 +546,10 @@ async def run_async(
         if cfg.run.metrics_port is not None:
             metrics, app.metrics_port = serve_metrics(cfg.run.metrics_host, cfg.run.metrics_port)
             app.observers.add(metrics)
+        if cfg.sparkplug is not None:  # connects in the background; closed with the observers
+            from edge.sparkplug.node import start_sparkplug
+
+            start_sparkplug(app)
         try:
             await app.io.activate()
         except BaseException:
