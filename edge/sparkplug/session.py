@@ -139,6 +139,9 @@ class Session:
                 raise EdgeError(f"sparkplug.tls: {exc}") from None
             client.tls_insecure_set(cfg.tls.insecure)
         client.reconnect_delay_set(1, max(1, int(cfg.reconnect_max)))
+        # a broker that stops reading (frozen, a full link) must not grow paho's own queue without bound:
+        # past this many messages publish() refuses and the sample goes to the store-and-forward buffer
+        client.max_queued_messages_set(cfg.queue)
         client.on_connect = self._on_connect
         client.on_disconnect = self._on_disconnect
         client.on_message = self._on_message
