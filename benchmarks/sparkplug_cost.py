@@ -24,6 +24,7 @@ import statistics
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -111,16 +112,10 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         broker = Broker(Path(tmp))
         try:
-            for _ in range(args.rounds):  # interleaved, so drift of the machine's load hits every run alike
+            for r in range(args.rounds):  # interleaved, each round in another order: drift hits every run alike
                 broker.start()
                 sub = Subscriber(broker.port)
                 wait_for(sub.subscribed.is_set, 10, "the subscriber")
-                times, _ = asyncio.run(run(args.samples, None))
-                runs["base"] += times
-                times, stats["up"] = asyncio.run(run(args.samples, broker.port, connected))
-                runs["up"] += times
-                received += len(sub.of("DDATA"))
-                sub.close()
                 pid = broker.proc.pid if broker.proc is not None else None
                 assert pid is not None
 
@@ -128,14 +123,34 @@ def main() -> None:
                     connected(node)
                     os.kill(pid, signal.SIGSTOP)  # a slow broker: the kernel takes bytes, nothing is read
 
-                try:
-                    times, stats["frozen"] = asyncio.run(run(args.samples, broker.port, freeze))
-                finally:
-                    os.kill(pid, signal.SIGCONT)
-                runs["frozen"] += times
+                def frozen_run(port: int = broker.port, pid: int = pid) -> tuple[list[float], dict[str, Any]]:
+                    try:
+                        return asyncio.run(run(args.samples, port, freeze))
+                    finally:
+                        os.kill(pid, signal.SIGCONT)
+
+                def base_run() -> tuple[list[float], dict[str, Any]]:
+                    return asyncio.run(run(args.samples, None))
+
+                def up_run(port: int = broker.port) -> tuple[list[float], dict[str, Any]]:
+                    return asyncio.run(run(args.samples, port, connected))
+
+                order: list[tuple[str, Callable[[], tuple[list[float], dict[str, Any]]]]] = [
+                    ("base", base_run),
+                    ("up", up_run),
+                    ("frozen", frozen_run),
+                ]
+                order = order[r % 3 :] + order[: r % 3]
+                for name, go in order:
+                    times, stats[name] = go()
+                    runs[name] += times
+                received += len(sub.of("DDATA"))
+                sub.close()
                 broker.stop()
-                times, stats["down"] = asyncio.run(run(args.samples, broker.port))
+                times, stats["down"] = asyncio.run(run(args.samples, broker.port))  # the broker stopped
                 runs["down"] += times
+                times, _ = asyncio.run(run(args.samples, None))  # and a base run beside it
+                runs["base"] += times
         finally:
             broker.stop()
     base, up, frozen, down = runs["base"], runs["up"], runs["frozen"], runs["down"]
@@ -152,7 +167,7 @@ def main() -> None:
         "",
         f"{N_LOOPS} loops, {PERIOD * 1000:.0f} ms "
         f"sample period, in-process simulator on a SimClock, samples paced {PACE * 1000:.0f} ms apart on the wall "
-        f"clock, {args.samples} samples per run (the first 50 dropped), each run {args.rounds} times interleaved, "
+        f"clock, {args.samples} samples per run (the first 50 dropped), each run {args.rounds} times interleaved in rotating order (and one more no-sparkplug run beside each broker-stopped run), "
         "medians over the rounds of one run of the script "
         f"({datetime.date.today().isoformat()}, a 2-core machine). The sample's time is `ControlApp.sample` "
         "from read to the observers, the edge node's `on_snapshot` included; the MQTT work runs on paho's "
@@ -169,7 +184,8 @@ def main() -> None:
         )
     lines += [
         "",
-        f"The subscriber received {received} DDATA in the broker-up runs. With the broker stopped or frozen the "
+        f"The subscriber received {received} DDATA in the broker-up and frozen runs (a frozen broker delivers "
+        "what the kernel had taken from the edge once it resumes). With the broker stopped or frozen the "
         "samples go to the store-and-forward buffer (bounded by `buffer.max_messages` and `max_age`); a frozen "
         "broker fills paho's queue up to `sparkplug.queue` messages, then publish() refuses and the buffer "
         "takes the rest.",

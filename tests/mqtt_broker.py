@@ -87,6 +87,7 @@ class Message:
     topic: str
     kind: str  # NBIRTH, DDATA, ...
     payload: Any  # the decoded Payload, or the raw bytes of a STATE message
+    raw: bytes = b""  # the bytes as received
 
 
 class Subscriber:
@@ -123,9 +124,10 @@ class Subscriber:
 
         parts = msg.topic.split("/")
         kind = parts[2] if parts[1] != "STATE" else "STATE"
-        decoded: Any = bytes(msg.payload) if kind == "STATE" else Payload.FromString(bytes(msg.payload))
+        raw = bytes(msg.payload)
+        decoded: Any = raw if kind == "STATE" else Payload.FromString(raw)
         with self.lock:
-            self.messages.append(Message(msg.topic, kind, decoded))
+            self.messages.append(Message(msg.topic, kind, decoded, raw))
 
     def of(self, *kinds: str) -> list[Message]:
         with self.lock:

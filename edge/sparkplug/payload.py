@@ -13,7 +13,14 @@ from __future__ import annotations
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
-from edge.sparkplug import sparkplug_b_pb2 as pb
+from edge.errors import EdgeError
+
+try:
+    from edge.sparkplug import sparkplug_b_pb2 as pb
+except ImportError:  # google.protobuf missing: one line from the CLI, not a traceback
+    raise EdgeError(
+        "the sparkplug block needs paho-mqtt and protobuf: pip install -c constraints.txt -e '.[sparkplug]'"
+    ) from None
 from edge.sparkplug.metrics import BOOLEAN, DOUBLE, STRING, UINT32, UINT64, MetricDef, Value
 
 Payload = pb.Payload

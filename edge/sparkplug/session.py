@@ -92,7 +92,12 @@ class Session:
         drivers: Sequence[str],
         on_dcmd: Callable[[list[payload.Written]], None],
     ) -> None:
-        import paho.mqtt.client as mqtt
+        try:
+            import paho.mqtt.client as mqtt
+        except ImportError:
+            raise EdgeError(
+                "the sparkplug block needs paho-mqtt and protobuf: pip install -c constraints.txt -e '.[sparkplug]'"
+            ) from None
 
         self.cfg = cfg
         self.node_defs, self.device_defs = list(node_defs), list(device_defs)
