@@ -5,7 +5,9 @@ across a broker kill and restart, rebirth on NCMD, DCMD through the command inbo
 from __future__ import annotations
 
 import json
+import time
 from collections.abc import Iterator
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -182,6 +184,56 @@ def test_buffer_bound_drops_oldest_and_counts(broker: Broker, tmp_path: Path) ->
         assert node.status().dropped == 15 and node.status().buffered == 0
     finally:
         node.close()
+
+
+def test_buffered_samples_older_than_max_age_are_dropped_at_replay(broker: Broker, tmp_path: Path) -> None:
+    app = app_for(broker.port, tmp_path, buffer={"max_messages": 100, "max_age": "1 h"})
+    broker.stop()
+    node = SparkplugNode(app, app.cfg.sparkplug)  # type: ignore[arg-type]
+    node.start()
+    now = time.time()
+    try:
+        for k in range(6):  # taken 2 h ago (older than max_age), then now
+            node.on_snapshot(replace(make_snapshot(k), wall_time=now - 7200 if k < 4 else now))
+        wait_for(lambda: node.status().buffered == 6, 10, "6 buffered")
+        broker.start()
+        wait_for(lambda: node.status().replayed == 2, 20, "the 2 recent samples replayed")
+        assert node.status().dropped == 4
+    finally:
+        node.close()
+
+
+def test_primary_host_offline_holds_data_until_online(broker: Broker, tmp_path: Path) -> None:
+    sub = Subscriber(broker.port)
+    wait_for(sub.subscribed.is_set, 10, "the subscriber")
+    app = app_for(broker.port, tmp_path, primary_host="scada")
+    node = SparkplugNode(app, app.cfg.sparkplug)  # type: ignore[arg-type]
+    node.start()
+    state = "spBv1.0/STATE/scada"
+    try:
+        wait_for(lambda: node.status().connected, 10, "connection")
+        node.on_snapshot(make_snapshot(0))
+        wait_for(lambda: node.status().buffered == 1, 10, "the first sample held: no host yet")
+        assert not sub.of("NBIRTH")
+        sub.client.publish(state, b'{"online": true, "timestamp": 1}', qos=1, retain=True).wait_for_publish(5)
+        wait_for(lambda: len(sub.of("DBIRTH")) == 1, 10, "births once the host is online")
+        wait_for(lambda: len(sub.of("DDATA")) == 1, 10, "the held sample 0 replayed after them")
+        sub.client.publish(state, b'{"online": false, "timestamp": 2}', qos=1, retain=True).wait_for_publish(5)
+        wait_for(lambda: not node.status().born, 10, "the edge to see the host offline")
+        for k in (1, 2, 3):
+            node.on_snapshot(make_snapshot(k))
+        wait_for(lambda: node.status().buffered == 3, 10, "3 samples held")
+        assert len(sub.of("DDATA")) == 1
+        sub.client.publish(state, b'{"online": true, "timestamp": 3}', qos=1, retain=True).wait_for_publish(5)
+        wait_for(lambda: node.status().replayed == 4, 10, "the held samples replayed")
+        wait_for(lambda: len(sub.of("DDATA")) == 4, 10, "the subscriber to see them")
+    finally:
+        node.close()
+        sub.close()
+    assert [m.kind for m in sub.messages if m.kind in ("NBIRTH", "DBIRTH")] == ["NBIRTH", "DBIRTH"] * 2
+    aliases = names_of(sub.of("DBIRTH")[0].payload)
+    held = [value(metric(m.payload, "Health/Sample", aliases)) for m in sub.of("DDATA")]
+    assert held == [0, 1, 2, 3] and all(x.is_historical for m in sub.of("DDATA") for x in m.payload.metrics)
 
 
 def test_rebirth_on_ncmd(broker: Broker, tmp_path: Path) -> None:
