@@ -185,10 +185,11 @@ def main() -> None:
     lines += [
         "",
         f"The subscriber received {received} DDATA in the broker-up and frozen runs (a frozen broker delivers "
-        "what the kernel had taken from the edge once it resumes). With the broker stopped or frozen the "
-        "samples go to the store-and-forward buffer (bounded by `buffer.max_messages` and `max_age`); a frozen "
-        "broker fills paho's queue up to `sparkplug.queue` messages, then publish() refuses and the buffer "
-        "takes the rest.",
+        "what the kernel had taken from the edge once it resumes). With the broker stopped the samples go to "
+        "the store-and-forward buffer (bounded by `buffer.max_messages` and `max_age`). A frozen broker's "
+        "connection first takes every message into the kernel's socket buffers (buffered 0 above, in "
+        f"{args.samples} samples); once those are full, paho's queue fills up to `sparkplug.queue` messages "
+        "and then publish() refuses and the buffer takes the rest (not reached in this run).",
         "",
         f"Command: `python benchmarks/sparkplug_cost.py --samples {args.samples} --rounds {args.rounds}`",
     ]

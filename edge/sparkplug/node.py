@@ -10,6 +10,7 @@ it as it starts the face, through ``ControlSurface`` (no import of the runtime h
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import threading
 from collections import deque
@@ -64,7 +65,13 @@ class SparkplugNode:
             self._waiting.extend(written)
 
     def on_snapshot(self, snap: Snapshot) -> None:
-        self.session.offer(snap)
+        # handed over when the control task next yields (after the other observers, when it
+        # waits for the next deadline), so the publisher thread wakes while the sample is idle
+        # and not while it runs (a woken thread takes the GIL at the sample's next blocking call)
+        try:
+            asyncio.get_running_loop().call_soon(self.session.offer, snap)
+        except RuntimeError:  # no event loop (a test feeding Snapshots): at once
+            self.session.offer(snap)
         if self._waiting:
             with self._lock:
                 written, self._waiting = list(self._waiting), deque()

@@ -83,6 +83,13 @@ def data(changes: Iterable[Change], seq: int, timestamp_ms: int, *, historical: 
     return p.SerializeToString()
 
 
+def with_seq(data: bytes, seq: int) -> bytes:
+    """A stored payload with its ``seq`` set (store-and-forward numbers it when it is replayed)."""
+    p = Payload.FromString(data)
+    p.seq = seq
+    return p.SerializeToString()
+
+
 def death(bd_seq: int, timestamp_ms: int) -> bytes:
     """The NDEATH (the MQTT will): bdSeq only, the same as the NBIRTH it ends; no seq."""
     p = Payload(timestamp=timestamp_ms)

@@ -116,7 +116,9 @@ class Session:
         self._events: queue.Queue[tuple[str, Any]] = queue.Queue()
         self._exceptions = Exceptions(deadbands)
         self._latest: list[Value] | None = None
-        self._store: deque[tuple[int, list[payload.Change]]] = deque()
+        # store-and-forward: (sample time ms, the DDATA already encoded as historical, seq set at replay);
+        # bytes rather than objects, so a long outage adds little for the garbage collector
+        self._store: deque[tuple[int, bytes]] = deque()
         self._seq = 0
         self._node_reported: tuple[int, int] | None = None
         self._stopping = False
@@ -348,14 +350,14 @@ class Session:
     def _replay(self) -> None:
         oldest = _now_ms() - int(self.cfg.buffer.max_age * 1000)
         while self._store:
-            ms, changes = self._store[0]
+            ms, data = self._store[0]
             if ms < oldest:
                 self._store.popleft()
                 with self._lock:
                     self.status.dropped += 1
                     self.status.buffered = len(self._store)
                 continue
-            if not self._publish("DDATA", payload.data(changes, self._next_seq(), ms, historical=True)):
+            if not self._publish("DDATA", payload.with_seq(data, self._next_seq())):
                 with self._lock:
                     self.status.born = False
                 return  # lost the broker again: the rest stays buffered
@@ -381,7 +383,7 @@ class Session:
             with self._lock:
                 self.status.published += 1
             return
-        self._store.append((ms, changes))
+        self._store.append((ms, payload.data(changes, 0, ms, historical=True)))
         dropped = 0
         while len(self._store) > self.cfg.buffer.max_messages:
             self._store.popleft()
