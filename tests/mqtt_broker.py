@@ -8,6 +8,7 @@ the generated protobuf class, a different path from the encoder's field-by-field
 
 from __future__ import annotations
 
+import os
 import shutil
 import socket
 import subprocess
@@ -45,12 +46,17 @@ def wait_for(condition: Callable[[], bool], timeout: float, what: str) -> None:
 
 
 class Broker:
-    def __init__(self, folder: Path, port: int | None = None) -> None:
+    def __init__(self, folder: Path, port: int | None = None, extra: str = "", anonymous: bool = True) -> None:
+        """``extra``: more config lines for the listener (password_file, cafile, certfile, ...)."""
         assert MOSQUITTO is not None
         self.port = port or free_port()
         self.conf = folder / "mosquitto.conf"
+        allow = "true" if anonymous else "false"
+        if extra and os.geteuid() == 0:  # as root mosquitto drops to user mosquitto, who cannot read tmp_path
+            extra = "user root\n" + extra
         self.conf.write_text(
-            f"listener {self.port} 127.0.0.1\nallow_anonymous true\npersistence false\n", encoding="utf-8"
+            f"listener {self.port} 127.0.0.1\nallow_anonymous {allow}\npersistence false\n{extra}",
+            encoding="utf-8",
         )
         self.log = folder / "mosquitto.log"
         self.proc: subprocess.Popen[str] | None = None
