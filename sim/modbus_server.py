@@ -240,13 +240,14 @@ class _ClientView:
 
 
 class _Connection(asyncio.Protocol):
-    """One client connection: pymodbus's socket framer cuts the byte stream into requests,
-    each request is answered by its own task (a slow answer does not hold the next one, as
+    """One client connection: pymodbus's socket framer cuts the byte stream into frames and
+    its PDU decoder makes requests of them, each request is answered by its own task (a slow answer does not hold the next one, as
     in pymodbus's server), and the answer is framed back by the same framer."""
 
     def __init__(self, server: _LoopbackServer) -> None:
         self.server = server
-        self.framer = FramerSocket(DecodePDU(True))
+        self.decoder = DecodePDU(True)
+        self.framer = FramerSocket(self.decoder)
         self.buffer = b""
         self.transport: asyncio.Transport | None = None
         self.peer: Peer | None = None
@@ -271,21 +272,31 @@ class _Connection(asyncio.Protocol):
     def data_received(self, data: bytes) -> None:
         self.buffer += data
         while self.buffer:  # bounded: every pass consumes a frame or stops
-            try:
-                used, pdu = self.framer.handleFrame(self.buffer, 0, 0)
-            except ModbusIOException as exc:  # a function code pymodbus cannot decode
-                used, pdu = exc.used_len, None
-                self.send(ExceptionResponse(exc.fcode or 0, ExcCodes.ILLEGAL_FUNCTION), exc.dev_id, exc.transaction_id)
+            used, dev_id, tid, frame = self.framer.decode(self.buffer)
             if not used:
-                break
+                break  # a frame not yet whole (or, pymodbus 3.16.1, a bad protocol id: see below)
             self.buffer = self.buffer[used:]
-            if pdu is not None:
-                task = asyncio.get_running_loop().create_task(self.answer(pdu))
-                self.tasks.add(task)
-                task.add_done_callback(self.tasks.discard)
+            if frame:
+                self.request(dev_id, tid, frame)
         if len(self.buffer) > _MAX_BUFFER:  # no valid frame is this long: a garbage stream
             log.warning("dropping %d bytes from %s: not Modbus TCP frames", len(self.buffer), _peer_text(self.peer))
             self.buffer = b""
+
+    def request(self, dev_id: int, tid: int, frame: bytes) -> None:
+        """Decode one request and answer it in a task of its own; a function code pymodbus
+        cannot decode answers ILLEGAL_FUNCTION (``DecodePDU.decode`` returns None for it in
+        pymodbus 3.16.1 and raises ModbusIOException in 3.16.3)."""
+        try:
+            pdu = self.decoder.decode(frame)
+        except ModbusIOException:
+            pdu = None
+        if pdu is None:
+            self.send(ExceptionResponse(frame[0] & 0x7F, ExcCodes.ILLEGAL_FUNCTION), dev_id, tid)
+            return
+        pdu.dev_id, pdu.transaction_id = dev_id, tid
+        task = asyncio.get_running_loop().create_task(self.answer(pdu))
+        self.tasks.add(task)
+        task.add_done_callback(self.tasks.discard)
 
     async def answer(self, pdu: ModbusPDU) -> None:
         self.send(await self.server.answer(pdu, self.view), pdu.dev_id, pdu.transaction_id)
