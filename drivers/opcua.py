@@ -114,6 +114,12 @@ _CREDENTIALS = {
     ua.StatusCodes.BadIdentityTokenRejected,
     ua.StatusCodes.BadIdentityTokenInvalid,
 }
+# ... of which these, from the server, mean "I do not trust your certificate": the server's
+# operator can fix that while the controller runs, so the driver retries (with its backoff)
+_CLIENT_CERTIFICATE_REFUSED = {
+    ua.StatusCodes.BadCertificateUntrusted,
+    ua.StatusCodes.BadSecurityChecksFailed,  # what node-opcua, open62541 and UA-.NET answer
+}
 _SECURITY = {
     ua.StatusCodes.BadCertificateUntrusted,
     ua.StatusCodes.BadCertificateInvalid,
@@ -367,6 +373,11 @@ class _Fatal(Exception):
     """Internal: a connect failure that retrying cannot fix (message for DriverError)."""
 
 
+class _Refused(Exception):
+    """Internal: the server refused this client's certificate; retried with the backoff,
+    since trusting it on the server needs nothing from this side (message for the log)."""
+
+
 # ---------------------------------------------------------------- the driver
 
 
@@ -411,6 +422,7 @@ class OpcUaDriver(PushedDriver):
         self._all_seen = asyncio.Event()
         self._connected = False
         self._lost_connecting: str | None = None  # a loss during a connection attempt: the attempt failed
+        self._session_open = False  # client.connect() succeeded and its transport has not been lost since
         self._closed = False
         self._lost = asyncio.Event()
         self._reconnector: asyncio.Task[None] | None = None
@@ -533,6 +545,14 @@ class OpcUaDriver(PushedDriver):
                         f"{self.options.endpoint} offers no endpoint with security {self.security} ({exc})"
                     ) from None
                 raise
+            except (OSError, TimeoutError):
+                raise
+            except Exception as exc:
+                # not a status, not the network: asyncua could not read the server's answer. Seen with
+                # node-opcua, which refuses an untrusted client certificate by answering OpenSecureChannel
+                # with a ServiceFault (BadSecurityChecksFailed); asyncua 2.1 then fails an assert.
+                raise self._unreadable_refusal(exc) from None
+            self._session_open = True
             client.connection_lost_callback = self._on_connection_lost
             await self._resolve(client)
             self._client = client
@@ -550,6 +570,22 @@ class OpcUaDriver(PushedDriver):
         self._health.state = "connected"
         self._health.counters["connects"] += 1
 
+    def _client_certificate(self) -> Path | None:
+        return None if self.security.insecure else self._own_pair()[0]
+
+    def _refused_certificate(self, reason: str) -> _Refused:
+        """One line: the server refused this client's certificate, and the file to trust there."""
+        return _Refused(
+            f"{self.options.endpoint} refused this client's certificate ({reason}): trust "
+            f"{self._client_certificate()} on the server (copy it to its trusted certificates); retrying"
+        )
+
+    def _unreadable_refusal(self, exc: BaseException) -> Exception:
+        name = type(exc).__name__
+        if self.security.insecure:
+            return ConnectionError(f"the connection failed inside asyncua ({name})")
+        return self._refused_certificate(f"the secure channel was refused; asyncua could not read why: {name}")
+
     def _classify(self, exc: ua.UaStatusCodeError, discovery: bool = False) -> Exception:
         code, name = exc.code, ua.StatusCode(exc.code).name
         if code in _CREDENTIALS:
@@ -560,8 +596,10 @@ class OpcUaDriver(PushedDriver):
                 f"the server certificate of {self.options.endpoint} is not trusted ({name}); it was copied to "
                 f"{rejected}: to trust it, move that file to {self.pki.trusted}/"
             )
+        if code in _CLIENT_CERTIFICATE_REFUSED and not discovery and not self.security.insecure:
+            return self._refused_certificate(name)
         if code in _SECURITY:
-            cert, _ = self._own_pair() if not self.security.insecure else (None, None)
+            cert = self._client_certificate()
             hint = f"; trust the client certificate {cert} on the server" if cert else ""
             if discovery:
                 hint = (
@@ -660,9 +698,11 @@ class OpcUaDriver(PushedDriver):
             client.create_subscription(params, _Handler(self, self._generation)), self.options.timeout
         )
         requests = []
-        for nid in self._by_node:
+        # the handles are ours: this subscription is new and only these items go into it
+        # (create_monitored_items wants them unique within the subscription)
+        for handle, nid in enumerate(self._by_node, start=1):
             mparams = ua.MonitoringParameters(
-                ClientHandle=0, SamplingInterval=interval_ms, QueueSize=1, DiscardOldest=True
+                ClientHandle=handle, SamplingInterval=interval_ms, QueueSize=1, DiscardOldest=True
             )
             if self.options.deadband > 0:
                 mparams.Filter = ua.DataChangeFilter(
@@ -670,8 +710,6 @@ class OpcUaDriver(PushedDriver):
                     DeadbandType=ua.DeadbandType.Absolute,
                     DeadbandValue=self.options.deadband,
                 )
-            sub._client_handle += 1
-            mparams.ClientHandle = sub._client_handle
             requests.append(
                 ua.MonitoredItemCreateRequest(
                     ItemToMonitor=ua.ReadValueId(NodeId=nid, AttributeId=ua.AttributeIds.Value),
@@ -700,6 +738,7 @@ class OpcUaDriver(PushedDriver):
                 pass  # those values stay 'no data yet' (BAD) until they come
 
     async def _on_connection_lost(self, exc: Exception) -> None:
+        self._session_open = False  # asyncua's supervisor saw the transport go: nothing to close politely
         self._drop(f"connection lost: {_status_name(exc)}")
 
     def _drop(self, reason: str) -> None:
@@ -719,15 +758,15 @@ class OpcUaDriver(PushedDriver):
         self.invalidate(None, reason)
         self._lost.set()
 
-    @staticmethod
-    async def _dispose(client: Client | None) -> None:
+    async def _dispose(self, client: Client | None) -> None:
+        session_open, self._session_open = self._session_open, False
         if client is None:
             return
         client.connection_lost_callback = None
-        protocol = client.uaclient.protocol
-        if protocol is None or protocol.is_closed:
-            # a connection that never opened or is gone: nothing to close politely (asyncua
-            # would log a warning per attempt, i.e. per reconnect try while a server is away)
+        if not session_open:
+            # a connection that never opened (asyncua's connect closes its socket when it fails)
+            # or is gone: nothing to close politely (asyncua would log a warning per attempt, i.e.
+            # per reconnect try while a server is away)
             try:
                 client.disconnect_socket()
             except Exception:
@@ -762,9 +801,15 @@ class OpcUaDriver(PushedDriver):
                 except asyncio.CancelledError:
                     raise
                 except BaseException as exc:
-                    error = str(exc) if isinstance(exc, _Fatal) else _status_name(exc)
+                    error = str(exc) if isinstance(exc, _Fatal | _Refused) else _status_name(exc)
                     if error != self._health.last_error:  # once per new reason, not every attempt
-                        log.warning("%s: reconnect to %s failed: %s; retrying", self.name, self.options.endpoint, error)
+                        if isinstance(exc, _Refused):  # the reason is the tags' detail too, and says it all
+                            log.warning("%s: %s", self.name, error)
+                            self.invalidate(None, f"not connected: {error}")
+                        else:
+                            log.warning(
+                                "%s: reconnect to %s failed: %s; retrying", self.name, self.options.endpoint, error
+                            )
                     self._health.state = "disconnected"
                     self._health.counters["failed_connects"] += 1
                     self._health.last_error = error
@@ -787,7 +832,14 @@ class OpcUaDriver(PushedDriver):
             self._health.state = "disconnected"
             self._health.last_error = str(exc)
             raise DriverError(f"driver {self.name!r}: {exc}") from None
-        except (OSError, TimeoutError, ConnectionError, ua.UaError) as exc:
+        except _Refused as exc:  # the server's operator can trust us while we wait
+            self._health.state = "disconnected"
+            self._health.counters["failed_connects"] += 1
+            self._health.last_error = str(exc)
+            log.warning("%s: %s", self.name, exc)
+            self.invalidate(None, f"not connected: {exc}")
+            self._lost.set()
+        except Exception as exc:  # not reachable yet, or anything else asyncua raised: retried, one line
             self._health.state = "disconnected"
             self._health.counters["failed_connects"] += 1
             self._health.last_error = _status_name(exc)

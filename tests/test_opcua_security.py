@@ -4,11 +4,13 @@ client against a secure-only server. Keys and certificates live in tmp_path."""
 
 from __future__ import annotations
 
+import logging
 import shutil
+import time
 from pathlib import Path
 
 import pytest
-from opcua_fixtures import INPUTS, driver_for, plant_server, plant_tags, running
+from opcua_fixtures import INPUTS, driver_for, plant_server, plant_tags, running, until
 
 from drivers.base import Quality
 from drivers.opcua import CLIENT_NAME
@@ -99,27 +101,56 @@ async def test_untrusted_server_certificate_is_refused_and_copied_to_rejected(tm
         await server.close()
 
 
-async def test_client_certificate_created_on_first_use_and_refused_until_trusted(tmp_path: Path) -> None:
+async def test_client_certificate_refused_by_the_server_is_retried_until_trusted(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """The server does not trust the client certificate (created here on first use): the driver
+    says so in one line naming the file to trust there, as the tags' detail and in the log, with
+    no traceback; it keeps retrying with a growing delay and connects once the server trusts it."""
     server = await secure_server(tmp_path, "Basic256Sha256,SignAndEncrypt")
     try:
         pki = Pki(tmp_path / "fresh-pki")
         pki.create()
         trust(server_cert(server), pki)
-        driver = driver_for(server.endpoint, plant_tags(), input="read", security=SECURE, pki=str(pki.root))
-        with pytest.raises(DriverError, match="refused the secure connection") as err:
-            await driver.activate()
-        await driver.close()
-        cert = pki.own_pair(CLIENT_NAME)[0]
-        assert cert.exists() and str(cert) in str(err.value)
-        uris = certificate_uris(load_certificate_file(cert))
-        assert len(uris) == 1 and uris[0].startswith("urn:") and uris[0].endswith(CLIENT_NAME)
-        assert server.pki is not None
-        assert len(list(server.pki.rejected.iterdir())) == 1  # the server kept it for its operator
-        trust(cert, server.pki)
-        async with running(
-            driver_for(server.endpoint, plant_tags(), input="read", security=SECURE, pki=str(pki.root))
-        ) as driver:
-            assert (await driver.read(["Y1"]))["Y1"].quality is Quality.GOOD
+        delays = [0.1, 0.2, 0.4, 0.8]  # reconnect_min doubling to reconnect_max, no jitter
+        driver = driver_for(
+            server.endpoint,
+            plant_tags(),
+            security=SECURE,
+            pki=str(pki.root),
+            reconnect_min=f"{delays[0]} s",
+            reconnect_max=f"{delays[-1]} s",
+            reconnect_jitter=0.0,
+        )
+        caplog.set_level(logging.WARNING)
+        async with running(driver):  # activate() does not raise: the server's operator can fix this
+            cert = pki.own_pair(CLIENT_NAME)[0]
+            assert cert.exists()
+            uris = certificate_uris(load_certificate_file(cert))
+            assert len(uris) == 1 and uris[0].startswith("urn:") and uris[0].endswith(CLIENT_NAME)
+            reason = f"{server.endpoint} refused this client's certificate (BadCertificateUntrusted): trust {cert} on the server"
+            got = await driver.read(["Y1"])
+            assert got["Y1"].quality is Quality.BAD and reason in got["Y1"].status, got
+            assert "\n" not in got["Y1"].status
+            # every attempt is a failed connect; the gaps between them grow with the backoff
+            seen: list[float] = [time.monotonic()]
+            for _ in delays:
+                count = driver.health().counters["failed_connects"]
+                await until(lambda c=count: driver.health().counters["failed_connects"] > c, "the next attempt")
+                seen.append(time.monotonic())
+            gaps = [b - a for a, b in zip(seen, seen[1:], strict=False)]
+            assert all(gap >= delay - 0.02 for gap, delay in zip(gaps, delays, strict=True)), gaps
+            assert not driver.health().connected
+            assert server.pki is not None
+            assert len(list(server.pki.rejected.iterdir())) == 1  # the server kept it for its operator
+            trust(cert, server.pki)  # what the message says to do, while the driver runs
+            await until(lambda: driver.health().connected, "the connection once the server trusts us")
+            got = await driver.read(list(INPUTS))
+            assert all(r.quality is Quality.GOOD for r in got.values()), got
+        lines = [r for r in caplog.records if r.name.startswith("edge.drivers.opcua")]
+        refusals = [r for r in lines if "refused this client's certificate" in r.getMessage()]
+        assert len(refusals) == 1 and reason in refusals[0].getMessage()  # once, not per attempt
+        assert not [r for r in caplog.records if r.exc_info or "Traceback" in r.getMessage()]
     finally:
         await server.close()
 
