@@ -69,7 +69,6 @@ from typing import Any
 from asyncua import Node, Server, ua
 from asyncua.common.callback import CallbackType
 from asyncua.common.instantiate_util import instantiate
-from asyncua.common.utils import ServiceError
 from asyncua.crypto.permission_rules import User, UserRole
 from asyncua.server.internal_session import InternalSession, SessionState
 from asyncua.server.user_managers import UserManager
@@ -330,7 +329,7 @@ class PlantOpcUaServer:
         if touches_plant and self._fail[service]:
             status = self._fail[service].pop(0)
             log.info("%s request answered %s (injected)", service, ua.StatusCode(ua.UInt32(status)).name)
-            raise ServiceError(status)
+            raise ua.UaStatusCodeError(status)  # asyncua answers it as a ServiceFault with that code
 
     async def _tick(self) -> None:
         loop = asyncio.get_running_loop()
@@ -468,7 +467,11 @@ class PlantOpcUaServer:
             self._maybe_fail("read", any(rv.NodeId in self._by_id for rv in event.request_params.NodesToRead))
 
     async def _build(self) -> Server:
-        server = Server()
+        users: _Users | None = None
+        if self.users is not None or self.user_certificates:
+            ders = [load_certificate_file(p).public_bytes(serialization.Encoding.DER) for p in self.user_certificates]
+            users = _Users(self.users or {}, ders)
+        server = Server(user_manager=users)
         await server.init()
         server.disable_clock(not self.server_clock)
         server.set_endpoint(f"opc.tcp://{self.host}:{self.port}{ENDPOINT_PATH}")
@@ -485,11 +488,9 @@ class PlantOpcUaServer:
             validator = TrustListValidator(self.pki, peer="client")
             await validator.load()
             server.set_certificate_validator(validator)
-        if self.users is not None or self.user_certificates:
-            ders = [load_certificate_file(p).public_bytes(serialization.Encoding.DER) for p in self.user_certificates]
-            server.iserver.set_user_manager(_Users(self.users or {}, ders))
+        if users is not None:
             tokens: list[type] = [ua.UserNameIdentityToken] if self.users is not None else []
-            server.set_identity_tokens([*tokens, *([ua.X509IdentityToken] if ders else [])])
+            server.set_identity_tokens([*tokens, *([ua.X509IdentityToken] if self.user_certificates else [])])
         for uri in self.extra_namespaces:
             await server.register_namespace(uri)
         idx = await server.register_namespace(NAMESPACE_URI)
