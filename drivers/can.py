@@ -775,7 +775,12 @@ def _ms(seconds: float) -> str:
 
 
 def _is_remote(bus: Any) -> bool:
-    return type(bus).__module__.startswith("can_remote")
+    """A python-can-remote bus (its public ``can_remote.RemoteBus``)."""
+    try:
+        from can_remote import RemoteBus
+    except ImportError:  # not installed: no bus can be one
+        return False
+    return isinstance(bus, RemoteBus)
 
 
 def _check_interface(options: CanOptions) -> None:

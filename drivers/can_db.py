@@ -179,7 +179,7 @@ def _suggest(name: str, names: Sequence[str]) -> str:
 def _start_value(signal: Any) -> float:
     """The signal's start value (GenSigStartValue) in physical units; 0 raw if none."""
     raw = signal.raw_initial if signal.raw_initial is not None else 0
-    value = float(signal.conversion.raw_to_scaled(raw, False))
+    value = float(signal.raw_to_scaled(raw, False))
     if signal.minimum is not None and value < signal.minimum:
         value = float(signal.minimum)
     if signal.maximum is not None and value > signal.maximum:
@@ -190,7 +190,7 @@ def _start_value(signal: Any) -> float:
 def _tolerance(signal: Any, bound: float) -> float:
     """Slack of a range check: a millionth of a scale step, and float32 rounding of the
     bound itself for a float signal (a float32 maximum of 1e30 is sent as 1.0000000150e30)."""
-    return abs(signal.conversion.scale) * 1e-6 + (abs(bound) * 2.0**-23 if signal.is_float else 0.0)
+    return abs(signal.scale) * 1e-6 + (abs(bound) * 2.0**-23 if signal.is_float else 0.0)
 
 
 class MessageCodec:
