@@ -377,6 +377,26 @@ def test_python_can_thread_based_cyclic_task_re_encodes_each_frame_and_exposes_i
         rx.shutdown()
 
 
+@contract("python-can")
+def test_python_can_virtual_channels_hold_one_queue_per_open_bus() -> None:
+    """tests/test_can_bridge.py counts the buses open on the node's virtual channel (a vanished
+    client's bus must be shut down): ``can.interfaces.virtual.channels[channel]`` holds one
+    queue per open bus, and ``shutdown()`` takes it out."""
+    import can.interfaces.virtual
+
+    channel = f"contracts-count-{time.monotonic_ns()}"
+    a = can.Bus(interface="virtual", channel=channel)
+    b = can.Bus(interface="virtual", channel=channel)
+    try:
+        queues = can.interfaces.virtual.channels[channel]
+        assert len(queues) == 2, broken("python-can", "virtual.channels[channel] has a queue per open bus")
+        b.shutdown()
+        assert len(queues) == 1, broken("python-can", "a shut-down virtual bus leaves virtual.channels[channel]")
+    finally:
+        a.shutdown()
+        b.shutdown()
+
+
 @contract("python-can-remote")
 def test_python_can_remote_server_is_a_socketserver_and_its_bus_a_remotebus() -> None:
     """sim/can_bridge.py relies on ``can_remote.RemoteServer`` being a socketserver (its
