@@ -124,6 +124,7 @@ async def test_client_certificate_refused_by_the_server_is_retried_until_trusted
         )
         caplog.set_level(logging.WARNING)
         async with running(driver):  # activate() does not raise: the server's operator can fix this
+            seen: list[float] = [time.monotonic()]  # the first attempt failed in activate()
             cert = pki.own_pair(CLIENT_NAME)[0]
             assert cert.exists()
             uris = certificate_uris(load_certificate_file(cert))
@@ -133,7 +134,6 @@ async def test_client_certificate_refused_by_the_server_is_retried_until_trusted
             assert got["Y1"].quality is Quality.BAD and reason in got["Y1"].status, got
             assert "\n" not in got["Y1"].status
             # every attempt is a failed connect; the gaps between them grow with the backoff
-            seen: list[float] = [time.monotonic()]
             for _ in delays:
                 count = driver.health().counters["failed_connects"]
                 await until(lambda c=count: driver.health().counters["failed_connects"] > c, "the next attempt")
