@@ -11,13 +11,15 @@
 # sample, WB_Status.K last; `sync` makes each read wait for that K, so the run is
 # deterministic and as fast as the bridge (900 samples in a few seconds).
 # On a real bus: `interface: socketcan` (pcan, kvaser, vector, ...), `channel: can0`,
-# `bitrate: 500000`, `clock: wall`, drop `sync` and let `max_age` default to three
+# `bitrate: 500000`, `clock: wall` (and delete `speed` and `peer: lockstep-simulator`),
+# drop `sync` and let `max_age` default to three
 # GenMsgCycleTime; `tx: periodic` for a device with a command timeout.
 sample_period: 1 min
 
 run:
   duration: 900 min
-  clock: simulated           # lockstep demo; a real plant needs `clock: wall`
+  clock: simulated           # lockstep demo (needs `peer: lockstep-simulator` below); a real plant
+                             # needs `clock: wall` and no `speed`
   speed: 0                   # as fast as the plant node answers
   out_dir: runs/can
   watchdog: [k]              # a stalled plant (k frozen) puts the loops in fail-safe
@@ -25,6 +27,8 @@ run:
 drivers:
   plant:
     type: can
+    peer: lockstep-simulator  # behind it `edge sim serve --lockstep`, one sample per write: so the
+                              # simulated clock may run it (a real device: delete this line)
     options:
       database: config/woodberry.dbc
       interface: remote      # python-can-remote client; the plant node runs the server

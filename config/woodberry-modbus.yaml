@@ -9,12 +9,15 @@
 # With --lockstep the plant advances one sample each time this controller has written
 # u1 and u2, so the run is deterministic; the simulated clock makes it run as fast as
 # `speed` allows. Against a real plant: point host/port at the device, set
-# `clock: wall`, and map the addresses to the device's register list.
+# `clock: wall`, delete `speed` and `peer: lockstep-simulator` (`edge validate` refuses
+# the simulated clock against a device, and a speed on the wall clock), and map the
+# addresses to the device's register list.
 sample_period: 1 min
 
 run:
   duration: 900 min
-  clock: simulated           # lockstep demo; a real plant needs `clock: wall`
+  clock: simulated           # lockstep demo (needs `peer: lockstep-simulator` below); a real plant
+                             # needs `clock: wall` and no `speed`
   speed: 0                   # as fast as the lockstep server answers (900 samples in a few seconds);
                              # `--speed 60` watches it at 60x real time (900 min in 15 min)
   out_dir: runs/modbus
@@ -23,6 +26,8 @@ run:
 drivers:
   plant:
     type: modbus
+    peer: lockstep-simulator  # behind it `edge sim serve --lockstep`, one sample per write: so the
+                              # simulated clock may run it (a real device: delete this line)
     options:
       host: 127.0.0.1
       port: 5020

@@ -12,13 +12,15 @@
 #
 # With --lockstep the plant advances one sample each time this controller has written
 # U1 and U2, and `input: read` reads right after, so the run is deterministic and gives
-# exactly the in-process ISE. Against a real server: set the endpoint, `clock: wall`,
-# the NodeIds of its address space, and leave `input` at its default (subscription).
+# exactly the in-process ISE. Against a real server: set the endpoint, `clock: wall`
+# (and delete `speed` and `peer: lockstep-simulator`), the NodeIds of its address space,
+# and leave `input` at its default (subscription).
 sample_period: 1 min
 
 run:
   duration: 900 min
-  clock: simulated           # lockstep demo; a real plant needs `clock: wall`
+  clock: simulated           # lockstep demo (needs `peer: lockstep-simulator` below); a real plant
+                             # needs `clock: wall` and no `speed`
   speed: 0                   # as fast as the lockstep server answers (60: one sample per second)
   out_dir: runs/opcua
   watchdog: [k]              # a stalled plant (k frozen) puts the loops in fail-safe
@@ -26,6 +28,8 @@ run:
 drivers:
   plant:
     type: opcua
+    peer: lockstep-simulator  # behind it `edge sim serve --lockstep`, one sample per write: so the
+                              # simulated clock may run it (a real device: delete this line)
     options:
       endpoint: opc.tcp://127.0.0.1:4840/edge/woodberry
       security: Basic256Sha256,SignAndEncrypt   # the default; `none` must be written out

@@ -172,9 +172,11 @@ class Capabilities:
     """What the runtime may know about a driver, instead of asking for its class.
 
     ``in_process``: no wire at all (a simulator); a run whose drivers are all in-process
-    may use the simulated clock. ``advances_with_clock``: the process behind it moves
-    with the runtime clock and has a natural length (a simulated scenario), reported by
-    ``run_length()``. ``pushes``: input arrives by itself (a subscription, a bus);
+    may use the simulated clock, a driver with a wire only when the configuration declares
+    its peer a lockstep simulator (``drivers.NAME.peer: lockstep-simulator``): against a
+    device the simulated clock would run the samples back to back, writing each time.
+    ``advances_with_clock``: the process behind it moves with the runtime clock and has a
+    natural length (a simulated scenario), reported by ``run_length()``. ``pushes``: input arrives by itself (a subscription, a bus);
     ``read`` answers from a cache without I/O.
     """
 

@@ -47,7 +47,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="simulator scenario: servo[:LOOP[:SIZE]], regulatory, training[:SEED], "
         "servo-test:SEED, regulatory-test:SEED, csv:PATH, none",
     )
-    run.add_argument("--speed", type=_speed_arg, help="simulated clock speed-up (0: as fast as possible)")
+    run.add_argument(
+        "--speed",
+        type=_speed_arg,
+        help="simulated clock speed-up (0: as fast as possible; 60: one simulated minute per second). Refused "
+        "(exit 2, before any I/O) when the run is on the wall clock: it talks to a device in real time, and a "
+        "speed-up asked for there means the command is not doing what its user thinks",
+    )
     run.add_argument("--out", help="output folder for trend.csv, trend.png, summary.json")
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
     run.add_argument(
@@ -90,12 +96,15 @@ def cmd_validate(args: argparse.Namespace) -> int:
 
 def cmd_run(args: argparse.Namespace) -> int:
     from edge.build import check_buildable
-    from edge.config import load_config
+    from edge.config import load_config, speed_argument_error
     from edge.runtime import run_app
     from edge.units import format_duration
 
     cfg = load_config(args.config)
     check_buildable(cfg)  # the same located errors as `edge validate`, before anything starts
+    speed_problem = speed_argument_error(cfg, args.speed)
+    if speed_problem is not None:
+        raise ConfigError(speed_problem)
     out_dir = args.out or cfg.run.out_dir
     progress = cfg.run.progress and not args.no_progress and sys.stderr.isatty()
     if args.network is not None and cfg.neural is None:

@@ -135,6 +135,12 @@ class TagConfig(StrictModel):
 class DriverConfig(StrictModel):
     type: str
     options: dict[str, Any] = Field(default_factory=dict)
+    peer: Literal["device", "lockstep-simulator"] = Field(
+        default="device",
+        description="what is behind a driver with a wire: a device (a plant: real time, the wall clock), or a "
+        "lockstep simulator (edge sim serve --lockstep: it advances one sample per write, so the run may "
+        "use the simulated clock)",
+    )
 
 
 class FailSafeConfig(StrictModel):
@@ -489,6 +495,7 @@ def _cross_check(cfg: AppConfig, p: _Problems) -> dict[str, Any]:
         if tag.max_age_by == "source" and tag.max_age is None:
             p.add(("tags", tname, "max_age_by"), "max_age_by has no effect without max_age")
     _check_io_budget(cfg, driver_options, p)
+    _check_clock(cfg, p)
     if cfg.face is not None:
         _check_face(cfg, p)
     if not _is_loopback(cfg.run.metrics_host) and not cfg.run.metrics_allow_remote:
@@ -498,6 +505,82 @@ def _cross_check(cfg: AppConfig, p: _Problems) -> dict[str, Any]:
             "set 'metrics_allow_remote: true' to serve it anyway (better: a reverse proxy with authentication)",
         )
     return driver_options
+
+
+ClockMode = Literal["wall", "simulated"]
+
+
+def _in_process(cfg: AppConfig) -> dict[str, bool]:
+    """Per driver: in-process (no wire), by its ``capabilities``; a driver whose class cannot
+    be loaded is left out (reported as such elsewhere)."""
+    out = {}
+    for name, drv in cfg.drivers.items():
+        try:
+            out[name] = load_driver_class(drv.type).capabilities.in_process
+        except ConfigError:
+            continue
+    return out
+
+
+def _wired_drivers(cfg: AppConfig) -> list[str]:
+    """Drivers with a wire (not in-process)."""
+    return [name for name, in_process in _in_process(cfg).items() if not in_process]
+
+
+def clock_mode(cfg: AppConfig) -> tuple[ClockMode, str]:
+    """The clock a run of ``cfg`` uses and why (for messages): ``run.clock``, or for
+    ``auto`` simulated when every driver is in-process (no wire), else wall."""
+    if cfg.run.clock != "auto":
+        return cfg.run.clock, f"run.clock: {cfg.run.clock}"
+    wired = _wired_drivers(cfg)
+    if not wired:
+        return "simulated", "run.clock: auto, every driver in-process"
+    listed = ", ".join(f"{n!r} ({cfg.drivers[n].type})" for n in wired)
+    return "wall", f"run.clock: auto, and driver {listed} talks to a device"
+
+
+def _check_clock(cfg: AppConfig, p: _Problems) -> None:
+    """The simulated clock only where nothing real is behind the wire, and a speed only on
+    the simulated clock. The simulated clock runs its samples back to back (a 20-sample run
+    took 0.15 s): against a device that writes its outputs 20 times in a blink. It is right
+    only for a driver whose peer advances with the writes, which the configuration says
+    (``peer: lockstep-simulator``); the driver's class is never asked, only its capabilities."""
+    wired = _wired_drivers(cfg)
+    for name, in_process in _in_process(cfg).items():
+        if in_process and cfg.drivers[name].peer != "device":
+            drv = cfg.drivers[name]
+            p.add(("drivers", name, "peer"), f"driver {name!r} ({drv.type}) is in-process: it has no peer to declare")
+    if cfg.run.clock == "simulated":
+        for name in wired:
+            if cfg.drivers[name].peer == "lockstep-simulator":
+                continue
+            p.add(
+                ("run", "clock"),
+                f"the simulated clock runs samples back to back (as fast as the I/O answers), but driver {name!r} "
+                f"({cfg.drivers[name].type}) talks to a device, which would get a burst of writes: use "
+                "'clock: wall' for a device, or, for a lockstep plant server (edge sim serve --lockstep), declare "
+                f"'drivers.{name}.peer: lockstep-simulator'",
+            )
+    mode, why = clock_mode(cfg)
+    if cfg.run.speed is not None and mode == "wall":
+        p.add(
+            ("run", "speed"),
+            f"speed applies to the simulated clock only, and this run is on the wall clock ({why}): "
+            "a device's samples follow real time; remove 'speed'",
+        )
+
+
+def speed_argument_error(cfg: AppConfig, speed: float | None) -> str | None:
+    """Why ``--speed`` cannot apply to a run of ``cfg`` (one line), or None. Refused, not
+    warned about: asking for a speed-up says the user believes the run is simulated; on the
+    wall clock it talks to a device in real time, and the run must stop before any I/O."""
+    mode, why = clock_mode(cfg)
+    if speed is None or mode == "simulated":
+        return None
+    return (
+        f"{cfg.source}: --speed {speed:g} applies to the simulated clock only, and this run is on the wall "
+        f"clock ({why}): it runs in real time against the device; drop --speed"
+    )
 
 
 def _check_face(cfg: AppConfig, p: _Problems) -> None:

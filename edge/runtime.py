@@ -39,9 +39,9 @@ from edge.commands import (
     TagCommandSource,
     TuningControl,
 )
-from edge.config import AppConfig
+from edge.config import AppConfig, clock_mode, speed_argument_error
 from edge.controller import ControllerOutput, LoopState, MultiLoopController, NeuralAugment
-from edge.errors import EdgeError
+from edge.errors import ConfigError, EdgeError
 from edge.frame import FrameBuilder, LoopSignals, TagPolicy
 from edge.frozen import FrozenWatch
 from edge.io import TagIO
@@ -93,13 +93,13 @@ class RunResult:
 
 
 def choose_clock(cfg: AppConfig, speed: float | None) -> Clock:
-    """``auto``: simulated when every driver is in-process (no wire), else the wall clock."""
-    from drivers import load_driver_class
-
-    mode = cfg.run.clock
-    if mode == "auto":
-        in_process = all(load_driver_class(d.type).capabilities.in_process for d in cfg.drivers.values())
-        mode = "simulated" if in_process else "wall"
+    """``auto``: simulated when every driver is in-process (no wire), else the wall clock
+    (``edge.config.clock_mode``). A ``speed`` on the wall clock is a ConfigError: it would
+    not apply (``speed_argument_error``)."""
+    problem = speed_argument_error(cfg, speed)
+    if problem is not None:
+        raise ConfigError(problem)
+    mode, _ = clock_mode(cfg)
     if mode == "simulated":
         return SimClock(speed=speed if speed is not None else cfg.run.speed)
     return WallClock()
@@ -521,13 +521,13 @@ async def run_async(
     'off') overrides the configured initial state of the neural controller; ``observers``
     receive every Snapshot; ``on_ready`` is called once the drivers are active and the
     signal handlers installed (tests wait for it instead of guessing a time)."""
+    clock = clock or choose_clock(cfg, speed)  # a --speed that cannot apply fails before anything is touched
     if out_dir is not None:
         ensure_out_dir(Path(out_dir))  # before any driver starts
         kept = keep_unfinished(Path(out_dir))
         if kept is not None:
             log.warning("the previous run in %s did not finish (no summary after its trend): its trend kept in %s",
                         out_dir, kept)  # fmt: skip
-    clock = clock or choose_clock(cfg, speed)
     drivers = build_drivers(cfg, clock, scenario)
     app = ControlApp(cfg, clock, drivers, neural, network)
     stop = stop or asyncio.Event()

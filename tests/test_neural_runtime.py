@@ -85,7 +85,8 @@ def test_corrupt_checkpoint_is_kept_aside_and_run_starts_fresh(tmp_path: Path) -
 def test_operator_tags_switch_network_bumplessly(tmp_path: Path) -> None:
     ckpt, _ = _train(tmp_path, cycles=5)
     data = _cfg_data(ckpt)
-    data["run"]["clock"] = "simulated"
+    # the DCS is a register bank (a device to the runtime: no simulated clock in the YAML; the
+    # test hands run_async its SimClock)
     data["drivers"]["dcs"] = {"type": "modbus", "options": {"host": "127.0.0.1", "port": 1, "timeout": "1 s"}}
     data["tags"]["net_on"] = {"driver": "dcs", "address": {"table": "holding", "address": 0, "type": "uint16"}}
     data["tags"]["learn"] = {"driver": "dcs", "address": {"table": "holding", "address": 1, "type": "uint16"}}
