@@ -58,6 +58,7 @@ __all__ = [
     "PushedDriver",
     "Quality",
     "Reading",
+    "Resolution",
     "StrictModel",
     "TagBinding",
     "TagError",
@@ -185,6 +186,23 @@ class Capabilities:
     pushes: bool = False
 
 
+@dataclass(frozen=True)
+class Resolution:
+    """How finely the device holds a tag's value, in driver (raw) units: a value written is
+    held within ``step / 2 + relative * |value|`` of it. An integer register or a scaled CAN
+    signal holds whole steps (``step``: 1 count, the signal's factor; the driver rounds to
+    the nearest); a float32 value is rounded to 24 bits (``relative`` 2**-24). The tag layer
+    derives its default readback tolerance from it (docs/CONFIG.md, ``readback_tolerance``)
+    without knowing the protocol. ``Resolution()``: held exactly (as written)."""
+
+    step: float = 0.0
+    relative: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.step) and self.step >= 0 and math.isfinite(self.relative) and self.relative >= 0):
+            raise ValueError("a resolution's step and relative error must be finite and >= 0")
+
+
 @dataclass
 class DriverHealth:
     """A driver's connection state and counters, for the snapshot, metrics and summary."""
@@ -239,6 +257,13 @@ class Driver(ABC):
     def default_limits(cls, options: BaseModel, tags: Sequence[TagBinding]) -> dict[str, tuple[float, float]]:
         """Valid ranges (driver units) the device declares for some tags, e.g. a CAN
         signal's min/max in the database; a tag without ``limits`` takes them."""
+        return {}
+
+    @classmethod
+    def resolution(cls, options: BaseModel, tags: Sequence[TagBinding]) -> dict[str, Resolution]:
+        """How finely the device holds each output's value (driver units), from its data type
+        (an int16 register: 1 count; float32: 24 bits); a tag not listed is held as written.
+        The readback check never calls a difference a mismatch that the type's rounding makes."""
         return {}
 
     @classmethod

@@ -50,7 +50,18 @@ from typing import Any, ClassVar
 
 from pydantic import BaseModel
 
-from drivers.base import ACCEPTED, Capabilities, PushedDriver, Quality, Reading, TagBinding, WriteResult, bad, refused
+from drivers.base import (
+    ACCEPTED,
+    Capabilities,
+    PushedDriver,
+    Quality,
+    Reading,
+    Resolution,
+    TagBinding,
+    WriteResult,
+    bad,
+    refused,
+)
 from drivers.can_db import CanAddress, CanOptions, MessageCodec, Plan, Recorder, resolve
 from drivers.can_e2e import AliveCheck, AliveVerdict
 from edge.clock import Clock
@@ -222,6 +233,21 @@ class CanDriver(PushedDriver):
             lo, hi = signal.minimum, signal.maximum
             if lo is not None and hi is not None and float(lo) < float(hi):
                 out[name] = (float(lo), float(hi))
+        return out
+
+    @classmethod
+    def resolution(cls, options: BaseModel, tags: Sequence[TagBinding]) -> dict[str, Resolution]:
+        """A scaled integer signal holds whole steps of its factor; a float signal 24 (32-bit)
+        or 53 (64-bit) significant bits."""
+        assert isinstance(options, CanOptions)
+        plan = resolve(options, tags)
+        out: dict[str, Resolution] = {}
+        for name, addr in plan.address.items():
+            signal = plan.database.get_message_by_name(addr.message).get_signal_by_name(addr.signal)
+            if signal.is_float:
+                out[name] = Resolution(relative=2.0 ** -(24 if signal.length == 32 else 53))
+            else:
+                out[name] = Resolution(step=abs(float(signal.conversion.scale)))
         return out
 
     @classmethod

@@ -53,6 +53,7 @@ from drivers.base import (
     DriverHealth,
     Quality,
     Reading,
+    Resolution,
     StrictModel,
     TagBinding,
     WriteResult,
@@ -60,6 +61,7 @@ from drivers.base import (
     refused,
 )
 from drivers.modbus_map import (
+    FLOAT_BITS,
     INT_RANGE,
     Block,
     EncodeError,
@@ -165,6 +167,19 @@ class ModbusDriver(Driver):
             elif addr.type in INT_RANGE:
                 lo, hi = INT_RANGE[addr.type]
                 out[tag.name] = (float(lo), float(hi))
+        return out
+
+    @classmethod
+    def resolution(cls, options: BaseModel, tags: Sequence[TagBinding]) -> dict[str, Resolution]:
+        """An integer register or a bit holds whole counts (the driver rounds to the nearest);
+        float32 and float64 hold 24 and 53 bits of the value."""
+        out: dict[str, Resolution] = {}
+        for tag in tags:
+            addr: ModbusAddress = tag.address
+            if addr.is_bits or addr.type in INT_RANGE:
+                out[tag.name] = Resolution(step=1.0)
+            elif addr.type in FLOAT_BITS:
+                out[tag.name] = Resolution(relative=2.0 ** -FLOAT_BITS[addr.type])
         return out
 
     @classmethod

@@ -56,6 +56,8 @@ DATATYPES: dict[str, ModbusClientMixin.DATATYPE] = {
     "float64": _DT.FLOAT64,
 }
 FLOAT_TYPES: frozenset[str] = frozenset({"float32", "float64"})
+#: significant bits of each float type (a value is held within 2**-bits of itself, relative)
+FLOAT_BITS: dict[str, int] = {"float32": 24, "float64": 53}
 FLOAT_MAX: dict[str, float] = {"float32": 3.4028234663852886e38, "float64": sys.float_info.max}
 WIDTH: dict[str, int] = {"int16": 1, "uint16": 1, "int32": 2, "uint32": 2, "float32": 2, "float64": 4, "bool": 1}
 INT_RANGE: dict[str, tuple[int, int]] = {

@@ -12,13 +12,14 @@ raised as a single ConfigError; the CLI prints it and exits with code 2.
 from __future__ import annotations
 
 import math
+import sys
 from pathlib import Path
 from typing import Any, Literal
 
 from pydantic import Field, PrivateAttr, ValidationError, field_validator, model_validator
 
 from drivers import available_drivers, load_driver_class
-from drivers.base import TagBinding, TagError
+from drivers.base import Resolution, TagBinding, TagError
 from edge.errors import ConfigError
 from edge.face.config import FaceConfig
 from edge.schema import StrictModel
@@ -90,7 +91,10 @@ class TagConfig(StrictModel):
     )
     readback: bool = Field(default=False, description="outputs: read the value the device holds each sample")
     readback_tolerance: float | None = Field(
-        default=None, gt=0, description="outputs: |held - written| above this is an alarm; default 1e-4 of the limits"
+        default=None,
+        gt=0,
+        description="outputs: |held - written| above this is an alarm; default from the device's resolution "
+        "(half a count of an integer register, through the scale) and at least 1e-4 of the limits' span",
     )
     max_failed_writes: int = Field(
         default=3,
@@ -124,12 +128,26 @@ class TagConfig(StrictModel):
         """Read each sample: every input, and an output with readback."""
         return not self.writable or self.readback
 
-    def tolerance(self) -> float:
+    #: how finely the device holds the value, in EU (half-step, relative): set by parse_config
+    #: from the driver's ``resolution`` (drivers/base.py) and the tag's scale
+    _held_within: tuple[float, float] = PrivateAttr(default=(0.0, 0.0))
+
+    def tolerance(self, written: float = 0.0) -> float:
+        """The readback tolerance (EU) at a written value: ``readback_tolerance`` when set;
+        else the larger of 1e-4 of the limits' span (1e-6 without limits) and what writing
+        and reading back through the device's data type may change: half a step of its
+        resolution (an int16 register: half a count, times the scale's gain), its relative
+        rounding (float32: 2**-24 of the raw value) and the scaling's float arithmetic."""
         if self.readback_tolerance is not None:
             return self.readback_tolerance
-        if self.limits is not None:
-            return 1e-4 * (self.limits[1] - self.limits[0])
-        return 1e-6
+        floor = 1e-6 if self.limits is None else 1e-4 * (self.limits[1] - self.limits[0])
+        return max(floor, self._rounding_bound(written))
+
+    def _rounding_bound(self, written: float) -> float:
+        half_step, relative = self._held_within
+        offset = self.scale.coefficients()[1] if self.scale is not None else 0.0
+        arithmetic = 4.0 * sys.float_info.epsilon * (abs(written) + abs(offset) + half_step)
+        return half_step + relative * abs(written - offset) + arithmetic
 
 
 class DriverConfig(StrictModel):
@@ -427,6 +445,7 @@ def _cross_check(cfg: AppConfig, p: _Problems) -> dict[str, Any]:
                 gain, offset = tag.scale.coefficients() if tag.scale is not None else (1.0, 0.0)
                 a, b = sorted((lo * gain + offset, hi * gain + offset))
                 tags[tname] = tag.model_copy(update={"limits": (a, b)})
+        _note_resolutions(cfg, cls.resolution(driver_options[dname], binds))
 
     def need_tag(path: KeyPath, name: str | None, *, writable: bool = False) -> None:
         if name is None:
@@ -495,6 +514,7 @@ def _cross_check(cfg: AppConfig, p: _Problems) -> dict[str, Any]:
         if tag.max_age_by == "source" and tag.max_age is None:
             p.add(("tags", tname, "max_age_by"), "max_age_by has no effect without max_age")
     _check_io_budget(cfg, driver_options, p)
+    _check_readback_tolerances(cfg, p)
     _check_clock(cfg, p)
     if cfg.face is not None:
         _check_face(cfg, p)
@@ -505,6 +525,32 @@ def _cross_check(cfg: AppConfig, p: _Problems) -> dict[str, Any]:
             "set 'metrics_allow_remote: true' to serve it anyway (better: a reverse proxy with authentication)",
         )
     return driver_options
+
+
+def _note_resolutions(cfg: AppConfig, resolutions: dict[str, Resolution]) -> None:
+    """Each tag's device resolution (driver units, ``Driver.resolution``) in EU, for its
+    default readback tolerance (``TagConfig.tolerance``)."""
+    for name, res in resolutions.items():
+        tag = cfg.tags[name]
+        gain = tag.scale.coefficients()[0] if tag.scale is not None else 1.0
+        tag._held_within = (0.5 * res.step * abs(gain), res.relative)
+
+
+def _check_readback_tolerances(cfg: AppConfig, p: _Problems) -> None:
+    """A readback tolerance below half a step of what the device holds calls the register's
+    own rounding a mismatch: nuisance alarms (an int16 register scaled to 0.024 EU a count
+    under the old default of 0.01 EU alarmed on 10 of 60 samples of a ramping output,
+    tests/test_config_traps.py; issue 21 counted 21 in a short run)."""
+    for name, tag in cfg.tags.items():
+        half_step = tag._held_within[0]
+        if tag.readback and tag.readback_tolerance is not None and tag.readback_tolerance < half_step:
+            p.add(
+                ("tags", name, "readback_tolerance"),
+                f"{tag.readback_tolerance:g} is below half a step of what the device holds ({half_step:.6g} EU: "
+                f"its data type through the scale): every write's rounding would raise the readback alarm; "
+                f"use at least {tag._rounding_bound(max(map(abs, tag.limits or (0.0,)))):.6g}, or leave it out "
+                "(the default follows the resolution)",
+            )
 
 
 ClockMode = Literal["wall", "simulated"]
