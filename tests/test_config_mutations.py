@@ -25,6 +25,7 @@ CONFIGS = [
     "woodberry-modbus.yaml",
     "woodberry-opcua.yaml",
     "woodberry-can.yaml",
+    "woodberry-face.yaml",  # validated only: a run would serve the face on its fixed port
 ]
 RUNNABLE = {"woodberry-sim.yaml", "woodberry-neural.yaml"}  # in-process: run a few samples too
 
