@@ -19,7 +19,7 @@ from typing import Any, Literal
 from pydantic import Field, PrivateAttr, ValidationError, field_validator, model_validator
 
 from drivers import available_drivers, load_driver_class
-from drivers.base import Resolution, TagBinding, TagError
+from drivers.base import Driver, Resolution, TagBinding, TagError
 from edge.errors import ConfigError
 from edge.face.config import FaceConfig
 from edge.schema import StrictModel
@@ -445,7 +445,7 @@ def _cross_check(cfg: AppConfig, p: _Problems) -> dict[str, Any]:
                 gain, offset = tag.scale.coefficients() if tag.scale is not None else (1.0, 0.0)
                 a, b = sorted((lo * gain + offset, hi * gain + offset))
                 tags[tname] = tag.model_copy(update={"limits": (a, b)})
-        _note_resolutions(cfg, cls.resolution(driver_options[dname], binds))
+        _note_resolutions(cfg, dname, cls, driver_options[dname], binds, p)
 
     def need_tag(path: KeyPath, name: str | None, *, writable: bool = False) -> None:
         if name is None:
@@ -527,10 +527,19 @@ def _cross_check(cfg: AppConfig, p: _Problems) -> dict[str, Any]:
     return driver_options
 
 
-def _note_resolutions(cfg: AppConfig, resolutions: dict[str, Resolution]) -> None:
+def _note_resolutions(
+    cfg: AppConfig, dname: str, cls: type[Driver], options: Any, binds: list[TagBinding], p: _Problems
+) -> None:
     """Each tag's device resolution (driver units, ``Driver.resolution``) in EU, for its
     default readback tolerance (``TagConfig.tolerance``)."""
+    try:
+        resolutions: dict[str, Resolution] = cls.resolution(options, binds)
+    except ValueError as exc:  # TagError included: a (third-party) driver's problem, located at it
+        p.add(("drivers", dname), str(exc))
+        return
     for name, res in resolutions.items():
+        if name not in cfg.tags:
+            continue
         tag = cfg.tags[name]
         gain = tag.scale.coefficients()[0] if tag.scale is not None else 1.0
         tag._held_within = (0.5 * res.step * abs(gain), res.relative)
@@ -587,9 +596,9 @@ def clock_mode(cfg: AppConfig) -> tuple[ClockMode, str]:
 
 def _check_clock(cfg: AppConfig, p: _Problems) -> None:
     """The simulated clock only where nothing real is behind the wire, and a speed only on
-    the simulated clock. The simulated clock runs its samples back to back (a 20-sample run
-    took 0.15 s): against a device that writes its outputs 20 times in a blink. It is right
-    only for a driver whose peer advances with the writes, which the configuration says
+    the simulated clock. The simulated clock runs its samples back to back: against a
+    device, 20 samples wrote its outputs 20 times in 0.15 s (issue 21). It is right only
+    for a driver whose peer advances with the writes, which the configuration says
     (``peer: lockstep-simulator``); the driver's class is never asked, only its capabilities."""
     wired = _wired_drivers(cfg)
     for name, in_process in _in_process(cfg).items():

@@ -143,7 +143,7 @@ class TagIO:
 
     def readback_mismatches(self, readings: Mapping[str, Reading]) -> dict[str, tuple[float, float]]:
         """Outputs with readback whose held value differs from the last accepted write by
-        more than the tag's tolerance: {tag: (held, written)}. Unusable readings are not
+        more than the tag's tolerance at that value: {tag: (held, written)}. Unusable readings are not
         compared (their quality already says so)."""
         out: dict[str, tuple[float, float]] = {}
         for name, written in self.last_written.items():
@@ -151,7 +151,7 @@ class TagIO:
             reading = readings.get(name)
             if not tag.readback or reading is None or not reading.usable:
                 continue
-            if abs(reading.value - written) > tag.tolerance():
+            if abs(reading.value - written) > tag.tolerance(written):
                 out[name] = (reading.value, written)
         return out
 

@@ -210,6 +210,19 @@ def test_default_tolerance_covers_half_a_count_through_the_scale() -> None:
     assert float_cfg.tags["u1"].tolerance(1.0) == pytest.approx(1e-4 * 3.8)  # float32: the span's 1e-4 stays
 
 
+def test_float32_tolerance_follows_the_written_value() -> None:
+    """A float32 register holds 24 bits: at 1e6 that is 0.06, far above the 1e-6 a tag
+    without limits had."""
+    data = _bank_config(502)
+    out = data["tags"]["out"]
+    out["address"]["type"] = "float32"
+    del out["scale"], out["limits"]
+    data["loops"][0]["out_limits"] = [0, 2e6]
+    tag = parse_config(data, source="test").tags["out"]
+    assert tag.tolerance(1e6) == pytest.approx(1e6 * 2.0**-24, rel=1e-6)
+    assert tag.tolerance(1.0) == 1e-6  # the floor where the rounding is smaller
+
+
 def test_a_readback_tolerance_below_half_a_count_is_refused_with_its_line() -> None:
     with pytest.raises(ConfigError, match=r"tags\.out\.readback_tolerance: 0\.01 is below half a step") as err:
         parse_config(_bank_config(502, readback_tolerance=0.01), source="test")
