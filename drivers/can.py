@@ -247,7 +247,7 @@ class CanDriver(PushedDriver):
             if signal.is_float:
                 out[name] = Resolution(relative=2.0 ** -(24 if signal.length == 32 else 53))
             else:
-                out[name] = Resolution(step=abs(float(signal.conversion.scale)))
+                out[name] = Resolution(step=abs(float(signal.scale)))
         return out
 
     @classmethod
