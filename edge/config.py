@@ -12,13 +12,14 @@ raised as a single ConfigError; the CLI prints it and exits with code 2.
 from __future__ import annotations
 
 import math
+import sys
 from pathlib import Path
 from typing import Any, Literal
 
 from pydantic import Field, PrivateAttr, ValidationError, field_validator, model_validator
 
 from drivers import available_drivers, load_driver_class
-from drivers.base import TagBinding, TagError
+from drivers.base import Driver, Resolution, TagBinding, TagError
 from edge.errors import ConfigError
 from edge.face.config import FaceConfig
 from edge.schema import StrictModel
@@ -90,7 +91,10 @@ class TagConfig(StrictModel):
     )
     readback: bool = Field(default=False, description="outputs: read the value the device holds each sample")
     readback_tolerance: float | None = Field(
-        default=None, gt=0, description="outputs: |held - written| above this is an alarm; default 1e-4 of the limits"
+        default=None,
+        gt=0,
+        description="outputs: |held - written| above this is an alarm; default from the device's resolution "
+        "(half a count of an integer register, through the scale) and at least 1e-4 of the limits' span",
     )
     max_failed_writes: int = Field(
         default=3,
@@ -124,17 +128,37 @@ class TagConfig(StrictModel):
         """Read each sample: every input, and an output with readback."""
         return not self.writable or self.readback
 
-    def tolerance(self) -> float:
+    #: how finely the device holds the value, in EU (half-step, relative): set by parse_config
+    #: from the driver's ``resolution`` (drivers/base.py) and the tag's scale
+    _held_within: tuple[float, float] = PrivateAttr(default=(0.0, 0.0))
+
+    def tolerance(self, written: float = 0.0) -> float:
+        """The readback tolerance (EU) at a written value: ``readback_tolerance`` when set;
+        else the larger of 1e-4 of the limits' span (1e-6 without limits) and what writing
+        and reading back through the device's data type may change: half a step of its
+        resolution (an int16 register: half a count, times the scale's gain), its relative
+        rounding (float32: 2**-24 of the raw value) and the scaling's float arithmetic."""
         if self.readback_tolerance is not None:
             return self.readback_tolerance
-        if self.limits is not None:
-            return 1e-4 * (self.limits[1] - self.limits[0])
-        return 1e-6
+        floor = 1e-6 if self.limits is None else 1e-4 * (self.limits[1] - self.limits[0])
+        return max(floor, self._rounding_bound(written))
+
+    def _rounding_bound(self, written: float) -> float:
+        half_step, relative = self._held_within
+        offset = self.scale.coefficients()[1] if self.scale is not None else 0.0
+        arithmetic = 4.0 * sys.float_info.epsilon * (abs(written) + abs(offset) + half_step)
+        return half_step + relative * abs(written - offset) + arithmetic
 
 
 class DriverConfig(StrictModel):
     type: str
     options: dict[str, Any] = Field(default_factory=dict)
+    peer: Literal["device", "lockstep-simulator"] = Field(
+        default="device",
+        description="what is behind a driver with a wire: a device (a plant: real time, the wall clock), or a "
+        "lockstep simulator (edge sim serve --lockstep: it advances one sample per write, so the run may "
+        "use the simulated clock)",
+    )
 
 
 class FailSafeConfig(StrictModel):
@@ -421,6 +445,7 @@ def _cross_check(cfg: AppConfig, p: _Problems) -> dict[str, Any]:
                 gain, offset = tag.scale.coefficients() if tag.scale is not None else (1.0, 0.0)
                 a, b = sorted((lo * gain + offset, hi * gain + offset))
                 tags[tname] = tag.model_copy(update={"limits": (a, b)})
+        _note_resolutions(cfg, dname, cls, driver_options[dname], binds, p)
 
     def need_tag(path: KeyPath, name: str | None, *, writable: bool = False) -> None:
         if name is None:
@@ -489,6 +514,8 @@ def _cross_check(cfg: AppConfig, p: _Problems) -> dict[str, Any]:
         if tag.max_age_by == "source" and tag.max_age is None:
             p.add(("tags", tname, "max_age_by"), "max_age_by has no effect without max_age")
     _check_io_budget(cfg, driver_options, p)
+    _check_readback_tolerances(cfg, p)
+    _check_clock(cfg, p)
     if cfg.face is not None:
         _check_face(cfg, p)
     if not _is_loopback(cfg.run.metrics_host) and not cfg.run.metrics_allow_remote:
@@ -498,6 +525,117 @@ def _cross_check(cfg: AppConfig, p: _Problems) -> dict[str, Any]:
             "set 'metrics_allow_remote: true' to serve it anyway (better: a reverse proxy with authentication)",
         )
     return driver_options
+
+
+def _note_resolutions(
+    cfg: AppConfig, dname: str, cls: type[Driver], options: Any, binds: list[TagBinding], p: _Problems
+) -> None:
+    """Each tag's device resolution (driver units, ``Driver.resolution``) in EU, for its
+    default readback tolerance (``TagConfig.tolerance``)."""
+    try:
+        resolutions: dict[str, Resolution] = cls.resolution(options, binds)
+    except ValueError as exc:  # TagError included: a (third-party) driver's problem, located at it
+        p.add(("drivers", dname), str(exc))
+        return
+    for name, res in resolutions.items():
+        if name not in cfg.tags:
+            continue
+        tag = cfg.tags[name]
+        gain = tag.scale.coefficients()[0] if tag.scale is not None else 1.0
+        tag._held_within = (0.5 * res.step * abs(gain), res.relative)
+
+
+def _check_readback_tolerances(cfg: AppConfig, p: _Problems) -> None:
+    """A readback tolerance below half a step of what the device holds calls the register's
+    own rounding a mismatch: nuisance alarms (an int16 register scaled to 0.024 EU a count
+    under the old default of 0.01 EU alarmed on 10 of 60 samples of a ramping output,
+    tests/test_config_traps.py; issue 21 counted 21 in a short run)."""
+    for name, tag in cfg.tags.items():
+        half_step = tag._held_within[0]
+        if tag.readback and tag.readback_tolerance is not None and tag.readback_tolerance < half_step:
+            p.add(
+                ("tags", name, "readback_tolerance"),
+                f"{tag.readback_tolerance:g} is below half a step of what the device holds ({half_step:.6g} EU: "
+                f"its data type through the scale): every write's rounding would raise the readback alarm; "
+                f"use at least {tag._rounding_bound(max(map(abs, tag.limits or (0.0,)))):.6g}, or leave it out "
+                "(the default follows the resolution)",
+            )
+
+
+ClockMode = Literal["wall", "simulated"]
+
+
+def _in_process(cfg: AppConfig) -> dict[str, bool]:
+    """Per driver: in-process (no wire), by its ``capabilities``; a driver whose class cannot
+    be loaded is left out (reported as such elsewhere)."""
+    out = {}
+    for name, drv in cfg.drivers.items():
+        try:
+            out[name] = load_driver_class(drv.type).capabilities.in_process
+        except ConfigError:
+            continue
+    return out
+
+
+def _wired_drivers(cfg: AppConfig) -> list[str]:
+    """Drivers with a wire (not in-process)."""
+    return [name for name, in_process in _in_process(cfg).items() if not in_process]
+
+
+def clock_mode(cfg: AppConfig) -> tuple[ClockMode, str]:
+    """The clock a run of ``cfg`` uses and why (for messages): ``run.clock``, or for
+    ``auto`` simulated when every driver is in-process (no wire), else wall."""
+    if cfg.run.clock != "auto":
+        return cfg.run.clock, f"run.clock: {cfg.run.clock}"
+    wired = _wired_drivers(cfg)
+    if not wired:
+        return "simulated", "run.clock: auto, every driver in-process"
+    listed = ", ".join(f"{n!r} ({cfg.drivers[n].type})" for n in wired)
+    return "wall", f"run.clock: auto, and driver {listed} talks to a device"
+
+
+def _check_clock(cfg: AppConfig, p: _Problems) -> None:
+    """The simulated clock only where nothing real is behind the wire, and a speed only on
+    the simulated clock. The simulated clock runs its samples back to back: against a
+    device, 20 samples wrote its outputs 20 times in 0.15 s (issue 21). It is right only
+    for a driver whose peer advances with the writes, which the configuration says
+    (``peer: lockstep-simulator``); the driver's class is never asked, only its capabilities."""
+    wired = _wired_drivers(cfg)
+    for name, in_process in _in_process(cfg).items():
+        if in_process and cfg.drivers[name].peer != "device":
+            drv = cfg.drivers[name]
+            p.add(("drivers", name, "peer"), f"driver {name!r} ({drv.type}) is in-process: it has no peer to declare")
+    if cfg.run.clock == "simulated":
+        for name in wired:
+            if cfg.drivers[name].peer == "lockstep-simulator":
+                continue
+            p.add(
+                ("run", "clock"),
+                f"the simulated clock runs samples back to back (as fast as the I/O answers), but driver {name!r} "
+                f"({cfg.drivers[name].type}) talks to a device, which would get a burst of writes: use "
+                "'clock: wall' for a device, or, for a lockstep plant server (edge sim serve --lockstep), declare "
+                f"'drivers.{name}.peer: lockstep-simulator'",
+            )
+    mode, why = clock_mode(cfg)
+    if cfg.run.speed is not None and mode == "wall":
+        p.add(
+            ("run", "speed"),
+            f"speed applies to the simulated clock only, and this run is on the wall clock ({why}): "
+            "a device's samples follow real time; remove 'speed'",
+        )
+
+
+def speed_argument_error(cfg: AppConfig, speed: float | None) -> str | None:
+    """Why ``--speed`` cannot apply to a run of ``cfg`` (one line), or None. Refused, not
+    warned about: asking for a speed-up says the user believes the run is simulated; on the
+    wall clock it talks to a device in real time, and the run must stop before any I/O."""
+    mode, why = clock_mode(cfg)
+    if speed is None or mode == "simulated":
+        return None
+    return (
+        f"{cfg.source}: --speed {speed:g} applies to the simulated clock only, and this run is on the wall "
+        f"clock ({why}): it runs in real time against the device; drop --speed"
+    )
 
 
 def _check_face(cfg: AppConfig, p: _Problems) -> None:
