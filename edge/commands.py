@@ -151,6 +151,35 @@ class OperatorState:
             self._audit(outcome, t)
             self.history.append(outcome)
 
+    def record_login(
+        self, user: str | None, client: str, channel: str, token: str, reason: str, t: float, *, endpoint: str = ""
+    ) -> None:
+        """A refused login or session of a face (bad password, unknown user, a token type it
+        does not take, an insecure channel): one audit line, like a refused command."""
+        audit_log.info(
+            "source=face user=%s login client=%s endpoint=%s channel=%s token=%s: refused: %s",
+            user or "-",
+            client,
+            endpoint or "-",
+            channel,
+            token,
+            reason,
+        )
+        record = {
+            "time": time.time(),
+            "run_time_s": t,
+            "source": "face",
+            "user": user,
+            "what": "login",
+            "client": client,
+            "endpoint": endpoint,
+            "channel": channel,
+            "token": token,
+            "accepted": False,
+            "reason": reason,
+        }
+        self._append(record)
+
     def _apply(self, c: Command) -> Outcome:
         if c.kind in (Kind.NETWORK, Kind.LEARNING):
             return self._apply_network(c)
@@ -253,6 +282,12 @@ class OperatorState:
             "accepted": o.accepted,
             "reason": o.reason,
         }
+        self._append(record)
+
+    def _append(self, record: dict[str, Any]) -> None:
+        """One JSON line in the audit file, when there is one."""
+        if self.audit_file is None:
+            return
         try:
             with self.audit_file.open("a", encoding="utf-8") as fh:
                 fh.write(json.dumps(record) + "\n")

@@ -34,13 +34,15 @@ from typing import Any
 from asyncua import Node, Server, ua
 from asyncua.common.instantiate_util import instantiate
 from asyncua.common.structures104 import new_enum
+from asyncua.crypto import security_policies
 from asyncua.crypto.permission_rules import User
 
 from drivers.base import DriverHealth, Quality
 from drivers.opcua_security import Pki, TrustListValidator, create_certificate, parse_security
 from edge.commands import Command, Kind, Outcome, tuning_problem
 from edge.errors import ConfigError
-from edge.face.access import Attributes, Rules, Users, WriteSpec
+from edge.face.access import Attributes, Rules, Users, WriteSpec, allows, role_of
+from edge.face.channel import Channel, ChannelGate, LoginAttempt, current_user
 from edge.face.config import FaceConfig
 from edge.face.intervals import MonitoredIntervals
 from edge.face.shed import ShedWatch
@@ -143,7 +145,6 @@ class FaceServer:
         self.pki = Pki(Path(cfg.pki))
         self.port = cfg.port
         self.writes: dict[ua.NodeId, WriteSpec] = {}
-        self.caller = "-"
         self.shed = ShedWatch(app, cfg) if cfg.heartbeat is not None else None
         self.latest: Snapshot | None = None
         self.published = 0  # snapshots published
@@ -183,7 +184,13 @@ class FaceServer:
     # ------------------------------------------------------------ writes from clients
 
     def client_write(self, user: User, wv: ua.WriteValue) -> ua.StatusCode:
+        """A client's write: the role checked again (Rules may have been skipped: a channel
+        asyncua serves without the ruleset), then refused now or a command for the inbox."""
         spec = self.writes.get(wv.NodeId)
+        role = role_of(user)
+        if not allows(role, spec.role if spec is not None else "engineer"):
+            self.audit_refusal(user, spec, wv, f"BadUserAccessDenied: {role or 'no role'} may not write this")
+            return ua.StatusCode(ua.UInt32(ua.StatusCodes.BadUserAccessDenied))
         if spec is None or wv.AttributeId != ua.AttributeIds.Value:
             self.audit_refusal(user, spec, wv, "BadNotWritable")
             return ua.StatusCode(ua.UInt32(ua.StatusCodes.BadNotWritable))
@@ -274,24 +281,38 @@ class FaceServer:
         self.app.operator.record([Outcome(command, False, self._old(spec), new, why)], self._t())
 
     def audit_call(self, user: User | None, method: ua.NodeId, ok: bool, why: str = "") -> None:
-        name = user.name if user is not None else self.caller
+        name = user.name if user is not None else None
         command = Command(Kind.NETWORK, "network", "save checkpoint", "face", name, str(method.Identifier))
         self.app.operator.record([Outcome(command, ok, None, "save checkpoint", why)], self._t())
+
+    def audit_login(self, attempt: LoginAttempt, reason: str) -> None:
+        """A refused login or session (edge.face.channel, edge.face.access.Users): one audit line."""
+        self.app.operator.record_login(
+            attempt.user, attempt.client, attempt.channel, attempt.token, reason, self._t(), endpoint=self.endpoint
+        )
 
     def _t(self) -> float:
         return self.latest.t if self.latest is not None else 0.0
 
     async def _save_checkpoint(self, parent: ua.NodeId) -> list[ua.Variant] | ua.StatusCode:
+        """SaveCheckpoint(): engineers only, checked here too (asyncua passes no user to a
+        method: the caller is the request's session user, edge.face.channel.current_user; a
+        coroutine, so asyncua runs it in the request's task, where that is set)."""
         wiring = self.app.wiring
         method = _nid(f"{ROOT}.Network.SaveCheckpoint", self.ns)
+        user = current_user.get()
+        role = role_of(user)
+        if not allows(role, "engineer"):
+            self.audit_call(user, method, False, f"BadUserAccessDenied: {role or 'no role'} may not call this")
+            return ua.StatusCode(ua.UInt32(ua.StatusCodes.BadUserAccessDenied))
         if wiring is None or wiring.rt.checkpoint is None:
-            self.audit_call(None, method, False, "BadNotSupported: no checkpoint file configured")
+            self.audit_call(user, method, False, "BadNotSupported: no checkpoint file configured")
             return ua.StatusCode(ua.UInt32(ua.StatusCodes.BadNotSupported))  # asyncua: a StatusCode is the result
         wiring.maybe_save(self._t(), final=True)
         if wiring.last_save != self._t():  # maybe_save sets it to t on success only
-            self.audit_call(None, method, False, "BadInternalError: could not save (see the log)")
+            self.audit_call(user, method, False, "BadInternalError: could not save (see the log)")
             return ua.StatusCode(ua.UInt32(ua.StatusCodes.BadInternalError))
-        self.audit_call(None, method, True)
+        self.audit_call(user, method, True)
         return [ua.Variant(str(wiring.rt.checkpoint), ua.VariantType.String)]
 
     # ------------------------------------------------------------ the address space
@@ -375,8 +396,18 @@ class FaceServer:
     def _writable(self, node: Node, path: str, kind: str, target: str, role: str, vtype: ua.VariantType) -> None:
         self.writes[node.nodeid] = WriteSpec(path, kind, target, role, vtype)
 
+    def served_channels(self) -> set[Channel]:
+        """The (policy URI, mode) pairs configured: the only channels sessions are served on."""
+        served: set[Channel] = set()
+        for s in self.security:
+            cls, mode, _level = security_policies.SECURITY_POLICY_TYPE_MAP[s.server_type()]
+            served.add((cls.URI, mode))  # type: ignore[attr-defined, arg-type]  # asyncua types the map loosely
+        return served
+
     async def _build(self) -> Server:
-        server = Server()
+        insecure_ok = any(s.insecure for s in self.security)
+        users = Users(self.cfg.users_file, insecure_ok=insecure_ok, refused=self.audit_login)
+        server = Server(user_manager=users)
         self._server = server
         await server.init()
         server.disable_clock(True)
@@ -394,16 +425,19 @@ class FaceServer:
             self.validator = TrustListValidator(self.pki, peer="client")
             await self.validator.load()
             server.set_certificate_validator(self.validator)
-        users = Users(self.cfg.users_file)
-        server.iserver.set_user_manager(users)
-        server.set_identity_tokens(
-            [ua.UserNameIdentityToken] if users.users is not None else [ua.AnonymousIdentityToken]
-        )
+        tokens: list[type] = [ua.UserNameIdentityToken] if users.users is not None else [ua.AnonymousIdentityToken]
+        server.set_identity_tokens(tokens)
+        ChannelGate(self.served_channels(), tuple(tokens), self.audit_login).attach(server.iserver)
         server.iserver.attribute_service = Attributes(server.iserver.aspace, self)
         self.intervals.attach(server)
         self.ns = await server.register_namespace(NAMESPACE_URI)
         await self._address_space(server)
         return server
+
+    @property
+    def asyncua_server(self) -> Server:
+        """The asyncua Server behind the face (after ``start``): for tests and benchmarks."""
+        return self._srv()
 
     def _srv(self) -> Server:
         assert self._server is not None
@@ -667,6 +701,7 @@ class FaceServer:
             await server.start()
         except OSError as exc:
             raise ConfigError(f"face: cannot listen on {self.cfg.host}:{self.port}: {exc.strerror or exc}") from None
+        encrypt_user_tokens(server.iserver.endpoints)
         assert server.bserver is not None
         self.port = server.bserver.port
         self._task = asyncio.create_task(self._publisher(), name="edge-face-publisher")
@@ -684,6 +719,23 @@ class FaceServer:
         server, self._server = self._server, None
         if server is not None:
             await server.stop()
+
+
+def encrypt_user_tokens(endpoints: list[ua.EndpointDescription]) -> None:
+    """On every secured endpoint, the UserName token policy encrypts the password with the
+    endpoint's own policy.
+
+    asyncua 2.1 advertises #None for it on SignAndEncrypt endpoints (the channel encrypts
+    it), which tells a client that the password may travel in clear, and one that forces
+    a #None channel would send it so. Called right after ``Server.start`` builds the
+    endpoints: the same step of the event loop, before any connection is served (asyncio
+    runs the accepting of a connection only after the starting task yields)."""
+    for edp in endpoints:
+        if edp.SecurityMode == ua.MessageSecurityMode.None_:
+            continue
+        for token in edp.UserIdentityTokens:
+            if token.TokenType == ua.UserTokenType.UserName:
+                token.SecurityPolicyUri = edp.SecurityPolicyUri
 
 
 async def start_face(app: ControlSurface) -> FaceServer:
