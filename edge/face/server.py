@@ -648,7 +648,7 @@ class FaceServer:
         for (nodeid, get), attval in zip(self._pub, self._attvals):
             if not attval.datachange_callbacks:
                 if attval.value_callback is None:  # not (or no longer) monitored: answer reads lazily
-                    aspace.set_attribute_value_callback(nodeid, ua.AttributeIds.Value, self._reader(get))
+                    server.set_attribute_value_callback(nodeid, self._reader(get), ua.AttributeIds.Value)
                     last.pop(nodeid, None)
                     due.pop(nodeid, None)
                 continue
@@ -663,7 +663,7 @@ class FaceServer:
             interval = intervals.interval(nodeid)
             if interval > 0:
                 due[nodeid] = now + interval - 1e-9  # a sample at exactly the interval is due
-            await aspace.write_attribute_value(nodeid, ua.AttributeIds.Value, _datavalue(value, vtype, status, when))
+            await server.write_attribute_value(nodeid, _datavalue(value, vtype, status, when), ua.AttributeIds.Value)
             written += 1
         return written
 
