@@ -150,8 +150,8 @@ async def test_a_forced_none_channel_gets_discovery_only(tmp_path: Path) -> None
         assert rig.app.last_snapshot.loops[0].kc == kc_before  # type: ignore[union-attr]
         lines = logins(rig)
         assert [(r["user"], r["channel"], r["client"]) for r in lines] == [
-            (None, "None None", f"127.0.0.1:{port}"),
-            ("vera", "None None", f"127.0.0.1:{port}"),
+            (None, "None", f"127.0.0.1:{port}"),
+            ("vera", "None", f"127.0.0.1:{port}"),
         ]
         assert all(r["reason"].startswith("BadSecurityPolicyRejected") and r["endpoint"] == url for r in lines)
         assert not any(r.get("node") == Kc for r in rig.audit())  # the write never reached the face

@@ -94,8 +94,17 @@ Refused = Callable[[LoginAttempt, str], None]  # (attempt, reason): the face aud
 
 
 def channel_name(uri: str, mode: ua.MessageSecurityMode) -> str:
-    """'Basic256Sha256 SignAndEncrypt' for the policy URI and mode: how the audit names a channel."""
-    return f"{uri.rsplit('#', 1)[-1]} {mode.name.rstrip('_')}"
+    """How the audit names a channel: 'Basic256Sha256 SignAndEncrypt', or 'None' (no security)."""
+    policy = uri.rsplit("#", 1)[-1]
+    if mode == ua.MessageSecurityMode.None_:
+        return "None" if policy == "None" else f"{policy} None"
+    return f"{policy} {mode.name}"
+
+
+def _service(typeid: ua.NodeId) -> str:
+    """'CreateSessionRequest' for a request's encoding NodeId (for the log)."""
+    name = ua.ObjectIdNames.get(typeid.Identifier, str(typeid.Identifier)) if typeid.NamespaceIndex == 0 else ""
+    return name.removesuffix("_Encoding_DefaultBinary") or str(typeid)
 
 
 def _peer(processor: Any) -> str:
@@ -137,7 +146,9 @@ class ChannelGate:
             if typeid in (CREATE_SESSION, ACTIVATE_SESSION):
                 attempt = self._attempt(processor, channel, typeid, buf)
                 self.refused(attempt, f"BadSecurityPolicyRejected: {channel} channel serves discovery only")
-            log.warning("face: %s from %s on a %s channel refused: discovery only", typeid, _peer(processor), channel)
+            log.warning(
+                "face: %s from %s on a %s channel refused: discovery only", _service(typeid), _peer(processor), channel
+            )
             return self._fault(processor, seqhdr, header, ua.StatusCodes.BadSecurityPolicyRejected)
         if typeid in REGISTER_SERVER:
             return self._fault(processor, seqhdr, header, ua.StatusCodes.BadServiceUnsupported)
