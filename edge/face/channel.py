@@ -103,7 +103,8 @@ def channel_name(uri: str, mode: ua.MessageSecurityMode) -> str:
 
 def _service(typeid: ua.NodeId) -> str:
     """'CreateSessionRequest' for a request's encoding NodeId (for the log)."""
-    name = ua.ObjectIdNames.get(typeid.Identifier, str(typeid.Identifier)) if typeid.NamespaceIndex == 0 else ""
+    ident = typeid.Identifier
+    name = ua.ObjectIdNames.get(ident, "") if typeid.NamespaceIndex == 0 and isinstance(ident, int) else ""
     return name.removesuffix("_Encoding_DefaultBinary") or str(typeid)
 
 
