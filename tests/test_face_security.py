@@ -169,6 +169,28 @@ async def test_a_live_session_cannot_be_taken_over_on_a_none_channel(tmp_path: P
         assert await (await node(otto, "Edge.Health.Sample")).read_value() == 1  # the owner's session goes on
 
 
+async def test_register_server_is_refused_on_a_secure_channel_too(tmp_path: Path) -> None:
+    """The face is no discovery server: nobody adds servers to its FindServers answer (asyncua
+    would take a RegisterServer on any channel, without a session)."""
+    async with face_rig(tmp_path) as rig:
+        client = Client(rig.face.endpoint, timeout=5)
+        client.application_uri = CLIENT_URI
+        cert, key = rig.client_pki.own_pair("dcs")
+        await client.set_security(
+            SecurityPolicyBasic256Sha256, str(cert), str(key), mode=ua.MessageSecurityMode.SignAndEncrypt
+        )
+        await client.connect_sessionless()
+        try:
+            rogue = ua.RegisteredServer(ServerUri="urn:rogue", ServerNames=[ua.LocalizedText("rogue")])
+            rogue.DiscoveryUrls = ["opc.tcp://127.0.0.1:1/rogue"]
+            rogue.IsOnline = True
+            assert await refused(client.uaclient.register_server(rogue)) == "BadServiceUnsupported"
+            servers = await client.find_servers()
+            assert [s.ApplicationUri for s in servers] == ["urn:edge-controller:face:server"]
+        finally:
+            await client.disconnect_sessionless()
+
+
 async def test_none_when_configured_still_serves_sessions(tmp_path: Path) -> None:
     """``security: [none]`` is an explicit choice (warned at start): its channel is served."""
     async with face_rig(tmp_path, face_extra="security: [none]", trust=False) as rig:
