@@ -78,7 +78,7 @@ class LoginAttempt:
     """Where a session request came from: for the audit of a refused login."""
 
     client: str  # "host:port" of the peer
-    channel: str  # "Basic256Sha256 SignAndEncrypt", "None None"
+    channel: str  # "Basic256Sha256 SignAndEncrypt", "None"
     token: str  # the identity token's type: UserName, Anonymous, X509, ...
     user: str | None  # the user name of a UserName token
 
