@@ -12,7 +12,24 @@ Per-loop state, as an operator sees it:
 * ``MAN``       the output is the operator's manual value; the PID tracks it;
 * ``FAILSAFE``  an input the loop needs is bad or stale: the output holds its last
   value or goes to the configured safe value, the integrator is frozen, and the loop
-  returns to AUTO bumplessly (from the output it holds) when the input is good again.
+  returns to AUTO bumplessly (from the output it holds) when the input is good again;
+* ``INIT``      the loop does not know the output the device holds (at start, or after
+  its driver reconnected, without a usable readback) and writes nothing until it does.
+
+Start and restart (``Startup``, one per loop; without them every loop starts initialised
+at its PID's ``initial_output``, as the training loop and the benchmarks do). A loop is
+*uninitialised* at start and after ``reinitialise`` (its driver reconnected). Its first
+sample with a usable readback of its output (``Frame.out_held``) initialises it: a held
+value that differs from the PID's output by more than the tolerance is tracked (the
+integrator is back-calculated from it, so the first AUTO output is the held value plus
+one sample of integral action, no proportional or derivative kick, rate limited from the
+held value, and the network's share is taken out of the integrator); a held value equal
+to it changes nothing at the first sample (the PID starts at rest, as configured) and is
+tracked like any other later. Without a usable readback the policy decides:
+``initial_output`` initialises at once from the PID's output (``initial_output`` at start,
+the last output after a reconnect); ``hold`` keeps the loop in INIT, writing nothing, until
+a readback arrives, an operator releases it (``release``), or puts it in MAN with a manual
+output.
 """
 
 from __future__ import annotations
@@ -32,6 +49,23 @@ class LoopState(str, Enum):
     AUTO = "AUTO"
     MAN = "MAN"
     FAILSAFE = "FAILSAFE"
+    INIT = "INIT"  # waiting for the output the device holds: nothing written
+
+
+class StartupPolicy(str, Enum):
+    """What an uninitialised loop does without a usable readback of its output."""
+
+    HOLD = "hold"  # write nothing (INIT) until a readback or an operator's release
+    INITIAL_OUTPUT = "initial_output"  # start from the PID's output (initial_output; after a reconnect the last one)
+
+
+@dataclass(frozen=True)
+class Startup:
+    """One loop's start rule: the policy without a readback, and how far a held value may
+    lie from the PID's output and still count as equal (the tag's readback tolerance)."""
+
+    policy: StartupPolicy = StartupPolicy.HOLD
+    tolerance: float = 0.0
 
 
 class FailSafeAction(str, Enum):
@@ -58,6 +92,8 @@ class Frame:
     ``d_good`` whether every disturbance is. ``manual[i]`` is the operator's requested
     mode for loop i (True: MAN) and ``manual_output[i]`` the MAN output (NaN: hold).
     ``out_ok[i]`` False: the plant keeps refusing loop i's output, so it fails safe.
+    ``out_held[i]``: the value the device holds for loop i's output, read back this sample
+    (NaN: no readback, or not usable); it initialises an uninitialised loop.
     """
 
     y: np.ndarray
@@ -70,6 +106,7 @@ class Frame:
     manual: np.ndarray | None = None
     manual_output: np.ndarray | None = None
     out_ok: np.ndarray | None = None
+    out_held: np.ndarray | None = None  # per loop: the device's value of the output (usable readback), else NaN
 
 
 @dataclass
@@ -108,6 +145,8 @@ class ControllerOutput:
     un: np.ndarray
     states: list[LoopState] = field(default_factory=list)
     network_on: bool = False
+    write: list[bool] = field(default_factory=list)  # per loop: u[i] is to be written (False in INIT)
+    initialised: list[str] = field(default_factory=list)  # per loop: how it was initialised this sample, or ''
 
 
 class MultiLoopController:
@@ -118,13 +157,21 @@ class MultiLoopController:
         pids: Sequence[PID],
         failsafes: Sequence[FailSafe],
         neural: NeuralAugment | None = None,
+        startup: Sequence[Startup] | None = None,
     ) -> None:
         if len(pids) != len(failsafes):
             raise ValueError("one fail-safe per loop")
+        if startup is not None and len(startup) != len(pids):
+            raise ValueError("one startup rule per loop")
         self.pids = list(pids)
         self.failsafes = list(failsafes)
         self.neural = neural
         n = len(self.pids)
+        self.startup = list(startup) if startup is not None else None
+        #: per loop: the output the device holds is known (False: INIT until a readback or a release)
+        self.initialised = [startup is None] * n
+        self._release: list[float | None] = [None] * n
+        self._updates = 0
         self.states = [LoopState.MAN if p.mode is Mode.MAN else LoopState.AUTO for p in self.pids]
         self._un = np.zeros(n)
         self._network_on = False
@@ -135,18 +182,68 @@ class MultiLoopController:
         self._ud_prev = np.zeros(n)
         self._un_prev = np.zeros(n)
 
+    # -- start and restart ------------------------------------------------------------
+    def reinitialise(self, loop: int) -> None:
+        """The output's driver reconnected: the device may hold another value now, so the
+        loop writes nothing more until it is initialised again (readback, policy, release)."""
+        if self.startup is not None:
+            self.initialised[loop] = False
+            self._release[loop] = None
+
+    def release(self, loop: int, output: float | None = None) -> None:
+        """An operator's release of a loop in INIT, at the next update: from ``output``
+        (within the limits), or None: from the PID's output (its initial_output at start)."""
+        if not self.initialised[loop]:
+            self._release[loop] = math.nan if output is None else float(output)
+
+    def _initialise(self, frame: Frame, manual: list[bool]) -> list[str]:
+        """Initialise the loops that can be; per loop how ('' if it was not this sample)."""
+        how = [""] * len(self.pids)
+        if self.startup is None or all(self.initialised):
+            return how
+        held = [math.nan] * len(self.pids) if frame.out_held is None else np.asarray(frame.out_held).tolist()
+        mo = frame.manual_output
+        for i, pid in enumerate(self.pids):
+            if self.initialised[i]:
+                continue
+            rule, h, released = self.startup[i], held[i], self._release[i]
+            operator_value = math.nan if mo is None or not manual[i] else float(mo[i])
+            if math.isfinite(h):
+                how[i] = "readback"
+                value: float | None = h if abs(h - pid.output) > rule.tolerance else None
+            elif released is not None:
+                how[i] = "release"
+                value = released if math.isfinite(released) else None
+            elif math.isfinite(operator_value):
+                how[i], value = "manual", operator_value
+            elif rule.policy is StartupPolicy.INITIAL_OUTPUT:
+                how[i], value = "policy", None
+            else:
+                continue
+            if value is None and self._updates:
+                value = pid.output  # the PID has run (INIT, a reconnect): restart it bumplessly from its output
+            if value is not None:  # bumpless from this value: the integrator is back-calculated from it
+                pid.track(value)
+            self.initialised[i] = True
+            self._release[i] = None
+        return how
+
     def update(self, frame: Frame) -> ControllerOutput:
         # The hot path of training (10^5 samples): per-loop scalars stay Python floats
         # and arrays are built once, at the boundaries.
         pids = self.pids
         n = len(pids)
-        u_prev = [p.output for p in pids]
         manual = [False] * n if frame.manual is None else np.asarray(frame.manual).tolist()
+        initialised_how = self._initialise(frame, manual)
+        u_prev = [p.output for p in pids]
         y_good = np.asarray(frame.y_good).tolist()
         r_good = np.asarray(frame.r_good).tolist()
         out_ok = [True] * n if frame.out_ok is None else np.asarray(frame.out_ok).tolist()
+        init = self.initialised
         new_states = [
-            LoopState.FAILSAFE
+            LoopState.INIT
+            if not init[i]
+            else LoopState.FAILSAFE
             if not (y_good[i] and r_good[i] and out_ok[i])
             else LoopState.MAN
             if manual[i]
@@ -191,6 +288,9 @@ class MultiLoopController:
         u = [0.0] * n
         for i, pid in enumerate(pids):
             state = new_states[i]
+            if state is LoopState.INIT:
+                u[i] = pid.output  # not written: the PID is left as it is until initialised
+                continue
             if state is LoopState.FAILSAFE:
                 ui = pid.track(self.failsafes[i].output(pid.output))
             elif state is LoopState.MAN:
@@ -210,6 +310,7 @@ class MultiLoopController:
                 new_states[i] = LoopState.FAILSAFE
             u[i] = ui
         self.states = new_states
+        self._updates += 1
         self._was_all_auto = all_auto
         self._network_on = network_on
         if not network_on:
@@ -223,4 +324,6 @@ class MultiLoopController:
             un=self._un.copy(),
             states=new_states,
             network_on=network_on,
+            write=[s is not LoopState.INIT for s in new_states],
+            initialised=initialised_how,
         )

@@ -12,7 +12,10 @@ The rules that turn qualified readings into what each loop may act on:
 * a loop whose output writes were refused ``max_failed_writes`` times in a row goes to
   fail-safe too (the integrator must not run on an output the plant never got);
 * the operator's requests (MAN/AUTO, manual output, local setpoint) come from the
-  command inbox's state, not from readings: operator tags are one source of commands.
+  command inbox's state, not from readings: operator tags are one source of commands;
+* an output read back (``readback: true``) with a GOOD finite value is the value the
+  device holds (``Frame.out_held``), from which a loop starts at start and after a
+  reconnect (edge.controller); anything else leaves it NaN: not known.
 """
 
 from __future__ import annotations
@@ -133,6 +136,8 @@ class FrameBuilder:
             else:
                 d[j] = value
         out_ok = np.array([not w for w in writes_failing], dtype=bool)
+        held = [readings.get(loop.out) for loop in self.loops]
+        out_held = np.array([rd.value if rd is not None and rd.usable else math.nan for rd in held])
         frame = Frame(
             y=y,
             r=r,
@@ -144,6 +149,7 @@ class FrameBuilder:
             manual=np.array(manual, dtype=bool),
             manual_output=np.array(manual_output, dtype=float),
             out_ok=out_ok,
+            out_held=out_held,
         )
         return frame, FrameExtras(reasons, pv_q, sp_q)
 
