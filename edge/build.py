@@ -10,7 +10,7 @@ from drivers import load_driver_class
 from drivers.base import Driver
 from edge.clock import Clock
 from edge.config import AppConfig, driver_options, tag_bindings
-from edge.controller import FailSafe, FailSafeAction
+from edge.controller import FailSafe, FailSafeAction, Startup, StartupPolicy
 from edge.pid import PID, Mode, Tunings
 
 
@@ -39,6 +39,12 @@ def build_pids(cfg: AppConfig) -> list[PID]:
 
 def build_failsafes(cfg: AppConfig) -> list[FailSafe]:
     return [FailSafe(FailSafeAction(loop.failsafe.action), loop.failsafe.value or 0.0) for loop in cfg.loops]
+
+
+def build_startup(cfg: AppConfig) -> list[Startup]:
+    """Each loop's start rule: its ``startup.without_readback`` policy, and its output tag's
+    readback tolerance (a held value this close to the PID's output counts as equal)."""
+    return [Startup(StartupPolicy(loop.startup.without_readback), cfg.tags[loop.out].tolerance()) for loop in cfg.loops]
 
 
 def build_drivers(cfg: AppConfig, clock: Clock, scenario: str | None = None) -> dict[str, Driver]:

@@ -150,6 +150,19 @@ class FailSafeConfig(StrictModel):
         return self
 
 
+class StartupConfig(StrictModel):
+    """How a loop takes its output at start and after a reconnect of its output's driver
+    (docs/CONFIG.md, "Start and restart"). With a usable readback of the OUT tag the loop
+    always starts from the value the device holds; this says what it does without one."""
+
+    without_readback: Literal["hold", "initial_output"] = Field(
+        default="hold",
+        description="no readback configured, or the readback not GOOD: 'hold' writes nothing (loop state INIT) "
+        "until the readback is GOOD or an operator releases the loop; 'initial_output' starts from initial_output "
+        "(after a reconnect: from the last output), as before readback initialisation",
+    )
+
+
 class LoopConfig(StrictModel):
     """One PID loop: PV tag -> OUT tag, setpoint from a tag or a constant."""
 
@@ -172,6 +185,7 @@ class LoopConfig(StrictModel):
     manual_tag: str | None = Field(default=None, description="tag with the operator's MAN output")
     initial_output: float = 0.0
     failsafe: FailSafeConfig = Field(default_factory=FailSafeConfig)
+    startup: StartupConfig = Field(default_factory=StartupConfig, description="start and restart without a readback")
     dead_time: Duration | None = Field(
         default=None,
         ge=0,
