@@ -1,7 +1,7 @@
 """The command inbox: the one way an operator's request reaches the controller.
 
-Set-points, MAN/AUTO, manual outputs, the network on / frozen / off and learning on /
-off arrive from several sources (a DCS tag, the command line, a server face with a
+Set-points, MAN/AUTO, manual outputs, the release of a loop waiting in INIT, the network
+on / frozen / off and learning on / off arrive from several sources (a DCS tag, the command line, a server face with a
 user name). Each is a ``Command``; the inbox queues them and the runtime applies them
 at the start of the next sample, in arrival order, through ``OperatorState.apply``:
 each is validated (known loop, value finite and within limits, allowed in this state),
@@ -43,6 +43,7 @@ class Kind(str, Enum):
     NETWORK = "network"  # value: "on" | "frozen" | "off"
     LEARNING = "learning"  # value: True | False
     TUNING = "tuning"  # value: (name, float), name kc | ti | td (ti, td in seconds)
+    RELEASE = "release"  # value: None (start from initial_output / the last output) | float (start from it)
 
 
 @dataclass(frozen=True)
@@ -95,6 +96,18 @@ class TuningControl:
         raise NotImplementedError
 
 
+class StartupControl:
+    """What the inbox may do to a loop waiting in INIT (implemented by the runtime's wiring)."""
+
+    def waiting(self, loop: int) -> bool:
+        """The loop is in INIT: it writes nothing until initialised."""
+        raise NotImplementedError
+
+    def release(self, loop: int, output: float | None) -> None:
+        """Start the loop at the next sample from ``output``, or None: from its PID's output."""
+        raise NotImplementedError
+
+
 class CommandInbox:
     """A bounded queue of commands, drained once per sample by the runtime."""
 
@@ -129,6 +142,7 @@ class OperatorState:
         network: NetworkControl | None = None,
         audit_file: str | Path | None = None,
         tunings: TuningControl | None = None,
+        startup: StartupControl | None = None,
     ) -> None:
         self.loops = list(loops)
         self.index = {lp.name: i for i, lp in enumerate(self.loops)}
@@ -137,6 +151,7 @@ class OperatorState:
         self.local_sp: list[float | None] = list(initial_sp)
         self.network = network
         self.tunings = tunings
+        self.startup = startup
         self.audit_file = Path(audit_file) if audit_file is not None else None
         self.history: deque[Outcome] = deque(maxlen=100)  # the last outcomes, for a face or a test
 
@@ -168,6 +183,8 @@ class OperatorState:
             return Outcome(c, True, old, c.value)
         if c.kind is Kind.TUNING:
             return self._apply_tuning(c, i)
+        if c.kind is Kind.RELEASE:
+            return self._apply_release(c, i)
         value = _number(c.value)
         if c.kind is Kind.OUTPUT:
             old_out = self.manual_output[i]
@@ -205,6 +222,19 @@ class OperatorState:
         assert value is not None
         self.tunings.set(i, name, value)
         return Outcome(c, True, old, value)
+
+    def _apply_release(self, c: Command, i: int) -> Outcome:
+        if self.startup is None or not self.startup.waiting(i):
+            return Outcome(c, False, None, c.value, f"loop {c.target!r} is not waiting in INIT")
+        value = None if c.value is None else _number(c.value)
+        if c.value is not None:
+            lo, hi = self.loops[i].out_limits
+            if value is None:
+                return Outcome(c, False, "INIT", c.value, "not a finite number")
+            if not lo <= value <= hi:
+                return Outcome(c, False, "INIT", value, f"outside the output limits [{lo:g}, {hi:g}]")
+        self.startup.release(i, value)
+        return Outcome(c, True, "INIT", "released" if value is None else value)
 
     def _apply_network(self, c: Command) -> Outcome:
         if self.network is None:

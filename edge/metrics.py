@@ -12,7 +12,7 @@ Exported (labels in braces):
   whose quality was not good.
 * ``edge_loop_setpoint``, ``edge_loop_pv``, ``edge_loop_output``, ``edge_loop_network_share``
   ``{loop}``; ``edge_loop_state{loop,state}``: 1 for the loop's state (AUTO, MAN,
-  FAILSAFE), 0 for the others; ``edge_loop_write_failures{loop}``: consecutive refused
+  FAILSAFE, INIT: waiting for the output the device holds, nothing written), 0 for the others; ``edge_loop_write_failures{loop}``: consecutive refused
   writes of the output.
 * ``edge_network_state{state}``: 1 for NONE, OFF, FROZEN or LEARNING; ``edge_network_on``:
   1 while the network's share is applied (FROZEN or LEARNING); ``edge_network_updates``,
@@ -60,7 +60,7 @@ from edge.snapshot import Snapshot, loop_values
 log = logging.getLogger("edge.metrics")
 
 QUALITY_CODE = {Quality.GOOD: 0, Quality.UNCERTAIN: 1, Quality.STALE: 2, Quality.BAD: 3}
-LOOP_STATES = ("AUTO", "MAN", "FAILSAFE")
+LOOP_STATES = ("AUTO", "MAN", "FAILSAFE", "INIT")
 NETWORK_STATES = ("NONE", "OFF", "FROZEN", "LEARNING")
 RECOMMISSION_PHASES = ("idle", "recording", "working")  # edge.recommission.Recommissioner.phase
 DRIVER_COUNTERS = ("connects", "timeouts", "exceptions", "refused_writes")

@@ -27,7 +27,7 @@ import numpy as np
 
 from drivers.base import Driver, DriverHealth, Quality, Reading
 from edge.alarms import AlarmSet
-from edge.build import build_drivers, build_failsafes, build_pids
+from edge.build import build_drivers, build_failsafes, build_pids, build_startup
 from edge.clock import Clock, SimClock, WallClock
 from edge.commands import (
     Command,
@@ -36,6 +36,7 @@ from edge.commands import (
     LoopLimits,
     NetworkControl,
     OperatorState,
+    StartupControl,
     TagCommandSource,
     TuningControl,
 )
@@ -66,6 +67,7 @@ class RunResult:
     out_dir: Path | None
     io_errors: dict[str, Any] = field(default_factory=dict)
     failsafe_samples: dict[str, int] = field(default_factory=dict)
+    init_samples: dict[str, int] = field(default_factory=dict)  # per loop: samples in INIT (nothing written)
     good_samples: dict[str, int] = field(default_factory=dict)  # per controlled variable: samples in the ISE
     network: dict[str, Any] | None = None
     drivers: dict[str, dict[str, Any]] = field(default_factory=dict)
@@ -83,11 +85,13 @@ class RunResult:
         for pv in self.ise:
             good = self.good_samples.get(pv, 0)
             failsafe = self.failsafe_samples.get(self.loop_of_pv.get(pv, ""), 0)
+            init = self.init_samples.get(self.loop_of_pv.get(pv, ""), 0)
             out[pv] = {
                 "good": good,
                 "of": self.samples,
                 "failsafe": failsafe,
-                "complete": self.samples > 0 and good == self.samples and failsafe == 0,
+                "init": init,
+                "complete": self.samples > 0 and good == self.samples and failsafe == 0 and init == 0,
             }
         return out
 
@@ -200,6 +204,19 @@ class PidTunings(TuningControl):
         pid.tunings = replace(pid.tunings, **{name: value})
 
 
+class LoopStartup(StartupControl):
+    """The inbox's access to the loops waiting in INIT (an operator releases them)."""
+
+    def __init__(self, controller: MultiLoopController) -> None:
+        self.controller = controller
+
+    def waiting(self, loop: int) -> bool:
+        return not self.controller.initialised[loop]
+
+    def release(self, loop: int, output: float | None) -> None:
+        self.controller.release(loop, output)
+
+
 class ControlApp:
     """The wiring of one run: drivers, tag I/O, commands, controller, alarms, observers,
     and one sample's logic."""
@@ -220,7 +237,7 @@ class ControlApp:
         self.clock = clock
         self.drivers = drivers
         self.io = TagIO(cfg, drivers, clock)
-        self.controller = MultiLoopController(build_pids(cfg), build_failsafes(cfg), neural)
+        self.controller = MultiLoopController(build_pids(cfg), build_failsafes(cfg), neural, build_startup(cfg))
         self.loops = cfg.loops
         n = len(self.loops)
         self.pv_names = [loop.pv for loop in self.loops]
@@ -246,6 +263,7 @@ class ControlApp:
             network=self.wiring,
             audit_file=cfg.run.audit_file,
             tunings=PidTunings(self.controller),
+            startup=LoopStartup(self.controller),
         )
         rt = cfg.neural_runtime()
         self.tag_commands = TagCommandSource(
@@ -266,6 +284,8 @@ class ControlApp:
         self._sq = np.zeros(n)
         self._good = np.zeros(n, dtype=int)
         self._failsafe_samples = np.zeros(n, dtype=int)
+        self._init_samples = np.zeros(n, dtype=int)
+        self._connects: dict[str, int] | None = None  # each driver's connection count at the last sample
         self._t0: float | None = None
         self.stats: SchedulerStats | None = None
         self.last_snapshot: Snapshot | None = None
@@ -291,6 +311,7 @@ class ControlApp:
         when = format_time(t, self.cfg.sample_period)
         started = self.clock.now()
         readings = self.frozen.apply(await self.io.read_inputs(), deadline)  # deadlines: no I/O jitter
+        self._reinitialise_reconnected(when)  # before the frame: this sample's readback initialises them
         mismatches = self.io.readback_mismatches(readings)  # the device's value vs the last write
         self.tag_commands.poll(readings)
         self.operator.apply(self.inbox.drain(), t)
@@ -306,39 +327,101 @@ class ControlApp:
         out = self.controller.update(frame)
         if self.wiring is not None:
             self.wiring.maybe_save(t)
-        written = {loop.out: float(out.u[i]) for i, loop in enumerate(self.loops) if loop.out not in self.handed_back}
+        written = {
+            loop.out: float(out.u[i])
+            for i, loop in enumerate(self.loops)
+            if out.write[i] and loop.out not in self.handed_back  # nothing in INIT
+        }
         await self.io.write_outputs(written | self.extra_outputs)
         self.frozen.note_outputs(written, deadline)
         reasons = [
             (extras.reasons[i] or "output not finite or outside limits") if s is LoopState.FAILSAFE else ""
             for i, s in enumerate(out.states)
         ]
-        self._log_states(out, reasons, when)
-        self._update_alarms(mismatches, reasons, t, when)
+        waiting = [self._init_reason(i, readings) if s is LoopState.INIT else "" for i, s in enumerate(out.states)]
+        self._log_initialised(out, frame.out_held, when)
+        self._log_states(out, [r or w for r, w in zip(reasons, waiting)], when)
+        self._update_alarms(mismatches, reasons, t, when, waiting)
         good = frame.y_good & frame.r_good
         self._sq += np.where(good, (frame.r - frame.y) ** 2, 0.0)
         self._good += good
         self._failsafe_samples += np.array([s is LoopState.FAILSAFE for s in out.states])
-        snap = self._snapshot(k, t, readings, frame.r, out, reasons, extras.pv_quality, extras.sp_quality, started)
+        self._init_samples += np.array([s is LoopState.INIT for s in out.states])
+        shown = [r or w for r, w in zip(reasons, waiting)]
+        snap = self._snapshot(k, t, readings, frame.r, out, shown, extras.pv_quality, extras.sp_quality, started)
         self.last_snapshot = snap
         self.observers.on_snapshot(snap)
+
+    # ------------------------------------------------------------ start and restart of the loops
+
+    def _reinitialise_reconnected(self, when: str) -> None:
+        """A driver that connected again since the last sample (its ``connects`` counter
+        rose) may be a device that restarted, or one another hand moved meanwhile: its
+        loops take their output from the device again (readback, or the startup policy)
+        before they write. The connection made at start is no reconnect (every loop
+        starts uninitialised anyway)."""
+        now = {name: int(d.health().counters.get("connects", 0)) for name, d in self.drivers.items()}
+        before, self._connects = self._connects, now
+        if before is None:
+            return
+        for name, count in now.items():
+            if count <= before.get(name, 0):
+                continue
+            for i, loop in enumerate(self.loops):
+                if self.cfg.tags[loop.out].driver == name:
+                    self.controller.reinitialise(i)
+                    log.info("%s loop %s: driver %s connected again: the output is taken from the device again",
+                             when, loop.name, name)  # fmt: skip
+
+    def _init_reason(self, i: int, readings: Mapping[str, Reading]) -> str:
+        """Why loop i waits in INIT (what an operator reads in the status, trend and log)."""
+        loop = self.loops[i]
+        if not self.cfg.tags[loop.out].readback:
+            return (
+                f"no readback of {loop.out}: writes nothing until released "
+                "(startup.without_readback: hold; an operator's release or MAN with an output)"
+            )
+        rd = readings.get(loop.out)
+        state = "no value" if rd is None else f"{rd.quality.value}{': ' + rd.status if rd.status else ''}"
+        return f"waiting for the readback of {loop.out} ({state}); writes nothing until it is good or released"
+
+    def _log_initialised(self, out: ControllerOutput, held: np.ndarray | None, when: str) -> None:
+        for i, loop in enumerate(self.loops):
+            how = out.initialised[i] if out.initialised else ""
+            if not how:
+                continue
+            if how == "readback":
+                h = float(held[i]) if held is not None else math.nan
+                log.info("%s loop %s: output taken from the readback of %s = %.6g (bumpless start; first output %.6g)",
+                         when, loop.name, loop.out, h, out.u[i])  # fmt: skip
+            elif how == "policy":
+                log.warning("%s loop %s: no usable readback of %s: started from its initial_output or last output "
+                            "(startup.without_readback: initial_output); first output %.6g",
+                            when, loop.name, loop.out, out.u[i])  # fmt: skip
+            else:
+                log.warning("%s loop %s: released by the operator (%s); first output %.6g",
+                            when, loop.name, how, out.u[i])  # fmt: skip
 
     def _log_states(self, out: ControllerOutput, reasons: list[str], when: str) -> None:
         for i, loop in enumerate(self.loops):
             state = out.states[i]
-            if state is not self._states[i] or (state is LoopState.FAILSAFE and reasons[i] != self._reasons[i]):
-                level = logging.WARNING if state is LoopState.FAILSAFE else logging.INFO
+            changed_reason = state in (LoopState.FAILSAFE, LoopState.INIT) and reasons[i] != self._reasons[i]
+            if state is not self._states[i] or changed_reason:
+                level = logging.WARNING if state in (LoopState.FAILSAFE, LoopState.INIT) else logging.INFO
                 why = f" ({reasons[i]})" if reasons[i] else ""
                 log.log(level, "%s loop %s: %s -> %s%s", when, loop.name, self._states[i].value, state.value, why)
         self._states = list(out.states)
         self._reasons = reasons
 
     def _update_alarms(
-        self, mismatches: dict[str, tuple[float, float]], reasons: list[str], t: float, when: str
+        self, mismatches: dict[str, tuple[float, float]], reasons: list[str], t: float, when: str, waiting: list[str]
     ) -> None:
         for i, loop in enumerate(self.loops):
             self.alarms.update(
                 f"failsafe.{loop.name}", bool(reasons[i]), f"loop {loop.name} in FAILSAFE: {reasons[i]}", t, when
+            )
+            self.alarms.update(
+                f"init.{loop.name}", bool(waiting[i]), f"loop {loop.name} in INIT: {waiting[i]}", t, when
             )
         for name, count in self.io.consecutive_refusals.items():
             limit = self.cfg.tags[name].max_failed_writes
@@ -378,8 +461,10 @@ class ControlApp:
             for name, rd in readings.items()
         }
         loops = []
+        nan = math.nan
         for i, (loop, pid) in enumerate(zip(self.loops, self.controller.pids)):
             lo, hi = pid.out_min, pid.out_max
+            wrote = not out.write or out.write[i]  # INIT: nothing written, no output to show
             loops.append(
                 LoopSnapshot(
                     name=loop.name,
@@ -388,10 +473,10 @@ class ControlApp:
                     requested_mode="MAN" if self.operator.manual[i] else "AUTO",
                     sp=float(r[i]),
                     pv=float(readings[loop.pv].value),
-                    out=float(out.u[i]),
-                    up=float(out.up[i]),
-                    ui=float(out.ui[i]),
-                    ud=float(out.ud[i]),
+                    out=float(out.u[i]) if wrote else nan,
+                    up=float(out.up[i]) if wrote else nan,
+                    ui=float(out.ui[i]) if wrote else nan,
+                    ud=float(out.ud[i]) if wrote else nan,
                     un=float(out.un[i]),
                     pv_tag=loop.pv,
                     sp_tag=loop.sp if isinstance(loop.sp, str) else None,
@@ -453,10 +538,13 @@ class ControlApp:
     # ------------------------------------------------------------ start and end
 
     def safe_outputs(self) -> dict[str, float]:
-        """Each loop's fail-safe output (hold: the last output)."""
+        """Each loop's fail-safe output (hold: the last output); none for a loop still in
+        INIT: it never knew the output the device holds, so it writes nothing, at the end too."""
+        ctl = self.controller
         return {
             loop.out: fs.output(pid.output)
-            for pid, fs, loop in zip(self.controller.pids, self.controller.failsafes, self.loops)
+            for pid, fs, loop, known in zip(ctl.pids, ctl.failsafes, self.loops, ctl.initialised)
+            if known
         }
 
     async def shutdown(self) -> None:
@@ -604,6 +692,7 @@ async def run_async(
             "bad_reads": dict(app.io.stats.bad_reads),
         },
         failsafe_samples={lp.name: int(n) for lp, n in zip(cfg.loops, app._failsafe_samples)},
+        init_samples={lp.name: int(n) for lp, n in zip(cfg.loops, app._init_samples)},
         good_samples={pv: int(n) for pv, n in zip(app.pv_names, app._good)},
         loop_of_pv={lp.pv: lp.name for lp in cfg.loops},
         network=_network_summary(app),
@@ -672,6 +761,7 @@ def _write_outputs(app: ControlApp, trend: TrendWriter, result: RunResult, out_d
         "max_lateness_s": result.stats.max_lateness,
         "median_lateness_s": result.stats.median_lateness,
         "failsafe_samples": result.failsafe_samples,
+        "init_samples": result.init_samples,
         "io": result.io_errors,
         "drivers": result.drivers,
         "alarms_raised": app.alarms.raised_total,

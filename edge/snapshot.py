@@ -40,8 +40,8 @@ class Alarm:
 @dataclass(frozen=True, slots=True)
 class LoopSnapshot:
     name: str
-    mode: str  # AUTO | MAN | FAILSAFE
-    failsafe_reason: str  # '' unless FAILSAFE
+    mode: str  # AUTO | MAN | FAILSAFE | INIT (nothing written: out and its parts NaN)
+    failsafe_reason: str  # '' unless FAILSAFE (why) or INIT (what it waits for)
     requested_mode: str  # AUTO | MAN: what the operator asked for (FAILSAFE overrides it)
     sp: float
     pv: float

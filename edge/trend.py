@@ -26,8 +26,9 @@ its folder's trend files: those of an earlier run there are removed at the first
 Columns (names kept from the first trend so scripts keep working): ``t_min`` (run time
 in minutes); per loop, named after its PV tag ``PV`` and output tag ``OUT``: ``r_PV``
 (setpoint), ``PV``, ``OUT``, its parts ``OUT_p``, ``OUT_i``, ``OUT_d``, ``OUT_n``, the
-loop state ``state_PV`` (AUTO | MAN | FAILSAFE), the PV quality ``q_PV``, why the loop
-is in fail-safe ``failsafe_PV`` ('' otherwise) and the PV's status detail ``status_PV``
+loop state ``state_PV`` (AUTO | MAN | FAILSAFE | INIT), the PV quality ``q_PV``, why the
+loop is in fail-safe or what it waits for in INIT ``failsafe_PV`` ('' otherwise; in INIT
+the output and its parts are nan: nothing was written) and the PV's status detail ``status_PV``
 (an OPC UA status name, a Modbus exception, ``rx timeout``); per disturbance ``D``,
 ``q_D`` and ``status_D``; then ``network`` (NONE | OFF | FROZEN | LEARNING).
 """
