@@ -90,9 +90,9 @@ tags:
   r3_next: {driver: plant, address: r3.next}
   d1: {driver: plant, address: d1, description: feed flow (measured)}
   d2: {driver: plant, address: d2, description: feed temperature (measured)}
-  u1: {driver: plant, address: u1, writable: true, limits: [-20, 20], description: reflux}
-  u2: {driver: plant, address: u2, writable: true, limits: [-20, 20], description: side-stream draw}
-  u3: {driver: plant, address: u3, writable: true, limits: [-20, 20], description: steam pressure}
+  u1: {driver: plant, address: u1, writable: true, readback: true, limits: [-20, 20], description: reflux}
+  u2: {driver: plant, address: u2, writable: true, readback: true, limits: [-20, 20], description: side-stream draw}
+  u3: {driver: plant, address: u3, writable: true, readback: true, limits: [-20, 20], description: steam pressure}
 
 loops:
   - {name: top, pv: y1, sp: r1, sp_next: r1_next, out: u1, kc: 1.51, ti: 16.4 min, dead_time: 2.6 min, failsafe: {action: hold}}

@@ -51,8 +51,8 @@ tags:
   r2: {driver: plant, address: r2}
   r1_next: {driver: plant, address: r1.next}
   r2_next: {driver: plant, address: r2.next}
-  u1: {driver: plant, address: u1, writable: true, limits: [-10, 10], description: reflux}
-  u2: {driver: plant, address: u2, writable: true, limits: [-10, 10], description: reboiler heat}
+  u1: {driver: plant, address: u1, writable: true, readback: true, limits: [-10, 10], description: reflux}
+  u2: {driver: plant, address: u2, writable: true, readback: true, limits: [-10, 10], description: reboiler heat}
 
 loops:
   - {name: top, pv: y1, sp: r1, sp_next: r1_next, out: u1, kc: -1.07, ti: 7.1 min, dead_time: 1 min, failsafe: {action: hold}}

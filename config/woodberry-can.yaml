@@ -68,6 +68,9 @@ loops:
     kc: 0.2
     ti: 4.44 min
     failsafe: {action: hold}
+    # the readback is what the bus carried: nothing before this controller's first frame,
+    # so at start the loop cannot learn what the node holds and starts from initial_output
+    startup: {without_readback: initial_output}
   - name: bottom
     pv: y2
     sp: r2
@@ -76,5 +79,8 @@ loops:
     kc: -0.04               # reverse acting: more steam lowers bottoms methanol
     ti: 2.67 min
     failsafe: {action: hold}
+    # the readback is what the bus carried: nothing before this controller's first frame,
+    # so at start the loop cannot learn what the node holds and starts from initial_output
+    startup: {without_readback: initial_output}
 
 disturbances: [d]

@@ -42,8 +42,8 @@ tags:
   # the plant's sample counter: unchanged for 3 min while the loops move their outputs is
   # UNCERTAIN, for 6 min BAD; as a run.watchdog tag its BAD fails safe every loop of `plant`
   k:  {driver: plant, address: {table: input, address: 14, type: uint32}, frozen_after: 3 min, description: plant samples advanced}
-  u1: {driver: plant, address: {table: holding, address: 0, type: float32}, writable: true, unit: lb/min, limits: [-1.9, 1.9], description: reflux}
-  u2: {driver: plant, address: {table: holding, address: 2, type: float32}, writable: true, unit: lb/min, limits: [-1.7, 1.7], description: steam}
+  u1: {driver: plant, address: {table: holding, address: 0, type: float32}, writable: true, readback: true, unit: lb/min, limits: [-1.9, 1.9], description: reflux}
+  u2: {driver: plant, address: {table: holding, address: 2, type: float32}, writable: true, readback: true, unit: lb/min, limits: [-1.7, 1.7], description: steam}
 
 loops:
   - name: top

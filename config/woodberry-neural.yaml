@@ -29,8 +29,8 @@ tags:
   r1_next: {driver: plant, address: r1.next, unit: mol%}
   r2_next: {driver: plant, address: r2.next, unit: mol%}
   d:  {driver: plant, address: d, unit: lb/min, description: feed flow (measured)}
-  u1: {driver: plant, address: u1, writable: true, unit: lb/min, limits: [-1.9, 1.9], description: reflux}
-  u2: {driver: plant, address: u2, writable: true, unit: lb/min, limits: [-1.7, 1.7], description: steam}
+  u1: {driver: plant, address: u1, writable: true, readback: true, unit: lb/min, limits: [-1.9, 1.9], description: reflux}
+  u2: {driver: plant, address: u2, writable: true, readback: true, unit: lb/min, limits: [-1.7, 1.7], description: steam}
 
 loops:
   - name: top

@@ -47,8 +47,8 @@ tags:
   # the plant's sample counter: unchanged for 3 min while the loops move their outputs is
   # UNCERTAIN, for 6 min BAD; as a run.watchdog tag its BAD fails safe every loop of `plant`
   k:  {driver: plant, address: "nsu=urn:edge-controller:sim:woodberry;s=WoodBerry.K", frozen_after: 3 min, description: plant samples advanced}
-  u1: {driver: plant, address: "nsu=urn:edge-controller:sim:woodberry;s=WoodBerry.U1", writable: true, unit: lb/min, limits: [-1.9, 1.9], description: reflux}
-  u2: {driver: plant, address: "nsu=urn:edge-controller:sim:woodberry;s=WoodBerry.U2", writable: true, unit: lb/min, limits: [-1.7, 1.7], description: steam}
+  u1: {driver: plant, address: "nsu=urn:edge-controller:sim:woodberry;s=WoodBerry.U1", writable: true, readback: true, unit: lb/min, limits: [-1.9, 1.9], description: reflux}
+  u2: {driver: plant, address: "nsu=urn:edge-controller:sim:woodberry;s=WoodBerry.U2", writable: true, readback: true, unit: lb/min, limits: [-1.7, 1.7], description: steam}
 
 loops:
   - name: top

@@ -107,7 +107,7 @@ def test_tag_io_refuses_non_finite_and_out_of_limit_writes() -> None:
         await io.write_outputs({"u1": math.nan})
         await io.write_outputs({"u1": 7.0})
         readback = await io.read_inputs()
-        assert "u1" not in readback  # outputs are not read as inputs
+        assert readback["u1"].value == 0.5  # readback: true: the device holds the last accepted write
         await io.close()
         return io.stats.refused_writes, io.drivers["plant"].host.u[0]  # type: ignore[attr-defined]
 
