@@ -55,6 +55,14 @@ def build_parser() -> argparse.ArgumentParser:
         choices=["on", "frozen", "off"],
         help="neural controller: learning, acting without learning, or off (pure PI)",
     )
+    run.add_argument(
+        "--release",
+        action="append",
+        default=[],
+        metavar="LOOP",
+        help="start this loop from its initial_output if it cannot read its output back "
+        "(instead of waiting in INIT; startup.without_readback: hold); repeatable",
+    )
 
     val = sub.add_parser("validate", help="check a configuration file and report every problem with its line")
     val.add_argument("config")
@@ -100,6 +108,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     progress = cfg.run.progress and not args.no_progress and sys.stderr.isatty()
     if args.network is not None and cfg.neural is None:
         raise ConfigError(f"{args.config}: --network given but the configuration has no 'neural' block")
+    names = [loop.name for loop in cfg.loops]
+    for loop in args.release:
+        if loop not in names:
+            raise ConfigError(f"{args.config}: --release {loop}: no such loop (loops: {', '.join(names)})")
     result = run_app(
         cfg,
         duration=args.duration,
@@ -109,6 +121,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         progress=progress,
         handle_signals=True,
         network=args.network,
+        release=args.release,
     )
     print(
         f"{result.samples} samples at {format_duration(cfg.sample_period)}; overruns {result.stats.overruns}; "

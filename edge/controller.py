@@ -146,7 +146,9 @@ class ControllerOutput:
     states: list[LoopState] = field(default_factory=list)
     network_on: bool = False
     write: list[bool] = field(default_factory=list)  # per loop: u[i] is to be written (False in INIT)
-    initialised: list[str] = field(default_factory=list)  # per loop: how it was initialised this sample, or ''
+    # per loop, how it was initialised this sample ('' if it was not): readback (from the held
+    # value), readback equal (held = the PID's output), release, manual, policy
+    initialised: list[str] = field(default_factory=list)
 
 
 class MultiLoopController:
@@ -209,8 +211,9 @@ class MultiLoopController:
             rule, h, released = self.startup[i], held[i], self._release[i]
             operator_value = math.nan if mo is None or not manual[i] else float(mo[i])
             if math.isfinite(h):
-                how[i] = "readback"
-                value: float | None = h if abs(h - pid.output) > rule.tolerance else None
+                differs = abs(h - pid.output) > rule.tolerance
+                how[i] = "readback" if differs else "readback equal"
+                value: float | None = h if differs else None
             elif released is not None:
                 how[i] = "release"
                 value = released if math.isfinite(released) else None

@@ -228,6 +228,7 @@ class ControlApp:
         drivers: dict[str, Driver],
         neural: NeuralAugment | None = None,
         network: str | None = None,
+        release: Sequence[str] = (),
     ) -> None:
         self.wiring: NeuralWiring | None = None
         if neural is None and cfg.neural is not None:
@@ -277,6 +278,8 @@ class ControlApp:
             if self.wiring is None:
                 raise EdgeError("--network given but the configuration has no 'neural' block")
             self.inbox.submit(Command(Kind.NETWORK, "network", network, "command line"))
+        for name in release:  # applied at the first sample, audited; a readback still wins
+            self.inbox.submit(Command(Kind.RELEASE, name, None, "command line"))
         self.alarms = AlarmSet()
         self.observers = ObserverSet()
         self._states: list[LoopState] = list(self.controller.states)
@@ -394,6 +397,9 @@ class ControlApp:
                 h = float(held[i]) if held is not None else math.nan
                 log.info("%s loop %s: output taken from the readback of %s = %.6g (bumpless start; first output %.6g)",
                          when, loop.name, loop.out, h, out.u[i])  # fmt: skip
+            elif how == "readback equal":
+                log.info("%s loop %s: the readback of %s = %.6g is the loop's own output: started as configured",
+                         when, loop.name, loop.out, float(held[i]) if held is not None else math.nan)  # fmt: skip
             elif how == "policy":
                 log.warning("%s loop %s: no usable readback of %s: started from its initial_output or last output "
                             "(startup.without_readback: initial_output); first output %.6g",
@@ -559,8 +565,10 @@ class ControlApp:
             log.error(
                 "could not write the safe outputs at shutdown: %s", "; ".join(f"{n}: {r}" for n, r in failed.items())
             )
-        else:
+        elif values:
             log.info("safe outputs written: %s", ", ".join(f"{k}={v:.4g}" for k, v in values.items()))
+        else:
+            log.info("no safe outputs written: every loop is still in INIT")
 
     def ise(self) -> dict[str, float]:
         """ISE per controlled variable over good samples: sum e^2 * period, time in minutes."""
@@ -602,11 +610,13 @@ async def run_async(
     stop: asyncio.Event | None = None,
     handle_signals: bool = False,
     network: str | None = None,
+    release: Sequence[str] = (),
     observers: Sequence[Observer] = (),
     on_ready: Callable[[ControlApp], None] | None = None,
 ) -> RunResult:
     """Run until the duration is reached or ``stop`` is set. ``network`` ('on', 'frozen',
-    'off') overrides the configured initial state of the neural controller; ``observers``
+    'off') overrides the configured initial state of the neural controller; ``release``
+    names loops to start from their initial_output without a readback; ``observers``
     receive every Snapshot; ``on_ready`` is called once the drivers are active and the
     signal handlers installed (tests wait for it instead of guessing a time)."""
     if out_dir is not None:
@@ -617,7 +627,7 @@ async def run_async(
                         out_dir, kept)  # fmt: skip
     clock = clock or choose_clock(cfg, speed)
     drivers = build_drivers(cfg, clock, scenario)
-    app = ControlApp(cfg, clock, drivers, neural, network)
+    app = ControlApp(cfg, clock, drivers, neural, network, release)
     stop = stop or asyncio.Event()
     loop = asyncio.get_running_loop()
     if handle_signals:
