@@ -9,13 +9,15 @@ import numpy as np
 import pytest
 from conftest import MIN, paper_pi
 
-from edge.controller import Frame, LoopState, NeuralInputs
+from edge.controller import FailSafe, Frame, LoopState, MultiLoopController, NeuralInputs, Startup, StartupPolicy
+from edge.pid import PID, Tunings
 
 KI = np.array([0.2 / 4.44, -0.04 / 2.67])  # Kc*T/tauI at 1 min
 
 
-def frame(y, r, manual=(False, False), manual_output=(math.nan, math.nan), good=(True, True)) -> Frame:  # type: ignore[no-untyped-def]
+def frame(y, r, manual=(False, False), manual_output=(math.nan, math.nan), good=(True, True), held=None) -> Frame:  # type: ignore[no-untyped-def]
     return Frame(
+        out_held=None if held is None else np.array(held, float),
         y=np.array(y, float),
         r=np.array(r, float),
         r_next=np.array(r, float),
@@ -101,3 +103,109 @@ def test_outputs_never_leave_limits_even_with_wild_network() -> None:
     for _ in range(20):
         out = ctl.update(frame([5.0, -5.0], [0.0, 0.0]))
         assert np.all(np.abs(out.u) <= 0.5)
+
+
+# ---------------------------------------------------------------- start and restart (issue 21)
+
+NAN2 = (math.nan, math.nan)
+
+
+def started(policy: StartupPolicy = StartupPolicy.HOLD, neural=None, **kwargs) -> MultiLoopController:  # type: ignore[no-untyped-def]
+    """paper_pi with limits and startup rules: every loop starts uninitialised."""
+    pids = [
+        PID(Tunings(0.2, 4.44 * MIN), MIN, out_min=-1.9, out_max=1.9, **kwargs),
+        PID(Tunings(-0.04, 2.67 * MIN), MIN, out_min=-1.7, out_max=1.7, **kwargs),
+    ]
+    return MultiLoopController(pids, [FailSafe(), FailSafe()], neural, [Startup(policy, 1e-4)] * 2)
+
+
+def test_start_takes_the_held_outputs_bumplessly() -> None:
+    ctl = started()
+    out = ctl.update(frame([0.2, -0.1], [1.0, 0.0], held=(0.8, -0.3)))
+    e = np.array([0.8, 0.1])
+    assert out.u == pytest.approx(np.array([0.8, -0.3]) + KI * e)  # one integral step, no P kick
+    assert out.states == [LoopState.AUTO, LoopState.AUTO] and out.write == [True, True]
+    assert out.initialised == ["readback", "readback"]
+    again = ctl.update(frame([0.2, -0.1], [1.0, 0.0], held=(0.0, 0.0)))  # initialised: the readback is only checked
+    assert again.u == pytest.approx(out.u + KI * e) and again.initialised == ["", ""]
+
+
+def test_start_with_a_rate_limit_moves_one_step_from_the_held_output() -> None:
+    ctl = started(rate_limit=0.01 / MIN)
+    out = ctl.update(frame([-3.0, 2.0], [1.0, 0.0], held=(1.5, -1.2)))
+    assert out.u == pytest.approx([1.51, -1.19])  # the rate limit applies from the held value, not from 0
+
+
+def test_held_output_equal_to_the_initial_output_changes_nothing() -> None:
+    """The simulator's start: the plant holds initial_output, the loops start at rest as
+    configured (the first sample acts fully), exactly as without startup rules."""
+    ref, ctl = paper_pi(), started()
+    for k in range(5):
+        y = [0.1 * k, -0.05 * k]
+        a = ref.update(frame(y, [1.0, 0.0]))
+        b = ctl.update(frame(y, [1.0, 0.0], held=(0.0, 0.0) if k == 0 else (7.0, 7.0)))
+        assert b.u.tolist() == a.u.tolist()
+    assert b.initialised == ["", ""]
+
+
+def test_the_network_share_does_not_bump_the_start() -> None:
+    on = np.array([0.08, -0.03])
+    net = ScriptedNetwork([on] * 3)
+    ctl = started(neural=net)
+    out = ctl.update(frame([0.2, -0.1], [1.0, 0.0], held=(0.8, -0.3)))
+    assert out.network_on and out.un == pytest.approx(on)
+    assert out.u == pytest.approx(
+        np.array([0.8, -0.3]) + KI * np.array([0.8, 0.1])
+    )  # the total starts at the held value
+    assert net.seen[0].u_prev.tolist() == [0.8, -0.3]  # the network learns from U(k-1) as the device held it
+
+
+def test_without_readback_hold_writes_nothing_until_released() -> None:
+    ctl = started()
+    for good in ((True, True), (False, True)):  # a bad PV too: still INIT, nothing written
+        out = ctl.update(frame([0.2, -0.1], [1.0, 0.0], good=good, held=NAN2))
+        assert out.states == [LoopState.INIT, LoopState.INIT] and out.write == [False, False]
+        assert [p.output for p in ctl.pids] == [0.0, 0.0] and np.all(np.isfinite(out.u))
+    ctl.release(0)  # from its own output (initial_output), bumplessly: the PID had waited
+    ctl.release(1, 0.4)
+    out = ctl.update(frame([0.2, -0.1], [1.0, 0.0], held=NAN2))
+    assert out.states == [LoopState.AUTO, LoopState.AUTO] and out.initialised == ["release", "release"]
+    assert out.u == pytest.approx(np.array([0.0, 0.4]) + KI * np.array([0.8, 0.1]))
+
+
+def test_a_readback_that_turns_good_later_initialises_the_loop() -> None:
+    ctl = started()
+    assert ctl.update(frame([0.0, 0.0], [0.0, 0.0], held=NAN2)).write == [False, False]
+    out = ctl.update(frame([0.0, 0.0], [1.0, 0.0], held=(math.nan, 0.5)))
+    assert out.write == [False, True] and out.u[1] == pytest.approx(0.5)
+    out = ctl.update(frame([0.0, 0.0], [1.0, 0.0], held=(0.0, 0.5)))  # equal to its output, but it had waited
+    assert out.write == [True, True] and out.u[0] == pytest.approx(KI[0] * 1.0)  # bumpless: no P kick
+
+
+def test_manual_with_an_output_releases_a_loop_in_init() -> None:
+    ctl = started()
+    out = ctl.update(frame([0.2, 0.0], [1.0, 0.0], manual=(True, False), manual_output=(0.3, math.nan), held=NAN2))
+    assert out.states == [LoopState.MAN, LoopState.INIT] and out.u[0] == 0.3 and out.initialised[0] == "manual"
+    held = ctl.update(frame([0.2, 0.0], [1.0, 0.0], manual=(True, False), held=NAN2))  # MAN without a value: INIT
+    assert held.states[1] is LoopState.INIT
+
+
+def test_policy_initial_output_starts_as_before() -> None:
+    ref, ctl = paper_pi(), started(StartupPolicy.INITIAL_OUTPUT)
+    for k in range(4):
+        a = ref.update(frame([0.1 * k, 0.0], [1.0, 0.0]))
+        b = ctl.update(frame([0.1 * k, 0.0], [1.0, 0.0], held=NAN2))
+        assert b.u.tolist() == a.u.tolist() and b.write == [True, True]
+
+
+def test_reconnect_takes_the_output_from_the_device_again() -> None:
+    ctl = started()
+    for _ in range(3):
+        before = ctl.update(frame([0.2, -0.1], [1.0, 0.0], held=(0.0, 0.0)))
+    ctl.reinitialise(0)  # its driver connected again: the device may hold another value
+    out = ctl.update(frame([0.2, -0.1], [1.0, 0.0], held=(0.5, before.u[1] + 1.0)))
+    assert out.initialised == ["readback", ""]
+    assert out.u[0] == pytest.approx(0.5 + KI[0] * 0.8)  # from the device's value, bumplessly
+    assert out.u[1] == pytest.approx(before.u[1] + KI[1] * 0.1)  # the other loop carries on
+    ctl.reinitialise(1)
+    assert ctl.update(frame([0.2, -0.1], [1.0, 0.0], held=NAN2)).states[1] is LoopState.INIT  # no readback: hold

@@ -132,3 +132,21 @@ def test_bad_tunings_rejected() -> None:
         Tunings(1.0, 0.0)
     with pytest.raises(ValueError):
         Tunings(math.inf, 1.0)
+
+
+def test_initialisation_from_a_held_output_is_bumpless_and_rate_limited_from_it() -> None:
+    """A restart: the device holds 1.2, the PID was built at initial_output 0. Tracking the
+    held value back-calculates the integrator from it: the first AUTO output is the held
+    value plus one sample of integral action (no proportional kick), within one rate step,
+    and a feed-forward share (the network's Un) is taken out of the integrator, not added."""
+    kc, ti = 0.5, 4 * MIN
+    free = PID(Tunings(kc, ti), MIN, out_min=-2, out_max=2)
+    free.track(1.2)
+    assert free.update(1.0, 0.4) == pytest.approx(1.2 + kc * MIN / ti * 0.6)
+    limited = PID(Tunings(kc, ti), MIN, out_min=-2, out_max=2, rate_limit=0.01 / MIN)
+    limited.track(1.2)
+    assert limited.update(5.0, 0.0) == pytest.approx(1.2 + 0.01)  # the rate limit applies from the held value
+    shared = PID(Tunings(kc, ti), MIN, out_min=-2, out_max=2)
+    shared.track(1.2)
+    u = shared.update(1.0, 0.4, ff=0.3)
+    assert u == pytest.approx(1.2 + kc * MIN / ti * 0.6) and shared.ff == 0.3  # the total starts at 1.2
