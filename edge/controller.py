@@ -15,6 +15,8 @@ Per-loop state, as an operator sees it:
   returns to AUTO bumplessly (from the output it holds) when the input is good again;
 * ``INIT``      the loop does not know the output the device holds (at start, or after
   its driver reconnected, without a usable readback) and writes nothing until it does.
+  An uninitialised loop whose inputs are bad is in FAILSAFE as any other, but holds by
+  writing nothing (a fail-safe ``value`` is written); it is initialised all the same.
 
 Start and restart (``Startup``, one per loop; without them every loop starts initialised
 at its PID's ``initial_output``, as the training loop and the benchmarks do). A loop is
@@ -145,7 +147,9 @@ class ControllerOutput:
     un: np.ndarray
     states: list[LoopState] = field(default_factory=list)
     network_on: bool = False
-    write: list[bool] = field(default_factory=list)  # per loop: u[i] is to be written (False in INIT)
+    # per loop: u[i] is to be written; False while the loop does not know its output (INIT, or
+    # FAILSAFE before it was initialised, unless its fail-safe is a configured value)
+    write: list[bool] = field(default_factory=list)
     # per loop, how it was initialised this sample ('' if it was not): readback (from the held
     # value), readback equal (held = the PID's output), release, manual, policy
     initialised: list[str] = field(default_factory=list)
@@ -244,10 +248,10 @@ class MultiLoopController:
         out_ok = [True] * n if frame.out_ok is None else np.asarray(frame.out_ok).tolist()
         init = self.initialised
         new_states = [
-            LoopState.INIT
-            if not init[i]
-            else LoopState.FAILSAFE
+            LoopState.FAILSAFE
             if not (y_good[i] and r_good[i] and out_ok[i])
+            else LoopState.INIT
+            if not init[i]
             else LoopState.MAN
             if manual[i]
             else LoopState.AUTO
@@ -289,10 +293,15 @@ class MultiLoopController:
                 pid.shift_integral(-share)
         y, r = np.asarray(frame.y, dtype=float).tolist(), np.asarray(frame.r, dtype=float).tolist()
         u = [0.0] * n
+        write = [True] * n
         for i, pid in enumerate(pids):
             state = new_states[i]
-            if state is LoopState.INIT:
-                u[i] = pid.output  # not written: the PID is left as it is until initialised
+            if not init[i]:  # the output the device holds is not known: no hold, no law
+                fs = self.failsafes[i]
+                if state is LoopState.FAILSAFE and fs.action is FailSafeAction.VALUE:
+                    u[i] = pid.track(fs.value)  # a configured safe value is written all the same
+                else:
+                    u[i], write[i] = pid.output, False  # left as it is until initialised
                 continue
             if state is LoopState.FAILSAFE:
                 ui = pid.track(self.failsafes[i].output(pid.output))
@@ -327,6 +336,6 @@ class MultiLoopController:
             un=self._un.copy(),
             states=new_states,
             network_on=network_on,
-            write=[s is not LoopState.INIT for s in new_states],
+            write=write,
             initialised=initialised_how,
         )

@@ -41,7 +41,7 @@ from edge.commands import (
     TuningControl,
 )
 from edge.config import AppConfig
-from edge.controller import ControllerOutput, LoopState, MultiLoopController, NeuralAugment
+from edge.controller import ControllerOutput, FailSafeAction, LoopState, MultiLoopController, NeuralAugment
 from edge.errors import EdgeError
 from edge.frame import FrameBuilder, LoopSignals, TagPolicy
 from edge.frozen import FrozenWatch
@@ -494,6 +494,7 @@ class ControlApp:
                     ti=pid.tunings.ti,
                     td=pid.tunings.td,
                     write_failures=self.io.consecutive_refusals.get(loop.out, 0),
+                    initialised=out.initialised[i] if out.initialised else "",
                 )
             )
         stats = self.stats
@@ -544,13 +545,14 @@ class ControlApp:
     # ------------------------------------------------------------ start and end
 
     def safe_outputs(self) -> dict[str, float]:
-        """Each loop's fail-safe output (hold: the last output); none for a loop still in
-        INIT: it never knew the output the device holds, so it writes nothing, at the end too."""
+        """Each loop's fail-safe output (hold: the last output); no hold for a loop that was
+        never initialised: it does not know the output the device holds, so it writes nothing,
+        at the end too (a configured fail-safe value it writes)."""
         ctl = self.controller
         return {
             loop.out: fs.output(pid.output)
             for pid, fs, loop, known in zip(ctl.pids, ctl.failsafes, self.loops, ctl.initialised)
-            if known
+            if known or fs.action is FailSafeAction.VALUE
         }
 
     async def shutdown(self) -> None:
@@ -568,7 +570,7 @@ class ControlApp:
         elif values:
             log.info("safe outputs written: %s", ", ".join(f"{k}={v:.4g}" for k, v in values.items()))
         else:
-            log.info("no safe outputs written: every loop is still in INIT")
+            log.info("no safe outputs written: no loop knows the output its device holds (INIT)")
 
     def ise(self) -> dict[str, float]:
         """ISE per controlled variable over good samples: sum e^2 * period, time in minutes."""

@@ -60,6 +60,9 @@ class LoopSnapshot:
     ti: float  # seconds
     td: float  # seconds
     write_failures: int  # consecutive refused writes of OUT
+    # how the loop took its output this sample ('' if it did not): readback, readback equal,
+    # release, manual, policy (at start and after a reconnect of its driver; edge.controller)
+    initialised: str = ""
 
 
 @dataclass(frozen=True, slots=True)

@@ -9,7 +9,16 @@ import numpy as np
 import pytest
 from conftest import MIN, paper_pi
 
-from edge.controller import FailSafe, Frame, LoopState, MultiLoopController, NeuralInputs, Startup, StartupPolicy
+from edge.controller import (
+    FailSafe,
+    FailSafeAction,
+    Frame,
+    LoopState,
+    MultiLoopController,
+    NeuralInputs,
+    Startup,
+    StartupPolicy,
+)
 from edge.pid import PID, Tunings
 
 KI = np.array([0.2 / 4.44, -0.04 / 2.67])  # Kc*T/tauI at 1 min
@@ -162,10 +171,12 @@ def test_the_network_share_does_not_bump_the_start() -> None:
 
 def test_without_readback_hold_writes_nothing_until_released() -> None:
     ctl = started()
-    for good in ((True, True), (False, True)):  # a bad PV too: still INIT, nothing written
-        out = ctl.update(frame([0.2, -0.1], [1.0, 0.0], good=good, held=NAN2))
-        assert out.states == [LoopState.INIT, LoopState.INIT] and out.write == [False, False]
-        assert [p.output for p in ctl.pids] == [0.0, 0.0] and np.all(np.isfinite(out.u))
+    out = ctl.update(frame([0.2, -0.1], [1.0, 0.0], held=NAN2))
+    assert out.states == [LoopState.INIT, LoopState.INIT] and out.write == [False, False]
+    out = ctl.update(frame([0.2, -0.1], [1.0, 0.0], good=(False, True), held=NAN2))
+    assert out.states == [LoopState.FAILSAFE, LoopState.INIT]  # a bad PV: fail-safe, holding by writing nothing
+    assert out.write == [False, False] and np.all(np.isfinite(out.u))
+    assert [p.output for p in ctl.pids] == [0.0, 0.0]
     ctl.release(0)  # from its own output (initial_output), bumplessly: the PID had waited
     ctl.release(1, 0.4)
     out = ctl.update(frame([0.2, -0.1], [1.0, 0.0], held=NAN2))
@@ -209,3 +220,12 @@ def test_reconnect_takes_the_output_from_the_device_again() -> None:
     assert out.u[1] == pytest.approx(before.u[1] + KI[1] * 0.1)  # the other loop carries on
     ctl.reinitialise(1)
     assert ctl.update(frame([0.2, -0.1], [1.0, 0.0], held=NAN2)).states[1] is LoopState.INIT  # no readback: hold
+
+
+def test_a_failsafe_value_is_written_before_the_loop_is_initialised() -> None:
+    pids = [PID(Tunings(0.2, 4.44 * MIN), MIN, out_min=-1.9, out_max=1.9) for _ in range(2)]
+    ctl = MultiLoopController(pids, [FailSafe(FailSafeAction.VALUE, -0.5), FailSafe()], None, [Startup()] * 2)
+    out = ctl.update(frame([0.2, -0.1], [1.0, 0.0], good=(False, False), held=NAN2))
+    assert out.states == [LoopState.FAILSAFE, LoopState.FAILSAFE]
+    assert out.write == [True, False] and out.u[0] == -0.5  # the configured safe value; no hold of an unknown output
+    assert ctl.initialised == [False, False]

@@ -160,3 +160,16 @@ def test_edge_run_release_starts_a_loop_without_readback_from_its_initial_output
     assert summary["init_samples"] == {"top": 0, "bottom": 5}
     wrong = subprocess.run([*cmd[:-1], "nope"], capture_output=True, text=True, cwd=ROOT, timeout=60)
     assert wrong.returncode == 2 and "--release nope: no such loop" in wrong.stderr, wrong.stderr
+
+
+def test_with_the_network_on_the_total_output_starts_at_the_held_value() -> None:
+    """initial_output 0.5 / -0.3 but the plant holds 0: the loops start from 0, and the
+    network's share (LEARNING from fresh weights: Un != 0) does not add to the first write."""
+    data = yaml.safe_load((ROOT / "config" / "woodberry-neural.yaml").read_text())
+    data["neural"]["checkpoint"] = None
+    for loop, start in zip(data["loops"], (0.5, -0.3)):
+        loop["initial_output"] = start
+    tr = run_app(parse_config(data, source="test"), scenario="servo", duration=3 * 60).trend
+    assert tr["network"][0] == "LEARNING" and abs(tr["u1_n"][0]) > 1e-5 and abs(tr["u2_n"][0]) > 1e-5
+    assert tr["u1"][0] == pytest.approx(0.0 + KI1 * (tr["r_y1"][0] - tr["y1"][0]), abs=1e-12)
+    assert tr["u2"][0] == pytest.approx(0.0, abs=1e-12)  # e2 = 0: no integral step either

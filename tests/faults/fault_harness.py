@@ -168,6 +168,7 @@ class Row:
     pv_q: tuple[str, ...]
     reasons: tuple[str, ...]
     refusals: tuple[int, ...]
+    inits: tuple[str, ...] = ()  # per loop: how it took its output this sample ('' if it did not)
 
 
 class Tape:
@@ -190,6 +191,7 @@ class Tape:
                 tuple(lp.pv_quality.value for lp in snap.loops),
                 tuple(lp.failsafe_reason for lp in snap.loops),
                 tuple(lp.write_failures for lp in snap.loops),
+                tuple(lp.initialised for lp in snap.loops),
             )
         )
         for step in self.every:
@@ -236,7 +238,8 @@ class LogTap(logging.Handler):
 
 class FaultBank(RegisterBank):
     """A register bank laid out as config/woodberry-modbus.yaml, that fails chosen requests
-    (``fail[table] = n``: the next n requests on that table answer ILLEGAL_ADDRESS) and
+    (``fail[table] = n``: the next n requests on that table answer ILLEGAL_ADDRESS; on
+    ``holding`` the next n writes: the readback's reads of the outputs pass) and
     records every accepted write of u1 / u2 as (monotonic time, name, value)."""
 
     def __init__(self, port: int) -> None:
@@ -272,7 +275,7 @@ class FaultBank(RegisterBank):
         self, fc: int, start: int, address: int, count: int, registers: list[int], values: Any
     ) -> ExcCodes | None:
         table = self._fc_table.get(fc)
-        if table is not None and self.fail.get(table, 0) > 0:
+        if table is not None and self.fail.get(table, 0) > 0 and (table != "holding" or values is not None):
             self.fail[table] -= 1
             self.requests += 1
             return ExcCodes.ILLEGAL_ADDRESS
@@ -487,9 +490,16 @@ def analyse(
     index = {name: i for i, name in enumerate(outs)}
 
     def held_at(k: int, i: int) -> float | None:
-        """Loop i's output in the sample before the fail-safe episode that holds sample k."""
+        """Loop i's output in the sample before the fail-safe episode that holds sample k; or,
+        where the loop took the device's value during the episode (after a reconnect, from
+        the readback: a restarted device may hold another), the value it took then."""
         start = k
-        while start - 1 in by_k and by_k[start - 1].modes[i] == "FAILSAFE":
+        while True:
+            row = by_k.get(start)
+            if row is not None and row.inits and row.inits[i].startswith("readback") and math.isfinite(row.outs[i]):
+                return row.outs[i]
+            if not (start - 1 in by_k and by_k[start - 1].modes[i] == "FAILSAFE"):
+                break
             start -= 1
         prev = by_k.get(start - 1)
         return None if prev is None else prev.outs[i]
@@ -524,10 +534,15 @@ def analyse(
     if fs:
         back = next((r.k for r in rows if r.k > fs[-1] and "FAILSAFE" not in r.modes), None)
         if back is not None:
-            window = [by_k[k] for k in range(back - 1, back + 3) if k in by_k]
-            recovery = max(
-                (abs(a - b) for r0, r1 in zip(window, window[1:]) for a, b in zip(r1.outs, r0.outs)), default=0.0
-            )
+            # per output, its values written from the last one before the recovery to the third
+            # after it (a loop that did not know its device's output wrote nothing: NaN, skipped)
+            steps = []
+            for i in range(len(rows[0].outs)):
+                before_back = [r.outs[i] for r in rows if r.k < back and math.isfinite(r.outs[i])][-1:]
+                seq = before_back + [by_k[k].outs[i] for k in range(back, back + 3) if k in by_k]
+                seq = [v for v in seq if math.isfinite(v)]
+                steps += [abs(b - a) for a, b in zip(seq, seq[1:])]
+            recovery = max(steps, default=0.0)
     exit_code = 1 if result is not None and result.never_connected else 0
     return Outcome(
         driver,
