@@ -190,7 +190,10 @@ async def test_node_outage_failsafe_at_once_and_bumpless_return() -> None:
     k1 = int(np.argmax(t >= 303))
     for u, y, r, kc, ti in (("u1", "y1", "r_y1", 0.2, 4.44), ("u2", "y2", "r_y2", -0.04, 2.67)):
         e = tr[r][k1] - tr[y][k1]
-        assert abs(tr[u][k1] - tr[u][k1 - 1]) <= abs(kc / ti * e) + 1e-12, u  # integral step only, no P kick
+        # from the value the node holds (readback after the reconnect): its last output before
+        # the outage, as the fail-safe value's writes were refused while the node was away
+        held = tr[u][k0 - 1]
+        assert abs(tr[u][k1] - held) <= abs(kc / ti * e) + 1e-12, u  # integral step only, no P kick
     assert len(np.unique(tr["u1"][k1:])) > 10  # controlling again
 
 
