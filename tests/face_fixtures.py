@@ -45,8 +45,8 @@ def config_text(tmp_path: Path, face_extra: str = "", faults: str = "[]", top_ex
           y1: {{driver: plant, address: y1, unit: mol%, limits: [-20, 20]}}
           y2: {{driver: plant, address: y2, unit: mol%, limits: [-20, 20]}}
           d: {{driver: plant, address: d, unit: lb/min}}
-          u1: {{driver: plant, address: u1, writable: true, unit: lb/min, limits: [-1.9, 1.9]}}
-          u2: {{driver: plant, address: u2, writable: true, unit: lb/min, limits: [-1.7, 1.7]}}
+          u1: {{driver: plant, address: u1, writable: true, readback: true, unit: lb/min, limits: [-1.9, 1.9]}}
+          u2: {{driver: plant, address: u2, writable: true, readback: true, unit: lb/min, limits: [-1.7, 1.7]}}
         loops:
           - {{name: top, pv: y1, sp: 0.0, out: u1, kc: 0.2, ti: 4.44 min}}
           - {{name: bottom, pv: y2, sp: 0.0, out: u2, kc: -0.04, ti: 2.67 min}}

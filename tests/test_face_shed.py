@@ -94,7 +94,7 @@ async def test_the_edge_writes_its_counter_to_a_dcs_tag(tmp_path: Path) -> None:
             channels: [[{gain: 1.0, tau: 5 min, delay: 1 min}, null]]
     tags:
       y1: {driver: plant, address: y1, limits: [-20, 20]}
-      u1: {driver: plant, address: u1, writable: true, limits: [-5, 5]}
+      u1: {driver: plant, address: u1, writable: true, readback: true, limits: [-5, 5]}
       hb: {driver: plant, address: hb, writable: true, limits: [0, 9]}
     loops:
       - {name: top, pv: y1, sp: 0.0, out: u1, kc: 0.2, ti: 4 min}

@@ -189,6 +189,6 @@ def test_summary_json_holds_the_coverage(tmp_path: Path) -> None:
     cfg = parse_config(data, source="test")
     result = asyncio.run(run_async(cfg, clock=SimClock(), duration=10 * MIN, out_dir=tmp_path))
     cov = json.loads((tmp_path / "summary.json").read_text())["ise_coverage"]
-    assert cov["y2"] == {"good": 10, "of": 10, "failsafe": 0, "complete": True}
+    assert cov["y2"] == {"good": 10, "of": 10, "failsafe": 0, "init": 0, "complete": True}
     assert cov["y1"]["of"] == 10 and cov["y1"]["good"] < 10 and not cov["y1"]["complete"]
     assert cov == result.ise_coverage() and np.isfinite(result.ise["y1"])

@@ -57,6 +57,8 @@ def _unit(n: int, m: int, neural: dict[str, Any]) -> dict[str, Any]:
 def test_every_preset_validates_and_runs_on_any_unit(preset: str, n: int, m: int) -> None:
     cfg = parse_config(_unit(n, m, {"preset": preset}), source=f"unit{n}x{m}.yaml")
     ctl = ControlApp(cfg, SimClock(), {}).controller  # what `edge run` builds, network included
+    for i in range(n):  # these frames carry no readback: started as from a plant holding initial_output
+        ctl.release(i)
     aug = ctl.neural
     assert aug is not None and aug.n_loops == n and aug.n_disturbances == m
     plant_opts = driver_options(cfg)["plant"].plant

@@ -54,6 +54,8 @@ def _run_path_controller(cfg: AppConfig):  # type: ignore[no-untyped-def]
     """The controller object `edge run` builds (no driver needed to construct it)."""
     ctl = ControlApp(cfg, SimClock(), {}).controller
     assert ctl.neural is None
+    for i in range(len(ctl.pids)):  # started as edge run's plant would: it holds initial_output
+        ctl.release(i)  # (these frames carry no readback; before the first update: the PID untouched)
     return ctl
 
 
