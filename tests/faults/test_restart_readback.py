@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+import pytest
 import yaml
 from fault_harness import ROOT, SERVE_LOGGED, _PeerProcess, free_port, modbus_config_data, servo_plant_yaml
 from proc_harness import Controller
@@ -65,6 +66,26 @@ def _config(tmp: Path, port: int, **startup: Any) -> Path:
     return path
 
 
+def _held_after_a_tick(port: int) -> dict[str, float]:
+    """u1, u2 as the server's holding registers hold them, read once its counter k moved."""
+    from fault_harness import from_f32
+    from pymodbus.client import ModbusTcpClient
+
+    client = ModbusTcpClient("127.0.0.1", port=port, timeout=2)
+    try:
+        assert client.connect()
+
+        def k() -> list[int]:
+            return list(client.read_input_registers(14, count=2, device_id=1).registers)
+
+        first = k()
+        _wait("the plant server's counter k to advance", lambda: k() != first, timeout=10.0)
+        regs = client.read_holding_registers(0, count=4, device_id=1).registers
+        return {"u1": from_f32(regs[0:2]), "u2": from_f32(regs[2:4])}
+    finally:
+        client.close()
+
+
 def _wait(what: str, ok: Any, timeout: float = 30.0) -> None:
     deadline = time.monotonic() + timeout
     while not ok():
@@ -94,19 +115,20 @@ def test_sigkill_then_restart_starts_from_the_held_outputs(tmp_path: Path) -> No
         first.signal(signal.SIGKILL)
         assert first.proc.wait(timeout=10) == -signal.SIGKILL
         first.finish(timeout=10)
-        killed = time.monotonic()
-        before = server.writes()
-        held = {n: v for _, n, v in before}  # the last value of each output the device took
-        assert set(held) == {"u1", "u2"}, before[-4:]
 
+        # what the device holds, read from it: once its sample counter has advanced, anything
+        # the dead process had sent is served (a write in flight is logged before this)
+        held_regs = _held_after_a_tick(server.port)
+        restarted = time.monotonic()
         second = Controller(cfg, out)  # the same command
         second.wait_for_line("running:")
-        _wait(
-            "a write of u1 and u2 after the restart",
-            lambda: {n for _, n, _ in server.writes()[len(before) :]} >= {"u1", "u2"},
-        )
-        after = server.writes()[len(before) :]
-        first_after = {n: next(v for _, m, v in after if m == n) for n in ("u1", "u2")}
+
+        def after() -> list[tuple[float, str, float]]:
+            return [w for w in server.writes() if w[0] > restarted]
+
+        _wait("a write of u1 and u2 after the restart", lambda: {n for _, n, _ in after()} >= {"u1", "u2"})
+        held = {n: v for t, n, v in server.writes() if t < restarted}  # the last value the device took
+        first_after = {n: next(v for _, m, v in after() if m == n) for n in ("u1", "u2")}
         second.signal(signal.SIGTERM)
         rc, _, stderr = second.finish(timeout=30)
         second = None
@@ -116,7 +138,8 @@ def test_sigkill_then_restart_starts_from_the_held_outputs(tmp_path: Path) -> No
                 ctl.proc.kill()
                 ctl.proc.wait(10)
         server.stop()
-    assert all(t > killed for t, _, _ in after)
+    print(f"held {held}, first writes after the restart {first_after}, rate step {STEP:g}")  # shown with -s
+    assert held_regs == pytest.approx(held, abs=1e-7)  # the log's last writes are what the device holds
     for name in ("u1", "u2"):
         assert math.isfinite(first_after[name])
         assert abs(first_after[name] - held[name]) <= STEP + 1e-6, (name, held[name], first_after[name])
