@@ -107,12 +107,17 @@ async def until(cond: Callable[[], Any], what: str, timeout: float = 10.0) -> No
 
 @asynccontextmanager
 async def face_rig(
-    tmp_path: Path, face_extra: str = "", faults: str = "[]", trust: bool = True, top_extra: str = ""
+    tmp_path: Path,
+    face_extra: str = "",
+    faults: str = "[]",
+    trust: bool = True,
+    top_extra: str = "",
+    edit: Callable[[str], str] = lambda text: text,
 ) -> AsyncIterator[Rig]:
     for name, pw in PASSWORDS.items():
         add_user(tmp_path / "users.txt", name, ROLES[name], pw)
     path = tmp_path / "cfg.yaml"
-    path.write_text(config_text(tmp_path, face_extra, faults, top_extra), encoding="utf-8")
+    path.write_text(edit(config_text(tmp_path, face_extra, faults, top_extra)), encoding="utf-8")
     cfg = load_config(path)
     clock = SimClock()
     app = ControlApp(cfg, clock, build_drivers(cfg, clock))

@@ -536,3 +536,29 @@ async def test_the_re_commissioning_phase_adoptions_and_last_result(tmp_path: Pa
         for p in RECOMMISSION_PHASES:
             assert _metric(text, f'edge_network_recommission_phase{{phase="{p}"}}') == (1.0 if p == "idle" else 0.0)
         assert _metric(text, "edge_network_recommission_adoptions") == 1.0
+
+
+async def test_a_loop_holding_at_start_is_init_on_the_face(tmp_path: Path) -> None:
+    """A loop that cannot read its output back starts in INIT (writing nothing): the face
+    publishes it as LoopMode INIT, every sample, without an error; MAN with an output
+    written releases it."""
+
+    def no_readback(text: str) -> str:
+        return text.replace("readback: true, unit: lb/min, limits: [-1.9, 1.9]", "unit: lb/min, limits: [-1.9, 1.9]")
+
+    async with face_rig(tmp_path, edit=no_readback) as rig, client_for(rig, "otto") as client:
+        await rig.step(2)
+        assert rig.app.last_snapshot is not None and rig.app.last_snapshot.loops[0].mode == "INIT"
+        assert MODES[await (await node(client, "Edge.Loops.top.MODE")).read_value()] == "INIT"
+        assert MODES[await (await node(client, "Edge.Loops.bottom.MODE")).read_value()] == "AUTO"
+        strings = await (
+            await client.get_node(await (await node(client, "Edge.Loops.top.MODE")).read_data_type()).get_child(
+                ua.QualifiedName("EnumStrings", 0)
+            )
+        ).read_value()
+        assert [t.Text for t in strings] == list(MODES)
+        await (await node(client, "Edge.Loops.top.MODE")).write_value(ua.Variant(1, ua.VariantType.Int32))
+        await (await node(client, "Edge.Loops.top.OUT")).write_value(ua.Variant(0.3, ua.VariantType.Double))
+        await rig.step(1)
+        assert MODES[await (await node(client, "Edge.Loops.top.MODE")).read_value()] == "MAN"
+        assert await (await node(client, "Edge.Loops.top.OUT")).read_value() == pytest.approx(0.3)

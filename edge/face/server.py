@@ -55,7 +55,9 @@ NAMESPACE_URI = "urn:edge-controller:face"
 APPLICATION_URI = "urn:edge-controller:face:server"
 ENDPOINT_PATH = "/edge/face"
 ROOT = "Edge"
-MODES = ("AUTO", "MAN", "FAILSAFE")
+#: LoopMode's values; INIT: a loop that could not read its output back at start, writing
+#: nothing until released (docs/CONFIG.md, "Start and restart"). Written: AUTO or MAN only.
+MODES = ("AUTO", "MAN", "FAILSAFE", "INIT")
 NETWORK_STATES = ("NONE", "OFF", "FROZEN", "LEARNING")
 UNECE_URI = "http://www.opcfoundation.org/UA/units/un/cefact"
 
