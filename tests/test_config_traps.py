@@ -232,8 +232,9 @@ def test_a_readback_tolerance_below_half_a_count_is_refused_with_its_line() -> N
 
 class _Injector:
     """An observer that, after the outputs of sample ``at`` are written, sets the holding
-    register one count (then, at ``at2``, 400 counts) away from what the controller wrote: a
-    second writer on the device. Keeps every snapshot."""
+    register one count (then, at ``at2``, 400 counts) above what the controller wrote: a
+    second writer on the device (above: the loop starts from the device's 0, so below would
+    leave the tag's limits, a BAD readback rather than a mismatch). Keeps every snapshot."""
 
     def __init__(self, bank: RegisterBank, at: int, at2: int) -> None:
         self.bank, self.at, self.at2 = bank, at, at2
@@ -247,7 +248,7 @@ class _Injector:
         if snap.k == self.at:
             self.bank.set_registers("holding", 0, [held + 1])
         if snap.k == self.at2:
-            self.bank.set_registers("holding", 0, [held - 400])
+            self.bank.set_registers("holding", 0, [held + 400])
 
     def close(self) -> None:
         pass
