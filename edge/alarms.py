@@ -14,6 +14,20 @@ from edge.snapshot import Alarm
 
 log = logging.getLogger("edge.alarms")
 
+#: what the runtime's alarm keys name ("failsafe.top" is loop top's), a field of the JSON log
+_SUBJECT = {"failsafe": "loop", "write": "tag", "readback": "tag", "driver": "driver"}
+
+
+def _fields(key: str, event: str, t: float | None) -> dict[str, object]:
+    """The log record's fields of an alarm (edge/logs.py EXTRA_FIELDS)."""
+    kind, _, name = key.partition(".")
+    fields: dict[str, object] = {"event": event, "alarm": key}
+    if kind in _SUBJECT and name:
+        fields[_SUBJECT[kind]] = name
+    if t is not None:
+        fields["run_time_s"] = t
+    return fields
+
 
 class AlarmSet:
     def __init__(self) -> None:
@@ -30,18 +44,20 @@ class AlarmSet:
             return
         self._active[key] = Alarm(key, text, t)
         self.raised_total += 1
-        log.warning("ALARM %s%s", f"{when} " if when else "", text)
+        log.warning("ALARM %s%s", f"{when} " if when else "", text, extra=_fields(key, "alarm_raised", t))
 
-    def clear(self, key: str, when: str = "") -> None:
+    def clear(self, key: str, when: str = "", t: float | None = None) -> None:
         alarm = self._active.pop(key, None)
         if alarm is not None:
-            log.info("alarm cleared %s%s", f"{when} " if when else "", alarm.text)
+            log.info(
+                "alarm cleared %s%s", f"{when} " if when else "", alarm.text, extra=_fields(key, "alarm_cleared", t)
+            )
 
     def update(self, key: str, condition: bool, text: str, t: float, when: str = "") -> None:
         if condition:
             self.set(key, text, t, when)
         else:
-            self.clear(key, when)
+            self.clear(key, when, t)
 
     @property
     def active(self) -> tuple[Alarm, ...]:

@@ -8,7 +8,6 @@ Every user error is one clear message on stderr, never a traceback.
 from __future__ import annotations
 
 import argparse
-import logging
 import sys
 from collections.abc import Callable, Sequence
 from typing import Any, NoReturn
@@ -17,6 +16,7 @@ from edge import __version__
 from edge.cli_args import duration as duration_arg
 from edge.cli_args import number
 from edge.errors import ConfigError, EdgeError, ScenarioError
+from edge.logs import add_logging_arguments, configured_logging, options_from_args
 
 EXIT_OK, EXIT_RUNTIME, EXIT_USAGE = 0, 1, 2
 
@@ -36,7 +36,7 @@ _speed_arg = number(0.0, inclusive=True, what="speed")
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="edge", description="Industrial edge controller: multi-loop PI + online neural control.")
     parser.add_argument("--version", action="version", version=f"edge {__version__}")
-    parser.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    add_logging_arguments(parser)  # --log-level, --log-format, --log-file, ... (edge/logs.py)
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     run = sub.add_parser("run", help="run the controller")
@@ -156,29 +156,15 @@ def ise_line(name: str, value: float, coverage: dict[str, Any], unit: str) -> st
 COMMANDS = {"run": cmd_run, "validate": cmd_validate}
 
 
-#: the protocol stacks' loggers: at INFO asyncua alone logs a ~2 kB PublishResult every sample
-_LIBRARIES = ("asyncua", "pymodbus", "can", "websockets")
-
-
-def setup_logging(level_name: str) -> None:
-    """The root logger at ``level_name``; the protocol stacks' own loggers from WARNING up
-    unless DEBUG is asked, so `--log-level INFO` shows the controller's events only."""
-    level = getattr(logging, level_name)
-    logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    if level > logging.DEBUG:
-        for name in _LIBRARIES:
-            logging.getLogger(name).setLevel(max(level, logging.WARNING))
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    setup_logging(args.log_level)
     handler = COMMANDS.get(args.command) or getattr(args, "handler", None)
     if handler is None:
         parser.error(f"unknown command {args.command!r}")
     try:
-        return int(handler(args))
+        with configured_logging(options_from_args(args)):
+            return int(handler(args))
     except (ConfigError, ScenarioError) as exc:
         print(f"edge: {exc}", file=sys.stderr)
         return EXIT_USAGE

@@ -237,6 +237,17 @@ class OperatorState:
             _show(o.old),
             _show(o.new),
             result,
+            extra={  # the JSON log's fields (edge/logs.py); "network" is no loop
+                "event": "command",
+                "run_time_s": t,
+                "command": c.kind.value,
+                "source": c.source,
+                "user": c.user,
+                "target": c.target,
+                "accepted": o.accepted,
+                "reason": o.reason,
+                **({} if c.target == "network" else {"loop": c.target}),
+            },
         )
         if self.audit_file is None:
             return

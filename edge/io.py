@@ -208,5 +208,6 @@ class TagIO:
         self.stats.refused_by_tag[name] = self.stats.refused_by_tag.get(name, 0) + 1
         self.consecutive_refusals[name] = before + 1
         if self.last_refusal.get(name) != result.reason:
-            log.warning("write of %s = %.6g refused: %s", name, value, result.reason)
+            fields = {"event": "write_refused", "tag": name, "reason": result.reason}  # edge/logs.py
+            log.warning("write of %s = %.6g refused: %s", name, value, result.reason, extra=fields)
         self.last_refusal[name] = result.reason

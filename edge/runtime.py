@@ -313,7 +313,7 @@ class ControlApp:
             (extras.reasons[i] or "output not finite or outside limits") if s is LoopState.FAILSAFE else ""
             for i, s in enumerate(out.states)
         ]
-        self._log_states(out, reasons, when)
+        self._log_states(out, reasons, t, when)
         self._update_alarms(mismatches, reasons, t, when)
         good = frame.y_good & frame.r_good
         self._sq += np.where(good, (frame.r - frame.y) ** 2, 0.0)
@@ -323,13 +323,30 @@ class ControlApp:
         self.last_snapshot = snap
         self.observers.on_snapshot(snap)
 
-    def _log_states(self, out: ControllerOutput, reasons: list[str], when: str) -> None:
+    def _log_states(self, out: ControllerOutput, reasons: list[str], t: float, when: str) -> None:
         for i, loop in enumerate(self.loops):
             state = out.states[i]
             if state is not self._states[i] or (state is LoopState.FAILSAFE and reasons[i] != self._reasons[i]):
                 level = logging.WARNING if state is LoopState.FAILSAFE else logging.INFO
                 why = f" ({reasons[i]})" if reasons[i] else ""
-                log.log(level, "%s loop %s: %s -> %s%s", when, loop.name, self._states[i].value, state.value, why)
+                fields = {
+                    "event": "loop_state",
+                    "run_time_s": t,
+                    "loop": loop.name,
+                    "state": state.value,
+                    "previous_state": self._states[i].value,
+                    "reason": reasons[i],
+                }  # the JSON log's fields (edge/logs.py)
+                log.log(
+                    level,
+                    "%s loop %s: %s -> %s%s",
+                    when,
+                    loop.name,
+                    self._states[i].value,
+                    state.value,
+                    why,
+                    extra=fields,
+                )
         self._states = list(out.states)
         self._reasons = reasons
 
