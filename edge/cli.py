@@ -67,11 +67,12 @@ def _extra_command_hooks() -> list[Callable[[Any], None]]:
     """Subcommands from their own modules (plant servers, training, certificates), imported
     here so ``edge --help`` stays quick and each module stays small."""
     from edge.cli_certs import add_certs_commands
+    from edge.cli_service import add_service_commands
     from edge.cli_sim import add_sim_commands
     from edge.cli_train import add_train_commands
     from edge.face.cli import add_face_commands
 
-    return [add_sim_commands, add_train_commands, add_certs_commands, add_face_commands]
+    return [add_sim_commands, add_train_commands, add_certs_commands, add_face_commands, add_service_commands]
 
 
 def cmd_validate(args: argparse.Namespace) -> int:
