@@ -235,6 +235,23 @@ def _formatter(fmt: str, journal: bool) -> logging.Formatter:
 # ---------------------------------------------------------------- installing
 
 
+class CurrentStderr(logging.StreamHandler):
+    """A handler on ``sys.stderr`` as it is at each record, not as it was at start: while
+    the progress bar runs, rich puts a proxy there that prints each line above the bar
+    (through the saved stream a log line was glued to the bar's line)."""
+
+    def __init__(self) -> None:
+        super().__init__(sys.stderr)
+
+    @property
+    def stream(self) -> TextIO:
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, value: TextIO) -> None:  # StreamHandler.__init__ sets it; sys.stderr rules
+        pass
+
+
 def _open_file(options: LogOptions) -> logging.Handler:
     """The rotating file handler, opened now so a path that cannot be written is one
     clear line before anything runs."""
@@ -253,15 +270,14 @@ def _open_file(options: LogOptions) -> logging.Handler:
 def configured_logging(options: LogOptions, stream: TextIO | None = None) -> Iterator[list[logging.Handler]]:
     """Log as ``options`` say while the block runs (to ``stream``, default stderr), then
     put back the levels and handlers found. Yields the handlers installed."""
-    stream = stream if stream is not None else sys.stderr
     level = getattr(logging, options.level)
     root, own = logging.getLogger(), logging.getLogger("edge")
     saved = (root.level, own.level)
     handlers: list[logging.Handler] = []
     if options.file is not None:
         handlers.append(_open_file(options))
-    console = logging.StreamHandler(stream)
-    console.setFormatter(_formatter(options.format, journal=stream_is_journal(stream)))
+    console = CurrentStderr() if stream is None else logging.StreamHandler(stream)
+    console.setFormatter(_formatter(options.format, journal=stream_is_journal(stream or sys.stderr)))
     handlers.insert(0, console)
     root.setLevel(level if level <= logging.DEBUG else max(level, logging.WARNING))
     own.setLevel(level)

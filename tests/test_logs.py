@@ -221,3 +221,14 @@ def test_levels_by_command_and_libraries_held_at_warning() -> None:
             assert logging.getLogger("edge.runtime").getEffectiveLevel() == getattr(logging, level)
             assert logging.getLogger("asyncua.client").getEffectiveLevel() == library
     assert (logging.getLogger().level, logging.getLogger("edge").level) == before
+
+
+def test_stderr_is_looked_up_at_each_record(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The progress bar (rich) swaps sys.stderr for a proxy that prints lines above the bar;
+    a record logged after that goes to the proxy, not to the stream found at start (where
+    it was glued to the bar's line on a terminal)."""
+    with configured_logging(LogOptions(level="INFO")):
+        later = io.StringIO()
+        monkeypatch.setattr(sys, "stderr", later)
+        logging.getLogger("edge.test_logs").info("after the bar started")
+    assert "INFO edge.test_logs: after the bar started" in later.getvalue()
