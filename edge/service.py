@@ -17,9 +17,10 @@ What the unit promises (docs/SERVICE.md):
 * hardening that the drivers survive: sockets limited to IP, UNIX, CAN and netlink
   (socketcan needs both), no new privileges, no capabilities, no W+X memory (numpy,
   asyncua's cryptography and ctypes callbacks run under the kernel's PR_SET_MDWE, the
-  same rule, docs/SERVICE.md), kernel and control groups read-only. Not set:
-  ``PrivateDevices`` when a CAN adapter may need /dev (pcan, kvaser, slcan, ...),
-  ``SystemCallFilter`` (not verified here against every driver).
+  same rule, docs/SERVICE.md), system calls limited to systemd's ``@system-service`` set less
+  ``@privileged`` and ``@resources`` (the drivers' closed-loop tests pass under that seccomp filter), kernel and control
+  groups read-only. Not set: ``PrivateDevices`` when a CAN adapter may need /dev (pcan,
+  kvaser, slcan, ...).
 """
 
 from __future__ import annotations
@@ -239,6 +240,10 @@ def render_unit(spec: UnitSpec) -> str:
         "LockPersonality=yes",
         "MemoryDenyWriteExecute=yes",
         "SystemCallArchitectures=native",
+        "# system calls of ordinary services only; any other fails with EPERM instead of killing the controller",
+        "SystemCallFilter=@system-service",
+        "SystemCallFilter=~@privileged @resources",
+        "SystemCallErrorNumber=EPERM",
         "",
         "[Install]",
         "WantedBy=multi-user.target",

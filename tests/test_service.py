@@ -60,6 +60,8 @@ def test_the_unit_of_a_shipped_config(capsys: pytest.CaptureFixture[str]) -> Non
                 "RestrictSUIDSGID", "RestrictNamespaces"):  # fmt: skip
         assert s[key] == ["yes"], key
     assert s["ProtectSystem"] == ["strict"] and s["SystemCallArchitectures"] == ["native"]
+    assert s["SystemCallFilter"] == ["@system-service", "~@privileged @resources"]
+    assert s["SystemCallErrorNumber"] == ["EPERM"]
     assert s["CapabilityBoundingSet"] == [""] and s["WantedBy"] == ["multi-user.target"]
     assert "run.duration" in err  # the shipped HIL config ends by itself: said on stderr, not in the unit
 
