@@ -151,7 +151,8 @@ def spec_for(config: str | Path, user: str = "edge", working_directory: str | Pa
         notes.append(
             "the configuration sets run.duration: the service stops by itself after it (exit 0, not restarted)"
         )
-    read = [Path(command[0]), config_path, *writes]
+    # the entry point, and the code it imports: an editable install (pip -e) runs the checkout's
+    read = [Path(command[0]), Path(__file__).resolve().parent, config_path, *writes]
     home = "read-only" if any(_under(p, h) for p in read for h in _PROTECTED_HOMES) else "yes"
     return UnitSpec(
         config=config_path,
