@@ -155,9 +155,11 @@ def test_edge_train_on_an_older_or_invalid_checkpoint(tmp_path: Path, capsys: py
     from edge.cli import main
 
     code = main(["train", str(tmp_path / "c.yaml"), "--cycles", "1", "--no-progress", "--checkpoint", str(ckpt)])
-    err = capsys.readouterr().err.strip().splitlines()
+    text = capsys.readouterr().err
     assert code != 0 and ckpt.read_bytes() == before  # refused, the checkpoint left as it was
-    assert len(err) == 1 and err[0].startswith("edge: ") and "w.npz: trained_patterns" in err[0]
+    # one error line (the log, on stderr as in a real process, may say more before it)
+    err = [line for line in text.strip().splitlines() if line.startswith("edge: ")]
+    assert len(err) == 1 and "w.npz: trained_patterns" in err[0] and "Traceback" not in text
     assert err[0].endswith("cannot tell which patterns come next; --fresh starts over")
     printed, patterns, done = _train(tmp_path, capsys, "--cycles", "1", "--fresh")
     assert patterns == ["0"] and done == {"1": 1}
