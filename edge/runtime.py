@@ -343,7 +343,7 @@ class ControlApp:
         ]
         waiting = [self._init_reason(i, readings) if s is LoopState.INIT else "" for i, s in enumerate(out.states)]
         self._log_initialised(out, frame.out_held, when)
-        self._log_states(out, [r or w for r, w in zip(reasons, waiting)], when)
+        self._log_states(out, [r or w for r, w in zip(reasons, waiting)], t, when)
         self._update_alarms(mismatches, reasons, t, when, waiting)
         good = frame.y_good & frame.r_good
         self._sq += np.where(good, (frame.r - frame.y) ** 2, 0.0)
@@ -408,14 +408,31 @@ class ControlApp:
                 log.warning("%s loop %s: released by the operator (%s); first output %.6g",
                             when, loop.name, how, out.u[i])  # fmt: skip
 
-    def _log_states(self, out: ControllerOutput, reasons: list[str], when: str) -> None:
+    def _log_states(self, out: ControllerOutput, reasons: list[str], t: float, when: str) -> None:
         for i, loop in enumerate(self.loops):
             state = out.states[i]
             changed_reason = state in (LoopState.FAILSAFE, LoopState.INIT) and reasons[i] != self._reasons[i]
             if state is not self._states[i] or changed_reason:
                 level = logging.WARNING if state in (LoopState.FAILSAFE, LoopState.INIT) else logging.INFO
                 why = f" ({reasons[i]})" if reasons[i] else ""
-                log.log(level, "%s loop %s: %s -> %s%s", when, loop.name, self._states[i].value, state.value, why)
+                fields = {
+                    "event": "loop_state",
+                    "run_time_s": t,
+                    "loop": loop.name,
+                    "state": state.value,
+                    "previous_state": self._states[i].value,
+                    "reason": reasons[i],
+                }  # the JSON log's fields (edge/logs.py)
+                log.log(
+                    level,
+                    "%s loop %s: %s -> %s%s",
+                    when,
+                    loop.name,
+                    self._states[i].value,
+                    state.value,
+                    why,
+                    extra=fields,
+                )
         self._states = list(out.states)
         self._reasons = reasons
 
