@@ -42,8 +42,8 @@ tags:
   y2: {{driver: plant, address: y2, limits: [-20, 20]}}
   r1: {{driver: plant, address: r1}}
   mode_bottom: {{driver: plant, address: r2}}
-  u1: {{driver: plant, address: u1, writable: true, limits: [-1.9, 1.9]}}
-  u2: {{driver: plant, address: u2, writable: true, limits: [-1.7, 1.7]}}
+  u1: {{driver: plant, address: u1, writable: true, readback: true, limits: [-1.9, 1.9]}}
+  u2: {{driver: plant, address: u2, writable: true, readback: true, limits: [-1.7, 1.7]}}
 loops:
   - {{name: top, pv: y1, sp: r1, out: u1, kc: 0.2, ti: 4.44 min}}
   - {{name: bottom, pv: y2, sp: 0.0, out: u2, kc: -0.04, ti: 2.67 min, mode_tag: mode_bottom}}
