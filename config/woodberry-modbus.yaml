@@ -9,12 +9,15 @@
 # With --lockstep the plant advances one sample each time this controller has written
 # u1 and u2, so the run is deterministic; the simulated clock makes it run as fast as
 # `speed` allows. Against a real plant: point host/port at the device, set
-# `clock: wall`, and map the addresses to the device's register list.
+# `clock: wall`, delete `speed` and `peer: lockstep-simulator` (`edge validate` refuses
+# the simulated clock against a device, and a speed on the wall clock), and map the
+# addresses to the device's register list.
 sample_period: 1 min
 
 run:
   duration: 900 min
-  clock: simulated           # lockstep demo; a real plant needs `clock: wall`
+  clock: simulated           # lockstep demo (needs `peer: lockstep-simulator` below); a real plant
+                             # needs `clock: wall` and no `speed`
   speed: 0                   # as fast as the lockstep server answers (900 samples in a few seconds);
                              # `--speed 60` watches it at 60x real time (900 min in 15 min)
   out_dir: runs/modbus
@@ -23,6 +26,8 @@ run:
 drivers:
   plant:
     type: modbus
+    peer: lockstep-simulator  # behind it `edge sim serve --lockstep`, one sample per write: so the
+                              # simulated clock may run it (a real device: delete this line)
     options:
       host: 127.0.0.1
       port: 5020
@@ -42,8 +47,8 @@ tags:
   # the plant's sample counter: unchanged for 3 min while the loops move their outputs is
   # UNCERTAIN, for 6 min BAD; as a run.watchdog tag its BAD fails safe every loop of `plant`
   k:  {driver: plant, address: {table: input, address: 14, type: uint32}, frozen_after: 3 min, description: plant samples advanced}
-  u1: {driver: plant, address: {table: holding, address: 0, type: float32}, writable: true, unit: lb/min, limits: [-1.9, 1.9], description: reflux}
-  u2: {driver: plant, address: {table: holding, address: 2, type: float32}, writable: true, unit: lb/min, limits: [-1.7, 1.7], description: steam}
+  u1: {driver: plant, address: {table: holding, address: 0, type: float32}, writable: true, readback: true, unit: lb/min, limits: [-1.9, 1.9], description: reflux}
+  u2: {driver: plant, address: {table: holding, address: 2, type: float32}, writable: true, readback: true, unit: lb/min, limits: [-1.7, 1.7], description: steam}
 
 loops:
   - name: top

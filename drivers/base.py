@@ -58,6 +58,7 @@ __all__ = [
     "PushedDriver",
     "Quality",
     "Reading",
+    "Resolution",
     "StrictModel",
     "TagBinding",
     "TagError",
@@ -172,15 +173,34 @@ class Capabilities:
     """What the runtime may know about a driver, instead of asking for its class.
 
     ``in_process``: no wire at all (a simulator); a run whose drivers are all in-process
-    may use the simulated clock. ``advances_with_clock``: the process behind it moves
-    with the runtime clock and has a natural length (a simulated scenario), reported by
-    ``run_length()``. ``pushes``: input arrives by itself (a subscription, a bus);
+    may use the simulated clock, a driver with a wire only when the configuration declares
+    its peer a lockstep simulator (``drivers.NAME.peer: lockstep-simulator``): against a
+    device the simulated clock would run the samples back to back, writing each time.
+    ``advances_with_clock``: the process behind it moves with the runtime clock and has a
+    natural length (a simulated scenario), reported by ``run_length()``. ``pushes``: input arrives by itself (a subscription, a bus);
     ``read`` answers from a cache without I/O.
     """
 
     in_process: bool = False
     advances_with_clock: bool = False
     pushes: bool = False
+
+
+@dataclass(frozen=True)
+class Resolution:
+    """How finely the device holds a tag's value, in driver (raw) units: a value written is
+    held within ``step / 2 + relative * |value|`` of it. An integer register or a scaled CAN
+    signal holds whole steps (``step``: 1 count, the signal's factor; the driver rounds to
+    the nearest); a float32 value is rounded to 24 bits (``relative`` 2**-24). The tag layer
+    derives its default readback tolerance from it (docs/CONFIG.md, ``readback_tolerance``)
+    without knowing the protocol. ``Resolution()``: held exactly (as written)."""
+
+    step: float = 0.0
+    relative: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.step) and self.step >= 0 and math.isfinite(self.relative) and self.relative >= 0):
+            raise ValueError("a resolution's step and relative error must be finite and >= 0")
 
 
 @dataclass
@@ -237,6 +257,13 @@ class Driver(ABC):
     def default_limits(cls, options: BaseModel, tags: Sequence[TagBinding]) -> dict[str, tuple[float, float]]:
         """Valid ranges (driver units) the device declares for some tags, e.g. a CAN
         signal's min/max in the database; a tag without ``limits`` takes them."""
+        return {}
+
+    @classmethod
+    def resolution(cls, options: BaseModel, tags: Sequence[TagBinding]) -> dict[str, Resolution]:
+        """How finely the device holds each output's value (driver units), from its data type
+        (an int16 register: 1 count; float32: 24 bits); a tag not listed is held as written.
+        The readback check never calls a difference a mismatch that the type's rounding makes."""
         return {}
 
     @classmethod

@@ -8,7 +8,6 @@ Every user error is one clear message on stderr, never a traceback.
 from __future__ import annotations
 
 import argparse
-import logging
 import sys
 from collections.abc import Callable, Sequence
 from typing import Any, NoReturn
@@ -17,6 +16,7 @@ from edge import __version__
 from edge.cli_args import duration as duration_arg
 from edge.cli_args import number
 from edge.errors import ConfigError, EdgeError, ScenarioError
+from edge.logs import add_logging_arguments, configured_logging, options_from_args
 
 EXIT_OK, EXIT_RUNTIME, EXIT_USAGE = 0, 1, 2
 
@@ -36,7 +36,7 @@ _speed_arg = number(0.0, inclusive=True, what="speed")
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="edge", description="Industrial edge controller: multi-loop PI + online neural control.")
     parser.add_argument("--version", action="version", version=f"edge {__version__}")
-    parser.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    add_logging_arguments(parser)  # --log-level, --log-format, --log-file, ... (edge/logs.py)
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     run = sub.add_parser("run", help="run the controller")
@@ -47,13 +47,27 @@ def build_parser() -> argparse.ArgumentParser:
         help="simulator scenario: servo[:LOOP[:SIZE]], regulatory, training[:SEED], "
         "servo-test:SEED, regulatory-test:SEED, csv:PATH, none",
     )
-    run.add_argument("--speed", type=_speed_arg, help="simulated clock speed-up (0: as fast as possible)")
+    run.add_argument(
+        "--speed",
+        type=_speed_arg,
+        help="simulated clock speed-up (0: as fast as possible; 60: one simulated minute per second). Refused "
+        "(exit 2, before any I/O) when the run is on the wall clock: it talks to a device in real time, and a "
+        "speed-up asked for there means the command is not doing what its user thinks",
+    )
     run.add_argument("--out", help="output folder for trend.csv, trend.png, summary.json")
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
     run.add_argument(
         "--network",
         choices=["on", "frozen", "off"],
         help="neural controller: learning, acting without learning, or off (pure PI)",
+    )
+    run.add_argument(
+        "--release",
+        action="append",
+        default=[],
+        metavar="LOOP",
+        help="start this loop from its initial_output if it cannot read its output back "
+        "(instead of waiting in INIT; startup.without_readback: hold); repeatable",
     )
 
     val = sub.add_parser("validate", help="check a configuration file and report every problem with its line")
@@ -67,11 +81,12 @@ def _extra_command_hooks() -> list[Callable[[Any], None]]:
     """Subcommands from their own modules (plant servers, training, certificates), imported
     here so ``edge --help`` stays quick and each module stays small."""
     from edge.cli_certs import add_certs_commands
+    from edge.cli_service import add_service_commands
     from edge.cli_sim import add_sim_commands
     from edge.cli_train import add_train_commands
     from edge.face.cli import add_face_commands
 
-    return [add_sim_commands, add_train_commands, add_certs_commands, add_face_commands]
+    return [add_sim_commands, add_train_commands, add_certs_commands, add_face_commands, add_service_commands]
 
 
 def cmd_validate(args: argparse.Namespace) -> int:
@@ -90,16 +105,23 @@ def cmd_validate(args: argparse.Namespace) -> int:
 
 def cmd_run(args: argparse.Namespace) -> int:
     from edge.build import check_buildable
-    from edge.config import load_config
+    from edge.config import load_config, speed_argument_error
     from edge.runtime import run_app
     from edge.units import format_duration
 
     cfg = load_config(args.config)
     check_buildable(cfg)  # the same located errors as `edge validate`, before anything starts
+    speed_problem = speed_argument_error(cfg, args.speed)
+    if speed_problem is not None:
+        raise ConfigError(speed_problem)
     out_dir = args.out or cfg.run.out_dir
     progress = cfg.run.progress and not args.no_progress and sys.stderr.isatty()
     if args.network is not None and cfg.neural is None:
         raise ConfigError(f"{args.config}: --network given but the configuration has no 'neural' block")
+    names = [loop.name for loop in cfg.loops]
+    for loop in args.release:
+        if loop not in names:
+            raise ConfigError(f"{args.config}: --release {loop}: no such loop (loops: {', '.join(names)})")
     result = run_app(
         cfg,
         duration=args.duration,
@@ -109,6 +131,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         progress=progress,
         handle_signals=True,
         network=args.network,
+        release=args.release,
     )
     print(
         f"{result.samples} samples at {format_duration(cfg.sample_period)}; overruns {result.stats.overruns}; "
@@ -156,29 +179,15 @@ def ise_line(name: str, value: float, coverage: dict[str, Any], unit: str) -> st
 COMMANDS = {"run": cmd_run, "validate": cmd_validate}
 
 
-#: the protocol stacks' loggers: at INFO asyncua alone logs a ~2 kB PublishResult every sample
-_LIBRARIES = ("asyncua", "pymodbus", "can", "websockets")
-
-
-def setup_logging(level_name: str) -> None:
-    """The root logger at ``level_name``; the protocol stacks' own loggers from WARNING up
-    unless DEBUG is asked, so `--log-level INFO` shows the controller's events only."""
-    level = getattr(logging, level_name)
-    logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    if level > logging.DEBUG:
-        for name in _LIBRARIES:
-            logging.getLogger(name).setLevel(max(level, logging.WARNING))
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    setup_logging(args.log_level)
     handler = COMMANDS.get(args.command) or getattr(args, "handler", None)
     if handler is None:
         parser.error(f"unknown command {args.command!r}")
     try:
-        return int(handler(args))
+        with configured_logging(options_from_args(args)):
+            return int(handler(args))
     except (ConfigError, ScenarioError) as exc:
         print(f"edge: {exc}", file=sys.stderr)
         return EXIT_USAGE

@@ -45,8 +45,8 @@ def config_text(tmp_path: Path, face_extra: str = "", faults: str = "[]", top_ex
           y1: {{driver: plant, address: y1, unit: mol%, limits: [-20, 20]}}
           y2: {{driver: plant, address: y2, unit: mol%, limits: [-20, 20]}}
           d: {{driver: plant, address: d, unit: lb/min}}
-          u1: {{driver: plant, address: u1, writable: true, unit: lb/min, limits: [-1.9, 1.9]}}
-          u2: {{driver: plant, address: u2, writable: true, unit: lb/min, limits: [-1.7, 1.7]}}
+          u1: {{driver: plant, address: u1, writable: true, readback: true, unit: lb/min, limits: [-1.9, 1.9]}}
+          u2: {{driver: plant, address: u2, writable: true, readback: true, unit: lb/min, limits: [-1.7, 1.7]}}
         loops:
           - {{name: top, pv: y1, sp: 0.0, out: u1, kc: 0.2, ti: 4.44 min}}
           - {{name: bottom, pv: y2, sp: 0.0, out: u2, kc: -0.04, ti: 2.67 min}}
@@ -107,12 +107,17 @@ async def until(cond: Callable[[], Any], what: str, timeout: float = 10.0) -> No
 
 @asynccontextmanager
 async def face_rig(
-    tmp_path: Path, face_extra: str = "", faults: str = "[]", trust: bool = True, top_extra: str = ""
+    tmp_path: Path,
+    face_extra: str = "",
+    faults: str = "[]",
+    trust: bool = True,
+    top_extra: str = "",
+    edit: Callable[[str], str] = lambda text: text,
 ) -> AsyncIterator[Rig]:
     for name, pw in PASSWORDS.items():
         add_user(tmp_path / "users.txt", name, ROLES[name], pw)
     path = tmp_path / "cfg.yaml"
-    path.write_text(config_text(tmp_path, face_extra, faults, top_extra), encoding="utf-8")
+    path.write_text(edit(config_text(tmp_path, face_extra, faults, top_extra)), encoding="utf-8")
     cfg = load_config(path)
     clock = SimClock()
     app = ControlApp(cfg, clock, build_drivers(cfg, clock))
