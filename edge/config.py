@@ -537,7 +537,8 @@ def _cross_check(cfg: AppConfig, p: _Problems) -> dict[str, Any]:
     if cfg.sparkplug is not None:
         from edge.sparkplug.metrics import metric_names, writable_names
 
-        for path, message in cfg.sparkplug.problems(cfg.tags, metric_names(cfg), writable_names(cfg)):
+        loops = [lp.name for lp in cfg.loops]
+        for path, message in cfg.sparkplug.problems(cfg.tags, metric_names(loops, cfg.drivers), writable_names(loops)):
             p.add(path, message)
     if not _is_loopback(cfg.run.metrics_host) and not cfg.run.metrics_allow_remote:
         p.add(

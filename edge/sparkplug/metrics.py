@@ -16,13 +16,9 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 from drivers.base import Quality
 from edge.snapshot import Snapshot, loop_values
-
-if TYPE_CHECKING:
-    from edge.config import AppConfig
 
 # Sparkplug B DataType numbers (specification 3.0, "DataType"), the ones used here
 UINT32, UINT64, DOUBLE, BOOLEAN, STRING = 7, 8, 10, 11, 12
@@ -97,26 +93,6 @@ class LoopInfo:
     out_limits: tuple[float, float]
 
 
-def loop_infos(cfg: AppConfig) -> list[LoopInfo]:
-    """The loops as the metrics need them (units and limits from their tags)."""
-    out = []
-    for lp in cfg.loops:
-        pv, o = cfg.tags.get(lp.pv), cfg.tags.get(lp.out)
-        out.append(
-            LoopInfo(
-                lp.name,
-                lp.pv,
-                lp.sp if isinstance(lp.sp, str) else None,
-                lp.out,
-                pv.unit if pv is not None else None,
-                pv.limits if pv is not None else None,
-                o.unit if o is not None else None,
-                lp.out_limits or (o.limits if o is not None and o.limits is not None else (math.nan, math.nan)),
-            )
-        )
-    return out
-
-
 def device_metrics(loops: Sequence[LoopInfo], drivers: Iterable[str]) -> list[MetricDef]:
     """Every metric of the unit's device, aliases after the node's (unique in the edge node)."""
     defs: list[MetricDef] = []
@@ -150,13 +126,15 @@ def node_metrics() -> list[MetricDef]:
     return [MetricDef(name, i + 1, dt) for i, (name, dt) in enumerate(NODE_METRICS)]
 
 
-def metric_names(cfg: AppConfig) -> list[str]:
-    """The device's metric names (for ``edge validate``)."""
-    return [m.name for m in device_metrics(loop_infos(cfg), cfg.drivers)]
+def metric_names(loops: Iterable[str], drivers: Iterable[str]) -> list[str]:
+    """The device's metric names for these loop and driver names (for ``edge validate``:
+    names do not depend on units or limits)."""
+    infos = [LoopInfo(name, "", None, "", None, None, None, (math.nan, math.nan)) for name in loops]
+    return [m.name for m in device_metrics(infos, drivers)]
 
 
-def writable_names(cfg: AppConfig) -> list[str]:
-    return [f"Loops/{lp.name}/{w}" for lp in cfg.loops for w in WRITABLE]
+def writable_names(loops: Iterable[str]) -> list[str]:
+    return [f"Loops/{name}/{w}" for name in loops for w in WRITABLE]
 
 
 def _num(value: float, usable: bool = True) -> float | None:

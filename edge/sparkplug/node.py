@@ -12,14 +12,16 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import math
 import threading
 from collections import deque
 
 from edge.commands import Command, Kind, Outcome
+from edge.config import AppConfig
 from edge.face.surface import ControlSurface
 from edge.snapshot import Snapshot
 from edge.sparkplug.config import SparkplugConfig
-from edge.sparkplug.metrics import deadband_list, device_metrics, loop_infos, node_metrics
+from edge.sparkplug.metrics import LoopInfo, deadband_list, device_metrics, node_metrics
 from edge.sparkplug.payload import Written
 from edge.sparkplug.session import Session, SessionStatus
 
@@ -28,6 +30,26 @@ log = logging.getLogger("edge.sparkplug")
 SOURCE = "sparkplug"
 _KINDS = {"SP": Kind.SETPOINT, "MODE": Kind.MODE, "OUT": Kind.OUTPUT}
 _MAX_WAITING = 1000  # DCMD metrics kept between two samples; more are dropped (a runaway host)
+
+
+def loop_infos(cfg: AppConfig) -> list[LoopInfo]:
+    """The loops as the metrics need them (units and limits from their tags)."""
+    out = []
+    for lp in cfg.loops:
+        pv, o = cfg.tags.get(lp.pv), cfg.tags.get(lp.out)
+        out.append(
+            LoopInfo(
+                lp.name,
+                lp.pv,
+                lp.sp if isinstance(lp.sp, str) else None,
+                lp.out,
+                pv.unit if pv is not None else None,
+                pv.limits if pv is not None else None,
+                o.unit if o is not None else None,
+                lp.out_limits or (o.limits if o is not None and o.limits is not None else (math.nan, math.nan)),
+            )
+        )
+    return out
 
 
 class SparkplugNode:
