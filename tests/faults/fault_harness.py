@@ -412,16 +412,17 @@ class _PeerProcess:
 
 
 class ServerProcess(_PeerProcess):
-    """``edge sim serve --protocol modbus --lockstep`` in its own process, its writes
-    appended to a JSON-lines file as they arrive (the record survives SIGKILL)."""
+    """``edge sim serve --protocol modbus`` in its own process, its writes appended to a
+    JSON-lines file as they arrive (the record survives SIGKILL). ``pacing``: the serve
+    command's pacing arguments (lockstep by default; ``["--speed", "300"]`` for real time)."""
 
-    def __init__(self, port: int, log: Path, config: Path = SIM_CFG) -> None:
-        self.port, self.log, self.config = port, log, config
+    def __init__(self, port: int, log: Path, config: Path = SIM_CFG, pacing: tuple[str, ...] = ("--lockstep",)) -> None:
+        self.port, self.log, self.config, self.pacing = port, log, config, pacing
         self.proc: subprocess.Popen[str] | None = None
 
     def start(self, timeout: float = 20.0) -> None:
         cmd = [sys.executable, "-c", SERVE_LOGGED, str(self.log), "--protocol", "modbus", "--config", str(self.config)]
-        cmd += ["--port", str(self.port), "--lockstep", "--idle-exit", "60"]
+        cmd += ["--port", str(self.port), *self.pacing, "--idle-exit", "60"]
         self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT)
         deadline = time.monotonic() + timeout
         assert self.proc.stdout is not None

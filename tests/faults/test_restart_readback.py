@@ -9,48 +9,23 @@ from __future__ import annotations
 
 import math
 import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 from typing import Any
 
 import pytest
 import yaml
-from fault_harness import ROOT, SERVE_LOGGED, _PeerProcess, free_port, modbus_config_data, servo_plant_yaml
+from fault_harness import ServerProcess, free_port, modbus_config_data, servo_plant_yaml
 from proc_harness import Controller
 
 RATE = 0.1  # /s on both loops: 0.02 per 200-ms sample
 STEP = RATE * 0.2
 
 
-class RealTimeServer(_PeerProcess):
+def real_time_server(port: int, log: Path, plant: Path) -> ServerProcess:
     """``edge sim serve --protocol modbus`` in real time (x300: one 1-min plant sample per
     0.2 s of wall time), its writes appended to ``log`` as they arrive."""
-
-    def __init__(self, port: int, log: Path, plant: Path) -> None:
-        self.port, self.log, self.plant = port, log, plant
-
-    def start(self, timeout: float = 20.0) -> None:
-        cmd = [sys.executable, "-c", SERVE_LOGGED, str(self.log), "--protocol", "modbus", "--config", str(self.plant)]
-        cmd += ["--port", str(self.port), "--speed", "300", "--idle-exit", "60"]
-        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT)
-        deadline = time.monotonic() + timeout
-        assert self.proc.stdout is not None
-        while time.monotonic() < deadline:  # the ready line, bounded
-            line = self.proc.stdout.readline()
-            if not line:
-                raise RuntimeError(f"plant server exited: rc {self.proc.wait(5)}")
-            if line.startswith("serving plant"):
-                return
-        raise RuntimeError("plant server not ready in time")
-
-    def writes(self) -> list[tuple[float, str, float]]:
-        import json
-
-        if not self.log.exists():
-            return []
-        return [tuple(json.loads(line)) for line in self.log.read_text().splitlines() if line.strip()]
+    return ServerProcess(port, log, plant, pacing=("--speed", "300"))
 
 
 def _config(tmp: Path, port: int, **startup: Any) -> Path:
@@ -95,7 +70,7 @@ def _wait(what: str, ok: Any, timeout: float = 30.0) -> None:
 
 
 def test_sigkill_then_restart_starts_from_the_held_outputs(tmp_path: Path) -> None:
-    server = RealTimeServer(free_port(), tmp_path / "writes.jsonl", servo_plant_yaml(tmp_path / "plant.yaml"))
+    server = real_time_server(free_port(), tmp_path / "writes.jsonl", servo_plant_yaml(tmp_path / "plant.yaml"))
     server.start()
     first: Controller | None = None
     second: Controller | None = None
