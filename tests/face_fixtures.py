@@ -138,8 +138,9 @@ async def face_rig(
         await face.stop()
 
 
-@asynccontextmanager
-async def client_for(rig: Rig, user: str | None) -> AsyncIterator[Client]:
+async def secure_client(rig: Rig, user: str | None, password: str | None) -> Client:
+    """A client of the face on Basic256Sha256 SignAndEncrypt with the rig's certificate,
+    logging in as ``user`` (anonymous for None); not connected yet."""
     client = Client(rig.face.endpoint, timeout=5)
     client.application_uri = CLIENT_URI
     cert, key = rig.client_pki.own_pair("dcs")
@@ -148,7 +149,13 @@ async def client_for(rig: Rig, user: str | None) -> AsyncIterator[Client]:
     )
     if user is not None:
         client.set_user(user)
-        client.set_password(PASSWORDS[user])
+        client.set_password(password or "")
+    return client
+
+
+@asynccontextmanager
+async def client_for(rig: Rig, user: str | None) -> AsyncIterator[Client]:
+    client = await secure_client(rig, user, PASSWORDS[user] if user is not None else None)
     await client.connect()
     try:
         yield client

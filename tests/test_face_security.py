@@ -22,7 +22,7 @@ from asyncua.crypto.security_policies import (
     SecurityPolicyBasic256Sha256,
 )
 from asyncua.ua.uaerrors import UaStatusCodeError
-from face_fixtures import CLIENT_URI, PASSWORDS, Rig, client_for, face_rig, node
+from face_fixtures import CLIENT_URI, PASSWORDS, Rig, client_for, face_rig, node, secure_client
 
 from drivers.opcua_security import Pki, create_certificate
 from edge.face.access import FaceUser, Users
@@ -273,16 +273,7 @@ async def test_user_token_policy_encrypts_the_password(tmp_path: Path, policy: A
 
 
 async def _login(rig: Rig, user: str | None, password: str | None) -> str:
-    client = Client(rig.face.endpoint, timeout=5)
-    client.application_uri = CLIENT_URI
-    cert, key = rig.client_pki.own_pair("dcs")
-    await client.set_security(
-        SecurityPolicyBasic256Sha256, str(cert), str(key), mode=ua.MessageSecurityMode.SignAndEncrypt
-    )
-    if user is not None:
-        client.set_user(user)
-        client.set_password(password or "")
-    return await refused(client.connect())
+    return await refused((await secure_client(rig, user, password)).connect())
 
 
 async def test_refused_logins_are_audited_with_client_and_channel(tmp_path: Path) -> None:
