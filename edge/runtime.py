@@ -342,15 +342,15 @@ class ControlApp:
             for i, s in enumerate(out.states)
         ]
         waiting = [self._init_reason(i, readings) if s is LoopState.INIT else "" for i, s in enumerate(out.states)]
+        shown = [r or w for r, w in zip(reasons, waiting)]  # what the log, status and trend say
         self._log_initialised(out, frame.out_held, when)
-        self._log_states(out, [r or w for r, w in zip(reasons, waiting)], t, when)
+        self._log_states(out, shown, t, when)
         self._update_alarms(mismatches, reasons, t, when, waiting)
         good = frame.y_good & frame.r_good
         self._sq += np.where(good, (frame.r - frame.y) ** 2, 0.0)
         self._good += good
         self._failsafe_samples += np.array([s is LoopState.FAILSAFE for s in out.states])
         self._init_samples += np.array([s is LoopState.INIT for s in out.states])
-        shown = [r or w for r, w in zip(reasons, waiting)]
         snap = self._snapshot(k, t, readings, frame.r, out, shown, extras.pv_quality, extras.sp_quality, started)
         self.last_snapshot = snap
         self.observers.on_snapshot(snap)
